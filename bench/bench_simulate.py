@@ -1,0 +1,94 @@
+"""Benchmark the simulated recorder: depth render rate, sessions per minute, projections.
+
+Usage: ``python bench/bench_simulate.py [--sessions N] [--out bench/results/simulate.json]``
+
+Measures on this machine (figures written to the results file):
+* depth frames rendered per second on one core (the renderer alone, with noise);
+* sessions per minute with ``sim.workers`` processes, on N sessions of the default profile;
+* projected wall time and disk size of the default and of the paper-scale profile
+  (6 participants x 150 sessions), from the measured per-session cost and size.
+Target (issue 2): the default profile generates in under 2 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hapticguide.config import load_params
+from hapticguide.sim.depth import BodyShape, BodyState, CameraModel, DepthCamera
+from hapticguide.sim.simulate import run_simulation
+
+PAPER_SESSIONS_PER_PARTICIPANT = 150
+
+
+def depth_fps(frames: int = 100) -> float:
+    cam = DepthCamera(CameraModel(), 6.0)
+    rng = np.random.default_rng(0)
+    body = BodyState(x=2.2, y=3.1, yaw=0.0, lean_m=0.01, shoulder=(2.2, 2.95, 1.42),
+                     hand=(2.65, 3.0, 0.85))
+    cam.render((3.0, 3.0, 0.0), body, BodyShape(), rng)  # warm-up
+    t = time.perf_counter()
+    for _ in range(frames):
+        cam.render((3.0, 3.0, 0.0), body, BodyShape(), rng)
+    return frames / (time.perf_counter() - t)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--params", default="params.yaml")
+    ap.add_argument("--sessions", type=int, default=2, help="sessions per participant to time")
+    ap.add_argument("--out", default="bench/results/simulate.json")
+    args = ap.parse_args()
+
+    params = load_params(args.params)
+    fps = depth_fps()
+    with tempfile.TemporaryDirectory() as tmp:
+        sim = params.sim.model_copy(update={"out_dir": f"{tmp}/raw",
+                                            "sessions_per_participant": args.sessions})
+        cal = params.calibration.model_copy(update={"report_json": f"{tmp}/c.json",
+                                                    "report_md": f"{tmp}/c.md"})
+        timed = params.model_copy(update={"sim": sim, "calibration": cal})
+        t = time.perf_counter()
+        results = run_simulation(timed, progress=False)
+        wall = time.perf_counter() - t
+    n = len(results)
+    per_session_s = wall / n
+    mean_bytes = sum(r.bytes for r in results) / n
+    mean_dur = sum(r.duration_s for r in results) / n
+    n_part = len(params.sim.participants)
+    default_n = n_part * params.sim.sessions_per_participant
+    paper_n = n_part * PAPER_SESSIONS_PER_PARTICIPANT
+    figures = {
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                    "python": platform.python_version()},
+        "workers": params.sim.workers,
+        "depth_frames_per_s_one_core": round(fps, 1),
+        "timed_sessions": n,
+        "timed_wall_s": round(wall, 2),
+        "sessions_per_minute": round(60 / per_session_s, 1),
+        "mean_session_duration_s": round(mean_dur, 1),
+        "mean_session_mib": round(mean_bytes / 2**20, 2),
+        "default_profile": {"sessions": default_n,
+                            "projected_wall_s": round(default_n * per_session_s, 1),
+                            "projected_disk_gib": round(default_n * mean_bytes / 2**30, 2),
+                            "target_wall_s": 120},
+        "paper_profile": {"sessions": paper_n,
+                          "projected_wall_s": round(paper_n * per_session_s, 1),
+                          "projected_disk_gib": round(paper_n * mean_bytes / 2**30, 2)},
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(figures, indent=2) + "\n")
+    print(json.dumps(figures, indent=2))
+
+
+if __name__ == "__main__":
+    main()

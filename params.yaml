@@ -1,0 +1,83 @@
+# hapticguide parameters. Every stage validates this file on start: an unknown or
+# misspelled key, a negative rate or an empty list fails at once naming the key.
+#
+# Embedded default profile: small and fast (6 participants x 8 sessions of 20-30 s).
+# Paper-scale profile (6 participants x 150 sessions, 500 GRU epochs): see README,
+# "Paper-scale profile" -- it is a set of `dvc exp run -S` overrides of these values.
+
+sim:
+  seed: 1
+  out_dir: data/raw/sim
+  participants: [p01, p02, p03, p04, p05, p06]
+  sessions_per_participant: 8
+  duration_s: [20.0, 30.0]        # each session's length, drawn uniformly
+  physics_hz: 200                 # internal integration rate (>= 100 Hz)
+  workers: 2                      # parallel worker processes
+  room_m: 6.0                     # square room, walls at 0 and room_m
+  start_time_ns: 1700000000000000000   # clock of the first session; sessions 1 h apart
+  robot:                          # differential-drive guide + random-waypoint follower
+    wheel_base_m: 0.30
+    speed_m_s: [0.25, 0.5]        # cruise speeds the follower chooses from
+    speed_change_m_s: 0.05        # std of the cruise-speed change at each waypoint
+    max_turn_rate_rad_s: 0.6
+    min_turn_radius_m: 0.6
+    max_accel_m_s2: 0.2
+    max_lateral_accel_m_s2: 0.35  # slows down in curves
+    stop_probability: 0.1         # chance of a stop at a waypoint
+    stop_duration_s: [0.5, 2.0]
+    wheel_lag_s: 0.12             # first-order wheel response to commands
+    wheel_noise: 0.02             # relative wheel slip (std)
+    lookahead_m: 0.5
+    waypoint_spacing_m: [1.5, 3.0]
+    waypoint_turn_std_deg: 40.0
+    wall_margin_m: 0.9
+    device_offset_m: 0.30         # haptic device origin behind the robot centre
+  haptic:                         # F = -k r - b dr/dt, paper eq. (1)
+    stiffness_n_m: 500.0
+    damping_ns_m: 30.0
+    workspace_radius_m: 0.08
+  population:                     # per-participant traits, drawn uniformly per participant
+    reaction_delay_s: [0.18, 0.32]
+    force_gain_m_s_per_n: [0.006, 0.012]  # pace change per newton of felt pull
+    pace_time_constant_s: [0.5, 0.8]
+    pace_adaptation_s: [1.0, 2.0]         # habitual speed adapts to the walked speed
+    heading_gain_per_s: [2.5, 4.0]        # turn rate per radian of felt handle bearing
+    anticipation_s: [0.2, 0.5]            # extrapolation of the felt force
+    max_turn_rate_deg_s: [50.0, 90.0]
+    max_speed_m_s: [0.9, 1.2]
+    arm_reach_m: [0.40, 0.52]             # hand ahead of the torso (preferred distance)
+    hand_lateral_m: [-0.20, -0.12]        # right hand: torso walks left of the handle
+    sway_pp_m: [0.05, 0.075]              # lateral sway peak-to-peak at 0.45 m/s
+    yaw_osc_deg: [3.0, 5.5]               # torso yaw oscillation amplitude
+    cadence_scale: [0.9, 1.1]             # x (1.1 Hz at 0.3 m/s ... 1.8 Hz at 1 m/s)
+    lean_m_per_n: [0.0005, 0.0015]        # forward lean per newton of pull
+    body_scale: [0.92, 1.08]              # body size (depth rendering, marker height)
+  sensors:
+    mocap_hz: 100.0
+    mocap_noise_m: 0.0008
+    mocap_yaw_noise_deg: 0.3
+    mocap_latency_ms: [2.0, 6.0]
+    occlusion_rate_hz: 0.1                # marker occlusions (no message) per second
+    occlusion_duration_s: [0.05, 0.4]
+    haptic_hz: 100.0
+    haptic_noise_m: 0.00001
+    haptic_latency_ms: [0.5, 2.0]
+    cmd_hz: 10.0
+    cmd_latency_ms: [0.5, 3.0]
+    depth_hz: 4.0
+    depth_jitter_ms: 8.0
+    depth_latency_ms: [25.0, 60.0]
+    depth_drop_probability: 0.01
+    stamp_jitter_ms: 0.3
+
+ingest:
+  tick_hz: 4.0                    # the paper's 250 ms time step
+
+windows:
+  obs_steps: 8                    # T_obs
+  pred_steps: 12                  # T_pred
+
+calibration:
+  max_delay_steps: 16             # search range of the delayed-robot baseline's n
+  report_json: reports/sim_calibration.json
+  report_md: reports/sim_calibration.md

@@ -1,0 +1,54 @@
+"""``hapticguide`` command line: ad-hoc access to the same functions the DVC stages call."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from hapticguide.config import ParamsError, load_params
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from hapticguide.sim.simulate import run_simulation
+
+    params = load_params(args.params)
+    if args.out_dir or args.sessions or args.workers:
+        sim = params.sim.model_copy(update={
+            k: v for k, v in (("out_dir", args.out_dir),
+                              ("sessions_per_participant", args.sessions),
+                              ("workers", args.workers)) if v
+        })
+        params = params.model_copy(update={"sim": sim})
+    results = run_simulation(params, progress=not args.quiet)
+    size = sum(r.bytes for r in results) / 2**20
+    print(f"wrote {len(results)} sessions ({size:.1f} MiB) under {params.sim.out_dir}; "
+          f"calibration: {params.calibration.report_md}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hapticguide", description=__doc__)
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"),
+                        help="parameter file (default: params.yaml)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sim = sub.add_parser("simulate", help="generate simulated MCAP sessions (params: sim)")
+    sim.add_argument("--out-dir", help="override sim.out_dir")
+    sim.add_argument("--sessions", type=int, help="override sim.sessions_per_participant")
+    sim.add_argument("--workers", type=int, help="override sim.workers")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(func=_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ParamsError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,190 @@
+"""Typed, validated view of ``params.yaml``.
+
+Every section is a pydantic model that forbids unknown keys, so a typo in ``params.yaml``
+fails at once with the dotted name of the offending key instead of being silently ignored.
+Stages read only their own section; DVC tracks the same sections (see ``dvc.yaml``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import yaml
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+
+class ParamsError(ValueError):
+    """A parameter file that cannot be used; the message names the file and the key."""
+
+
+def _ordered(r: tuple[float, float]) -> tuple[float, float]:
+    if r[0] > r[1]:
+        raise ValueError(f"range must be [low, high] with low <= high, got {list(r)}")
+    return r
+
+
+Range = Annotated[tuple[float, float], AfterValidator(_ordered)]
+Pos = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RobotParams(_Strict):
+    """Differential-drive guide and its path follower (design §4)."""
+
+    wheel_base_m: Pos
+    speed_m_s: Range
+    speed_change_m_s: NonNeg
+    max_turn_rate_rad_s: Pos
+    min_turn_radius_m: Pos
+    max_accel_m_s2: Pos
+    max_lateral_accel_m_s2: Pos
+    stop_probability: Annotated[float, Field(ge=0, le=1)]
+    stop_duration_s: Range
+    wheel_lag_s: Pos
+    wheel_noise: NonNeg
+    lookahead_m: Pos
+    waypoint_spacing_m: Range
+    waypoint_turn_std_deg: NonNeg
+    wall_margin_m: Pos
+    device_offset_m: Pos
+
+
+class HapticParams(_Strict):
+    """Planar haptic device: F = -k r - b dr/dt inside a circular workspace."""
+
+    stiffness_n_m: Pos
+    damping_ns_m: NonNeg
+    workspace_radius_m: Pos
+
+
+class PopulationParams(_Strict):
+    """Ranges from which each participant's parameters are drawn (uniformly, seeded)."""
+
+    reaction_delay_s: Range
+    force_gain_m_s_per_n: Range
+    pace_time_constant_s: Range
+    pace_adaptation_s: Range
+    heading_gain_per_s: Range
+    anticipation_s: Range
+    max_turn_rate_deg_s: Range
+    max_speed_m_s: Range
+    arm_reach_m: Range
+    hand_lateral_m: Range
+    sway_pp_m: Range
+    yaw_osc_deg: Range
+    cadence_scale: Range
+    lean_m_per_n: Range
+    body_scale: Range
+
+
+class SensorParams(_Strict):
+    """Native sensor rates, noise, latency and dropouts of the recorder."""
+
+    mocap_hz: Pos
+    mocap_noise_m: NonNeg
+    mocap_yaw_noise_deg: NonNeg
+    mocap_latency_ms: Range
+    occlusion_rate_hz: NonNeg
+    occlusion_duration_s: Range
+    haptic_hz: Pos
+    haptic_noise_m: NonNeg
+    haptic_latency_ms: Range
+    cmd_hz: Pos
+    cmd_latency_ms: Range
+    depth_hz: Pos
+    depth_jitter_ms: NonNeg
+    depth_latency_ms: Range
+    depth_drop_probability: Annotated[float, Field(ge=0, le=1)]
+    stamp_jitter_ms: NonNeg
+
+
+class SimParams(_Strict):
+    """The ``sim`` section: what ``simulate`` generates."""
+
+    seed: int
+    out_dir: str
+    participants: Annotated[list[str], Field(min_length=1)]
+    sessions_per_participant: Annotated[int, Field(ge=1)]
+    duration_s: Range
+    physics_hz: Annotated[float, Field(ge=100)]
+    workers: Annotated[int, Field(ge=1)]
+    room_m: Pos
+    start_time_ns: Annotated[int, Field(ge=0)]
+    robot: RobotParams
+    haptic: HapticParams
+    population: PopulationParams
+    sensors: SensorParams
+
+    @field_validator("participants")
+    @classmethod
+    def _unique_ids(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"participant ids must be unique, got {v}")
+        bad = [p for p in v if not p or "/" in p or p.startswith(".")]
+        if bad:
+            raise ValueError(f"participant ids must be plain folder names, got {bad}")
+        return v
+
+
+class IngestParams(_Strict):
+    """The ``ingest`` section (sync stage)."""
+
+    tick_hz: Pos
+
+
+class WindowParams(_Strict):
+    """The ``windows`` section: the paper's 8 observed + 12 predicted ticks."""
+
+    obs_steps: Annotated[int, Field(ge=1)]
+    pred_steps: Annotated[int, Field(ge=1)]
+
+
+class CalibrationParams(_Strict):
+    """Delayed-robot baseline search range used by the simulator calibration report."""
+
+    max_delay_steps: Annotated[int, Field(ge=1)]
+    report_json: str
+    report_md: str
+
+
+class Params(_Strict):
+    """The whole ``params.yaml``."""
+
+    sim: SimParams
+    ingest: IngestParams
+    windows: WindowParams
+    calibration: CalibrationParams
+
+
+def _format_error(path: Path, err: ValidationError) -> str:
+    lines = [f"{path}: invalid parameters"]
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"])
+        msg = "unknown key" if e["type"] == "extra_forbidden" else e["msg"]
+        lines.append(f"  {key}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_params(data: dict, source: Path | str = "params.yaml") -> Params:
+    """Validate a parsed params mapping; errors name ``source`` and every bad key."""
+    try:
+        return Params.model_validate(data)
+    except ValidationError as err:
+        raise ParamsError(_format_error(Path(source), err)) from None
+
+
+def load_params(path: Path | str = "params.yaml") -> Params:
+    """Read and validate ``params.yaml``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ParamsError(f"{path}: parameter file not found")
+    with path.open() as fh:
+        data = yaml.safe_load(fh) or {}
+    if not isinstance(data, dict):
+        raise ParamsError(f"{path}: top level must be a mapping of sections")
+    return parse_params(data, path)

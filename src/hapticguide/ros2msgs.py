@@ -1,0 +1,68 @@
+"""ROS 2 message definitions (``ros2msg`` schema text) for the topics the recorder writes.
+
+The text follows rosbag2's convention: the top-level definition, then each dependency once
+after a ``====`` separator line and ``MSG: pkg/Type``. Tools such as Foxglove and the
+``mcap-ros2-support`` decoder need the full dependency closure inside every schema.
+"""
+
+from __future__ import annotations
+
+_SEP = "=" * 80
+
+_DEFS: dict[str, str] = {
+    "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
+    "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",
+    "geometry_msgs/Point": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/Quaternion": "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1",
+    "geometry_msgs/Pose": "Point position\nQuaternion orientation",
+    "geometry_msgs/Twist": "Vector3 linear\nVector3 angular",
+    "geometry_msgs/Wrench": "Vector3 force\nVector3 torque",
+    "geometry_msgs/PoseStamped": "std_msgs/Header header\nPose pose",
+    "geometry_msgs/PointStamped": "std_msgs/Header header\nPoint point",
+    "geometry_msgs/WrenchStamped": "std_msgs/Header header\nWrench wrench",
+    "sensor_msgs/Image": (
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
+        "uint8 is_bigendian\nuint32 step\nuint8[] data"
+    ),
+}
+
+_DEPS: dict[str, list[str]] = {
+    "std_msgs/Header": ["builtin_interfaces/Time"],
+    "geometry_msgs/Pose": ["geometry_msgs/Point", "geometry_msgs/Quaternion"],
+    "geometry_msgs/Twist": ["geometry_msgs/Vector3"],
+    "geometry_msgs/Wrench": ["geometry_msgs/Vector3"],
+    "geometry_msgs/PoseStamped": ["std_msgs/Header", "geometry_msgs/Pose"],
+    "geometry_msgs/PointStamped": ["std_msgs/Header", "geometry_msgs/Point"],
+    "geometry_msgs/WrenchStamped": ["std_msgs/Header", "geometry_msgs/Wrench"],
+    "sensor_msgs/Image": ["std_msgs/Header"],
+}
+
+
+def _closure(name: str) -> list[str]:
+    """Dependencies of ``name`` in first-use order, each once."""
+    seen: list[str] = []
+
+    def visit(n: str) -> None:
+        for dep in _DEPS.get(n, []):
+            if dep not in seen:
+                seen.append(dep)
+                visit(dep)
+
+    visit(name)
+    return seen
+
+
+def schema_text(ros_type: str) -> str:
+    """Full ``ros2msg`` text for ``pkg/msg/Type`` including all nested definitions."""
+    short = ros_type.replace("/msg/", "/")
+    if short not in _DEFS:
+        raise KeyError(f"no message definition for {ros_type!r}; known: {sorted(_DEFS)}")
+    parts = [_DEFS[short]]
+    parts += [f"{_SEP}\nMSG: {dep}\n{_DEFS[dep]}" for dep in _closure(short)]
+    return "\n".join(parts) + "\n"
+
+
+def stamp(t_ns: int) -> dict[str, int]:
+    """``builtin_interfaces/Time`` from integer nanoseconds."""
+    return {"sec": int(t_ns // 1_000_000_000), "nanosec": int(t_ns % 1_000_000_000)}

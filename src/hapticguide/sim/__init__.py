@@ -1,0 +1,1 @@
+"""The simulated robotic-guide recorder: physics, sensors, depth rendering, MCAP writing."""
