@@ -72,6 +72,13 @@ sim:
 
 ingest:
   tick_hz: 4.0                    # the paper's 250 ms time step
+  time_source: header             # header stamps where a type has them, else log time
+  topics:                         # logical stream -> topic (message type read from the file)
+    robot_pose: /vicon/robot/pose
+    human_pose: /vicon/human/pose
+    robot_cmd: /cmd_vel
+    haptic: /haptic/position      # null when the robot has no haptic device
+    depth: /camera/depth/image_raw  # null when the robot has no depth camera
 
 windows:
   obs_steps: 8                    # T_obs

@@ -6,24 +6,34 @@ import argparse
 import sys
 from pathlib import Path
 
-from hapticguide.config import ParamsError, load_params
+from hapticguide.config import ParamsError, load_params, parse_params
+from hapticguide.ingest.streams import IngestError
 
 
 def _simulate(args: argparse.Namespace) -> int:
     from hapticguide.sim.simulate import run_simulation
 
     params = load_params(args.params)
-    if args.out_dir or args.sessions or args.workers:
-        sim = params.sim.model_copy(update={
-            k: v for k, v in (("out_dir", args.out_dir),
-                              ("sessions_per_participant", args.sessions),
-                              ("workers", args.workers)) if v
-        })
-        params = params.model_copy(update={"sim": sim})
+    overrides = {k: v for k, v in (("out_dir", args.out_dir),
+                                   ("sessions_per_participant", args.sessions),
+                                   ("workers", args.workers)) if v is not None}
+    if overrides:  # validated like the file itself, before anything is deleted or written
+        data = params.model_dump(mode="json")
+        data["sim"].update(overrides)
+        params = parse_params(data, f"{args.params} with command-line overrides")
     results = run_simulation(params, progress=not args.quiet)
     size = sum(r.bytes for r in results) / 2**20
     print(f"wrote {len(results)} sessions ({size:.1f} MiB) under {params.sim.out_dir}; "
           f"calibration: {params.calibration.report_md}")
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from hapticguide.ingest.inspect import inspect_file
+
+    params = load_params(args.params)
+    for f in args.files:
+        print(inspect_file(Path(f), params.ingest.topics))
     return 0
 
 
@@ -38,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--workers", type=int, help="override sim.workers")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_simulate)
+    ins = sub.add_parser("inspect", help="streams of MCAP files and what the topic map makes "
+                                         "of them (params: ingest.topics)")
+    ins.add_argument("files", nargs="+", help="MCAP files")
+    ins.set_defaults(func=_inspect)
     return parser
 
 
@@ -45,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ParamsError as err:
+    except (ParamsError, IngestError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -8,7 +8,7 @@ Stages read only their own section; DVC tracks the same sections (see ``dvc.yaml
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -131,10 +131,22 @@ class SimParams(_Strict):
         return v
 
 
+class TopicMap(_Strict):
+    """Which topic carries each logical stream; ``null`` for a modality the robot lacks."""
+
+    robot_pose: str
+    human_pose: str
+    robot_cmd: str
+    haptic: str | None
+    depth: str | None
+
+
 class IngestParams(_Strict):
     """The ``ingest`` section (sync stage)."""
 
     tick_hz: Pos
+    time_source: Literal["header", "log"]
+    topics: TopicMap
 
 
 class WindowParams(_Strict):

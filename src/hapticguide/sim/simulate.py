@@ -93,8 +93,11 @@ def run_simulation(params: Params, progress: bool = True) -> list[SessionResult]
         with ProcessPoolExecutor(max_workers=sim.workers) as pool:
             futures = [pool.submit(simulate_session, params, p, i, order)
                        for order, (p, i) in enumerate(jobs)]
-            for fut in futures:
-                results.append(fut.result())
+            for fut, (p, i) in zip(futures, jobs, strict=True):
+                try:
+                    results.append(fut.result())
+                except Exception as err:
+                    raise RuntimeError(f"simulating {p}/{session_name(i)} failed: {err}") from err
                 bar.update()
     bar.close()
     write_calibration(params, results)

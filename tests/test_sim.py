@@ -1,0 +1,553 @@
+"""Tests of the simulator: physics truth, the recorded MCAP sessions and the calibration report."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from hapticguide.cli import main
+from hapticguide.config import Params
+from hapticguide.geometry import quaternion_to_yaw, relative_pose
+from hapticguide.sim.calibration import PAPER_BASELINE, TARGETS
+from hapticguide.sim.participants import draw_participant, seed_sequence
+from hapticguide.sim.physics import MIN_SEPARATION_M, Truth, simulate_truth
+from hapticguide.sim.recorder import TOPICS, session_start_ns
+from hapticguide.sim.simulate import SessionResult, session_name, simulate_session
+
+POSE_TOPICS = (TOPICS["robot_pose"][0], TOPICS["human_pose"][0])
+HAPTIC, FORCE = TOPICS["haptic"][0], TOPICS["force"][0]
+CMD, DEPTH = TOPICS["cmd"][0], TOPICS["depth"][0]
+STAMPED = (*POSE_TOPICS, HAPTIC, FORCE, DEPTH)
+NS = 1_000_000_000
+
+
+# --------------------------------------------------------------------------- helpers
+def raw_messages(path: Path | str) -> list[tuple[str, int, int, bytes]]:
+    """(topic, log_time, publish_time, payload bytes) of every message, in log-time order."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        return [(ch.topic, m.log_time, m.publish_time, bytes(m.data))
+                for _, ch, m in reader.iter_messages()]
+
+
+def stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+
+
+@dataclasses.dataclass
+class Topic:
+    """Decoded messages of one topic, in log-time order."""
+
+    log_time: np.ndarray  # int64 ns
+    stamp: np.ndarray | None  # int64 ns header stamps (None for unstamped topics)
+    msgs: list
+
+
+def decode(path: Path | str) -> dict[str, Topic]:
+    """Decode every message of a session (CRCs validated) into per-topic arrays."""
+    by_topic: dict[str, list[tuple[int, object]]] = {}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        for _, channel, message, decoded in reader.iter_decoded_messages():
+            by_topic.setdefault(channel.topic, []).append((message.log_time, decoded))
+    out = {}
+    for topic, items in by_topic.items():
+        msgs = [d for _, d in items]
+        stamps = np.array([stamp_ns(d) for d in msgs], np.int64) if topic in STAMPED else None
+        out[topic] = Topic(np.array([t for t, _ in items], np.int64), stamps, msgs)
+    return out
+
+
+def pose_array(topic: Topic) -> np.ndarray:
+    """(N, 3) x, y, yaw of a PoseStamped topic."""
+    pos = np.array([(m.pose.position.x, m.pose.position.y) for m in topic.msgs])
+    q = np.array([(m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+                   m.pose.orientation.w) for m in topic.msgs])
+    return np.column_stack([pos, quaternion_to_yaw(q)])
+
+
+def nearest(t_ref: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index into sorted ``t_ref`` of the sample nearest each ``t``, and the time gap."""
+    i = np.clip(np.searchsorted(t_ref, t), 1, len(t_ref) - 1)
+    left_closer = (t - t_ref[i - 1]) < (t_ref[i] - t)
+    i = np.where(left_closer, i - 1, i)
+    return i, np.abs(t_ref[i] - t)
+
+
+def truth_session(sim, participant: str, index: int, duration: float,
+                  person=None) -> Truth:
+    """Physics truth of one session, seeded the way ``simulate_session`` seeds it."""
+    person = person or draw_participant(participant, sim.population, sim.seed)
+    rng = np.random.default_rng(seed_sequence(sim.seed, participant, 1, index))
+    return simulate_truth(sim, person, duration, rng)
+
+
+def with_seed(params: Params, out_dir: Path, seed: int | None = None) -> Params:
+    update: dict[str, object] = {"out_dir": str(out_dir)}
+    if seed is not None:
+        update["seed"] = seed
+    return params.model_copy(update={"sim": params.sim.model_copy(update=update)})
+
+
+@pytest.fixture(scope="module")
+def decoded(tiny_run) -> list[tuple[SessionResult, dict[str, Topic]]]:
+    _, results = tiny_run
+    return [(r, decode(r.path)) for r in results]
+
+
+# --------------------------------------------------------------------------- determinism
+def test_same_seed_same_session_is_bit_identical(tiny_params: Params, tmp_path: Path) -> None:
+    a = simulate_session(with_seed(tiny_params, tmp_path / "a"), "p02", 1, 3)
+    b = simulate_session(with_seed(tiny_params, tmp_path / "b"), "p02", 1, 3)
+    assert a.path != b.path
+    msgs_a, msgs_b = raw_messages(a.path), raw_messages(b.path)
+    assert len(msgs_a) > 1000
+    assert msgs_a == msgs_b
+    assert a.messages == b.messages
+    assert a.duration_s == b.duration_s
+
+
+def test_session_independent_of_run_order(tiny_run, tmp_path: Path) -> None:
+    """A session simulated alone equals the same session produced inside the full run."""
+    params, results = tiny_run
+    order = next(i for i, r in enumerate(results) if (r.participant, r.session) == ("p02", "s002"))
+    alone = simulate_session(with_seed(params, tmp_path), "p02", 1, order)
+    assert raw_messages(alone.path) == raw_messages(results[order].path)
+
+
+def test_different_seed_gives_different_data(tiny_params: Params, tmp_path: Path) -> None:
+    a = simulate_session(with_seed(tiny_params, tmp_path / "a"), "p01", 0, 0)
+    b = simulate_session(with_seed(tiny_params, tmp_path / "b", tiny_params.sim.seed + 1),
+                         "p01", 0, 0)
+    payload_a = {(t, d) for t, _, _, d in raw_messages(a.path)}
+    payload_b = {(t, d) for t, _, _, d in raw_messages(b.path)}
+    assert payload_a != payload_b
+    # not merely a shifted clock: the content of the haptic stream itself differs
+    hap_a = [d for t, _, _, d in raw_messages(a.path) if t == HAPTIC]
+    hap_b = [d for t, _, _, d in raw_messages(b.path) if t == HAPTIC]
+    assert hap_a[: min(len(hap_a), len(hap_b))] != hap_b[: min(len(hap_a), len(hap_b))]
+    with open(b.path, "rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    assert meta["session"]["seed"] == str(tiny_params.sim.seed + 1)
+    # the participant's traits come from the seed too
+    pop = tiny_params.sim.population
+    assert draw_participant("p01", pop, 1) != draw_participant("p01", pop, 2)
+    assert draw_participant("p01", pop, 1) == draw_participant("p01", pop, 1)
+
+
+# --------------------------------------------------------------------------- file format
+def test_files_on_disk_match_the_profile(tiny_run) -> None:
+    params, results = tiny_run
+    out = Path(params.sim.out_dir)
+    on_disk = sorted(str(p) for p in out.glob("*/*.mcap"))
+    assert on_disk == sorted(r.path for r in results)
+    assert not list(out.glob("**/*.tmp"))
+    expected = {(p, session_name(i)) for p in params.sim.participants
+                for i in range(params.sim.sessions_per_participant)}
+    assert {(r.participant, r.session) for r in results} == expected
+    for r in results:
+        assert Path(r.path) == out / r.participant / f"{r.session}.mcap"
+        assert Path(r.path).stat().st_size == r.bytes
+        lo, hi = params.sim.duration_s
+        assert lo <= r.duration_s <= hi
+
+
+def test_every_file_is_ros2_mcap_with_zstd_chunks(tiny_run) -> None:
+    params, results = tiny_run
+    topics = {name: ty for name, ty in TOPICS.values()}
+    for r in results:
+        with open(r.path, "rb") as fh:
+            reader = make_reader(fh, validate_crcs=True, decoder_factories=[DecoderFactory()])
+            assert reader.get_header().profile == "ros2"
+            summary = reader.get_summary()
+            assert summary is not None
+            assert summary.chunk_indexes
+            assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+            assert {ch.topic for ch in summary.channels.values()} == set(topics)
+            for ch in summary.channels.values():
+                assert ch.message_encoding == "cdr"
+                schema = summary.schemas[ch.schema_id]
+                assert schema.encoding == "ros2msg"
+                assert schema.name == topics[ch.topic]
+            counts = Counter(ch.topic for _, ch, _, _ in reader.iter_decoded_messages())
+            assert counts == Counter({TOPICS[k][0]: n for k, n in r.messages.items()})
+            assert summary.statistics.message_count == sum(r.messages.values())
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["session"] == {"participant": r.participant, "session": r.session,
+                                   "source": "sim", "seed": str(params.sim.seed)}
+        traits = draw_participant(r.participant, params.sim.population, params.sim.seed)
+        assert meta["participant_traits"] == {k: str(v) for k, v in traits.as_dict().items()}
+
+
+def test_messages_written_in_log_time_order(tiny_run) -> None:
+    _, results = tiny_run
+    for r in results:
+        with open(r.path, "rb") as fh:
+            log = [m.log_time for _, _, m in make_reader(fh).iter_messages(log_time_order=False)]
+        assert log == sorted(log)
+
+
+def test_session_clock(tiny_run, decoded) -> None:
+    """Stamps lie inside the session's own window: start + order hours, for its duration."""
+    params, _ = tiny_run
+    for order, (r, topics) in enumerate(decoded):
+        t0 = session_start_ns(params.sim, order)
+        assert t0 == params.sim.start_time_ns + order * 3600 * NS
+        for name, tp in topics.items():
+            t = tp.stamp if tp.stamp is not None else tp.log_time
+            assert t.min() >= t0, name
+            assert t.max() <= t0 + (r.duration_s + 0.1) * NS, name
+
+
+# --------------------------------------------------------------------------- sensor streams
+@pytest.mark.parametrize(
+    ("key", "hz_attr", "rel_tol"),
+    [("robot_pose", "mocap_hz", 0.05), ("human_pose", "mocap_hz", 0.05),
+     ("haptic", "haptic_hz", 0.05), ("force", "haptic_hz", 0.05),
+     ("cmd", "cmd_hz", 0.05), ("depth", "depth_hz", 0.10)],
+)
+def test_native_rates(tiny_run, decoded, key: str, hz_attr: str, rel_tol: float) -> None:
+    params, _ = tiny_run
+    period = 1.0 / getattr(params.sim.sensors, hz_attr)
+    for r, topics in decoded:
+        tp = topics[TOPICS[key][0]]
+        t = (tp.stamp if tp.stamp is not None else tp.log_time) / NS
+        assert len(t) >= 0.8 * r.duration_s / period
+        assert np.median(np.diff(t)) == pytest.approx(period, rel=rel_tol)
+
+
+@pytest.mark.parametrize(
+    ("key", "latency_attr"),
+    [("robot_pose", "mocap_latency_ms"), ("human_pose", "mocap_latency_ms"),
+     ("haptic", "haptic_latency_ms"), ("force", "haptic_latency_ms"),
+     ("depth", "depth_latency_ms")],
+)
+def test_stamps_and_positive_latency(tiny_run, decoded, key: str, latency_attr: str) -> None:
+    params, _ = tiny_run
+    lo, hi = getattr(params.sim.sensors, latency_attr)
+    frames = {"robot_pose": "world", "human_pose": "world", "haptic": "haptic_base",
+              "force": "haptic_base", "depth": "camera_depth_optical_frame"}
+    for _, topics in decoded:
+        tp = topics[TOPICS[key][0]]
+        assert tp.stamp is not None
+        assert np.all(tp.stamp > 0)
+        assert np.all(np.diff(tp.stamp) > 0), "header stamps must increase"
+        latency_ms = (tp.log_time - tp.stamp) / 1e6
+        assert np.all(latency_ms > 0)
+        assert latency_ms.min() >= lo - 1e-3
+        assert latency_ms.max() <= hi + 1e-3
+        assert {m.header.frame_id for m in tp.msgs} == {frames[key]}
+
+
+def test_haptic_position_and_force_share_stamps(decoded) -> None:
+    for _, topics in decoded:
+        assert np.array_equal(topics[HAPTIC].stamp, topics[FORCE].stamp)
+
+
+def test_cmd_vel_is_planar(tiny_run, decoded) -> None:
+    params, _ = tiny_run
+    rp = params.sim.robot
+    for _, topics in decoded:
+        for m in topics[CMD].msgs:
+            assert m.linear.y == m.linear.z == m.angular.x == m.angular.y == 0.0
+            assert 0.0 <= m.linear.x <= rp.speed_m_s[1] + 1e-9
+            assert abs(m.angular.z) <= rp.max_turn_rate_rad_s + 1e-9
+        assert max(m.linear.x for m in topics[CMD].msgs) > 0.1  # the guide does move
+
+
+def test_depth_images(decoded) -> None:
+    for _, topics in decoded:
+        frames = topics[DEPTH].msgs
+        assert frames
+        for m in frames:
+            assert (m.width, m.height) == (640, 480)
+            assert m.encoding == "16UC1"
+            assert m.step == 1280
+            assert m.is_bigendian == 0
+            assert len(m.data) == m.step * m.height
+            img = np.frombuffer(bytes(m.data), dtype="<u2").reshape(m.height, m.width)
+            valid = img > 0
+            assert (~valid).any(), "a real depth sensor always has invalid (0) pixels"
+            assert valid.mean() > 0.5
+            assert img[valid].min() >= 300
+            assert img[valid].max() <= 4500
+
+
+# --------------------------------------------------------------------------- haptic law
+def test_force_law_on_logged_signals(tiny_run, decoded) -> None:
+    """F = -k r - b dr/dt, with dr/dt from central differences of the logged positions."""
+    params, _ = tiny_run
+    hp = params.sim.haptic
+    rows, forces = [], []
+    for _, topics in decoded:
+        t = topics[HAPTIC].stamp / NS
+        r = np.array([(m.point.x, m.point.y) for m in topics[HAPTIC].msgs])
+        f = np.array([(m.wrench.force.x, m.wrench.force.y) for m in topics[FORCE].msgs])
+        assert np.array_equal(topics[HAPTIC].stamp, topics[FORCE].stamp)
+        v = (r[2:] - r[:-2]) / (t[2:] - t[:-2])[:, None]
+        for axis in (0, 1):
+            rows.append(np.column_stack([r[1:-1, axis], v[:, axis]]))
+            forces.append(f[1:-1, axis])
+    A, y = np.concatenate(rows), np.concatenate(forces)
+    assert np.std(y) > 1.0, "the hand must actually load the device"
+    (neg_k, neg_b), *_ = np.linalg.lstsq(A, y, rcond=None)
+    assert -neg_k == pytest.approx(hp.stiffness_n_m, rel=0.05)
+    assert -neg_b == pytest.approx(hp.damping_ns_m, rel=0.15)
+    resid = np.abs(y - A @ np.array([-hp.stiffness_n_m, -hp.damping_ns_m]))
+    # What is left is sensor noise (1e-5 m -> ~0.02 N through the differentiated damping
+    # term) plus the error of differentiating on the 100 Hz grid, which is large only for the
+    # few samples where the handle hits the workspace stop (a velocity step).
+    median = float(np.median(resid))
+    assert median < 0.04, f"median force law residual {median:.3f} N"
+    assert np.mean(resid > 0.5) < 0.01
+
+
+def test_handle_stays_inside_workspace(tiny_run, decoded) -> None:
+    params, _ = tiny_run
+    radius = params.sim.haptic.workspace_radius_m
+    for _, topics in decoded:
+        msgs = topics[HAPTIC].msgs
+        r = np.hypot([m.point.x for m in msgs], [m.point.y for m in msgs])
+        assert r.max() <= radius + 1e-4
+        assert all(m.point.z == 0.0 for m in msgs)
+
+
+def test_force_law_on_truth(real_params: Params) -> None:
+    sim = real_params.sim
+    hp = sim.haptic
+    tr = truth_session(sim, "p03", 0, 10.0)
+    np.testing.assert_allclose(tr.force, -hp.stiffness_n_m * tr.r - hp.damping_ns_m * tr.r_dot,
+                               atol=1e-9)
+    assert np.hypot(*tr.r.T).max() <= hp.workspace_radius_m + 1e-12
+    assert np.allclose(np.diff(tr.t), 1 / sim.physics_hz)
+
+
+# --------------------------------------------------------------------------- bodies
+def test_logged_person_never_inside_robot_and_always_behind(decoded) -> None:
+    for _, topics in decoded:
+        robot, human = topics[POSE_TOPICS[0]], topics[POSE_TOPICS[1]]
+        rp, hp = pose_array(robot), pose_array(human)
+        i, gap = nearest(robot.stamp, human.stamp)
+        close = gap <= 15_000_000  # skip samples next to a robot marker occlusion
+        assert close.mean() > 0.8
+        dist = np.hypot(*(hp[close, :2] - rp[i[close], :2]).T)
+        assert dist.min() >= MIN_SEPARATION_M - 0.01
+        rel = relative_pose(rp[i[close]], hp[close])
+        assert rel[:, 0].max() < 0, "the follower walks behind the robot"
+
+
+def stressed(sim):
+    """A guide that brakes hard at every waypoint, followed by a person with a short arm."""
+    return sim.model_copy(update={
+        "robot": sim.robot.model_copy(update={"max_accel_m_s2": 5.0, "stop_probability": 1.0,
+                                              "waypoint_spacing_m": (0.8, 1.5)}),
+        "population": sim.population.model_copy(update={"arm_reach_m": (0.2, 0.2),
+                                                        "force_gain_m_s_per_n": (0.05, 0.05)}),
+    })
+
+
+@pytest.mark.parametrize("profile", ["real", "stressed"])
+def test_truth_person_never_passes_through_robot(real_params: Params, profile: str) -> None:
+    sim = real_params.sim if profile == "real" else stressed(real_params.sim)
+    closest = math.inf
+    for participant in ("p01", "p02", "p03"):
+        for index in range(2):
+            tr = truth_session(sim, participant, index, 15.0)
+            d = np.hypot(*(tr.walk[:, :2] - tr.robot[:, :2]).T)
+            closest = min(closest, d.min())
+            assert d.min() >= MIN_SEPARATION_M - 1e-9
+            for body in (tr.walk, tr.torso):
+                assert relative_pose(tr.robot, body)[:, 0].max() < 0
+    if profile == "stressed":
+        # the stress case must actually push the person against the robot
+        assert closest == pytest.approx(MIN_SEPARATION_M, abs=0.01)
+
+
+# --------------------------------------------------------------------------- participants
+def test_participant_traits_differ_and_are_stable(real_params: Params) -> None:
+    sim = real_params.sim
+    people = {p: draw_participant(p, sim.population, sim.seed) for p in sim.participants}
+    assert people["p01"] == draw_participant("p01", sim.population, sim.seed)
+    traits = [{k: v for k, v in p.as_dict().items() if k != "id"} for p in people.values()]
+    for k in traits[0]:
+        values = [t[k] for t in traits]
+        assert len(set(values)) == len(values), f"{k} repeated across participants"
+    pop = sim.population.model_dump()
+    for person in people.values():
+        d = person.as_dict()
+        for k, (lo, hi) in pop.items():
+            name = k.replace("_deg_s", "_rad_s").replace("yaw_osc_deg", "yaw_osc_rad")
+            value = math.degrees(d[name]) if name != k else d[name]
+            assert lo - 1e-9 <= value <= hi + 1e-9, k
+
+
+def mean_standoff(sim, participant: str, index: int, person=None) -> float:
+    """Mean torso-to-robot distance of one 10 s session, once the walk is under way."""
+    tr = truth_session(sim, participant, index, 10.0, person=person)
+    walking = tr.t > 3.0
+    return float(np.hypot(*(tr.torso[walking, :2] - tr.robot[walking, :2]).T).mean())
+
+
+def test_walking_statistics_differ_between_participants(real_params: Params) -> None:
+    """p01 and p02 of params.yaml keep measurably different distances to the robot (beyond
+    session-to-session noise), ordered as their arms predict.
+
+    Specific to the traits params.yaml's seed draws for them (arm geometry ~8 cm apart); two
+    random participants can be alike, which the precondition below reports.
+    """
+    sim = real_params.sim
+
+    def predicted(p: str) -> float:  # torso behind the device origin by the arm's reach
+        person = draw_participant(p, sim.population, sim.seed)
+        return math.hypot(sim.robot.device_offset_m + person.arm_reach_m, person.hand_lateral_m)
+
+    expected = predicted("p01") - predicted("p02")
+    assert abs(expected) > 0.05, "precondition: p01 and p02 drawn with similar arms"
+    means = {p: np.array([mean_standoff(sim, p, i) for i in range(4)]) for p in ("p01", "p02")}
+    m1, m2 = means["p01"].mean(), means["p02"].mean()
+    se = math.sqrt(sum(np.var(m, ddof=1) / len(m) for m in means.values()))
+    assert abs(m1 - m2) > 4 * se, (means, se)
+    assert np.sign(m1 - m2) == np.sign(expected)
+
+
+def test_longer_arm_walks_farther_behind(real_params: Params) -> None:
+    """Controlled: the same person with the shortest and the longest arm of the population."""
+    sim = real_params.sim
+    base = draw_participant("p01", sim.population, sim.seed)
+    lo, hi = sim.population.arm_reach_m
+    short = [mean_standoff(sim, "p01", i, dataclasses.replace(base, arm_reach_m=lo))
+             for i in range(2)]
+    long = [mean_standoff(sim, "p01", i, dataclasses.replace(base, arm_reach_m=hi))
+            for i in range(2)]
+    gain = np.mean(long) - np.mean(short)
+    assert gain == pytest.approx(hi - lo, rel=0.5)
+
+
+def test_sway_follows_the_trait(real_params: Params) -> None:
+    sim = real_params.sim
+    base = draw_participant("p01", sim.population, sim.seed)
+    sway = {}
+    for pp in (0.05, 0.075):
+        tr = truth_session(sim, "p01", 0, 12.0, person=dataclasses.replace(base, sway_pp_m=pp))
+        lateral = relative_pose(tr.walk, tr.torso)[:, 1]
+        sway[pp] = np.ptp(lateral[tr.t > 3.0])
+    assert sway[0.05] > 0.02
+    assert sway[0.075] / sway[0.05] == pytest.approx(1.5, rel=0.1)
+
+
+def test_calibration_figures_differ_between_participants(tiny_run) -> None:
+    params, _ = tiny_run
+    report = json.loads(Path(params.calibration.report_json).read_text())
+    p1, p2 = report["participants"]["p01"], report["participants"]["p02"]
+    assert p1["delay_distance_m"] != p2["delay_distance_m"]
+    assert p1["speed_m_s"] != p2["speed_m_s"]
+    assert p1["sway_pp_m"] != p2["sway_pp_m"]
+
+
+# --------------------------------------------------------------------------- calibration
+def test_calibration_report(tiny_run) -> None:
+    params, results = tiny_run
+    js, md = Path(params.calibration.report_json), Path(params.calibration.report_md)
+    assert js.is_file()
+    assert md.is_file()
+    report = json.loads(js.read_text())
+    assert {"overall", "participants", "profile"} <= report.keys()
+    assert report["paper_baseline"] == PAPER_BASELINE
+    assert set(report["participants"]) == set(params.sim.participants)
+    files = list(Path(params.sim.out_dir).glob("*/*.mcap"))
+    profile = report["profile"]
+    assert profile["sessions"] == len(files) == len(results)
+    assert profile["participants"] == len(params.sim.participants)
+    assert profile["disk_bytes"] == sum(f.stat().st_size for f in files)
+    assert profile["recorded_s"] == pytest.approx(sum(r.duration_s for r in results), abs=0.06)
+    groups = {"overall": report["overall"], **report["participants"]}
+    for name, g in groups.items():
+        assert {"best_n", "baseline", "sway_pp_m", "speed_m_s", "meets"} <= g.keys(), name
+        assert set(g["baseline"]) == {"MDE", "FDE", "MAE", "FAE"}
+        assert all(math.isfinite(v) and v > 0 for v in g["baseline"].values())
+        assert 0 <= g["best_n"] <= params.calibration.max_delay_steps
+        assert g["windows"] > 0
+        assert 0 < g["sway_pp_m"] < 0.2
+        assert 0.1 < g["speed_m_s"] < 1.5
+        meets = g["meets"]
+        assert set(meets) == {"best_n", "sway_pp_m", "speed_m_s", "MDE", "FDE", "MAE", "FAE"}
+        for k in ("best_n", "sway_pp_m", "speed_m_s"):
+            lo, hi = TARGETS[k]
+            assert meets[k] == (lo <= g[k] <= hi), (name, k)
+    sessions = Counter(r.participant for r in results)
+    for p, g in report["participants"].items():
+        assert g["sessions"] == sessions[p] == params.sim.sessions_per_participant
+    assert report["overall"]["sessions"] == sum(g["sessions"] for g in
+                                                report["participants"].values())
+    text = md.read_text()
+    for p in ("all", *params.sim.participants):
+        assert f"| {p} |" in text
+
+
+# --------------------------------------------------------------------------- CLI
+def test_cli_rejects_unknown_key(real_params: Params, tmp_path: Path, capsys) -> None:
+    data = real_params.model_dump(mode="json")
+    data["sim"]["out_dir"] = str(tmp_path / "out")
+    data["sim"]["robot"]["wheel_bas_m"] = 0.3  # typo
+    bad = tmp_path / "params.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    assert main(["--params", str(bad), "simulate", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "sim.robot.wheel_bas_m" in err
+    assert "unknown key" in err
+    assert str(bad) in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_rejects_missing_file(tmp_path: Path, capsys) -> None:
+    missing = tmp_path / "nope.yaml"
+    assert main(["--params", str(missing), "simulate"]) == 2
+    assert str(missing) in capsys.readouterr().err
+
+
+def test_cli_simulates(tiny_params: Params, tmp_path: Path, capsys) -> None:
+    data = tiny_params.model_dump(mode="json")
+    data["sim"]["participants"] = ["p01"]
+    data["calibration"]["report_json"] = str(tmp_path / "cal.json")
+    data["calibration"]["report_md"] = str(tmp_path / "cal.md")
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "cli_out"
+    assert main(["--params", str(path), "simulate", "--quiet", "--out-dir", str(out),
+                 "--sessions", "1"]) == 0
+    assert "wrote 1 sessions" in capsys.readouterr().out
+    assert [p.name for p in out.glob("*/*.mcap")] == ["s001.mcap"]
+    assert json.loads((tmp_path / "cal.json").read_text())["profile"]["sessions"] == 1
+
+
+@pytest.mark.parametrize(("flag", "value", "key"), [
+    ("--sessions", "-1", "sim.sessions_per_participant"),
+    ("--workers", "-2", "sim.workers"),
+    ("--workers", "0", "sim.workers"),
+])
+def test_cli_rejects_invalid_overrides(tiny_params: Params, tmp_path: Path, capsys,
+                                       flag: str, value: str, key: str) -> None:
+    """An invalid override must fail like an invalid params.yaml: exit 2, naming the key,
+    before anything is simulated or cleaned."""
+    data = tiny_params.model_dump(mode="json")
+    data["sim"].update(participants=["p01"], sessions_per_participant=1, duration_s=[6.0, 6.0],
+                       out_dir=str(tmp_path / "out"))
+    data["calibration"].update(report_json=str(tmp_path / "c.json"),
+                               report_md=str(tmp_path / "c.md"))
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    keep = tmp_path / "out" / "p01" / "s001.mcap"
+    keep.parent.mkdir(parents=True)
+    keep.write_bytes(b"earlier run")
+    assert main(["--params", str(path), "simulate", "--quiet", flag, value]) == 2
+    assert key in capsys.readouterr().err
+    assert keep.read_bytes() == b"earlier run"
