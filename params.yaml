@@ -71,6 +71,9 @@ sim:
     stamp_jitter_ms: 0.3
 
 ingest:
+  raw_dir: data/raw/sim           # every *.mcap below it is one session
+  out_dir: data/synced
+  report: reports/sync.json
   tick_hz: 4.0                    # the paper's 250 ms time step
   time_source: header             # header stamps where a type has them, else log time
   topics:                         # logical stream -> topic (message type read from the file)
@@ -79,10 +82,29 @@ ingest:
     robot_cmd: /cmd_vel
     haptic: /haptic/position      # null when the robot has no haptic device
     depth: /camera/depth/image_raw  # null when the robot has no depth camera
+  wheel_base_m: 0.30              # converts (v, omega) commands to wheel speeds v_l, v_r
+  max_gap_s: 0.5                  # no interpolation across a longer gap: segment split
+  depth_tolerance_s: 0.15         # nearest depth frame within this of the tick, else null
+                                  # (a bit over half a tick: an unsynchronised 4 fps camera)
+  depth_size: [64, 48]            # width, height of the downsampled depth (VAE input)
+  min_ticks: 20                   # a session with fewer valid ticks is skipped (too short)
+  on_error: fail                  # fail: stop at the first bad file; skip: report and go on
+  workers: 2
 
 windows:
   obs_steps: 8                    # T_obs
   pred_steps: 12                  # T_pred
+  robot_history_steps: 4          # robot ticks kept before each window (robot deltas, baseline)
+  synced_dir: data/synced
+  out_dir: data/windows
+  max_rows_per_shard: 20000
+
+folds:
+  seed: 7
+  seen_folds: 5                   # `seen`: 5 folds split by session, stratified by participant
+  val_fraction: 0.15              # share of training sessions held out for model selection
+  out: data/folds.json
+  norm_dir: data/norm
 
 calibration:
   max_delay_steps: 16             # search range of the delayed-robot baseline's n

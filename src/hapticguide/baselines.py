@@ -39,7 +39,7 @@ def fit_delay(
 def delayed_robot_predict(robot: np.ndarray, human_last: np.ndarray, n: int) -> np.ndarray:
     """Predict future human poses from robot poses ``n`` ticks earlier.
 
-    ``robot`` is ``(windows, n + 1 + pred, 3)``: the robot pose ``n`` ticks before the last
+    ``robot`` is ``(windows, pred + 1, 3)``: the robot pose ``n`` ticks before the last
     observed tick up to ``n`` ticks before the last predicted tick. ``human_last`` is the
     last observed human pose ``(windows, 3)``. Returns ``(windows, pred, 3)``.
     """

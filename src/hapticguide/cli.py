@@ -37,6 +37,37 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sync(args: argparse.Namespace) -> int:
+    from hapticguide.ingest.sync import SyncError, run_sync
+
+    params = load_params(args.params)
+    overrides = {k: v for k, v in (("raw_dir", args.raw_dir), ("out_dir", args.out_dir),
+                                   ("report", args.report), ("on_error", args.on_error))
+                 if v is not None}
+    if overrides:
+        data = params.model_dump(mode="json")
+        data["ingest"].update(overrides)
+        params = parse_params(data, f"{args.params} with command-line overrides")
+    try:
+        report = run_sync(params.ingest, progress=not args.quiet)
+    except SyncError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"{report['files']} files: {report['ok']} ok, {report['salvaged']} salvaged, "
+          f"{report['skipped']} skipped; {report['ticks']} ticks -> {params.ingest.out_dir}; "
+          f"report: {params.ingest.report}")
+    return 0
+
+
+def _windows(args: argparse.Namespace) -> int:
+    from hapticguide.windows import run_windows_stage
+
+    result = run_windows_stage(load_params(args.params))
+    print(f"{result['windows']['total_windows']} windows, "
+          f"{len(result['normalizers'])} fold normalizers")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapticguide", description=__doc__)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
@@ -48,6 +79,16 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--workers", type=int, help="override sim.workers")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_simulate)
+    syn = sub.add_parser("sync", help="MCAP sessions -> 4 Hz synced Parquet (params: ingest)")
+    syn.add_argument("raw_dir", nargs="?", help="override ingest.raw_dir")
+    syn.add_argument("out_dir", nargs="?", help="override ingest.out_dir")
+    syn.add_argument("--report", help="override ingest.report")
+    syn.add_argument("--on-error", choices=["fail", "skip"], help="override ingest.on_error")
+    syn.add_argument("--quiet", action="store_true", help="no progress bar")
+    syn.set_defaults(func=_sync)
+    win = sub.add_parser("windows", help="synced sessions -> 20-tick window shards, folds, "
+                                         "normalizers (params: windows, folds)")
+    win.set_defaults(func=_windows)
     ins = sub.add_parser("inspect", help="streams of MCAP files and what the topic map makes "
                                          "of them (params: ingest.topics)")
     ins.add_argument("files", nargs="+", help="MCAP files")

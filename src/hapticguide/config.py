@@ -144,9 +144,19 @@ class TopicMap(_Strict):
 class IngestParams(_Strict):
     """The ``ingest`` section (sync stage)."""
 
+    raw_dir: str
+    out_dir: str
+    report: str
     tick_hz: Pos
     time_source: Literal["header", "log"]
     topics: TopicMap
+    wheel_base_m: Pos
+    max_gap_s: Pos
+    depth_tolerance_s: Pos
+    depth_size: tuple[Annotated[int, Field(ge=8)], Annotated[int, Field(ge=8)]]
+    min_ticks: Annotated[int, Field(ge=1)]
+    on_error: Literal["fail", "skip"]
+    workers: Annotated[int, Field(ge=1)]
 
 
 class WindowParams(_Strict):
@@ -154,6 +164,20 @@ class WindowParams(_Strict):
 
     obs_steps: Annotated[int, Field(ge=1)]
     pred_steps: Annotated[int, Field(ge=1)]
+    robot_history_steps: Annotated[int, Field(ge=1)]
+    synced_dir: str
+    out_dir: str
+    max_rows_per_shard: Annotated[int, Field(ge=100)]
+
+
+class FoldParams(_Strict):
+    """The ``folds`` section: cross-validation protocols and normalizers."""
+
+    seed: int
+    seen_folds: Annotated[int, Field(ge=2)]
+    val_fraction: Annotated[float, Field(gt=0, lt=1)]
+    out: str
+    norm_dir: str
 
 
 class CalibrationParams(_Strict):
@@ -170,6 +194,7 @@ class Params(_Strict):
     sim: SimParams
     ingest: IngestParams
     windows: WindowParams
+    folds: FoldParams
     calibration: CalibrationParams
 
 

@@ -25,7 +25,7 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 MAGIC = b"\x89MCAP0\r\n"
-OnMessage = Callable[[int, bytes], None]
+OnMessage = Callable[[int, int, bytes], None]  # (file sequence number, log time, data)
 
 
 @dataclass
@@ -65,13 +65,18 @@ class NotMcapError(ValueError):
 
 
 def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
-    """Read ``path`` front to back, calling ``on_message[topic](log_time, data)``."""
+    """Read ``path`` front to back, calling ``on_message[topic](seq, log_time, data)``.
+
+    ``seq`` numbers messages in file order across all topics: the order a recorder wrote
+    them, which is what reveals a clock that jumped back.
+    """
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     metadata: dict[str, dict[str, str]] = {}
     damage = Damage(file_bytes=path.stat().st_size)
     counts: dict[str, int] = {}
     pending: dict[int, list[Message]] = {}  # messages seen before their channel record
+    seq = [0]  # position of each message in the file, across topics
 
     def deliver(msg: Message) -> None:
         ch = channels.get(msg.channel_id)
@@ -80,8 +85,9 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
             return
         cb = on_message.get(ch.topic)
         if cb is not None:
-            cb(msg.log_time, msg.data)
+            cb(seq[0], msg.log_time, msg.data)
             counts[ch.topic] = counts.get(ch.topic, 0) + 1
+        seq[0] += 1
 
     def register(rec: Schema | Channel) -> None:
         if isinstance(rec, Schema):

@@ -10,22 +10,23 @@ Pose, command and haptic channels are collected as raw bytes during one pass
 as they are read, so memory per session stays bounded.
 
 Stamps: the header stamp where the type has one (``time_source: header``), else, or with
-``time_source: log``, the MCAP log time. Streams are returned sorted by stamp with exact
-duplicate stamps dropped; non-finite samples are dropped too. All three are counted.
+``time_source: log``, the MCAP log time. Streams are returned in file order with exact
+duplicate stamps and non-finite samples dropped; both are counted, and so are arrivals out
+of stamp order (the synchronizer sorts within clock epochs).
 """
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
 
 from hapticguide.geometry import quaternion_to_yaw
 from hapticguide.ingest import cdr
-from hapticguide.ingest.depth import DepthFormatError, downsample, to_mm
+from hapticguide.ingest.depth import DepthFormatError, downsample, parse_depth_cdr, to_mm
 from hapticguide.ingest.mcap_scan import Damage, NotMcapError, scan
 
 
@@ -67,6 +68,7 @@ class Stream:
     msg_type: str
     t_ns: np.ndarray  # (n,) int64
     values: np.ndarray  # (n, k) float64; depth: (n, h, w) uint16 mm
+    seq: np.ndarray  # (n,) position of each message in the file (arrival order)
     received: int = 0  # messages read from the file
     reordered: int = 0  # arrivals out of stamp order (fixed by sorting)
     duplicates: int = 0  # exact duplicate stamps dropped
@@ -138,17 +140,22 @@ def _check_mapping(path: Path, present: dict[str, tuple[str, str]],
     return wanted
 
 
-def _finish(name: str, topic: str, msg_type: str, t: np.ndarray, values: np.ndarray) -> Stream:
-    """Sort by stamp, drop duplicate stamps and non-finite samples, count each."""
+def _finish(name: str, topic: str, msg_type: str, t: np.ndarray, values: np.ndarray,
+            seq: np.ndarray) -> Stream:
+    """Drop non-finite samples and duplicate stamps, count each; keep file order.
+
+    Sorting by stamp is left to the consumer, which first splits at clock jumps (a stamp
+    far behind the ones before it in file order), where sorting would interleave epochs.
+    """
     received = t.size
-    reordered = int(np.sum(np.diff(t) < 0)) if t.size > 1 else 0
     finite = np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1) if values.size else \
         np.ones(t.size, bool)
-    t, values = t[finite], values[finite]
-    order = np.argsort(t, kind="stable")
-    t, values = t[order], values[order]
-    keep = np.r_[True, np.diff(t) > 0] if t.size else np.zeros(0, bool)
-    return Stream(name, topic, msg_type, t[keep], values[keep], received=received,
+    t, values, seq = t[finite], values[finite], seq[finite]
+    reordered = int(np.sum(np.diff(t) < 0)) if t.size > 1 else 0
+    _, first = np.unique(t, return_index=True)
+    keep = np.zeros(t.size, bool)
+    keep[first] = True
+    return Stream(name, topic, msg_type, t[keep], values[keep], seq[keep], received=received,
                   reordered=reordered, duplicates=int((~keep).sum()),
                   nonfinite=int((~finite).sum()))
 
@@ -159,46 +166,31 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
     path = Path(path)
     present = channel_types(path)
     wanted = _check_mapping(path, present, topics)
-    raw: dict[str, list[tuple[int, bytes]]] = {t: [] for n, t in wanted.items() if n != "depth"}
+    raw: dict[str, list[tuple[int, int, bytes]]] = {
+        t: [] for n, t in wanted.items() if n != "depth"}
     depth_t: list[int] = []
+    depth_seq: list[int] = []
     depth_frames: list[np.ndarray] = []
     depth_topic = wanted.get("depth")
     depth_type = present[depth_topic][0] if depth_topic else ""
-    decoder = None
 
     def on_small(topic: str):
         buf = raw[topic]
-        return lambda log_time, data: buf.append((log_time, data))
+        return lambda seq, log_time, data: buf.append((seq, log_time, data))
 
-    def on_depth(log_time: int, data: bytes) -> None:
-        nonlocal decoder
-        msg = decoder(data)
+    def on_depth(seq: int, log_time: int, data: bytes) -> None:
         try:
+            msg = parse_depth_cdr(depth_type, data)
             mm = to_mm(depth_type, msg)
-        except DepthFormatError as err:
+        except (DepthFormatError, ValueError, struct.error) as err:
             raise IngestError(path, f"topic {depth_topic} (depth): {err}") from None
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        depth_t.append(stamp if time_source == "header" else log_time)
+        depth_t.append(msg.stamp_ns if time_source == "header" else log_time)
+        depth_seq.append(seq)
         depth_frames.append(downsample(mm, depth_size))
 
     callbacks = {topic: on_small(topic) for topic in raw}
     if depth_topic:
         callbacks[depth_topic] = on_depth
-        with path.open("rb") as fh:  # the decoder needs the schema; take it from the file
-            schema_text = None
-            try:
-                summary = make_reader(fh).get_summary()
-                if summary:
-                    sch = next(summary.schemas[c.schema_id] for c in summary.channels.values()
-                               if c.topic == depth_topic)
-                    schema_text = sch
-            except Exception:
-                schema_text = None
-        if schema_text is None:
-            res = scan(path, {})
-            ch = next(c for c in res.channels.values() if c.topic == depth_topic)
-            schema_text = res.schemas[ch.schema_id]
-        decoder = DecoderFactory().decoder_for("cdr", schema_text)
     try:
         result = scan(path, callbacks)
     except NotMcapError as err:
@@ -209,16 +201,18 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
         if name == "depth":
             frames = np.stack(depth_frames) if depth_frames else \
                 np.zeros((0, depth_size[1], depth_size[0]), np.uint16)
-            streams[name] = _finish(name, topic, msg_type, np.asarray(depth_t, np.int64), frames)
+            streams[name] = _finish(name, topic, msg_type, np.asarray(depth_t, np.int64), frames,
+                                    np.asarray(depth_seq, np.int64))
             continue
         items = raw[topic]
         try:
-            stamps, vals = cdr.decode_fixed(msg_type, [d for _, d in items])
+            stamps, vals = cdr.decode_fixed(msg_type, [d for _, _, d in items])
         except cdr.CdrLayoutError as err:
             raise IngestError(path, f"topic {topic} ({name}, {msg_type}): {err}") from None
-        log_t = np.fromiter((t for t, _ in items), np.int64, len(items))
+        log_t = np.fromiter((t for _, t, _ in items), np.int64, len(items))
+        seq = np.fromiter((q for q, _, _ in items), np.int64, len(items))
         t = stamps if (stamps is not None and time_source == "header") else log_t
-        streams[name] = _finish(name, topic, msg_type, t, vals[:, COLUMNS[name][msg_type]])
+        streams[name] = _finish(name, topic, msg_type, t, vals[:, COLUMNS[name][msg_type]], seq)
     return SessionStreams(path, streams, result.metadata, result.damage)
 
 

@@ -1,0 +1,280 @@
+"""The ``sync`` stage: every raw session -> one Parquet table on the 4 Hz tick grid.
+
+Per file: read the mapped streams (:mod:`.streams`), split at clock jumps, resample each
+epoch onto ticks at absolute multiples of the tick period (:mod:`.resample`), keep the
+ticks where robot pose, human pose and command are all valid, number the contiguous runs
+as segments, and write ``<out_dir>/<participant>/<session>.parquet``
+(:func:`hapticguide.schema.synced_schema`).
+
+Every input file is accounted for in ``reports/sync.json`` with a status:
+
+* ``ok``: read completely, nothing lost;
+* ``salvaged``: usable, but something was lost and is reported (a truncated file whose
+  complete chunks were used, a corrupt chunk skipped, non-finite samples dropped);
+* ``skipped``: nothing written, with the reason (missing topic, unsupported type or
+  encoding, not an MCAP file, empty or too short).
+
+With ``ingest.on_error: fail`` the first skipped file stops the stage after the report is
+written; with ``skip`` the stage goes on. The report's counts reconcile:
+files = ok + salvaged + skipped.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from hapticguide.config import IngestParams
+from hapticguide.ingest import resample
+from hapticguide.ingest.streams import REQUIRED, IngestError, SessionStreams, Stream, pose_xyyaw
+from hapticguide.ingest.streams import read_streams as _read
+from hapticguide.schema import synced_schema
+
+
+class SyncError(RuntimeError):
+    """Raised with ``on_error: fail``; the report is already written."""
+
+
+def session_identity(path: Path, raw_dir: Path, meta: dict[str, dict[str, str]]) -> tuple:
+    """(participant, session, source): the ``session`` metadata record, else the path."""
+    rec = meta.get("session", {})
+    rel = path.relative_to(raw_dir) if path.is_relative_to(raw_dir) else Path(path.name)
+    participant = rec.get("participant") or (rel.parent.name or "unknown")
+    return participant, rec.get("session") or path.stem, rec.get("source", "real")
+
+
+def clock_epochs(streams: dict[str, Stream], max_gap_ns: int) -> list[int]:
+    """File positions where a stream's clock jumps back by more than ``max_gap``."""
+    cuts: set[int] = set()
+    for s in streams.values():
+        if s.t_ns.size < 2:
+            continue
+        back = s.t_ns < np.maximum.accumulate(s.t_ns) - max_gap_ns
+        # only the first message of each backward jump starts a new epoch
+        first = back & ~np.r_[False, back[:-1]]
+        cuts.update(int(q) for q in s.seq[first])
+    return sorted(cuts)
+
+
+def _epoch(s: Stream, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+    """Samples of ``s`` written in file positions [lo, hi), sorted by stamp."""
+    m = (s.seq >= lo) & (s.seq < hi)
+    order = np.argsort(s.t_ns[m], kind="stable")
+    return s.t_ns[m][order], s.values[m][order]
+
+
+def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
+    """Columns of the synced table and resampling statistics."""
+    tick_ns = round(1e9 / p.tick_hz)
+    gap_ns = round(p.max_gap_s * 1e9)
+    st = ss.streams
+    cuts = clock_epochs({k: st[k] for k in REQUIRED}, gap_ns)
+    bounds = [0, *cuts, np.iinfo(np.int64).max]
+    cols: dict[str, list] = {k: [] for k in ("t_ns", "segment", "robot", "human", "cmd",
+                                             "haptic", "haptic_ok", "depth_idx", "depth_ok")}
+    grid_ticks, seg_offset = 0, 0
+    for lo, hi in itertools.pairwise(bounds):
+        parts = {k: _epoch(st[k], lo, hi) for k in st}
+        if any(parts[k][0].size < 2 for k in REQUIRED):
+            continue
+        start = max(parts[k][0][0] for k in REQUIRED)
+        end = min(parts[k][0][-1] for k in ("robot_pose", "human_pose"))
+        ticks = resample.tick_grid(int(start), int(end), tick_ns)
+        grid_ticks += ticks.size
+        robot, ok_r = resample.interp_pose(parts["robot_pose"][0], _pose(parts["robot_pose"]),
+                                           ticks, gap_ns)
+        human, ok_h = resample.interp_pose(parts["human_pose"][0], _pose(parts["human_pose"]),
+                                           ticks, gap_ns)
+        cmd, ok_c = resample.hold(*parts["robot_cmd"], ticks, gap_ns)
+        valid = ok_r & ok_h & ok_c
+        seg = resample.segments(valid)
+        if "haptic" in parts:
+            hap, ok_hap = resample.interp_linear(*parts["haptic"], ticks, gap_ns)
+        else:
+            hap, ok_hap = np.full((ticks.size, 2), np.nan), np.zeros(ticks.size, bool)
+        if "depth" in parts:
+            didx, ok_d = resample.nearest(parts["depth"][0], ticks,
+                                          round(p.depth_tolerance_s * 1e9))
+            didx = np.where(ok_d, _global_index(st["depth"], parts["depth"][0], didx), -1)
+        else:
+            didx, ok_d = np.full(ticks.size, -1), np.zeros(ticks.size, bool)
+        for key, arr in (("t_ns", ticks), ("segment", seg + seg_offset), ("robot", robot),
+                         ("human", human), ("cmd", cmd), ("haptic", hap), ("haptic_ok", ok_hap),
+                         ("depth_idx", didx), ("depth_ok", ok_d)):
+            cols[key].append(arr[valid])
+        seg_offset += int(seg.max()) + 1 if valid.any() else 0
+    out = {k: (np.concatenate(v) if v else None) for k, v in cols.items()}
+    stats = {"clock_jumps": len(cuts), "grid_ticks": grid_ticks,
+             "ticks": 0 if out["t_ns"] is None else int(out["t_ns"].size),
+             "segments": seg_offset}
+    return out, stats
+
+
+def _pose(part: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    return pose_xyyaw(Stream("", "", "", part[0], part[1], np.zeros(0)))
+
+
+def _global_index(depth: Stream, epoch_t: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Map indices into an epoch's sorted depth stamps back to the stream's frame indices."""
+    lookup = {int(t): i for i, t in enumerate(depth.t_ns)}
+    return np.array([lookup[int(epoch_t[i])] for i in idx], dtype=np.int64)
+
+
+def _depth_stats(depth: Stream | None, used: np.ndarray | None) -> dict:
+    if depth is None:
+        return {"frames": 0, "used": 0, "dropped_estimate": 0}
+    dt = np.diff(np.sort(depth.t_ns))
+    dropped = 0
+    if dt.size:
+        med = np.median(dt)
+        dropped = int(np.sum(np.maximum(np.rint(dt / med) - 1, 0)[dt > 1.5 * med]))
+    n_used = int(np.unique(used[used >= 0]).size) if used is not None else 0
+    return {"frames": int(depth.t_ns.size), "used": n_used, "dropped_estimate": dropped}
+
+
+def to_table(cols: dict, ss: SessionStreams, p: IngestParams, ident: tuple) -> pa.Table:
+    participant, session, source = ident
+    w, h = p.depth_size
+    v, om = cols["cmd"][:, 0], cols["cmd"][:, 1]
+    half = p.wheel_base_m / 2
+    hap_ok = cols["haptic_ok"]
+    depth = ss.streams.get("depth")
+    d_ok = cols["depth_ok"]
+    flat = np.zeros((d_ok.size, w * h), np.uint16)
+    if depth is not None and d_ok.any():
+        flat[d_ok] = depth.values[cols["depth_idx"][d_ok]].reshape(-1, w * h)
+    depth_arr = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), pa.uint16()), w * h,
+                                                  mask=pa.array(~d_ok))
+    depth_t = np.where(d_ok, depth.t_ns[np.maximum(cols["depth_idx"], 0)], 0) \
+        if depth is not None else np.zeros(d_ok.size, np.int64)
+    meta = {"participant": participant, "session": session, "source": source,
+            "raw_file": str(ss.path), "tick_hz": p.tick_hz, "depth_width": w, "depth_height": h}
+    schema = synced_schema(w, h, meta)
+    data = {
+        "t_ns": cols["t_ns"], "segment": cols["segment"].astype(np.int32),
+        "robot_x": cols["robot"][:, 0], "robot_y": cols["robot"][:, 1],
+        "robot_yaw": cols["robot"][:, 2], "human_x": cols["human"][:, 0],
+        "human_y": cols["human"][:, 1], "human_yaw": cols["human"][:, 2],
+        "v_l": v - om * half, "v_r": v + om * half,
+    }
+    arrays = [pa.array(data[f.name], f.type) for f in schema if f.name in data]
+    arrays += [pa.array(cols["haptic"][:, 0], pa.float64(), mask=~hap_ok),
+               pa.array(cols["haptic"][:, 1], pa.float64(), mask=~hap_ok),
+               pa.array(depth_t, pa.int64(), mask=~d_ok), depth_arr]
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def sync_file(path: Path, raw_dir: Path, p: IngestParams) -> dict:
+    """Sync one file; returns its report entry (and writes its Parquet unless skipped)."""
+    entry: dict = {"file": str(path)}
+    try:
+        ss = _read(path, p.topics.model_dump(), p.time_source, tuple(p.depth_size))
+    except IngestError as err:
+        return {**entry, "status": "skipped", "reason": err.problem}
+    ident = session_identity(path, raw_dir, ss.metadata)
+    entry.update(participant=ident[0], session=ident[1], source=ident[2],
+                 streams={k: s.summary() for k, s in ss.streams.items()},
+                 damage={"truncated": ss.damage.truncated,
+                         "truncated_at_byte": ss.damage.truncated_at_byte,
+                         "corrupt_chunks": ss.damage.corrupt_chunks})
+    empty = [k for k in REQUIRED if ss.streams[k].t_ns.size < 2]
+    if empty:
+        return {**entry, "status": "skipped",
+                "reason": f"empty: no usable samples of {empty}"}
+    cols, stats = resample_session(ss, p)
+    entry.update(stats)
+    entry["depth"] = _depth_stats(ss.streams.get("depth"), cols["depth_idx"])
+    entry["modalities"] = {"haptic": "haptic" in ss.streams, "depth": "depth" in ss.streams}
+    if stats["ticks"] < p.min_ticks:
+        return {**entry, "status": "skipped",
+                "reason": f"too short: {stats['ticks']} valid ticks < ingest.min_ticks "
+                          f"{p.min_ticks}"}
+    lost = []
+    if ss.damage.damaged:
+        lost.append(ss.damage.describe())
+    nonfinite = {k: s.nonfinite for k, s in ss.streams.items() if s.nonfinite}
+    if nonfinite:
+        lost.append(f"non-finite samples dropped: {nonfinite}")
+    out = Path(p.out_dir) / ident[0] / f"{ident[1]}.parquet"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    pq.write_table(to_table(cols, ss, p, ident), tmp, compression="zstd", compression_level=1)
+    os.replace(tmp, out)
+    entry["output"] = str(out)
+    return {**entry, "status": "salvaged" if lost else "ok", "reason": "; ".join(lost)}
+
+
+def _clean(out_dir: Path) -> None:
+    for f in list(out_dir.glob("*/*.parquet")) + list(out_dir.glob("*/*.parquet.tmp")):
+        f.unlink()
+    for d in out_dir.glob("*"):
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
+
+
+def run_sync(p: IngestParams, progress: bool = True) -> dict:
+    """Sync every ``*.mcap`` under ``raw_dir``; write the report; returns it."""
+    raw_dir, out_dir = Path(p.raw_dir), Path(p.out_dir)
+    if not raw_dir.is_dir():
+        raise SyncError(f"ingest.raw_dir {raw_dir} does not exist")
+    files = sorted(raw_dir.rglob("*.mcap"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _clean(out_dir)
+    bar = tqdm(total=len(files), desc="sync", unit="file", disable=not progress)
+    entries = []
+    with ProcessPoolExecutor(max_workers=p.workers) as pool:
+        for entry in pool.map(sync_file, files, [raw_dir] * len(files), [p] * len(files)):
+            entries.append(entry)
+            bar.update()
+            if entry["status"] == "skipped" and p.on_error == "fail":
+                pool.shutdown(cancel_futures=True)
+                break
+    bar.close()
+    _check_collisions(entries)
+    report = _write_report(p, files, entries)
+    bad = [e for e in entries if e["status"] == "skipped"]
+    if bad and p.on_error == "fail":
+        raise SyncError(f"{bad[0]['file']}: {bad[0]['reason']} (ingest.on_error: fail; "
+                        f"set it to skip to go on; see {p.report})")
+    return report
+
+
+def _check_collisions(entries: list[dict]) -> None:
+    seen: dict[str, str] = {}
+    for e in entries:
+        out = e.get("output")
+        if out is None:
+            continue
+        if out in seen:
+            e.update(status="skipped", reason=f"same participant/session as {seen[out]}")
+            Path(out).unlink(missing_ok=True)
+        seen[out] = e["file"]
+
+
+def _write_report(p: IngestParams, files: list[Path], entries: list[dict]) -> dict:
+    counts = {s: sum(e["status"] == s for e in entries) for s in ("ok", "salvaged", "skipped")}
+    not_run = [str(f) for f in files[len(entries):]]
+    report = {
+        "raw_dir": p.raw_dir, "out_dir": p.out_dir, "tick_hz": p.tick_hz,
+        "files": len(files), **counts, "not_processed": not_run,
+        "ticks": sum(e.get("ticks", 0) for e in entries if e["status"] != "skipped"),
+        "sessions": entries,
+    }
+    path = Path(p.report)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2, default=_jsonable) + "\n")
+    return report
+
+
+def _jsonable(o):
+    if isinstance(o, np.integer | np.floating):
+        return o.item()
+    raise TypeError(type(o))

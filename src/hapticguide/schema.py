@@ -1,0 +1,33 @@
+"""File schemas of the pipeline's tabular artefacts, written down once.
+
+Every stage that writes or reads these files uses the objects here, and ``data/README.md``
+describes the same columns for people opening the files with pandas or pyarrow.
+"""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+# --- synced session: data/synced/<participant>/<session>.parquet -------------------------
+# One row per valid 250 ms tick; ticks inside gaps are absent, and ``segment`` changes
+# across every gap, so consecutive rows of one segment are exactly one tick apart.
+POSE_COLUMNS = ("robot_x", "robot_y", "robot_yaw", "human_x", "human_y", "human_yaw")
+SYNCED_FIELDS = [
+    pa.field("t_ns", pa.int64(), nullable=False),  # tick time on the session clock, ns
+    pa.field("segment", pa.int32(), nullable=False),  # contiguous run id, 0, 1, ...
+    *(pa.field(c, pa.float64(), nullable=False) for c in POSE_COLUMNS),  # world, m / rad
+    pa.field("v_l", pa.float64(), nullable=False),  # left wheel speed from the command, m/s
+    pa.field("v_r", pa.float64(), nullable=False),  # right wheel speed, m/s
+    pa.field("r_x", pa.float64()),  # haptic end effector, device frame, m (null: no haptic)
+    pa.field("r_y", pa.float64()),
+    pa.field("depth_t_ns", pa.int64()),  # stamp of the depth frame used (null: none near)
+]
+SYNCED_META_KEYS = ("participant", "session", "source", "raw_file", "tick_hz",
+                    "depth_width", "depth_height")
+
+
+def synced_schema(depth_width: int, depth_height: int, metadata: dict[str, str]) -> pa.Schema:
+    """Synced-session schema; ``depth`` is a row-major (height x width) uint16 mm frame."""
+    depth = pa.field("depth", pa.list_(pa.uint16(), depth_width * depth_height))
+    return pa.schema([*SYNCED_FIELDS, depth], metadata={k.encode(): str(v).encode()
+                                                         for k, v in metadata.items()})
