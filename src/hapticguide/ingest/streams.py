@@ -84,7 +84,8 @@ class Stream:
         dt = np.diff(self.t_ns) / 1e9
         return {
             "topic": self.topic, "type": self.msg_type, "received": self.received,
-            "kept": int(self.t_ns.size), "rate_hz": round(self.rate_hz, 3),
+            "kept": int(self.t_ns.size),
+            "rate_hz": round(self.rate_hz, 3) if np.isfinite(self.rate_hz) else None,
             "jitter_ms": round(float(np.std(dt) * 1e3), 3) if dt.size else None,
             "max_gap_s": round(float(dt.max()), 3) if dt.size else None,
             "reordered": self.reordered, "duplicates": self.duplicates,

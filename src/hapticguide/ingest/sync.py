@@ -24,6 +24,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import zlib
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -52,16 +53,25 @@ def session_identity(path: Path, raw_dir: Path, meta: dict[str, dict[str, str]])
 
 
 def clock_epochs(streams: dict[str, Stream], max_gap_ns: int) -> list[int]:
-    """File positions where a stream's clock jumps back by more than ``max_gap``."""
-    cuts: set[int] = set()
-    for s in streams.values():
-        if s.t_ns.size < 2:
-            continue
-        back = s.t_ns < np.maximum.accumulate(s.t_ns) - max_gap_ns
-        # only the first message of each backward jump starts a new epoch
-        first = back & ~np.r_[False, back[:-1]]
-        cuts.update(int(q) for q in s.seq[first])
-    return sorted(cuts)
+    """File positions where the session clock jumps back by more than ``max_gap``.
+
+    All streams are merged in file order (the order the recorder wrote them); a message
+    whose stamp lies more than ``max_gap`` behind the newest stamp of the current epoch
+    starts a new epoch. One jump of the session clock is one cut, however many streams
+    show it.
+    """
+    seq = np.concatenate([s.seq for s in streams.values()])
+    t = np.concatenate([s.t_ns for s in streams.values()])
+    order = np.argsort(seq, kind="stable")
+    cuts: list[int] = []
+    newest = None
+    for q, stamp in zip(seq[order].tolist(), t[order].tolist(), strict=True):
+        if newest is not None and stamp < newest - max_gap_ns:
+            cuts.append(q)
+            newest = stamp
+        else:
+            newest = stamp if newest is None else max(newest, stamp)
+    return cuts
 
 
 def _epoch(s: Stream, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +113,7 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
         if "depth" in parts:
             didx, ok_d = resample.nearest(parts["depth"][0], ticks,
                                           round(p.depth_tolerance_s * 1e9))
-            didx = np.where(ok_d, _global_index(st["depth"], parts["depth"][0], didx), -1)
+            didx = _global_index(st["depth"], parts["depth"][0], didx, ok_d)
         else:
             didx, ok_d = np.full(ticks.size, -1), np.zeros(ticks.size, bool)
         for key, arr in (("t_ns", ticks), ("segment", seg + seg_offset), ("robot", robot),
@@ -112,7 +122,7 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
             cols[key].append(arr[valid])
         seg_offset += int(seg.max()) + 1 if valid.any() else 0
     out = {k: (np.concatenate(v) if v else None) for k, v in cols.items()}
-    stats = {"clock_jumps": len(cuts), "grid_ticks": grid_ticks,
+    stats = {"clock_jumps": len(cuts), "epoch_cuts": cuts, "grid_ticks": grid_ticks,
              "ticks": 0 if out["t_ns"] is None else int(out["t_ns"].size),
              "segments": seg_offset}
     return out, stats
@@ -122,20 +132,28 @@ def _pose(part: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     return pose_xyyaw(Stream("", "", "", part[0], part[1], np.zeros(0)))
 
 
-def _global_index(depth: Stream, epoch_t: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Map indices into an epoch's sorted depth stamps back to the stream's frame indices."""
-    lookup = {int(t): i for i, t in enumerate(depth.t_ns)}
-    return np.array([lookup[int(epoch_t[i])] for i in idx], dtype=np.int64)
+def _global_index(depth: Stream, epoch_t: np.ndarray, idx: np.ndarray,
+                  ok: np.ndarray) -> np.ndarray:
+    """Frame indices into the whole depth stream for matched ticks, -1 elsewhere."""
+    out = np.full(idx.size, -1, np.int64)
+    if ok.any():
+        order = np.argsort(depth.t_ns, kind="stable")
+        pos = np.searchsorted(depth.t_ns[order], epoch_t[idx[ok]])
+        out[ok] = order[pos]
+    return out
 
 
-def _depth_stats(depth: Stream | None, used: np.ndarray | None) -> dict:
+def _depth_stats(depth: Stream | None, used: np.ndarray | None, cuts: list[int]) -> dict:
+    """Frames received and used, and drops estimated from gaps within each clock epoch."""
     if depth is None:
         return {"frames": 0, "used": 0, "dropped_estimate": 0}
-    dt = np.diff(np.sort(depth.t_ns))
     dropped = 0
-    if dt.size:
-        med = np.median(dt)
-        dropped = int(np.sum(np.maximum(np.rint(dt / med) - 1, 0)[dt > 1.5 * med]))
+    bounds = [0, *cuts, np.iinfo(np.int64).max]
+    for lo, hi in itertools.pairwise(bounds):
+        dt = np.diff(np.sort(depth.t_ns[(depth.seq >= lo) & (depth.seq < hi)]))
+        if dt.size:
+            med = np.median(dt)
+            dropped += int(np.sum(np.maximum(np.rint(dt / med) - 1, 0)[dt > 1.5 * med]))
     n_used = int(np.unique(used[used >= 0]).size) if used is not None else 0
     return {"frames": int(depth.t_ns.size), "used": n_used, "dropped_estimate": dropped}
 
@@ -153,8 +171,9 @@ def to_table(cols: dict, ss: SessionStreams, p: IngestParams, ident: tuple) -> p
         flat[d_ok] = depth.values[cols["depth_idx"][d_ok]].reshape(-1, w * h)
     depth_arr = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), pa.uint16()), w * h,
                                                   mask=pa.array(~d_ok))
-    depth_t = np.where(d_ok, depth.t_ns[np.maximum(cols["depth_idx"], 0)], 0) \
-        if depth is not None else np.zeros(d_ok.size, np.int64)
+    depth_t = np.zeros(d_ok.size, np.int64)
+    if depth is not None and d_ok.any():
+        depth_t[d_ok] = depth.t_ns[cols["depth_idx"][d_ok]]
     meta = {"participant": participant, "session": session, "source": source,
             "raw_file": str(ss.path), "tick_hz": p.tick_hz, "depth_width": w, "depth_height": h}
     schema = synced_schema(w, h, meta)
@@ -172,8 +191,22 @@ def to_table(cols: dict, ss: SessionStreams, p: IngestParams, ident: tuple) -> p
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
-def sync_file(path: Path, raw_dir: Path, p: IngestParams) -> dict:
-    """Sync one file; returns its report entry (and writes its Parquet unless skipped)."""
+def sync_file(path: Path, raw_dir: Path, p: IngestParams, finalize: bool = True) -> dict:
+    """Sync one file; returns its report entry (and writes its Parquet unless skipped).
+
+    With ``finalize=False`` (the parallel stage) the table stays under a temporary name
+    recorded in ``entry["pending"]`` until :func:`_claim_outputs` moves it into place.
+    An unexpected error is reported as a skipped file (with its type), so one bad file
+    never leaves the report without an entry for every input.
+    """
+    try:
+        return _sync_file(path, raw_dir, p, finalize)
+    except Exception as err:
+        return {"file": str(path), "status": "skipped",
+                "reason": f"unexpected {type(err).__name__}: {err}"}
+
+
+def _sync_file(path: Path, raw_dir: Path, p: IngestParams, finalize: bool) -> dict:
     entry: dict = {"file": str(path)}
     try:
         ss = _read(path, p.topics.model_dump(), p.time_source, tuple(p.depth_size))
@@ -191,7 +224,8 @@ def sync_file(path: Path, raw_dir: Path, p: IngestParams) -> dict:
                 "reason": f"empty: no usable samples of {empty}"}
     cols, stats = resample_session(ss, p)
     entry.update(stats)
-    entry["depth"] = _depth_stats(ss.streams.get("depth"), cols["depth_idx"])
+    entry["depth"] = _depth_stats(ss.streams.get("depth"), cols["depth_idx"],
+                                  entry.pop("epoch_cuts"))
     entry["modalities"] = {"haptic": "haptic" in ss.streams, "depth": "depth" in ss.streams}
     if stats["ticks"] < p.min_ticks:
         return {**entry, "status": "skipped",
@@ -205,15 +239,17 @@ def sync_file(path: Path, raw_dir: Path, p: IngestParams) -> dict:
         lost.append(f"non-finite samples dropped: {nonfinite}")
     out = Path(p.out_dir) / ident[0] / f"{ident[1]}.parquet"
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
+    # a name of its own per input file: the parent moves it into place (see _claim_outputs)
+    tmp = out.with_name(f".{out.name}.{zlib.crc32(str(path).encode()):08x}.tmp")
     pq.write_table(to_table(cols, ss, p, ident), tmp, compression="zstd", compression_level=1)
-    os.replace(tmp, out)
-    entry["output"] = str(out)
+    entry["output"], entry["pending"] = str(out), str(tmp)
+    if finalize:
+        _claim_outputs([entry])
     return {**entry, "status": "salvaged" if lost else "ok", "reason": "; ".join(lost)}
 
 
 def _clean(out_dir: Path) -> None:
-    for f in list(out_dir.glob("*/*.parquet")) + list(out_dir.glob("*/*.parquet.tmp")):
+    for f in list(out_dir.glob("*/*.parquet")) + list(out_dir.glob("*/.*.tmp")):
         f.unlink()
     for d in out_dir.glob("*"):
         if d.is_dir() and not any(d.iterdir()):
@@ -231,14 +267,15 @@ def run_sync(p: IngestParams, progress: bool = True) -> dict:
     bar = tqdm(total=len(files), desc="sync", unit="file", disable=not progress)
     entries = []
     with ProcessPoolExecutor(max_workers=p.workers) as pool:
-        for entry in pool.map(sync_file, files, [raw_dir] * len(files), [p] * len(files)):
+        for entry in pool.map(sync_file, files, [raw_dir] * len(files), [p] * len(files),
+                              [False] * len(files)):
             entries.append(entry)
             bar.update()
             if entry["status"] == "skipped" and p.on_error == "fail":
                 pool.shutdown(cancel_futures=True)
                 break
     bar.close()
-    _check_collisions(entries)
+    _claim_outputs(entries)
     report = _write_report(p, files, entries)
     bad = [e for e in entries if e["status"] == "skipped"]
     if bad and p.on_error == "fail":
@@ -247,16 +284,25 @@ def run_sync(p: IngestParams, progress: bool = True) -> dict:
     return report
 
 
-def _check_collisions(entries: list[dict]) -> None:
-    seen: dict[str, str] = {}
+def _claim_outputs(entries: list[dict]) -> None:
+    """Move each written table into place; a second file with the same session is skipped.
+
+    Workers write under per-input temporary names, so two raw files that claim the same
+    participant/session never overwrite each other; the first in file order wins.
+    """
+    claimed: dict[str, str] = {}
     for e in entries:
-        out = e.get("output")
-        if out is None:
+        tmp = e.pop("pending", None)
+        if tmp is None:
             continue
-        if out in seen:
-            e.update(status="skipped", reason=f"same participant/session as {seen[out]}")
-            Path(out).unlink(missing_ok=True)
-        seen[out] = e["file"]
+        out = e["output"]
+        if out in claimed:
+            Path(tmp).unlink(missing_ok=True)
+            e.update(status="skipped", output=None,
+                     reason=f"same participant/session as {claimed[out]}")
+            continue
+        os.replace(tmp, out)
+        claimed[out] = e["file"]
 
 
 def _write_report(p: IngestParams, files: list[Path], entries: list[dict]) -> dict:
