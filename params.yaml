@@ -86,7 +86,7 @@ ingest:
   max_gap_s: 0.5                  # no interpolation across a longer gap: segment split
   depth_tolerance_s: 0.15         # nearest depth frame within this of the tick, else null
                                   # (a bit over half a tick: an unsynchronised 4 fps camera)
-  depth_size: [64, 48]            # width, height of the downsampled depth (VAE input)
+  depth_size: [32, 24]            # width, height of the downsampled depth (VAE input)
   min_ticks: 20                   # a session with fewer valid ticks is skipped (too short)
   on_error: fail                  # fail: stop at the first bad file; skip: report and go on
   workers: 2
@@ -105,6 +105,34 @@ folds:
   val_fraction: 0.15              # share of training sessions held out for model selection
   out: data/folds.json
   norm_dir: data/norm
+
+vae:                              # depth VAE, one per fold, training-session frames only
+  epochs: 10                      # paper: 100
+  batch_size: 64
+  lr: 0.001                       # paper: Adam 1e-3
+  latent_dim: 5                   # paper: latent size 5
+  beta: 1.0                       # weight of the KL term
+  max_depth_mm: 4500              # depth scaling range (valid pixels -> (0, 1], invalid = 0)
+  seed: 1
+  models_dir: models/vae
+  latents_dir: data/latents
+
+train:                            # the paper's residual two-layer GRU
+  modalities: [R, RH, RD, RHD]    # variants: R, R+H, R+D, R+H+D
+  epochs: 15                      # paper: 500 (checkpoint chosen on validation sessions)
+  batch_size: 128                 # not stated in the paper
+  lr: 0.001                       # paper: Adam 1e-3
+  hidden: 64                      # paper: 64 for both GRU cells
+  grad_clip: 5.0                  # paper: gradient-norm clip 5
+  seed: 1
+  device: auto                    # auto: CUDA when present, else CPU
+  threads: 2                      # CPU threads per training process
+  models_dir: models/gru
+  predictions_dir: data/predictions
+
+baselines:
+  methods: [delayed_robot, const_velocity, const_relative]
+  max_delay_steps: 11             # delayed-robot n search range (<= obs - 1 + robot history)
 
 calibration:
   max_delay_steps: 16             # search range of the delayed-robot baseline's n

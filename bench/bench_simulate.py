@@ -13,14 +13,13 @@ Target (issue 2): the default profile generates in under 2 minutes on 2 cores.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
+from results_file import write_results
 
 from hapticguide.config import load_params
 from hapticguide.sim.depth import BodyShape, BodyState, CameraModel, DepthCamera
@@ -84,10 +83,7 @@ def main() -> None:
                           "projected_wall_s": round(paper_n * per_session_s, 1),
                           "projected_disk_gib": round(paper_n * mean_bytes / 2**30, 2)},
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(figures, indent=2) + "\n")
-    print(json.dumps(figures, indent=2))
+    write_results(figures, args.out)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ Each timing is the best of ``--repeats`` runs, to damp noise from other processe
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import subprocess
@@ -26,6 +25,7 @@ import time
 from pathlib import Path
 
 from mcap.reader import make_reader
+from results_file import write_results
 
 from hapticguide.config import Params, load_params
 from hapticguide.ingest.sync import run_sync, sync_file
@@ -137,10 +137,7 @@ def main() -> None:
         "memory_10min_session": memory,
         "parent_peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(figures, indent=2) + "\n")
-    print(json.dumps(figures, indent=2))
+    write_results(figures, args.out)
 
 
 if __name__ == "__main__":

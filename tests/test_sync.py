@@ -240,7 +240,7 @@ def test_tiny_depth_and_haptic_columns(synced_tiny):
     for e in report["sessions"]:
         tab = table(e)
         d = frames(tab)
-        assert d.dtype == np.uint16 and d.shape[1:] == (48, 64)
+        assert d.dtype == np.uint16 and d.shape[1:] == (p.depth_size[1], p.depth_size[0])
         assert d.shape[0] >= 0.8 * tab.num_rows
         assert any((f == 0).any() and (f > 0).any() for f in d)
         assert d.max() < 20000  # mm, inside a 6 m room
@@ -285,7 +285,8 @@ def test_downsample_averages_valid_pixels_only():
 @pytest.fixture(scope="module")
 def depth_encodings(real_params, tmp_path_factory):
     root = tmp_path_factory.mktemp("depth_enc")
-    p = ingest(real_params, root, min_ticks=5)
+    # half the factory's 128x96 frames, so every output pixel is one exact 2x2 block
+    p = ingest(real_params, root, min_ticks=5, depth_size=(64, 48))
     out = {}
     for enc in ("16UC1", "32FC1", "png16", "png32"):
         s = mf.build_session(4.0, depth=enc, session=enc)

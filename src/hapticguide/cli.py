@@ -68,6 +68,67 @@ def _windows(args: argparse.Namespace) -> int:
     return 0
 
 
+def _vae(args: argparse.Namespace) -> int:
+    from hapticguide.depth_latents import run_vae_stage
+
+    run_vae_stage(load_params(args.params), args.protocol)
+    return 0
+
+
+def _latents(args: argparse.Namespace) -> int:
+    from hapticguide.depth_latents import run_latents_stage
+
+    run_latents_stage(load_params(args.params), args.protocol)
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from hapticguide.train import DISPLAY, run_train_stage
+
+    results = run_train_stage(load_params(args.params), args.protocol, args.modality)
+    for fold, m in results.items():
+        print(f"{args.protocol} {DISPLAY[args.modality]} fold {fold}: MDE {m['MDE']:.4f} m, "
+              f"FDE {m['FDE']:.4f} m, MAE {m['MAE']:.2f} deg, FAE {m['FAE']:.2f} deg "
+              f"(best epoch {m['best_epoch']})")
+    return 0
+
+
+def _baselines(args: argparse.Namespace) -> int:
+    from hapticguide.baseline_stage import run_baselines
+
+    run_baselines(load_params(args.params), args.protocol)
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from hapticguide.report import label, run_report
+
+    s = run_report(load_params(args.params), args.out_dir, track=not args.no_mlflow,
+                   predictions_dir=args.predictions_dir, windows_dir=args.windows_dir)
+    for protocol, methods in s["metrics"].items():
+        if protocol == "ablation":
+            continue
+        for method, m in methods.items():
+            print(f"{protocol} {label(method)}: MDE {m['MDE']['mean']:.4f} ± "
+                  f"{m['MDE']['std']:.4f} m, MAE {m['MAE']['mean']:.2f} ± "
+                  f"{m['MAE']['std']:.2f} deg ({m['folds']} folds, {m['windows']} windows)")
+    for protocol, rows in s["metrics"]["ablation"].items():
+        for key, r in rows.items():
+            b, a = (label(x) for x in key.split("_vs_"))
+            print(f"{protocol} {b} vs {a}: dMDE {r['window_dMDE_m']:+.4f} m "
+                  f"[{r['ci95_low']:+.4f}, {r['ci95_high']:+.4f}], p {r['p_sign_flip']:.2g}: "
+                  f"{r['verdict']}")
+    for note in s["skipped"]:
+        print(f"skipped {note}")
+    stale = [k for k, p in s["parents"].items() if not p["agrees"]]
+    if stale:
+        print(f"warning: MLflow parent runs disagree with the prediction files: {stale}",
+              file=sys.stderr)
+    run = f"; MLflow run {s['run_id']}" if s["run_id"] else ""
+    print(f"wrote {len(s['files'])} files under {args.out_dir}{run}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapticguide", description=__doc__)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
@@ -89,6 +150,24 @@ def build_parser() -> argparse.ArgumentParser:
     win = sub.add_parser("windows", help="synced sessions -> 20-tick window shards, folds, "
                                          "normalizers (params: windows, folds)")
     win.set_defaults(func=_windows)
+    for name, func, text in (
+            ("vae", _vae, "train the depth VAE of every fold of a protocol (params: vae)"),
+            ("latents", _latents, "encode all depth frames with each fold's VAE"),
+            ("baselines", _baselines, "baseline predictions for every fold (params: baselines)")):
+        cmd = sub.add_parser(name, help=text)
+        cmd.add_argument("protocol", choices=["seen", "unseen"])
+        cmd.set_defaults(func=func)
+    tr = sub.add_parser("train", help="train the residual GRU on every fold (params: train)")
+    tr.add_argument("protocol", choices=["seen", "unseen"])
+    tr.add_argument("modality", choices=["R", "RH", "RD", "RHD"])
+    tr.set_defaults(func=_train)
+    rep = sub.add_parser("report", help="tables, modality ablation, horizon curves and "
+                                         "trajectory figures from every prediction file")
+    rep.add_argument("--out-dir", default="reports", help="output folder (default: reports)")
+    rep.add_argument("--predictions-dir", help="override train.predictions_dir")
+    rep.add_argument("--windows-dir", help="override windows.out_dir (trajectory figures)")
+    rep.add_argument("--no-mlflow", action="store_true", help="do not log an MLflow run")
+    rep.set_defaults(func=_report)
     ins = sub.add_parser("inspect", help="streams of MCAP files and what the topic map makes "
                                          "of them (params: ingest.topics)")
     ins.add_argument("files", nargs="+", help="MCAP files")
@@ -100,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ParamsError, IngestError) as err:
+    except (ParamsError, IngestError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

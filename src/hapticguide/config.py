@@ -180,6 +180,47 @@ class FoldParams(_Strict):
     norm_dir: str
 
 
+class VaeParams(_Strict):
+    """The ``vae`` section: the depth VAE trained per fold on training-session frames."""
+
+    epochs: Annotated[int, Field(ge=1)]
+    batch_size: Annotated[int, Field(ge=1)]
+    lr: Pos
+    latent_dim: Annotated[int, Field(ge=1)]
+    beta: NonNeg
+    max_depth_mm: Pos
+    seed: int
+    models_dir: str
+    latents_dir: str
+
+
+Modality = Literal["R", "RH", "RD", "RHD"]
+
+
+class TrainParams(_Strict):
+    """The ``train`` section: the paper's residual GRU, one run per protocol/modality/fold."""
+
+    modalities: Annotated[list[Modality], Field(min_length=1)]
+    epochs: Annotated[int, Field(ge=1)]
+    batch_size: Annotated[int, Field(ge=1)]
+    lr: Pos
+    hidden: Annotated[int, Field(ge=1)]
+    grad_clip: Pos
+    seed: int
+    device: Literal["auto", "cpu", "cuda"]
+    threads: Annotated[int, Field(ge=1)]
+    models_dir: str
+    predictions_dir: str
+
+
+class BaselineParams(_Strict):
+    """The ``baselines`` section: non-learned predictors evaluated on the same windows."""
+
+    methods: Annotated[list[Literal["delayed_robot", "const_velocity", "const_relative"]],
+                       Field(min_length=1)]
+    max_delay_steps: Annotated[int, Field(ge=0)]
+
+
 class CalibrationParams(_Strict):
     """Delayed-robot baseline search range used by the simulator calibration report."""
 
@@ -195,6 +236,9 @@ class Params(_Strict):
     ingest: IngestParams
     windows: WindowParams
     folds: FoldParams
+    vae: VaeParams
+    train: TrainParams
+    baselines: BaselineParams
     calibration: CalibrationParams
 
 

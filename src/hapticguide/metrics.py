@@ -32,3 +32,129 @@ def summarize(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
         "MAE": float(ae.mean()),
         "FAE": float(ae[:, -1].mean()),
     }
+
+
+# --- per-horizon and per-window errors (report stage) ----------------------------------
+
+
+def horizon_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:
+    """Mean error per predicted step over windows: ``{"DE_m": (steps,), "AE_deg": (steps,)}``.
+
+    Their means over steps are ``summarize``'s MDE and MAE, their last entries FDE and FAE.
+    """
+    return {"DE_m": displacement_errors(pred, true).mean(axis=0),
+            "AE_deg": angle_errors_deg(pred, true).mean(axis=0)}
+
+
+def window_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:
+    """MDE/FDE [m] and MAE/FAE [deg] of every window, ``(windows,)`` each.
+
+    The mean over windows of each entry is the corresponding :func:`summarize` value; these
+    are the paired samples of :func:`paired_sign_flip_test` and :func:`bootstrap_mean_ci`.
+    """
+    de = displacement_errors(pred, true)
+    ae = angle_errors_deg(pred, true)
+    return {"MDE": de.mean(axis=1), "FDE": de[:, -1], "MAE": ae.mean(axis=1),
+            "FAE": ae[:, -1]}
+
+
+# --- paired comparisons ------------------------------------------------------------------
+
+
+def _cluster_sums(diff: np.ndarray,
+                  groups: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cluster sums and counts of ``diff`` (every sample its own cluster without groups)."""
+    diff = np.asarray(diff, dtype=np.float64).reshape(-1)
+    if not np.isfinite(diff).all():
+        raise ValueError("paired differences contain NaN or inf")
+    if groups is None:
+        return diff, np.ones_like(diff)
+    groups = np.asarray(groups).reshape(-1)
+    if groups.shape != diff.shape:
+        raise ValueError(f"groups has {groups.size} entries for {diff.size} differences")
+    _, inverse = np.unique(groups, return_inverse=True)
+    return (np.bincount(inverse, weights=diff),
+            np.bincount(inverse).astype(np.float64))
+
+
+def paired_sign_flip_test(diff: np.ndarray, groups: np.ndarray | None = None, *,
+                          n_perm: int = 10_000, seed: int = 0,
+                          exact_max_clusters: int = 16) -> float:
+    """Two-sided p-value of ``mean(diff) == 0`` by a paired sign-flip permutation test.
+
+    ``diff`` holds per-sample paired differences (method B minus method A on the same
+    window). Under the null hypothesis the two methods are exchangeable, so each difference
+    is as likely to carry either sign. With ``groups`` (e.g. a session id per window) whole
+    clusters flip together, which keeps the test valid when samples inside a cluster are
+    correlated (overlapping windows of one session). The statistic is the mean difference
+    over samples. All ``2**clusters`` sign patterns are enumerated when there are at most
+    ``exact_max_clusters`` clusters (exact p); otherwise ``n_perm`` seeded random patterns
+    are drawn and ``p = (1 + hits) / (1 + n_perm)`` (never 0). Identical methods (all
+    differences 0) give ``p = 1``.
+    """
+    sums, counts = _cluster_sums(diff, groups)
+    if sums.size == 0:
+        raise ValueError("no paired differences")
+    total = counts.sum()
+    observed = abs(sums.sum()) / total
+    tol = 1e-12 * max(float(np.abs(sums).sum()) / total, 1e-300)
+    c = sums.size
+    if c <= exact_max_clusters:
+        codes = np.arange(2 ** c, dtype=np.int64)[:, None]
+        signs = 1.0 - 2.0 * ((codes >> np.arange(c)) & 1)
+        stats = np.abs(signs @ sums) / total
+        return float(np.mean(stats >= observed - tol))
+    rng = np.random.default_rng(seed)
+    hits = 0
+    block = max(1, min(n_perm, 2_000_000 // c))
+    done = 0
+    while done < n_perm:
+        m = min(block, n_perm - done)
+        signs = rng.integers(0, 2, size=(m, c), dtype=np.int8) * 2 - 1
+        hits += int(np.count_nonzero(np.abs(signs @ sums) / total >= observed - tol))
+        done += m
+    return float((1 + hits) / (1 + n_perm))
+
+
+def bootstrap_mean_ci(diff: np.ndarray, groups: np.ndarray | None = None, *,
+                      n_boot: int = 2000, level: float = 0.95,
+                      seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap confidence interval of the mean of ``diff``.
+
+    With ``groups`` whole clusters (sessions) are resampled with replacement and the mean
+    is taken over all samples of the drawn clusters (a cluster bootstrap); without, single
+    samples are resampled. Seeded, so the report is reproducible.
+    """
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    sums, counts = _cluster_sums(diff, groups)
+    c = sums.size
+    if c == 0:
+        raise ValueError("no paired differences")
+    rng = np.random.default_rng(seed)
+    means = np.empty(n_boot)
+    block = max(1, min(n_boot, 2_000_000 // c))
+    for lo in range(0, n_boot, block):
+        idx = rng.integers(0, c, size=(min(block, n_boot - lo), c))
+        means[lo:lo + idx.shape[0]] = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+    alpha = (1 - level) / 2
+    lo_q, hi_q = np.quantile(means, [alpha, 1 - alpha])
+    return float(lo_q), float(hi_q)
+
+
+def wilcoxon_p(diff: np.ndarray) -> float | None:
+    """Two-sided Wilcoxon signed-rank p-value of paired differences (scipy), else ``None``.
+
+    Zero differences are dropped (``zero_method="wilcox"``); all-zero differences give 1.
+    Treats every difference as independent, which overlapping windows are not: prefer
+    :func:`paired_sign_flip_test` with session groups for inference.
+    """
+    try:
+        from scipy.stats import wilcoxon
+    except ImportError:  # pragma: no cover - scipy is optional
+        return None
+    diff = np.asarray(diff, dtype=np.float64).reshape(-1)
+    nonzero = diff[diff != 0]
+    if nonzero.size == 0:
+        return 1.0
+    return float(wilcoxon(nonzero, zero_method="wilcox", alternative="two-sided").pvalue)

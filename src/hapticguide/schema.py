@@ -31,3 +31,21 @@ def synced_schema(depth_width: int, depth_height: int, metadata: dict[str, str])
     depth = pa.field("depth", pa.list_(pa.uint16(), depth_width * depth_height))
     return pa.schema([*SYNCED_FIELDS, depth], metadata={k.encode(): str(v).encode()
                                                          for k, v in metadata.items()})
+
+
+# --- predictions: data/predictions/<protocol>/<method>/fold-<k>.parquet -----------------
+# One row per test window; every method (GRU variants, baselines) writes the same columns,
+# so the report computes all metrics from these files alone.
+def predictions_schema(pred_steps: int, metadata: dict[str, str] | None = None) -> pa.Schema:
+    """Predicted and true world poses (x, y, yaw; m, rad) of the ``pred_steps`` future ticks."""
+    return pa.schema([
+        pa.field("participant", pa.string(), nullable=False),
+        pa.field("session", pa.string(), nullable=False),
+        pa.field("start_t_ns", pa.int64(), nullable=False),  # the window's first tick
+        pa.field("t_ns", pa.list_(pa.int64(), pred_steps), nullable=False),  # predicted ticks
+        pa.field("pred", pa.list_(pa.float64(), pred_steps * 3), nullable=False),
+        pa.field("true", pa.list_(pa.float64(), pred_steps * 3), nullable=False),
+    ], metadata={k.encode(): str(v).encode() for k, v in (metadata or {}).items()})
+
+
+PREDICTION_META_KEYS = ("protocol", "fold", "method", "pred_steps")

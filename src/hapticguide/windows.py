@@ -352,8 +352,12 @@ class WindowArrays:
         return self.robot_world[:, self.history:]
 
     def features(self) -> dict[str, np.ndarray]:
-        """``{"R", "P", "H"}`` arrays, the groups a :class:`MinMaxNormalizer` is fitted on."""
-        return {"R": self.R, "P": self.P, "H": self.H}
+        """``{"R", "P", "H"}`` arrays, the groups a :class:`MinMaxNormalizer` is fitted on.
+
+        H is taken on the observed ticks only: that is where the model reads it, and a
+        predicted tick may lack haptic (NaN) without making the window unusable.
+        """
+        return {"R": self.R, "P": self.P, "H": self.H[:, : self.obs_steps]}
 
     def select(self, mask: np.ndarray) -> WindowArrays:
         """The windows where ``mask`` (bool ``(n,)`` or an index array) selects."""
@@ -447,7 +451,7 @@ def windows_table(parts: Sequence[SessionWindows], obs_steps: int, pred_steps: i
         _fixed_list(t_ns[order], pa.int64()),
         _fixed_list(cat("R", (steps, 5), np.float64)[order], pa.float64()),
         _fixed_list(cat("P", (steps, 3), np.float64)[order], pa.float64()),
-        _fixed_list(np.nan_to_num(cat("H", (steps, 2), np.float64)[order]), pa.float64(),
+        _fixed_list(cat("H", (steps, 2), np.float64)[order], pa.float64(),
                     cat("has_haptic", (), bool)[order]),
         _fixed_list(cat("depth_t_ns", (steps,), np.int64)[order], pa.int64(),
                     cat("has_depth", (), bool)[order]),

@@ -1,0 +1,68 @@
+"""The paper's residual two-layer GRU sequence-to-sequence model (design §3, paper §III-B).
+
+``Input^t = R^t ⊕ S^t`` with ``S = P ⊕ H ⊕ D`` (only the variant's modalities), two stacked
+GRU cells (hidden 64), a linear layer to the change ``C^t``, and the residual
+``Output^t = C^t + S^t`` (the slice that drops R). One set of weights serves encoder and
+decoder: ticks ``0 .. obs-1`` are encoded on observed data, the output at the last observed
+tick is the prediction of tick ``obs``, and ticks ``obs .. obs+pred-2`` are decoded feeding
+the known robot data R and the model's own previous output for P, H, D.
+
+Written as two ``nn.GRUCell`` stepped per tick, literally as the paper's equations (3)-(7).
+A fused ``nn.GRU(num_layers=2)`` encoder was measured slower on this CPU for the batch
+sizes used here (per-call overhead of single-step decoding dominates); see
+``bench/results/train.json``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class ResidualGRU(nn.Module):
+    """Residual 2-layer GRU over ``n_robot`` known and ``n_state`` predicted features."""
+
+    def __init__(self, n_robot: int, n_state: int, hidden: int = 64):
+        super().__init__()
+        self.n_robot, self.n_state, self.hidden = n_robot, n_state, hidden
+        self.cell1 = nn.GRUCell(n_robot + n_state, hidden)
+        self.cell2 = nn.GRUCell(hidden, hidden)
+        self.head = nn.Linear(hidden, n_state)
+
+    def forward(self, robot: torch.Tensor, state_obs: torch.Tensor, pred: int) -> torch.Tensor:
+        """Predict ``pred`` future states.
+
+        ``robot``: ``(B, obs + pred, n_robot)``, known for all ticks (the last one unused);
+        ``state_obs``: ``(B, obs, n_state)`` observed P ⊕ H ⊕ D. Returns ``(B, pred, n_state)``:
+        the states of ticks ``obs .. obs + pred - 1``.
+        """
+        b, obs = state_obs.shape[0], state_obs.shape[1]
+        h1 = state_obs.new_zeros(b, self.hidden)
+        h2 = state_obs.new_zeros(b, self.hidden)
+        y = state_obs[:, 0]
+        outputs = []
+        for t in range(obs + pred - 1):
+            s = state_obs[:, t] if t < obs else y  # observed data, then own predictions
+            h1 = self.cell1(torch.cat([robot[:, t], s], dim=-1), h1)
+            h2 = self.cell2(h1, h2)
+            y = self.head(h2) + s  # residual: the network models the change
+            if t >= obs - 1:
+                outputs.append(y)
+        return torch.stack(outputs, dim=1)
+
+
+class PackedGRU(nn.Module):
+    """One-tensor interface for serving (MLflow pyfunc, exports).
+
+    Input ``(B, obs + pred, n_robot + n_state)``: normalized R on every tick and the
+    normalized state on the observed ticks (the state columns of later ticks are ignored).
+    Output ``(B, pred, n_state)``.
+    """
+
+    def __init__(self, model: ResidualGRU, obs: int, pred: int):
+        super().__init__()
+        self.model, self.obs, self.pred = model, obs, pred
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n = self.model.n_robot
+        return self.model(x[..., :n], x[:, : self.obs, n:], self.pred)

@@ -1,0 +1,79 @@
+"""Write and read prediction files (schema: :func:`hapticguide.schema.predictions_schema`).
+
+Every method writes ``data/predictions/<protocol>/<method>/fold-<k>.parquet``; metrics are
+always computed from these files (the training runs log the same numbers, computed by the
+same :func:`hapticguide.metrics.summarize` on the same arrays).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from hapticguide.schema import predictions_schema
+
+
+@dataclass
+class Predictions:
+    """Test-window predictions of one method on one fold."""
+
+    protocol: str
+    fold: int
+    method: str
+    participant: np.ndarray  # (n,) str
+    session: np.ndarray  # (n,) str
+    start_t_ns: np.ndarray  # (n,) int64
+    t_ns: np.ndarray  # (n, pred) int64
+    pred: np.ndarray  # (n, pred, 3) world x, y, yaw
+    true: np.ndarray  # (n, pred, 3)
+
+
+def prediction_path(root: Path | str, protocol: str, method: str, fold: int) -> Path:
+    return Path(root) / protocol / method / f"fold-{fold}.parquet"
+
+
+def write_predictions(p: Predictions, root: Path | str) -> Path:
+    """Write atomically (temp file, then rename)."""
+    steps = p.t_ns.shape[1]
+    meta = {"protocol": p.protocol, "fold": p.fold, "method": p.method, "pred_steps": steps}
+    schema = predictions_schema(steps, meta)
+
+    def fixed(a: np.ndarray, width: int, typ: pa.DataType) -> pa.Array:
+        return pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1), typ), width)
+
+    table = pa.Table.from_arrays([
+        pa.array(p.participant.astype(str)), pa.array(p.session.astype(str)),
+        pa.array(p.start_t_ns.astype(np.int64)),
+        fixed(p.t_ns.astype(np.int64), steps, pa.int64()),
+        fixed(p.pred.astype(np.float64), steps * 3, pa.float64()),
+        fixed(p.true.astype(np.float64), steps * 3, pa.float64()),
+    ], schema=schema)
+    path = prediction_path(root, p.protocol, p.method, p.fold)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def read_predictions(path: Path | str) -> Predictions:
+    table = pq.read_table(path)
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    steps = int(meta["pred_steps"])
+    n = table.num_rows
+
+    def arr(name: str, shape: tuple[int, ...]) -> np.ndarray:
+        return table.column(name).combine_chunks().flatten().to_numpy().reshape(n, *shape)
+
+    return Predictions(
+        protocol=meta["protocol"], fold=int(meta["fold"]), method=meta["method"],
+        participant=np.asarray(table.column("participant").to_pylist()),
+        session=np.asarray(table.column("session").to_pylist()),
+        start_t_ns=table.column("start_t_ns").to_numpy(),
+        t_ns=arr("t_ns", (steps,)), pred=arr("pred", (steps, 3)), true=arr("true", (steps, 3)),
+    )

@@ -1,0 +1,8 @@
+"""DVC stage ``train@<protocol>-<modality>``: the residual GRU on every fold of a protocol."""
+
+import sys
+
+from hapticguide.cli import main
+
+if __name__ == "__main__":
+    sys.exit(main(["train", *sys.argv[1:]]))

@@ -1,0 +1,580 @@
+"""GRU training stage: the residual GRU itself, its inputs, one fold end to end, the stage.
+
+Tiny synthetic data (2 participants x 3 sessions of 40 ticks, a person following the robot
+with a delay), hidden 8, 2 epochs: the whole file runs in a few seconds on CPU.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from torch import nn
+
+from hapticguide import depth_latents, tracking, train
+from hapticguide.baselines import evaluation_windows
+from hapticguide.config import FoldParams, Params
+from hapticguide.folds import get_fold, make_folds, write_folds
+from hapticguide.geometry import wrap_angle
+from hapticguide.metrics import summarize
+from hapticguide.models.gru import PackedGRU, ResidualGRU
+from hapticguide.normalize import MinMaxNormalizer, norm_path, write_normalizers
+from hapticguide.predictions import prediction_path, read_predictions
+from hapticguide.schema import synced_schema
+from hapticguide.windows import (
+    build_windows,
+    load_windows,
+    sessions_with_windows,
+    window_arrays,
+)
+
+TICK_NS = 250_000_000
+T0 = 1_700_000_000_000_000_000
+OBS, PRED, HIST = 8, 12, 4
+STEPS = OBS + PRED
+DW, DH = 4, 3
+TICKS = 40  # 40 - 4 - 20 + 1 = 17 windows per session
+PARTICIPANTS = {"p01": 3, "p02": 5}  # participant -> following delay (ticks)
+SESSIONS = ("s000", "s001", "s002")
+GAP = {"p01/s001": (12, 16), "p02/s002": (20, 23)}  # ticks without haptic
+EPOCHS = 2
+HIDDEN = 8
+
+
+# --- synthetic synced sessions (same schema as tests/test_windows.py) ----------------------
+
+
+def synced_table(participant: str, session: str, robot: np.ndarray, human: np.ndarray,
+                 haptic: np.ndarray | None) -> pa.Table:
+    """A synced session with the real schema; ``haptic`` NaN rows (or ``None``) -> null."""
+    n = len(robot)
+    t_ns = T0 + np.arange(n, dtype=np.int64) * TICK_NS
+    haptic = np.full((n, 2), np.nan) if haptic is None else haptic
+    h_ok = np.isfinite(haptic).all(axis=1)
+    meta = {"participant": participant, "session": session, "source": "sim",
+            "raw_file": "none", "tick_hz": 4.0, "depth_width": DW, "depth_height": DH}
+    schema = synced_schema(DW, DH, meta)
+    depth = pa.FixedSizeListArray.from_arrays(
+        pa.array(np.ones(n * DW * DH, np.uint16), pa.uint16()), DW * DH)
+    cols = [pa.array(t_ns, pa.int64()), pa.array(np.zeros(n, np.int32), pa.int32()),
+            *(pa.array(robot[:, i], pa.float64()) for i in range(3)),
+            *(pa.array(human[:, i], pa.float64()) for i in range(3)),
+            pa.array(np.full(n, 0.35), pa.float64()), pa.array(np.full(n, 0.4), pa.float64()),
+            pa.array(np.nan_to_num(haptic[:, 0]), pa.float64(), mask=~h_ok),
+            pa.array(np.nan_to_num(haptic[:, 1]), pa.float64(), mask=~h_ok),
+            pa.array(t_ns - 30_000_000, pa.int64()), depth]
+    return pa.Table.from_arrays(cols, schema=schema)
+
+
+def write_session(root: Path, table: pa.Table) -> None:
+    meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
+    path = root / meta["participant"] / f"{meta['session']}.parquet"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+
+
+def following(n: int, delay: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robot going straight then curving; the person walks its path ``delay`` ticks later.
+
+    Haptic: the handle offset follows the person's lateral offset in the robot frame.
+    """
+    rng = np.random.default_rng(seed)
+    m = n + delay
+    turn = np.where(np.arange(m) < m // 2, 0.0, rng.choice([-1, 1]) * rng.uniform(0.05, 0.12))
+    yaw = rng.uniform(-np.pi, np.pi) + np.cumsum(turn)
+    speed = rng.uniform(0.3, 0.5)
+    xy = np.cumsum(np.column_stack([np.cos(yaw), np.sin(yaw)]) * speed / 4, axis=0)
+    full = np.column_stack([xy, wrap_angle(yaw)])
+    robot, human = full[delay:], full[:n].copy()
+    human[:, :2] += rng.normal(0, 0.01, (n, 2))
+    haptic = 0.05 * np.column_stack([np.cos(human[:, 2] - robot[:, 2]),
+                                     np.sin(human[:, 2] - robot[:, 2])])
+    return robot, human, haptic
+
+
+# --- the tiny data set, built once -------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def dataset(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> Params:
+    """Synced sessions -> window shards -> folds -> normalizers; params pointing at them.
+
+    Also writes the same sessions without any haptic to ``windows_nohaptic``.
+    """
+    root = tmp_path_factory.mktemp("train_data")
+    for i, (p, delay) in enumerate(PARTICIPANTS.items()):
+        for j, s in enumerate(SESSIONS):
+            robot, human, haptic = following(TICKS, delay, 10 * i + j)
+            gap = GAP.get(f"{p}/{s}")
+            if gap:
+                haptic[gap[0]:gap[1]] = np.nan
+            write_session(root / "synced", synced_table(p, s, robot, human, haptic))
+            write_session(root / "synced_nohaptic", synced_table(p, s, robot, human, None))
+    wp = real_params.windows.model_copy(update={
+        "obs_steps": OBS, "pred_steps": PRED, "robot_history_steps": HIST,
+        "synced_dir": str(root / "synced"), "out_dir": str(root / "windows")})
+    build_windows(wp.model_copy(update={"synced_dir": str(root / "synced_nohaptic"),
+                                        "out_dir": str(root / "windows_nohaptic")}))
+    summary = build_windows(wp)
+    fp = FoldParams(seed=7, seen_folds=2, val_fraction=0.15, out=str(root / "folds.json"),
+                    norm_dir=str(root / "norm"))
+    folds = make_folds(sessions_with_windows(summary), fp)
+    write_folds(folds, fp.out)
+    write_normalizers(fp, folds, load_windows(wp.out_dir))
+    tp = real_params.train.model_copy(update={
+        "epochs": EPOCHS, "hidden": HIDDEN, "batch_size": 32, "threads": 1, "device": "cpu",
+        "models_dir": str(root / "models"), "predictions_dir": str(root / "pred")})
+    vp = real_params.vae.model_copy(update={"latents_dir": str(root / "latents"),
+                                            "models_dir": str(root / "vae")})
+    return real_params.model_copy(update={"windows": wp, "folds": fp, "train": tp, "vae": vp})
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_globals():
+    """run_train_stage sets torch threads and deterministic mode process-wide."""
+    threads, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    yield
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(det)
+
+
+@pytest.fixture(scope="module")
+def empty_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An MLflow SQLite store with its schema created once (migrating one costs seconds)."""
+    from mlflow.tracking import MlflowClient
+
+    path = tmp_path_factory.mktemp("mlflow") / "m.db"
+    MlflowClient(tracking_uri=f"sqlite:///{path}").search_experiments()
+    return path
+
+
+@pytest.fixture
+def params(dataset: Params, empty_store: Path, tmp_path: Path,
+           monkeypatch: pytest.MonkeyPatch) -> Params:
+    """Per-test outputs and MLflow store in tmp_path (artifacts too, not the repo's mlruns)."""
+    from mlflow.tracking import MlflowClient
+
+    shutil.copyfile(empty_store, tmp_path / "m.db")
+    uri = f"sqlite:///{tmp_path}/m.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    MlflowClient(tracking_uri=uri).create_experiment(
+        tracking.EXPERIMENT, artifact_location=(tmp_path / "mlruns").as_uri())
+    tp = dataset.train.model_copy(update={"models_dir": str(tmp_path / "models"),
+                                          "predictions_dir": str(tmp_path / "pred")})
+    vp = dataset.vae.model_copy(update={"latents_dir": str(tmp_path / "latents")})
+    return dataset.model_copy(update={"train": tp, "vae": vp})
+
+
+@pytest.fixture
+def no_model_logging(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Skip the MLflow model artifact (slow); one end-to-end test keeps it."""
+    monkeypatch.setattr(tracking, "log_gru_model", lambda model, config: None)
+
+
+def load(params: Params):
+    from hapticguide.folds import load_folds
+
+    return window_arrays(load_windows(params.windows.out_dir)), load_folds(params.folds.out)
+
+
+def runs(filter_string: str):
+    import mlflow
+
+    mlflow.set_tracking_uri(tracking.tracking_uri())
+    return mlflow.search_runs(experiment_names=[tracking.EXPERIMENT],
+                              filter_string=filter_string, output_format="list")
+
+
+def parent(protocol: str, modality: str) -> str:
+    return tracking.parent_run("gru", protocol, train.DISPLAY[modality], "test")
+
+
+def ids(wa) -> set[str]:
+    return set(wa.session_id.tolist())
+
+
+# --- the model ---------------------------------------------------------------------------
+
+
+def model_inputs(b: int = 4, n_robot: int = 5, n_state: int = 3, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(b, STEPS, n_robot, generator=g),
+            torch.randn(b, OBS, n_state, generator=g))
+
+
+def test_gru_output_shape() -> None:
+    torch.manual_seed(0)
+    for n_state in (3, 5, 10):
+        robot, state = model_inputs(n_state=n_state)
+        out = ResidualGRU(5, n_state, HIDDEN)(robot, state, PRED)
+        assert out.shape == (4, PRED, n_state)
+        assert torch.isfinite(out).all()
+
+
+def test_gru_with_zero_weights_repeats_the_last_observed_state() -> None:
+    model = ResidualGRU(5, 3, HIDDEN)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.zero_()
+    robot, state = model_inputs()
+    out = model(robot, state, PRED)
+    assert torch.equal(out, state[:, -1:].expand(-1, PRED, -1))
+
+
+def test_gru_decoder_feeds_back_its_own_output() -> None:
+    torch.manual_seed(1)
+    model = ResidualGRU(5, 3, HIDDEN)
+    b = torch.tensor([0.1, -0.2, 0.3])
+    with torch.no_grad():  # C^t = b whatever the hidden state: each step adds b
+        model.head.weight.zero_()
+        model.head.bias.copy_(b)
+    robot, state = model_inputs()
+    out = model(robot, state, PRED)
+    expected = state[:, -1:] + torch.arange(1, PRED + 1)[None, :, None] * b
+    torch.testing.assert_close(out, expected, atol=1e-5, rtol=0)
+    # every observed tick reaches every prediction
+    torch.manual_seed(2)
+    model = ResidualGRU(5, 3, HIDDEN)
+    base = model(robot, state, PRED)
+    for t in range(OBS):
+        s2 = state.clone()
+        s2[:, t] += 0.5
+        changed = (model(robot, s2, PRED) != base).any(dim=-1)
+        assert changed.all(), f"observed tick {t} does not reach every prediction"
+
+
+def test_gru_prediction_of_tick_k_depends_on_robot_up_to_k_minus_1_only() -> None:
+    torch.manual_seed(3)
+    model = ResidualGRU(5, 3, HIDDEN)
+    robot, state = model_inputs()
+    base = model(robot, state, PRED)
+    for t in range(STEPS):
+        r2 = robot.clone()
+        r2[:, t] += 1.0
+        out = model(r2, state, PRED)
+        first = max(0, t + 1 - OBS)  # output j is tick OBS + j; affected iff OBS + j > t
+        assert torch.equal(out[:, :first], base[:, :first]), f"robot tick {t} leaks back"
+        assert (out[:, first:] != base[:, first:]).any(dim=-1).all(), \
+            f"robot tick {t} does not reach ticks {t + 1}.."
+
+
+def test_gru_encoder_and_decoder_share_one_set_of_weights() -> None:
+    n_robot, n_state, h = 5, 10, HIDDEN
+    model = ResidualGRU(n_robot, n_state, h)
+
+    def cell(n_in: int) -> int:
+        return 3 * h * n_in + 3 * h * h + 2 * 3 * h
+
+    expected = cell(n_robot + n_state) + cell(h) + (h * n_state + n_state)
+    assert sum(p.numel() for p in model.parameters()) == expected
+    assert [type(m) for m in model.children()] == [nn.GRUCell, nn.GRUCell, nn.Linear]
+
+
+def test_packed_gru_equals_residual_gru_on_split_inputs() -> None:
+    torch.manual_seed(4)
+    model = ResidualGRU(5, 5, HIDDEN).eval()
+    robot, state = model_inputs(n_state=5)
+    future = torch.randn(4, PRED, 5)  # state columns of later ticks: ignored
+    x = torch.cat([robot, torch.cat([state, future], dim=1)], dim=-1)
+    packed = PackedGRU(model, OBS, PRED)
+    out = packed(x)
+    assert torch.equal(out, model(robot, state, PRED))
+    x[:, OBS:, 5:] = 123.0
+    assert torch.equal(packed(x), out)
+
+
+# --- inputs ------------------------------------------------------------------------------
+
+
+def test_usable_and_fold_inputs_normalized_to_unit_range(dataset: Params) -> None:
+    wa, folds = load(dataset)
+    assert 0 < wa.has_haptic.sum() < len(wa)  # the haptic gaps cost some windows
+    assert train.usable(wa, "R", None).all()
+    np.testing.assert_array_equal(train.usable(wa, "RH", None), wa.has_haptic)
+    for fold in [*folds["protocols"]["seen"], *folds["protocols"]["unseen"]]:
+        k = fold["fold"]
+        norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold["protocol"], k))
+        for modality, width in (("R", 3), ("RH", 5)):
+            mask = wa.in_sessions(fold["train"]) & train.usable(wa, modality, None)
+            d = train.fold_inputs(wa.select(mask), modality, norm, None)
+            n = int(mask.sum())
+            assert d.robot.shape == (n, STEPS, 5)
+            assert d.state.shape == (n, OBS, width)
+            assert d.target.shape == (n, PRED, 3)
+            for a in (d.robot, d.state, d.target):
+                assert np.isfinite(a).all()
+                assert a.min() >= -1 - 1e-12 and a.max() <= 1 + 1e-12
+            # P first, then H; targets are P on the predicted ticks
+            np.testing.assert_allclose(d.state[..., :3], norm.transform(wa.P[mask][:, :OBS], "P"))
+            np.testing.assert_allclose(d.target, norm.transform(wa.P[mask][:, OBS:], "P"))
+            if modality == "RH":
+                np.testing.assert_allclose(d.state[..., 3:],
+                                           norm.transform(wa.H[mask][:, :OBS], "H"))
+
+
+def test_haptic_normalizer_is_fitted_on_real_haptic_values_only(dataset: Params) -> None:
+    _, folds = load(dataset)
+    for fold in [*folds["protocols"]["seen"], *folds["protocols"]["unseen"]]:
+        if not set(GAP) & set(fold["train"]):
+            continue
+        real = np.concatenate([pq.read_table(Path(dataset.windows.synced_dir) / f"{s}.parquet",
+                                             columns=["r_x"])["r_x"].drop_null().to_numpy()
+                               for s in fold["train"]])
+        assert real.min() > 0.04  # the handle is always ~5 cm out along x
+        norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold["protocol"],
+                                               fold["fold"]))
+        assert norm.min["H"][0] >= real.min() - 1e-12, fold["name"]
+
+
+# --- one fold end to end -----------------------------------------------------------------
+
+
+def test_train_fold_end_to_end(params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
+    from mlflow.tracking import MlflowClient
+
+    wa, folds = load(params)
+    fold = get_fold(folds, "unseen", 0)
+    seen: dict[str, train.FoldData] = {}
+    real_train_model = train.train_model
+
+    def spy(d_train, d_val, *args, **kwargs):
+        seen["train"], seen["val"] = d_train, d_val
+        return real_train_model(d_train, d_val, *args, **kwargs)
+
+    monkeypatch.setattr(train, "train_model", spy)
+    pid = parent("unseen", "RH")
+    out = train.train_fold(params, "unseen", "RH", fold, wa, pid, "train@unseen-RH")
+
+    # the test sessions never reach training or model selection
+    assert ids(seen["train"].windows) <= set(fold["train"])
+    assert ids(seen["val"].windows) <= set(fold["val"])
+    assert not (ids(seen["train"].windows) | ids(seen["val"].windows)) & set(fold["test"])
+    assert len(seen["train"].target) == int((wa.in_sessions(fold["train"]) & wa.has_haptic).sum())
+    assert not np.isnan(seen["train"].state).any()
+
+    # prediction file: the fold's evaluation windows, metrics as logged
+    p = read_predictions(prediction_path(params.train.predictions_dir, "unseen", "RH", 0))
+    test = wa.select(evaluation_windows(wa, fold))
+    assert (p.protocol, p.fold, p.method) == ("unseen", 0, "RH")
+    assert len(p.start_t_ns) == len(test) > 0
+    np.testing.assert_array_equal(p.start_t_ns, test.start_t_ns)
+    np.testing.assert_array_equal(p.t_ns, test.t_ns[:, OBS:])
+    np.testing.assert_array_equal(p.true, test.human_world[:, OBS:])
+    metrics = summarize(p.pred, p.true)
+    (run,) = runs("tags.role = 'fold'")
+    assert run.info.status == "FINISHED"
+    assert run.info.run_id != pid and run.data.tags["mlflow.parentRunId"] == pid
+    for key, v in metrics.items():
+        assert run.data.metrics[f"test_{key}"] == pytest.approx(v, rel=1e-12, abs=0)
+        assert out[key] == v
+    tags = run.data.tags
+    assert (tags["protocol"], tags["modality"], tags["fold"], tags["stage"]) == \
+        ("unseen", "R+H", "0", "train@unseen-RH")
+    assert tags["git_commit"] == tracking.git_commit()
+    assert run.data.params["train_windows"] == str(len(seen["train"].target))
+    assert run.data.params["test_windows"] == str(len(test))
+
+    # one train/val loss per epoch; the kept epoch is the best validation epoch
+    client = MlflowClient()
+    hist = {m: client.get_metric_history(run.info.run_id, m) for m in ("train_loss", "val_loss")}
+    for h in hist.values():
+        assert sorted(x.step for x in h) == list(range(EPOCHS))
+    val = [x.value for x in sorted(hist["val_loss"], key=lambda x: x.step)]
+    assert out["best_epoch"] == int(np.argmin(val))
+    assert run.data.metrics["best_val_loss"] == pytest.approx(min(val))
+
+    # the checkpoint opens without unpickling code and reproduces the predictions exactly
+    path = train.checkpoint_path(params, "unseen", "RH", 0)
+    raw = torch.load(path, weights_only=True)
+    assert set(raw) == {"state_dict", "config", "normalizer", "info"}
+    model, cfg, norm = train.load_checkpoint(path)
+    assert (cfg["n_robot"], cfg["n_state"], cfg["hidden"]) == (5, 5, HIDDEN)
+    assert (cfg["obs_steps"], cfg["pred_steps"], cfg["groups"]) == (OBS, PRED, ["P", "H"])
+    assert norm.to_dict() == MinMaxNormalizer.load(
+        norm_path(params.folds.norm_dir, "unseen", 0)).to_dict()
+    d = train.fold_inputs(test, "RH", norm, None)
+    pred = train.predict_world(model, d, norm, torch.device("cpu"))
+    np.testing.assert_array_equal(pred, p.pred)
+    assert train.evaluate_loss(model, seen["val"], torch.device("cpu")) == \
+        pytest.approx(min(val), rel=1e-6)
+
+
+def test_train_model_keeps_the_best_validation_epoch(
+        params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
+    wa, folds = load(params)
+    fold = get_fold(folds, "seen", 0)
+    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", 0))
+    d_train = train.fold_inputs(wa.select(wa.in_sessions(fold["train"])), "R", norm, None)
+    d_val = train.fold_inputs(wa.select(wa.in_sessions(fold["val"])), "R", norm, None)
+    scripted, states = iter([3.0, 1.0, 2.0]), []
+
+    def fake_loss(model, d, dev, batch=1024):
+        states.append({k: v.clone() for k, v in model.state_dict().items()})
+        return next(scripted)
+
+    monkeypatch.setattr(train, "evaluate_loss", fake_loss)
+    p = params.model_copy(update={"train": params.train.model_copy(update={"epochs": 3})})
+    model, info = train.train_model(d_train, d_val, p, 5, torch.device("cpu"))
+    assert info == {"best_epoch": 1, "best_val_loss": 1.0}
+    kept = model.state_dict()
+    assert all(torch.equal(kept[k], states[1][k]) for k in kept)
+    assert not all(torch.equal(kept[k], states[2][k]) for k in kept)
+
+
+def test_same_seed_same_metrics(params: Params, no_model_logging: None,
+                                tmp_path: Path) -> None:
+    wa, folds = load(params)
+    fold = get_fold(folds, "seen", 1)
+    pid = parent("seen", "R")
+    first = train.train_fold(params, "seen", "R", fold, wa, pid, "s")
+    again = train.train_fold(params, "seen", "R", fold, wa, pid, "s")
+    assert again == first
+    other = params.model_copy(update={"train": params.train.model_copy(update={
+        "seed": params.train.seed + 1, "predictions_dir": str(tmp_path / "other")})})
+    assert train.train_fold(other, "seen", "R", fold, wa, pid, "s")["MDE"] != first["MDE"]
+
+
+def test_failed_training_marks_the_run_failed_and_reraises(
+        params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
+    wa, folds = load(params)
+    fold = get_fold(folds, "unseen", 1)
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("diverged")
+
+    monkeypatch.setattr(train, "train_model", boom)
+    with pytest.raises(RuntimeError, match="diverged"):
+        train.train_fold(params, "unseen", "R", fold, wa, parent("unseen", "R"), "s")
+    (run,) = runs("tags.role = 'fold'")
+    assert run.info.status == "FAILED"
+    assert not prediction_path(params.train.predictions_dir, "unseen", "R", 1).exists()
+    assert not train.checkpoint_path(params, "unseen", "R", 1).exists()
+    import mlflow
+
+    assert mlflow.active_run() is None
+
+
+# --- depth variants with a hand-made latents file ----------------------------------------
+
+
+def write_latents(params: Params, protocol: str, k: int, fold: dict, wa,
+                  missing: set[tuple[str, int]]) -> Path:
+    """z_i = 0.01 * tick + i on training sessions, 100 + ... elsewhere; ``missing`` dropped."""
+    ticks = {(p, s, int(t)) for p, s, row in zip(wa.participant, wa.session, wa.t_ns,
+                                                 strict=True) for t in row}
+    ticks = sorted(x for x in ticks if (f"{x[0]}/{x[1]}", (x[2] - T0) // TICK_NS)
+                   not in missing)
+    train_ids = set(fold["train"])
+    z = np.array([[(t - T0) / TICK_NS * 0.01 + i + (0 if f"{p}/{s}" in train_ids else 100)
+                   for i in range(5)] for p, s, t in ticks], np.float32)
+    table = pa.Table.from_arrays([
+        pa.array([x[0] for x in ticks]), pa.array([x[1] for x in ticks]),
+        pa.array([x[2] for x in ticks], pa.int64()),
+        pa.array([x[2] - 30_000_000 for x in ticks], pa.int64()),
+        pa.FixedSizeListArray.from_arrays(pa.array(z.reshape(-1), pa.float32()), 5),
+    ], schema=depth_latents.latents_schema(5))
+    path = train.latents_path(params, protocol, k)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+    return path
+
+
+def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
+        params: Params, no_model_logging: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    wa, folds = load(params)
+    fold = get_fold(folds, "unseen", 0)
+    gap_session = fold["train"][0]
+    path = write_latents(params, "unseen", 0, fold, wa,
+                         {(gap_session, t) for t in range(10, 13)})
+    lat = train.window_latents(wa, path)
+    assert lat.shape == (len(wa), STEPS, 5)
+    ok = np.isfinite(lat).all(axis=-1)
+    tick = (wa.t_ns - T0) // TICK_NS
+    np.testing.assert_allclose(lat[ok][:, 0] % 100, (tick[ok] * 0.01) % 100, atol=1e-5)
+    usable = train.usable(wa, "RD", lat)
+    lost = wa.in_sessions([gap_session]) & ~usable
+    assert lost.any() and usable[~wa.in_sessions([gap_session])].all()
+    np.testing.assert_array_equal(train.usable(wa, "RHD", lat), usable & wa.has_haptic)
+
+    seen = {}
+    real_train_model = train.train_model
+
+    def spy(d_train, d_val, *args, **kwargs):
+        seen["train"] = d_train
+        return real_train_model(d_train, d_val, *args, **kwargs)
+
+    monkeypatch.setattr(train, "train_model", spy)
+    train.train_fold(params, "unseen", "RHD", fold, wa, parent("unseen", "RHD"), "s")
+    d = seen["train"]
+    assert d.state.shape[-1] == 3 + 2 + 5
+    assert len(d.target) == int((wa.in_sessions(fold["train"]) & usable & wa.has_haptic).sum())
+    assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
+    _, cfg, norm = train.load_checkpoint(train.checkpoint_path(params, "unseen", "RHD", 0))
+    assert cfg["groups"] == ["P", "H", "D"] and cfg["n_state"] == 10
+    # val/test latents are offset by 100: a D range fitted on them would show it
+    assert norm.is_fitted("D") and float(norm.max["D"].max()) < 50
+    assert norm.min["D"][0] == pytest.approx(0.01 * tick[wa.in_sessions(fold["train"])][
+        :, :OBS].min(), abs=1e-5)
+
+
+def test_train_reads_latents_where_the_latents_stage_writes_them(dataset: Params) -> None:
+    assert train.latents_path(dataset, "seen", 2) == \
+        depth_latents.latents_path(dataset.vae.latents_dir, "seen", 2)
+
+
+# --- the stage ---------------------------------------------------------------------------
+
+
+def test_stage_rejects_a_modality_not_in_train_modalities(
+        params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
+    def never(*args, **kwargs):
+        raise AssertionError("trained")
+
+    monkeypatch.setattr(train, "train_fold", never)
+    p = params.model_copy(update={"train": params.train.model_copy(update={"modalities": ["R"]})})
+    with pytest.raises(ValueError, match=r"'RH' is not in train\.modalities"):
+        train.run_train_stage(p, "seen", "RH", progress=False)
+    assert runs("") == []
+    assert not Path(params.train.predictions_dir).exists()
+
+
+def test_stage_rejects_a_haptic_variant_on_data_without_haptic(
+        params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
+    def never(*args, **kwargs):
+        raise AssertionError("trained")
+
+    monkeypatch.setattr(train, "train_fold", never)
+    wp = params.windows.model_copy(update={
+        "out_dir": str(Path(params.windows.out_dir).with_name("windows_nohaptic"))})
+    p = params.model_copy(update={"windows": wp})
+    for modality in ("RH", "RHD"):
+        with pytest.raises(ValueError, match=r"R\+H.* needs haptic data"):
+            train.run_train_stage(p, "unseen", modality, progress=False)
+    assert runs("") == []
+
+
+def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) -> None:
+    first = train.run_train_stage(params, "unseen", "R", progress=False)
+    root = Path(params.train.predictions_dir)
+    stale = prediction_path(root, "unseen", "R", 7)  # a fold of an older folds.json
+    stale.write_bytes(prediction_path(root, "unseen", "R", 0).read_bytes())
+    again = train.run_train_stage(params, "unseen", "R", progress=False)
+    assert set(first) == set(again) == {0, 1}
+    assert again == first
+    assert not stale.exists()
+    assert sorted(p.name for p in (root / "unseen" / "R").iterdir()) == \
+        ["fold-0.parquet", "fold-1.parquet"]
+    (par,) = runs("tags.role = 'parent'")
+    assert (par.data.tags["kind"], par.data.tags["modality"]) == ("gru", "R")
+    children = runs(f"tags.mlflow.parentRunId = '{par.info.run_id}'")
+    assert len(children) == 4 and {r.info.status for r in children} == {"FINISHED"}
+    assert par.data.metrics["folds"] == 2
+    assert par.data.metrics["test_MDE_mean"] == pytest.approx(
+        np.mean([again[k]["MDE"] for k in (0, 1)]))
+    for k in (0, 1):
+        assert train.checkpoint_path(params, "unseen", "R", k).is_file()
