@@ -70,7 +70,6 @@ stages:
       - src/hapticguide/tracking.py
     params:
       - vae
-      - train.threads
     outs:
       - ${vae.models_dir}/${item.protocol}
   latents:
@@ -87,7 +86,6 @@ stages:
       - src/hapticguide/folds.py
     params:
       - vae
-      - train.threads
     outs:
       - ${vae.latents_dir}/${item.protocol}
   train:

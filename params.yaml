@@ -114,6 +114,7 @@ vae:                              # depth VAE, one per fold, training-session fr
   beta: 1.0                       # weight of the KL term
   max_depth_mm: 4500              # depth scaling range (valid pixels -> (0, 1], invalid = 0)
   seed: 1
+  threads: 2                      # CPU threads (the convolutions use both cores)
   models_dir: models/vae
   latents_dir: data/latents
 
@@ -126,7 +127,7 @@ train:                            # the paper's residual two-layer GRU
   grad_clip: 5.0                  # paper: gradient-norm clip 5
   seed: 1
   device: auto                    # auto: CUDA when present, else CPU
-  threads: 2                      # CPU threads per training process
+  threads: 1                      # CPU threads: the GRU's small ops run slower on two
   models_dir: models/gru
   predictions_dir: data/predictions
 

@@ -190,6 +190,7 @@ class VaeParams(_Strict):
     beta: NonNeg
     max_depth_mm: Pos
     seed: int
+    threads: Annotated[int, Field(ge=1)]
     models_dir: str
     latents_dir: str
 

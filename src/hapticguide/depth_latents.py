@@ -17,7 +17,7 @@ because start-up dominates a fold's cost):
   ``test_recon_loss``, ``test_kl`` and ``test_rmse_mm`` (root mean squared error of the
   valid pixels, back in millimetres) are the held-out figures the parent run aggregates;
 - everything is seeded (``vae.seed``: weights, shuffling, sampling) and run with
-  ``torch.use_deterministic_algorithms`` on ``train.threads`` CPU threads, so a rerun (same
+  ``torch.use_deterministic_algorithms`` on ``vae.threads`` CPU threads, so a rerun (same
   torch build, machine and thread count) gives the same checkpoint and the same latents bit
   for bit. The VAE is small and trains on CPU (about 3 s an epoch for 3000 frames of
   48x64 on two cores), which also keeps it off the GPU the GRU runs may hold.
@@ -413,9 +413,9 @@ def train_vae_fold(params: Params, protocol: str, fold_id: int,
     stage = f"vae@{protocol}"
     parent = tracking.parent_run(KIND, protocol, MODALITY, stage)
     run_params = {**vp.model_dump(exclude={"models_dir", "latents_dir"}),
-                  "channels": list(DEFAULT_CHANNELS), "threads": params.train.threads,
+                  "channels": list(DEFAULT_CHANNELS), "threads": params.vae.threads,
                   "synced_dir": params.windows.synced_dir}
-    with torch_settings(params.train.threads), tracking.fold_run(
+    with torch_settings(params.vae.threads), tracking.fold_run(
             parent, KIND, protocol, MODALITY, fold_id, stage, run_params) as run:
         import mlflow
 
@@ -541,7 +541,7 @@ def write_latents_fold(params: Params, protocol: str, fold: int,
     folds = folds if folds is not None else load_folds(params.folds.out)
     entry = get_fold(folds, protocol, fold)
     ckpt_path = vae_path(vp.models_dir, protocol, fold)
-    with torch_settings(params.train.threads):
+    with torch_settings(params.vae.threads):
         model, ckpt = load_vae(ckpt_path)
         if sorted(ckpt.get("train_sessions", [])) != sorted(entry["train"]):
             raise ValueError(f"{ckpt_path} was trained on other sessions than the training "
