@@ -85,12 +85,11 @@ def tiny_folds() -> dict:
 
 def with_paths(params: Params, root: Path, synced: Path, **vae) -> Params:
     return params.model_copy(update={
-        "vae": params.vae.model_copy(update={"epochs": 2, "batch_size": 32,
+        "vae": params.vae.model_copy(update={"epochs": 2, "batch_size": 32, "threads": 1,
                                              "models_dir": str(root / "models" / "vae"),
                                              "latents_dir": str(root / "latents"), **vae}),
         "windows": params.windows.model_copy(update={"synced_dir": str(synced)}),
         "folds": params.folds.model_copy(update={"out": str(root / "folds.json")}),
-        "train": params.train.model_copy(update={"threads": 1}),
     })
 
 
