@@ -1,0 +1,38 @@
+"""Project conventions a newcomer and CI rely on."""
+
+from __future__ import annotations
+
+import configparser
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def quick_start_commands() -> list[str]:
+    """The shell lines of the README's quick-start section's code blocks."""
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    blocks = section.split("```bash\n")[1:]
+    return [b.split("```", 1)[0].strip() for b in blocks]
+
+
+def test_readme_has_two_commands_setup_and_run_and_setup_and_test():
+    run, test = quick_start_commands()
+    for cmd in (run, test):
+        assert "pip install -q torch==2.13.0" in cmd  # the CPU build first
+        assert "\n" not in cmd  # one command line each
+    assert run.endswith("dvc repro")
+    assert test.endswith("python -m pytest")
+
+
+def test_ci_runs_the_readme_test_command():
+    _, test = quick_start_commands()
+    lines = [ln.strip() for ln in (ROOT / ".ci" / "run").read_text().splitlines()]
+    assert test in lines
+
+
+def test_dvc_analytics_and_update_checks_are_off():
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / ".dvc" / "config")
+    assert cfg["core"]["analytics"] == "false"
+    assert cfg["core"]["check_update"] == "false"
