@@ -6,21 +6,30 @@ import argparse
 import sys
 from pathlib import Path
 
-from hapticguide.config import ParamsError, load_params, parse_params
+from hapticguide.config import Params, ParamsError, load_params, parse_params
 from hapticguide.ingest.streams import IngestError
+
+
+def _load(path: Path, section: str, **overrides: object) -> Params:
+    """``params.yaml`` with the given command-line values (``None``: not given) in one section.
+
+    The overrides are validated like the file itself, before a stage deletes or writes
+    anything.
+    """
+    params = load_params(path)
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if not given:
+        return params
+    data = params.model_dump(mode="json")
+    data[section].update(given)
+    return parse_params(data, f"{path} with command-line overrides")
 
 
 def _simulate(args: argparse.Namespace) -> int:
     from hapticguide.sim.simulate import run_simulation
 
-    params = load_params(args.params)
-    overrides = {k: v for k, v in (("out_dir", args.out_dir),
-                                   ("sessions_per_participant", args.sessions),
-                                   ("workers", args.workers)) if v is not None}
-    if overrides:  # validated like the file itself, before anything is deleted or written
-        data = params.model_dump(mode="json")
-        data["sim"].update(overrides)
-        params = parse_params(data, f"{args.params} with command-line overrides")
+    params = _load(args.params, "sim", out_dir=args.out_dir,
+                   sessions_per_participant=args.sessions, workers=args.workers)
     results = run_simulation(params, progress=not args.quiet)
     size = sum(r.bytes for r in results) / 2**20
     print(f"wrote {len(results)} sessions ({size:.1f} MiB) under {params.sim.out_dir}; "
@@ -40,14 +49,8 @@ def _inspect(args: argparse.Namespace) -> int:
 def _sync(args: argparse.Namespace) -> int:
     from hapticguide.ingest.sync import SyncError, run_sync
 
-    params = load_params(args.params)
-    overrides = {k: v for k, v in (("raw_dir", args.raw_dir), ("out_dir", args.out_dir),
-                                   ("report", args.report), ("on_error", args.on_error))
-                 if v is not None}
-    if overrides:
-        data = params.model_dump(mode="json")
-        data["ingest"].update(overrides)
-        params = parse_params(data, f"{args.params} with command-line overrides")
+    params = _load(args.params, "ingest", raw_dir=args.raw_dir, out_dir=args.out_dir,
+                   report=args.report, on_error=args.on_error)
     try:
         report = run_sync(params.ingest, progress=not args.quiet)
     except SyncError as err:

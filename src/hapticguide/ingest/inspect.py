@@ -12,7 +12,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from hapticguide.config import TopicMap
-from hapticguide.ingest.streams import STREAMS, IngestError, channel_types, supported_types
+from hapticguide.ingest.streams import STREAMS, channel_types, supported_types
 
 
 def channel_timing(path: Path) -> dict[str, np.ndarray]:
@@ -54,5 +54,3 @@ def inspect_file(path: Path, topics: TopicMap, gap_s: float = 0.5) -> str:
         lines.append(f"  {name:11} <- {topic or '-':34} {verdict}")
     return "\n".join(lines)
 
-
-__all__ = ["IngestError", "channel_timing", "inspect_file"]
