@@ -132,6 +132,33 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _predict(args: argparse.Namespace) -> int:
+    from hapticguide.replay import run_predict
+
+    out = Path(args.out)
+    png = None if args.no_png else Path(args.png or out.with_suffix(".png"))
+    video = None if args.no_video else Path(args.video or out.with_suffix(".mp4"))
+    s = run_predict(Path(args.recording), args.model, out, load_params(args.params).ingest,
+                    vae=args.vae, png=png, video=video)
+    m = s["metrics"]
+    score = (f"; MDE {m['MDE']:.4f} m, FDE {m['FDE']:.4f} m against the recording"
+             if m else "")
+    print(f"{s['ticks']} ticks: {s['predicted']} predicted, {s['filling_history']} filling "
+          f"the history, {s['no_recorded_future']} without a recorded future, rejected "
+          f"{s['rejected'] or 'none'}; stream breaks {s['stream_breaks'] or 'none'}{score}")
+    if s["input_copy"] != "complete":
+        print(f"warning: {s['input_copy']}", file=sys.stderr)
+    print("wrote " + ", ".join(str(f) for f in (out, png, video) if f is not None))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from hapticguide.export import export_checkpoint
+
+    print(f"wrote {export_checkpoint(args.checkpoint, args.out)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapticguide", description=__doc__)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
@@ -175,6 +202,23 @@ def build_parser() -> argparse.ArgumentParser:
                                          "of them (params: ingest.topics)")
     ins.add_argument("files", nargs="+", help="MCAP files")
     ins.set_defaults(func=_inspect)
+    pre = sub.add_parser("predict", help="replay a recording through a trained model: MCAP "
+                                         "with predicted paths (Foxglove), PNG, MP4")
+    pre.add_argument("recording", help="session MCAP (synchronized with params: ingest)")
+    pre.add_argument("--model", required=True,
+                     help="GRU checkpoint (models/gru/...pt) or MLflow artifact URI of one")
+    pre.add_argument("--vae", help="the fold's VAE checkpoint (depth variants only)")
+    pre.add_argument("--out", required=True, help="output MCAP")
+    pre.add_argument("--png", help="figure (default: OUT with .png)")
+    pre.add_argument("--video", help="MP4 video (default: OUT with .mp4)")
+    pre.add_argument("--no-png", action="store_true", help="no figure")
+    pre.add_argument("--no-video", action="store_true", help="no video")
+    pre.set_defaults(func=_predict)
+    exp = sub.add_parser("export", help="GRU checkpoint -> self-contained torch.export "
+                                        "program (.pt2), normalization included")
+    exp.add_argument("checkpoint", help="GRU checkpoint (models/gru/...pt)")
+    exp.add_argument("--out", required=True, help="output file (e.g. model.pt2)")
+    exp.set_defaults(func=_export)
     return parser
 
 
@@ -182,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ParamsError, IngestError, ValueError) as err:
+    except (ParamsError, IngestError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

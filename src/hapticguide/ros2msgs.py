@@ -1,4 +1,4 @@
-"""ROS 2 message definitions (``ros2msg`` schema text) for the topics the recorder writes.
+"""ROS 2 message definitions (``ros2msg`` schema text) for the topics hapticguide writes.
 
 The text follows rosbag2's convention: the top-level definition, then each dependency once
 after a ``====`` separator line and ``MSG: pkg/Type``. Tools such as Foxglove and the
@@ -21,6 +21,12 @@ _DEFS: dict[str, str] = {
     "geometry_msgs/PoseStamped": "std_msgs/Header header\nPose pose",
     "geometry_msgs/PointStamped": "std_msgs/Header header\nPoint point",
     "geometry_msgs/WrenchStamped": "std_msgs/Header header\nWrench wrench",
+    "geometry_msgs/Transform": "Vector3 translation\nQuaternion rotation",
+    "geometry_msgs/TransformStamped": (
+        "std_msgs/Header header\nstring child_frame_id\nTransform transform"
+    ),
+    "nav_msgs/Path": "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses",
+    "tf2_msgs/TFMessage": "geometry_msgs/TransformStamped[] transforms",
     "sensor_msgs/Image": (
         "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
         "uint8 is_bigendian\nuint32 step\nuint8[] data"
@@ -36,6 +42,10 @@ _DEPS: dict[str, list[str]] = {
     "geometry_msgs/PointStamped": ["std_msgs/Header", "geometry_msgs/Point"],
     "geometry_msgs/WrenchStamped": ["std_msgs/Header", "geometry_msgs/Wrench"],
     "sensor_msgs/Image": ["std_msgs/Header"],
+    "geometry_msgs/Transform": ["geometry_msgs/Vector3", "geometry_msgs/Quaternion"],
+    "geometry_msgs/TransformStamped": ["std_msgs/Header", "geometry_msgs/Transform"],
+    "nav_msgs/Path": ["std_msgs/Header", "geometry_msgs/PoseStamped"],
+    "tf2_msgs/TFMessage": ["geometry_msgs/TransformStamped"],
 }
 
 

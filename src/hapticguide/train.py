@@ -261,9 +261,12 @@ def train_fold(params: Params, protocol: str, modality: str, fold: dict, wa: Win
                             "best_val_loss": info["best_val_loss"]})
         config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
                   "n_state": d_train.state.shape[-1], "hidden": params.train.hidden,
-                  "obs_steps": obs, "pred_steps": wa.pred_steps, "groups": list(GROUPS[modality])}
-        save_checkpoint(checkpoint_path(params, protocol, modality, k), model.cpu(), config,
-                        norm, {**info, "protocol": protocol, "fold": k, "seed": seed})
+                  "obs_steps": obs, "pred_steps": wa.pred_steps, "tick_hz": params.ingest.tick_hz,
+                  "groups": list(GROUPS[modality])}
+        ckpt = checkpoint_path(params, protocol, modality, k)
+        save_checkpoint(ckpt, model.cpu(), config, norm,
+                        {**info, "protocol": protocol, "fold": k, "seed": seed})
+        mlflow.log_artifact(str(ckpt), artifact_path="checkpoint")  # for Predictor.load(URI)
         tracking.log_gru_model(model, config)
     return {**metrics, **info}
 

@@ -158,6 +158,24 @@ def _slide(a: np.ndarray, length: int) -> np.ndarray:
     return np.moveaxis(v, -1, 1)
 
 
+def robot_features(robot: np.ndarray, wheels: np.ndarray) -> np.ndarray:
+    """R ``(n, 5)`` of ``n`` consecutive ticks: wheel speeds and the robot's pose change.
+
+    ``robot``: world ``(n, 3)`` x, y, yaw; ``wheels``: ``(n, 2)`` v_l, v_r. The first tick
+    has no predecessor, so its delta is NaN. This and :func:`person_features` are the one
+    definition of the features, used by the windows stage and the streaming predictor.
+    """
+    delta = np.full((robot.shape[0], 3), np.nan)
+    if robot.shape[0] > 1:
+        delta[1:] = relative_pose(robot[:-1], robot[1:])
+    return np.concatenate([wheels, delta], axis=1)
+
+
+def person_features(robot: np.ndarray, human: np.ndarray) -> np.ndarray:
+    """P ``(n, 3)``: the person's world pose ``human`` in the robot frame of the same tick."""
+    return relative_pose(robot, human) if robot.shape[0] else np.zeros((0, 3))
+
+
 def session_windows(table: pa.Table, obs_steps: int, pred_steps: int, history: int,
                     participant: str | None = None,
                     session: str | None = None) -> SessionWindows:
@@ -209,12 +227,8 @@ def session_windows(table: pa.Table, obs_steps: int, pred_steps: int, history: i
 
     # per-tick features; the robot delta of a run's first tick is undefined (NaN) and is
     # never inside a window because every window has >= 1 history tick of its run
-    delta = np.full((n_rows, 3), np.nan)
-    if n_rows > 1:
-        delta[1:] = relative_pose(robot[:-1], robot[1:])
-        delta[1:][breaks] = np.nan
-    r_feat = np.concatenate([wheels, delta], axis=1)
-    p_feat = relative_pose(robot, human) if n_rows else np.zeros((0, 3))
+    r_feat, p_feat = robot_features(robot, wheels), person_features(robot, human)
+    r_feat[1:, 2:][breaks] = np.nan
     h_ok = rx_ok & ry_ok
     h_feat = np.where(h_ok[:, None], np.stack([rx, ry], -1), np.nan)
 

@@ -1,0 +1,204 @@
+"""Streaming use of a trained model: feed 4 Hz ticks as they arrive, get 3 s predictions.
+
+A :class:`Predictor` holds the last ``obs_steps + 1`` ticks of one stream. Once it has them,
+:meth:`Predictor.predict` returns the person's pose on the next ``pred_steps`` ticks, in the
+robot frame of each future tick and in the world, from the robot's *planned* motion over
+those ticks (the paper's model decodes with the known robot data; on a robot that is its
+planner's output, in a replay the recorded robot motion). Features, normalization and the
+world transform are the training code's own (:func:`hapticguide.windows.robot_features`,
+:func:`~hapticguide.windows.person_features`, the checkpoint's
+:class:`~hapticguide.normalize.MinMaxNormalizer`, :func:`hapticguide.geometry.compose`); the
+network runs as :class:`~hapticguide.models.gru_kernel.GRUKernel`, the compiled form of the
+same weights.
+
+Why ``obs_steps + 1`` ticks: R of the first observed tick is the robot's pose change since
+the tick before it, exactly as in the training windows (which keep robot history ticks), so
+the first prediction comes on the 9th contiguous tick.
+
+Degraded mode (documented, counted, never silent): a tick that cannot extend the history
+empties it, and no prediction is made until ``obs_steps + 1`` good contiguous ticks have
+arrived. A stream *break* keeps the tick as the first of a new history
+(:attr:`Predictor.breaks`):
+
+* ``gap``: the stream stalled, the tick is more than half a period late (no interpolation
+  across it: training windows never span a gap either);
+* ``clock jump``: the tick is not later than the previous one.
+
+A *rejected* tick is dropped as well (:attr:`Predictor.rejected`):
+
+* ``non-finite``: a NaN/inf pose, wheel speed or haptic value;
+* ``missing haptic`` / ``missing depth``: the model reads a modality the tick lacks.
+
+A model that needs depth latents without a VAE to compute them is refused when the
+predictor is built, and a robot plan of the wrong length or with NaN raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hapticguide.geometry import compose
+from hapticguide.models.gru_kernel import GRUKernel
+from hapticguide.normalize import MinMaxNormalizer
+from hapticguide.windows import person_features, robot_features
+
+#: a tick more than this many periods after the previous one is a gap
+GAP_PERIODS = 1.5
+#: problems after which the tick itself is good and starts a new history
+_RESTARTS = ("gap", "clock jump")
+
+
+@dataclass(frozen=True)
+class Tick:
+    """One 4 Hz sample of a session, as a synced table row holds it (data/README.md)."""
+
+    t_ns: int
+    robot: np.ndarray  # (3,) world x, y [m], yaw [rad]
+    human: np.ndarray  # (3,) world x, y, yaw
+    wheels: np.ndarray  # (2,) v_l, v_r [m/s]
+    haptic: np.ndarray | None = None  # (2,) r_x, r_y [m] in the device frame
+    depth: np.ndarray | None = None  # (height, width) uint16 mm, at the VAE's input size
+
+
+@dataclass(frozen=True)
+class RobotPlan:
+    """The robot's motion over the ``pred_steps`` ticks after the last observed one."""
+
+    robot: np.ndarray  # (pred, 3) world x, y, yaw
+    wheels: np.ndarray  # (pred, 2) v_l, v_r
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The person's predicted poses on the ``pred_steps`` ticks after ``t_ns``."""
+
+    t_ns: int  # the last observed tick
+    future_t_ns: np.ndarray  # (pred,) int64
+    robot_frame: np.ndarray  # (pred, 3) x, y, yaw in the robot frame of each future tick
+    world: np.ndarray  # (pred, 3) world x, y, yaw
+
+
+class Predictor:
+    """A trained residual GRU served on a stream of ticks (module docstring)."""
+
+    def __init__(self, kernel: GRUKernel, config: dict, normalizer: MinMaxNormalizer,
+                 vae=None):
+        self.kernel, self.config, self.norm = kernel, config, normalizer
+        self.groups: tuple[str, ...] = tuple(config["groups"])
+        self.obs, self.pred = int(config["obs_steps"]), int(config["pred_steps"])
+        self.tick_hz = float(config["tick_hz"])
+        self.tick_ns = round(1e9 / self.tick_hz)
+        if "D" in self.groups and vae is None:
+            raise ValueError(f"model {config['modality']} reads depth latents: pass the "
+                             "fold's VAE checkpoint (models/vae/<protocol>/fold-<k>.pt)")
+        self.vae = vae if "D" in self.groups else None
+        self._ticks: deque[tuple[Tick, np.ndarray | None]] = deque(maxlen=self.obs + 1)
+        self.breaks: Counter[str] = Counter()  # gap / clock jump -> count (history restarted)
+        self.rejected: Counter[str] = Counter()  # unusable ticks by reason (dropped)
+        self.ticks_seen = 0
+
+    @classmethod
+    def load(cls, model: Path | str, vae: Path | str | None = None) -> Predictor:
+        """From a GRU checkpoint (``models/gru/...pt``) or an MLflow artifact URI of one.
+
+        MLflow fold runs store their checkpoint under the artifact path ``checkpoint/``, so
+        ``runs:/<run_id>/checkpoint/fold-0.pt`` works as well as a local path.
+        """
+        from hapticguide.depth_latents import load_vae
+        from hapticguide.train import load_checkpoint
+
+        model_path, vae_path = _local(model), (_local(vae) if vae is not None else None)
+        net, config, norm = load_checkpoint(model_path)
+        vae_model = load_vae(vae_path)[0] if vae_path is not None else None
+        return cls(GRUKernel.from_model(net), config, norm, vae_model)
+
+    @property
+    def ready(self) -> bool:
+        """Whether the history holds enough contiguous ticks for :meth:`predict`."""
+        return len(self._ticks) == self.obs + 1
+
+    def push(self, tick: Tick) -> bool:
+        """Add the next tick; returns :attr:`ready`. A tick that breaks the stream resets it."""
+        self.ticks_seen += 1
+        problem = self._problem(tick)
+        if problem is not None:
+            self._ticks.clear()
+            if problem not in _RESTARTS:
+                self.rejected[problem] += 1
+                return False
+            self.breaks[problem] += 1  # the tick itself is good: it starts the new history
+        latent = None
+        if self.vae is not None:
+            from hapticguide.models.vae import encode_frames
+
+            latent = encode_frames(self.vae, tick.depth[None])[0].astype(np.float64)
+        self._ticks.append((tick, latent))
+        return self.ready
+
+    def _problem(self, tick: Tick) -> str | None:
+        values = [tick.robot, tick.human, tick.wheels]
+        if "H" in self.groups:
+            if tick.haptic is None:
+                return "missing haptic"
+            values.append(tick.haptic)
+        if "D" in self.groups and tick.depth is None:
+            return "missing depth"
+        if not all(np.isfinite(v).all() for v in values):
+            return "non-finite"
+        if self._ticks:
+            dt = tick.t_ns - self._ticks[-1][0].t_ns
+            if dt <= 0:
+                return "clock jump"
+            if dt > GAP_PERIODS * self.tick_ns:
+                return "gap"
+        return None
+
+    def predict(self, plan: RobotPlan) -> Prediction:
+        """The next ``pred_steps`` poses of the person given the robot's ``plan``."""
+        if not self.ready:
+            raise RuntimeError(f"predictor has {len(self._ticks)} of the {self.obs + 1} "
+                               "contiguous ticks it needs")
+        robot_plan = np.asarray(plan.robot, dtype=np.float64)
+        wheels_plan = np.asarray(plan.wheels, dtype=np.float64)
+        if robot_plan.shape != (self.pred, 3) or wheels_plan.shape != (self.pred, 2):
+            raise ValueError(f"robot plan must hold {self.pred} ticks: robot ({self.pred}, 3) "
+                             f"and wheels ({self.pred}, 2); got {robot_plan.shape}, "
+                             f"{wheels_plan.shape}")
+        if not (np.isfinite(robot_plan).all() and np.isfinite(wheels_plan).all()):
+            raise ValueError("robot plan holds NaN/inf values")
+        ticks = [t for t, _ in self._ticks]
+        robot_hist = np.stack([t.robot for t in ticks])
+        robot = np.concatenate([robot_hist, robot_plan])
+        wheels = np.concatenate([np.stack([t.wheels for t in ticks]), wheels_plan])
+        r_feat = robot_features(robot, wheels)[1:]  # ticks 0 .. obs + pred - 1 of the window
+        parts = {"P": person_features(robot_hist[1:], np.stack([t.human for t in ticks[1:]]))}
+        if "H" in self.groups:
+            parts["H"] = np.stack([t.haptic for t in ticks[1:]])
+        if "D" in self.groups:
+            parts["D"] = np.stack([z for _, z in list(self._ticks)[1:]])
+        state = np.concatenate([self.norm.transform(parts[g], g) for g in self.groups], axis=-1)
+        out = self.kernel(self.norm.transform(r_feat, "R"), state, self.pred)
+        rel = self.norm.inverse_transform(out[:, :3].astype(np.float64), "P")
+        t_last = ticks[-1].t_ns
+        return Prediction(t_last, t_last + self.tick_ns * np.arange(1, self.pred + 1),
+                          rel, compose(robot_plan, rel))
+
+
+def _local(source: Path | str) -> Path:
+    """A local file for ``source``: a path, or an MLflow artifact URI downloaded first."""
+    text = str(source)
+    if "://" in text or text.startswith("runs:/") or text.startswith("models:/"):
+        import mlflow.artifacts
+
+        from hapticguide import tracking
+
+        tracking.setup()
+        return Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
+    path = Path(source)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    return path

@@ -1,0 +1,218 @@
+"""Serving a trained model: the compiled kernel, the streaming Predictor, the torch.export program.
+
+The reference everywhere is the training code's own path (``train.fold_inputs`` ->
+``ResidualGRU`` -> ``train.predict_world``) on the synthetic windows of
+:mod:`synthetic_sessions`; models are randomly initialised (what is tested is that serving
+computes the same function, not how good it is).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from synthetic_sessions import OBS, PRED, TICK_NS, build_dataset
+
+from hapticguide import tracking, train
+from hapticguide.config import Params
+from hapticguide.export import EXTRA_FILE, check_export, export_checkpoint
+from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru_kernel import GRUKernel
+from hapticguide.normalize import MinMaxNormalizer, norm_path
+from hapticguide.predictor import Predictor, RobotPlan, Tick
+from hapticguide.replay import replay, ticks_of
+from hapticguide.windows import load_windows, window_arrays
+
+TOL = 2e-5  # float32 network vs float32 network with reordered sums, in m / rad
+
+
+@pytest.fixture(scope="module")
+def dataset(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> Params:
+    return build_dataset(real_params, tmp_path_factory.mktemp("predictor_data"))
+
+
+def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path:
+    """A randomly initialised model of ``modality`` with fold seen-0's normalizer."""
+    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", 0))
+    if "D" in train.GROUPS[modality]:
+        lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(5))})
+        lat.fit({"D": np.random.default_rng(0).normal(size=(10, 8, 5))})
+        norm = MinMaxNormalizer.from_dict(train._merge(norm.to_dict(), lat.to_dict()))
+    n_state = sum(len(norm.features[g]) for g in train.GROUPS[modality])
+    torch.manual_seed(seed)
+    model = ResidualGRU(5, n_state, 8)
+    config = {"modality": modality, "n_robot": 5, "n_state": n_state, "hidden": 8,
+              "obs_steps": OBS, "pred_steps": PRED, "tick_hz": 4.0,
+              "groups": list(train.GROUPS[modality])}
+    train.save_checkpoint(path, model, config, norm, {})
+    return path
+
+
+@pytest.fixture(scope="module")
+def rh_model(dataset: Params, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return save_model(dataset, "RH", tmp_path_factory.mktemp("model") / "rh.pt")
+
+
+def session_ticks(params: Params, participant: str = "p01", session: str = "s000") -> list[Tick]:
+    table = pq.read_table(Path(params.windows.synced_dir) / participant / f"{session}.parquet")
+    return ticks_of(table)
+
+
+def reference(params: Params, checkpoint: Path, modality: str) -> tuple[np.ndarray, object]:
+    """World predictions of the training code on every window that has the modality."""
+    wa = window_arrays(load_windows(params.windows.out_dir))
+    model, _, norm = train.load_checkpoint(checkpoint)
+    wa = wa.select(train.usable(wa, modality, None))
+    d = train.fold_inputs(wa, modality, norm, None)
+    return train.predict_world(model, d, norm, torch.device("cpu")), wa
+
+
+# --- the compiled kernel -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n_state", [3, 5, 10])
+def test_kernel_equals_the_eager_model(n_state: int) -> None:
+    torch.manual_seed(n_state)
+    model = ResidualGRU(5, n_state, 64).eval()
+    kernel = GRUKernel.from_model(model)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(5):
+        robot, state = torch.randn(OBS + PRED, 5, generator=g), torch.randn(OBS, n_state,
+                                                                           generator=g)
+        with torch.inference_mode():
+            ref = model(robot[None], state[None], PRED)[0].numpy()
+        got = kernel(robot.numpy(), state.numpy(), PRED)
+        assert got.shape == (PRED, n_state)
+        np.testing.assert_allclose(got, ref, atol=TOL, rtol=0)
+
+
+def test_kernel_rejects_inputs_of_the_wrong_shape() -> None:
+    kernel = GRUKernel.from_model(ResidualGRU(5, 3, 8))
+    with pytest.raises(ValueError, match="kernel expects"):
+        kernel(np.zeros((OBS + PRED, 4)), np.zeros((OBS, 3)), PRED)
+
+
+# --- the streaming predictor ---------------------------------------------------------------
+
+
+def test_streamed_ticks_reproduce_the_training_predictions(dataset: Params,
+                                                            rh_model: Path) -> None:
+    """Every window of the session, predicted tick by tick, equals the batch path."""
+    ref, wa = reference(dataset, rh_model, "RH")
+    pr = Predictor.load(rh_model)
+    ticks = session_ticks(dataset, "p01", "s000")
+    records, acc = replay(pr, ticks)
+    mine = wa.select((wa.participant == "p01") & (wa.session == "s000"))
+    ref = ref[(wa.participant == "p01") & (wa.session == "s000")]
+    # a window's last observed tick is where the predictor answers
+    last_obs = {int(t): i for i, t in enumerate(mine.t_ns[:, OBS - 1])}
+    matched = [r for r in records if ticks[r["index"]].t_ns in last_obs]
+    assert len(matched) == len(mine) > 0
+    for r in matched:
+        i = last_obs[ticks[r["index"]].t_ns]
+        np.testing.assert_allclose(r["prediction"].world, ref[i], atol=TOL, rtol=0)
+        np.testing.assert_array_equal(r["prediction"].future_t_ns, mine.t_ns[i, OBS:])
+        np.testing.assert_array_equal(r["true"], mine.human_world[i, OBS:])
+    # every tick accounted for
+    assert acc["ticks"] == len(ticks) == acc["predicted"] + acc["filling_history"] + \
+        acc["no_recorded_future"] + sum(acc["rejected"].values())
+
+
+def test_first_prediction_needs_obs_plus_one_contiguous_ticks(dataset: Params,
+                                                               rh_model: Path) -> None:
+    pr = Predictor.load(rh_model)
+    ticks = session_ticks(dataset)
+    ready = [pr.push(t) for t in ticks[:OBS + 1]]
+    assert ready == [False] * OBS + [True]
+    with pytest.raises(RuntimeError, match="contiguous ticks"):
+        Predictor.load(rh_model).predict(RobotPlan(np.zeros((PRED, 3)), np.zeros((PRED, 2))))
+
+
+def _with(t: Tick, **changes) -> Tick:
+    return Tick(**{**t.__dict__, **changes})
+
+
+@pytest.mark.parametrize("problem", ["gap", "clock jump", "non-finite", "missing haptic"])
+def test_a_broken_stream_restarts_the_history(dataset: Params, rh_model: Path,
+                                             problem: str) -> None:
+    """After a break, predictions only use ticks after it (= a fresh predictor's)."""
+    ticks = session_ticks(dataset, "p02", "s000")
+    k = OBS + 3
+    if problem == "gap":  # the stream stalls for one second: later ticks come late
+        ticks = ticks[:k] + [_with(t, t_ns=t.t_ns + 4 * TICK_NS) for t in ticks[k:]]
+    elif problem == "clock jump":
+        ticks = ticks[:k] + [_with(t, t_ns=t.t_ns - 100 * TICK_NS) for t in ticks[k:]]
+    elif problem == "non-finite":
+        ticks[k] = _with(ticks[k], human=np.array([np.nan, 0.0, 0.0]))
+    else:
+        ticks[k] = _with(ticks[k], haptic=None)
+    restarted = k if problem in ("gap", "clock jump") else k + 1  # first tick of the new history
+    pr = Predictor.load(rh_model)
+    states = [pr.push(t) for t in ticks[: restarted + OBS + 1]]
+    assert not any(states[k: restarted + OBS])  # no prediction until the history refills
+    assert states[restarted + OBS]
+    counter = pr.breaks if problem in ("gap", "clock jump") else pr.rejected
+    assert dict(counter) == {problem: 1}
+    fresh = Predictor.load(rh_model)
+    for t in ticks[restarted: restarted + OBS + 1]:
+        fresh.push(t)
+    plan = RobotPlan(np.zeros((PRED, 3)), np.full((PRED, 2), 0.4))
+    np.testing.assert_array_equal(pr.predict(plan).world, fresh.predict(plan).world)
+
+
+def test_bad_plans_and_a_depth_model_without_vae_are_refused(dataset: Params, rh_model: Path,
+                                                            tmp_path: Path) -> None:
+    pr = Predictor.load(rh_model)
+    for t in session_ticks(dataset)[:OBS + 1]:
+        pr.push(t)
+    with pytest.raises(ValueError, match="robot plan must hold 12 ticks"):
+        pr.predict(RobotPlan(np.zeros((PRED - 1, 3)), np.zeros((PRED - 1, 2))))
+    with pytest.raises(ValueError, match="NaN"):
+        pr.predict(RobotPlan(np.full((PRED, 3), np.nan), np.zeros((PRED, 2))))
+    rd = save_model(dataset, "RD", tmp_path / "rd.pt")
+    with pytest.raises(ValueError, match="VAE checkpoint"):
+        Predictor.load(rd)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        Predictor.load(tmp_path / "missing.pt")
+
+
+def test_loads_from_an_mlflow_artifact_uri(dataset: Params, rh_model: Path, tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import mlflow
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/m.db")
+    mlflow.set_tracking_uri(tracking.tracking_uri())
+    exp = mlflow.create_experiment("t", artifact_location=(tmp_path / "art").as_uri())
+    with mlflow.start_run(experiment_id=exp) as run:
+        mlflow.log_artifact(str(rh_model), artifact_path="checkpoint")
+    uri = f"runs:/{run.info.run_id}/checkpoint/{rh_model.name}"
+    plan = RobotPlan(np.zeros((PRED, 3)), np.full((PRED, 2), 0.4))
+    out = []
+    for source in (rh_model, uri):
+        pr = Predictor.load(source)
+        for t in session_ticks(dataset)[:OBS + 1]:
+            pr.push(t)
+        out.append(pr.predict(plan).world)
+    np.testing.assert_array_equal(out[0], out[1])
+
+
+# --- torch.export --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("modality", ["R", "RH"])
+def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modality: str) -> None:
+    ckpt = save_model(dataset, modality, tmp_path / f"{modality}.pt", seed=3)
+    out = export_checkpoint(ckpt, tmp_path / f"{modality}.pt2")
+    wa = window_arrays(load_windows(dataset.windows.out_dir))
+    wa = wa.select(train.usable(wa, modality, None))
+    parts = {"P": wa.P[:, :OBS], "H": wa.H[:, :OBS]}
+    state = np.concatenate([parts[g] for g in train.GROUPS[modality]], axis=-1)
+    assert check_export(out, ckpt, wa.R, state) < TOL
+    extra = {EXTRA_FILE: ""}
+    torch.export.load(out, extra_files=extra)
+    meta = json.loads(extra[EXTRA_FILE])
+    assert meta["config"]["modality"] == modality and "R" in meta["normalizer"]["groups"]

@@ -1,0 +1,135 @@
+"""``hapticguide predict``: a simulated recording replayed through a model, end to end.
+
+Uses the tiny simulated sessions of ``conftest.tiny_run`` (real MCAP files as the recorder
+writes them) and a randomly initialised R+H model whose normalizer is fitted on the
+recording's own windows.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from hapticguide import cli, train
+from hapticguide.config import Params
+from hapticguide.models.gru import ResidualGRU
+from hapticguide.normalize import MinMaxNormalizer
+from hapticguide.replay import TOPICS, ReplayError, run_predict, synced_ticks
+from hapticguide.windows import session_windows
+
+
+@pytest.fixture(scope="module")
+def recording(tiny_run) -> tuple[Params, Path]:
+    params, results = tiny_run
+    return params, Path(results[0].path)
+
+
+@pytest.fixture(scope="module")
+def model(recording, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    params, path = recording
+    _, table = synced_ticks(path, params.ingest)
+    sw = session_windows(table, 8, 12, 4)
+    assert sw.t_ns.shape[0] > 0
+    norm = MinMaxNormalizer().fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8]})
+    torch.manual_seed(0)
+    config = {"modality": "RH", "n_robot": 5, "n_state": 5, "hidden": 16, "obs_steps": 8,
+              "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "H"]}
+    out = tmp_path_factory.mktemp("model") / "rh.pt"
+    train.save_checkpoint(out, ResidualGRU(5, 5, 16), config, norm, {})
+    return out
+
+
+def topic_counts(path: Path) -> Counter:
+    with path.open("rb") as fh:
+        stats = make_reader(fh).get_summary()
+    return Counter({stats.channels[c].topic: n
+                    for c, n in stats.statistics.channel_message_counts.items()})
+
+
+def test_predict_writes_mcap_png_and_video(recording, model: Path, tmp_path: Path) -> None:
+    params, path = recording
+    out = tmp_path / "replay.mcap"
+    s = run_predict(path, model, out, params.ingest, png=tmp_path / "r.png",
+                    video=tmp_path / "r.mp4")
+    assert s["predicted"] > 0 and s["input_copy"] == "complete"
+    assert s["ticks"] == s["predicted"] + s["filling_history"] + s["no_recorded_future"] + \
+        sum(s["rejected"].values())
+    assert set(s["metrics"]) == {"MDE", "FDE", "MAE", "FAE"}
+
+    counts, original = topic_counts(out), topic_counts(path)
+    for topic, n in original.items():  # the recording, copied unchanged
+        assert counts[topic] == n
+    for topic in TOPICS:
+        assert counts[topic] == (s["ticks"] if topic == "/hapticguide/tf" else s["predicted"])
+
+    # the paths decode with the standard ROS 2 decoder and hold 12 future poses each
+    with out.open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        msgs = list(reader.iter_decoded_messages(topics=["/hapticguide/prediction",
+                                                         "/hapticguide/actual"]))
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    pred = [m.decoded_message for m in msgs if m.channel.topic == "/hapticguide/prediction"]
+    true = [m.decoded_message for m in msgs if m.channel.topic == "/hapticguide/actual"]
+    assert all(len(p.poses) == 12 and p.header.frame_id == "world" for p in pred)
+    de = [np.hypot(a.pose.position.x - b.pose.position.x, a.pose.position.y - b.pose.position.y)
+          for p, t in zip(pred, true, strict=True) for a, b in zip(p.poses, t.poses, strict=True)]
+    assert np.mean(de) == pytest.approx(s["metrics"]["MDE"], rel=1e-9)
+    assert meta["hapticguide_predict"]["predicted"] == str(s["predicted"])
+
+    assert cv2.imread(str(tmp_path / "r.png")) is not None
+    video = cv2.VideoCapture(str(tmp_path / "r.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == s["ticks"]
+
+
+def test_truncated_recording_is_replayed_and_reported(recording, model: Path,
+                                                      tmp_path: Path) -> None:
+    params, path = recording
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.9)])  # the last ~1 s lost
+    s = run_predict(cut, model, tmp_path / "out.mcap",
+                    params.ingest.model_copy(update={"min_ticks": 10}))
+    assert s["sync_status"] == "salvaged" and "truncated" in s["sync_reason"]
+    assert s["input_copy"].startswith("input copied up to byte")
+    assert s["predicted"] > 0
+
+
+def test_missing_modality_and_bad_files_are_refused(recording, model: Path,
+                                                    tmp_path: Path) -> None:
+    params, path = recording
+    no_haptic = params.ingest.model_copy(
+        update={"topics": params.ingest.topics.model_copy(update={"haptic": None})})
+    with pytest.raises(ReplayError, match="reads haptic, but the recording has no haptic"):
+        run_predict(path, model, tmp_path / "o.mcap", no_haptic)
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file")
+    with pytest.raises(ReplayError, match=r"junk\.mcap: cannot be synchronized"):
+        run_predict(junk, model, tmp_path / "o.mcap", params.ingest)
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_cli_predict_and_export(recording, model: Path, tmp_path: Path,
+                                capsys: pytest.CaptureFixture, monkeypatch) -> None:
+    params, path = recording
+    cfg = tmp_path / "params.yaml"
+    import yaml
+
+    cfg.write_text(yaml.safe_dump(params.model_dump(mode="json")))
+    out = tmp_path / "o.mcap"
+    assert cli.main(["--params", str(cfg), "predict", str(path), "--model", str(model),
+                     "--out", str(out), "--no-video"]) == 0
+    printed = capsys.readouterr().out
+    assert "predicted" in printed and out.exists() and out.with_suffix(".png").exists()
+    assert not out.with_suffix(".mp4").exists()
+    assert cli.main(["--params", str(cfg), "predict", str(path), "--model",
+                     str(tmp_path / "none.pt"), "--out", str(out)]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert cli.main(["export", str(model), "--out", str(tmp_path / "m.pt2")]) == 0
+    assert (tmp_path / "m.pt2").exists()
