@@ -9,8 +9,10 @@ Figures (written to the results file), all measured in the same run:
   TorchScript-compiled model; the loss curves of all three over the same batches, from
   the same initial weights, must agree within float tolerance;
 * achieved GFLOP/s of training (analytic FLOPs of the GRU) next to a 1024^3 matmul;
+* the GEMM-only floor: a training batch reduced to its matrix products, one ``torch.mm``
+  call each, which bounds what any PyTorch-op implementation of the same math can reach;
 * inference latency for one window (8 observed, 12 predicted), batch 1, one thread:
-  median and p99, eager and TorchScript;
+  median and p99, eager, TorchScript, and the compiled kernel the Predictor serves with;
 * per-stage start-up cost (import torch + mlflow, open the store) against one fold's
   training, the measurement behind running folds inside one stage;
 * projected wall time of the paper-scale profile (500 epochs, 6 x 150 sessions).
@@ -33,6 +35,7 @@ from torch import nn
 
 from hapticguide.config import load_params
 from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru_kernel import GRUKernel
 
 OBS, PRED, N_ROBOT, N_STATE, HIDDEN = 8, 12, 5, 3, 64
 PAPER_WINDOWS = 55_599  # paper §IV-A
@@ -108,6 +111,53 @@ def latency_us(model: nn.Module, reps: int = 2000) -> dict:
             "p99_us": round(float(np.percentile(ts, 99)), 1)}
 
 
+def kernel_latency_us(model: ResidualGRU, reps: int = 2000) -> dict:
+    """The serving path's compiled kernel (:class:`GRUKernel`) on the same single window."""
+    kernel = GRUKernel.from_model(model)
+    robot = np.random.default_rng(0).normal(size=(OBS + PRED, N_ROBOT)).astype(np.float32)
+    state = np.random.default_rng(1).normal(size=(OBS, N_STATE)).astype(np.float32)
+    for _ in range(100):  # the first call compiles (or loads the cache)
+        kernel(robot, state, PRED)
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        kernel(robot, state, PRED)
+        ts.append(time.perf_counter() - t)
+    ts = np.sort(ts) * 1e6
+    return {"median_us": round(float(np.median(ts)), 1),
+            "p99_us": round(float(np.percentile(ts, 99)), 1)}
+
+
+def gemm_floor_windows_per_s(batch: int, reps: int = 20) -> float:
+    """Windows/s if a training step did nothing but its matrix products, one torch call each.
+
+    Per recurrent step the model has 5 linear maps (two per GRU cell, the head); training
+    needs 3 products for each (forward, input gradient, weight gradient), 19 steps per
+    window: 285 ``torch.mm`` calls at their real shapes. No implementation that issues one
+    PyTorch op per product can be faster than this, whatever it fuses around them.
+    """
+    g = 3 * HIDDEN
+    shapes = [(N_ROBOT + N_STATE, g), (HIDDEN, g), (HIDDEN, g), (HIDDEN, g), (HIDDEN, N_STATE)]
+    ops = []
+    for fan_in, fan_out in shapes:
+        x, w, dy = torch.randn(batch, fan_in), torch.randn(fan_out, fan_in), \
+            torch.randn(batch, fan_out)
+        ops += [(x, w.t()), (dy, w), (dy.t(), x)]  # y = x W^T, dx = dy W, dW = dy^T x
+    outs = [torch.empty(a.shape[0], b.shape[1]) for a, b in ops]
+    steps = OBS + PRED - 1
+
+    def one_batch() -> None:
+        for _ in range(steps):
+            for (a, b), o in zip(ops, outs, strict=True):
+                torch.mm(a, b, out=o)
+
+    one_batch()
+    t = time.perf_counter()
+    for _ in range(reps):
+        one_batch()
+    return reps * batch / (time.perf_counter() - t)
+
+
 def startup_s() -> float:
     code = ("import time; t = time.perf_counter(); import torch, mlflow;"
             "from hapticguide import tracking; tracking.setup();"
@@ -157,7 +207,11 @@ def main() -> None:
             curves[name], curves["model_cells"]))))
     torch.set_num_threads(1)
     eager = ResidualGRU(N_ROBOT, N_STATE, HIDDEN).eval()
-    latency = {"eager": latency_us(eager), "torchscript": latency_us(torch.jit.script(eager))}
+    latency = {"eager": latency_us(eager), "torchscript": latency_us(torch.jit.script(eager)),
+               "numba_kernel_serving_path": kernel_latency_us(eager)}
+    torch.set_num_threads(tp.threads)
+    floor = gemm_floor_windows_per_s(tp.batch_size)
+    torch.set_num_threads(1)
     mm = matmul_gflops()
     start = startup_s()
     params = load_params(args.params)
@@ -172,6 +226,12 @@ def main() -> None:
     figures = {
         "threads": tp.threads, "batch_size": tp.batch_size, "batches": len(batches),
         "training": results, "target_speedup": 3.0,
+        "gemm_only_floor": {
+            "windows_per_s": round(floor, 1),
+            "max_speedup_vs_cells": round(floor / base, 2),
+            "what": "285 torch.mm calls per batch (forward + both gradients of the 5 linear "
+                    "maps x 19 steps) and nothing else: the upper bound of any training "
+                    "step built from one PyTorch op per product"},
         "matmul_1024_gflops": round(mm, 1), "flops_per_window_train": flops_per_window(),
         "inference_batch1_one_thread": latency, "target_median_us": 200,
         "stage_startup_s": round(start, 2),
