@@ -9,8 +9,8 @@ Figures (written to the results file), all measured in the same run:
   TorchScript-compiled model; the loss curves of all three over the same batches, from
   the same initial weights, must agree within float tolerance;
 * achieved GFLOP/s of training (analytic FLOPs of the GRU) next to a 1024^3 matmul;
-* the GEMM-only floor: a training batch reduced to its matrix products, one ``torch.mm``
-  call each, which bounds what any PyTorch-op implementation of the same math can reach;
+* the op floor: a training batch reduced to its matrix products and its gate math, timed
+  alone, which bounds what any PyTorch-op implementation of the same math can reach;
 * inference latency for one window (8 observed, 12 predicted), batch 1, one thread:
   median and p99, eager, TorchScript, and the compiled kernel the Predictor serves with;
 * per-stage start-up cost (import torch + mlflow, open the store) against one fold's
@@ -128,13 +128,16 @@ def kernel_latency_us(model: ResidualGRU, reps: int = 2000) -> dict:
             "p99_us": round(float(np.percentile(ts, 99)), 1)}
 
 
-def gemm_floor_windows_per_s(batch: int, reps: int = 20) -> float:
-    """Windows/s if a training step did nothing but its matrix products, one torch call each.
+def op_floor_s(batch: int, reps: int = 20) -> dict[str, float]:
+    """Seconds per training batch of the unavoidable PyTorch ops of the same math, alone.
 
-    Per recurrent step the model has 5 linear maps (two per GRU cell, the head); training
-    needs 3 products for each (forward, input gradient, weight gradient), 19 steps per
-    window: 285 ``torch.mm`` calls at their real shapes. No implementation that issues one
-    PyTorch op per product can be faster than this, whatever it fuses around them.
+    ``gemm``: per recurrent step the model has 5 linear maps (two per GRU cell, the head);
+    training needs 3 products for each (forward, input gradient, weight gradient): 285
+    ``torch.mm`` calls per batch at their real shapes. ``gates``: the elementwise gate math
+    of both cells written with the fewest ops PyTorch offers (forward: add, sigmoid,
+    addcmul, tanh, lerp; a hand-derived backward: 12 more), 19 steps. Any implementation
+    that issues PyTorch ops per step (eager, TorchScript, a hand-written backward) needs at
+    least ``gemm + gates``; only a fused custom kernel could go below it.
     """
     g = 3 * HIDDEN
     shapes = [(N_ROBOT + N_STATE, g), (HIDDEN, g), (HIDDEN, g), (HIDDEN, g), (HIDDEN, N_STATE)]
@@ -144,18 +147,40 @@ def gemm_floor_windows_per_s(batch: int, reps: int = 20) -> float:
             torch.randn(batch, fan_out)
         ops += [(x, w.t()), (dy, w), (dy.t(), x)]  # y = x W^T, dx = dy W, dW = dy^T x
     outs = [torch.empty(a.shape[0], b.shape[1]) for a, b in ops]
+    gi, gh, h, dh = (torch.randn(batch, g), torch.randn(batch, g),
+                     torch.randn(batch, HIDDEN), torch.randn(batch, HIDDEN))
     steps = OBS + PRED - 1
 
-    def one_batch() -> None:
+    def gemms() -> None:
         for _ in range(steps):
             for (a, b), o in zip(ops, outs, strict=True):
                 torch.mm(a, b, out=o)
 
-    one_batch()
-    t = time.perf_counter()
-    for _ in range(reps):
-        one_batch()
-    return reps * batch / (time.perf_counter() - t)
+    def gates() -> None:
+        hid = HIDDEN
+        for _ in range(2 * steps):
+            rz = torch.sigmoid(gi[:, : 2 * hid] + gh[:, : 2 * hid])
+            r, z = rz[:, :hid], rz[:, hid:]
+            n = torch.tanh(torch.addcmul(gi[:, 2 * hid:], r, gh[:, 2 * hid:]))
+            torch.lerp(n, h, z)
+            dn = dh * (1 - z)
+            dz = dh * (h - n)
+            dn_pre = dn * (1 - n * n)
+            dr = dn_pre * gh[:, 2 * hid:]
+            d_gh_n = dn_pre * r
+            drz = torch.cat([dr, dz], dim=1) * rz * (1 - rz)
+            torch.cat([drz, dn_pre], dim=1)
+            torch.cat([drz, d_gh_n], dim=1)
+            dh * z
+
+    out = {}
+    for name, fn in (("gemm", gemms), ("gates", gates)):
+        fn()
+        t = time.perf_counter()
+        for _ in range(reps):
+            fn()
+        out[name] = (time.perf_counter() - t) / reps
+    return out
 
 
 def startup_s() -> float:
@@ -210,7 +235,7 @@ def main() -> None:
     latency = {"eager": latency_us(eager), "torchscript": latency_us(torch.jit.script(eager)),
                "numba_kernel_serving_path": kernel_latency_us(eager)}
     torch.set_num_threads(tp.threads)
-    floor = gemm_floor_windows_per_s(tp.batch_size)
+    floor = op_floor_s(tp.batch_size)
     torch.set_num_threads(1)
     mm = matmul_gflops()
     start = startup_s()
@@ -226,12 +251,18 @@ def main() -> None:
     figures = {
         "threads": tp.threads, "batch_size": tp.batch_size, "batches": len(batches),
         "training": results, "target_speedup": 3.0,
-        "gemm_only_floor": {
-            "windows_per_s": round(floor, 1),
-            "max_speedup_vs_cells": round(floor / base, 2),
-            "what": "285 torch.mm calls per batch (forward + both gradients of the 5 linear "
-                    "maps x 19 steps) and nothing else: the upper bound of any training "
-                    "step built from one PyTorch op per product"},
+        "op_floor": {
+            "gemm_ms_per_batch": round(floor["gemm"] * 1e3, 2),
+            "gates_ms_per_batch": round(floor["gates"] * 1e3, 2),
+            "reference_ms_per_batch": round(tp.batch_size / base * 1e3, 2),
+            "gemm_gflops": round(flops_per_window() * tp.batch_size / floor["gemm"] / 1e9, 1),
+            "max_speedup_gemm_only": round(tp.batch_size / base / floor["gemm"], 2),
+            "max_speedup_pytorch_ops": round(
+                tp.batch_size / base / (floor["gemm"] + floor["gates"]), 2),
+            "what": "the matrix products (285 torch.mm) and the gate math (fewest ops, "
+                    "forward and hand-derived backward) of one batch, timed alone: a lower "
+                    "bound on the batch time of any implementation built from PyTorch ops "
+                    "(loss, Adam and clipping not even counted)"},
         "matmul_1024_gflops": round(mm, 1), "flops_per_window_train": flops_per_window(),
         "inference_batch1_one_thread": latency, "target_median_us": 200,
         "stage_startup_s": round(start, 2),

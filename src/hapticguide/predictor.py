@@ -1,5 +1,9 @@
 """Streaming use of a trained model: feed 4 Hz ticks as they arrive, get 3 s predictions.
 
+Raw messages become ticks through :class:`hapticguide.live_sync.LiveSync` (the sync
+stage's resampling, message by message); recorded sessions through
+:func:`hapticguide.replay.ticks_of` on a synced table.
+
 A :class:`Predictor` holds the last ``obs_steps + 1`` ticks of one stream. Once it has them,
 :meth:`Predictor.predict` returns the person's pose on the next ``pred_steps`` ticks, in the
 robot frame of each future tick and in the world, from the robot's *planned* motion over

@@ -158,11 +158,17 @@ def _depth_stats(depth: Stream | None, used: np.ndarray | None, cuts: list[int])
     return {"frames": int(depth.t_ns.size), "used": n_used, "dropped_estimate": dropped}
 
 
+def wheel_speeds(cmd: np.ndarray, wheel_base_m: float) -> np.ndarray:
+    """``(n, 2)`` v_l, v_r [m/s] of a differential drive from commands ``(n, 2)`` v, omega."""
+    v, om = cmd[:, 0], cmd[:, 1]
+    half = wheel_base_m / 2
+    return np.stack([v - om * half, v + om * half], axis=-1)
+
+
 def to_table(cols: dict, ss: SessionStreams, p: IngestParams, ident: tuple) -> pa.Table:
     participant, session, source = ident
     w, h = p.depth_size
-    v, om = cols["cmd"][:, 0], cols["cmd"][:, 1]
-    half = p.wheel_base_m / 2
+    wheels = wheel_speeds(cols["cmd"], p.wheel_base_m)
     hap_ok = cols["haptic_ok"]
     depth = ss.streams.get("depth")
     d_ok = cols["depth_ok"]
@@ -182,7 +188,7 @@ def to_table(cols: dict, ss: SessionStreams, p: IngestParams, ident: tuple) -> p
         "robot_x": cols["robot"][:, 0], "robot_y": cols["robot"][:, 1],
         "robot_yaw": cols["robot"][:, 2], "human_x": cols["human"][:, 0],
         "human_y": cols["human"][:, 1], "human_yaw": cols["human"][:, 2],
-        "v_l": v - om * half, "v_r": v + om * half,
+        "v_l": wheels[:, 0], "v_r": wheels[:, 1],
     }
     arrays = [pa.array(data[f.name], f.type) for f in schema if f.name in data]
     arrays += [pa.array(cols["haptic"][:, 0], pa.float64(), mask=~hap_ok),

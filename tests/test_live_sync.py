@@ -1,0 +1,73 @@
+"""LiveSync: a recording fed message by message gives the sync stage's ticks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hapticguide.config import Params
+from hapticguide.ingest.streams import pose_xyyaw, read_streams
+from hapticguide.live_sync import LiveSync
+from hapticguide.replay import synced_ticks, ticks_of
+
+
+def messages(path: Path, params: Params) -> list[tuple[int, str, int, np.ndarray]]:
+    """``(file position, stream, stamp, value)`` of every sample, in file (arrival) order."""
+    ip = params.ingest
+    ss = read_streams(path, ip.topics.model_dump(), ip.time_source, tuple(ip.depth_size))
+    out = []
+    for name, s in ss.streams.items():
+        values = pose_xyyaw(s) if name in ("robot_pose", "human_pose") else s.values
+        out += [(int(q), name, int(t), v) for q, t, v in zip(s.seq, s.t_ns, values, strict=True)]
+    return sorted(out, key=lambda m: m[0])
+
+
+@pytest.fixture(scope="module")
+def recording(tiny_run) -> tuple[Params, Path]:
+    params, results = tiny_run
+    return params, Path(results[1].path)
+
+
+def test_message_by_message_equals_the_sync_stage(recording) -> None:
+    params, path = recording
+    live = LiveSync(params.ingest)
+    got = [t for _, name, t_ns, v in messages(path, params) for t in live.add(name, t_ns, v)]
+    ref = ticks_of(synced_ticks(path, params.ingest)[1])
+    # the last ticks of the recording are final only once later samples would arrive
+    assert len(ref) - 3 <= len(got) <= len(ref)
+    for a, b in zip(got, ref, strict=False):
+        assert a.t_ns == b.t_ns
+        for f in ("robot", "human", "wheels", "haptic", "depth"):
+            x, y = getattr(a, f), getattr(b, f)
+            assert (x is None) == (y is None), f
+            if x is not None:
+                np.testing.assert_array_equal(x, y, err_msg=f)
+    assert not live.dropped and live.clock_jumps == 0
+
+
+def test_bad_samples_are_dropped_and_counted(recording) -> None:
+    params, _ = recording
+    live = LiveSync(params.ingest)
+    live.add("robot_pose", 1_000_000_000, np.array([0.0, 0.0, 0.0]))
+    live.add("robot_pose", 1_000_000_000, np.array([0.0, 0.0, 0.0]))
+    live.add("human_pose", 1_000_000_000, np.array([np.nan, 0.0, 0.0]))
+    live.add("robot_pose", 1_000_000_000 - 10**10, np.array([0.0, 0.0, 0.0]))
+    assert dict(live.dropped) == {"duplicate": 1, "non-finite": 1}
+    assert live.clock_jumps == 1
+    with pytest.raises(ValueError, match="unknown stream"):
+        live.add("imu", 0, np.zeros(3))
+
+
+def test_a_stalled_optional_stream_does_not_block_ticks(recording) -> None:
+    """Haptic stops: ticks keep coming once the poses are max_gap past them, without H."""
+    params, path = recording
+    live = LiveSync(params.ingest)
+    msgs = messages(path, params)
+    stop = msgs[len(msgs) // 3][2]
+    got = [t for _, name, t_ns, v in msgs if not (name == "haptic" and t_ns > stop)
+           for t in live.add(name, t_ns, v)]
+    late = [t for t in got if t.t_ns > stop + round(params.ingest.max_gap_s * 1e9)]
+    assert late and all(t.haptic is None for t in late)
+    assert got[-1].t_ns >= msgs[-1][2] - 2 * round(params.ingest.max_gap_s * 1e9)
