@@ -83,7 +83,7 @@ def train_curve(model: nn.Module, batches: list, lr: float, clip: float) -> tupl
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     return losses, time.perf_counter() - t
 
 
@@ -96,36 +96,31 @@ def matmul_gflops(n: int = 1024, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
-def latency_us(model: nn.Module, reps: int = 2000) -> dict:
-    robot, state = torch.randn(1, OBS + PRED, N_ROBOT), torch.randn(1, OBS, N_STATE)
-    ts = []
-    with torch.inference_mode():
-        for _ in range(100):
-            model(robot, state, PRED)
-        for _ in range(reps):
-            t = time.perf_counter()
-            model(robot, state, PRED)
-            ts.append(time.perf_counter() - t)
-    ts = np.sort(ts) * 1e6
-    return {"median_us": round(float(np.median(ts)), 1),
-            "p99_us": round(float(np.percentile(ts, 99)), 1)}
-
-
-def kernel_latency_us(model: ResidualGRU, reps: int = 2000) -> dict:
-    """The serving path's compiled kernel (:class:`GRUKernel`) on the same single window."""
-    kernel = GRUKernel.from_model(model)
-    robot = np.random.default_rng(0).normal(size=(OBS + PRED, N_ROBOT)).astype(np.float32)
-    state = np.random.default_rng(1).normal(size=(OBS, N_STATE)).astype(np.float32)
-    for _ in range(100):  # the first call compiles (or loads the cache)
-        kernel(robot, state, PRED)
+def latency_us(call, reps: int = 2000) -> dict:
+    """Median and p99 of ``call()`` in microseconds, after 100 warm-up calls."""
+    for _ in range(100):  # warm-up (the kernel's first call compiles or loads its cache)
+        call()
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
-        kernel(robot, state, PRED)
+        call()
         ts.append(time.perf_counter() - t)
     ts = np.sort(ts) * 1e6
     return {"median_us": round(float(np.median(ts)), 1),
             "p99_us": round(float(np.percentile(ts, 99)), 1)}
+
+
+def inference_latency(model: ResidualGRU) -> dict:
+    """One window, batch 1: eager, TorchScript, and the Predictor's compiled kernel."""
+    robot, state = torch.randn(1, OBS + PRED, N_ROBOT), torch.randn(1, OBS, N_STATE)
+    scripted = torch.jit.script(model)
+    kernel = GRUKernel.from_model(model)
+    robot_np, state_np = robot[0].numpy(), state[0].numpy()
+    with torch.inference_mode():
+        return {"eager": latency_us(lambda: model(robot, state, PRED)),
+                "torchscript": latency_us(lambda: scripted(robot, state, PRED)),
+                "numba_kernel_serving_path": latency_us(
+                    lambda: kernel(robot_np, state_np, PRED))}
 
 
 def op_floor_s(batch: int, reps: int = 20) -> dict[str, float]:
@@ -232,8 +227,7 @@ def main() -> None:
             curves[name], curves["model_cells"]))))
     torch.set_num_threads(1)
     eager = ResidualGRU(N_ROBOT, N_STATE, HIDDEN).eval()
-    latency = {"eager": latency_us(eager), "torchscript": latency_us(torch.jit.script(eager)),
-               "numba_kernel_serving_path": kernel_latency_us(eager)}
+    latency = inference_latency(eager)
     torch.set_num_threads(tp.threads)
     floor = op_floor_s(tp.batch_size)
     torch.set_num_threads(1)
