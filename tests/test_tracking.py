@@ -1,0 +1,36 @@
+"""Where MLflow runs go: the repository root, also from DVC's queued-experiment workspaces."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hapticguide import tracking
+
+
+def test_root_from_a_queued_experiment_workspace(tmp_path: Path) -> None:
+    """``dvc exp run --queue`` runs stages in ``<repo>/.dvc/tmp/exps/<tmp>``, which holds a
+    copy of dvc.yaml: its runs must still log into ``<repo>/mlflow.db``."""
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    work = tmp_path / ".dvc" / "tmp" / "exps" / "tmpab12cd"
+    (work / "stages").mkdir(parents=True)
+    (work / "dvc.yaml").write_text("stages: {}\n")
+    assert tracking.repo_root(work) == tmp_path
+    assert tracking.repo_root(work / "stages") == tmp_path
+
+
+def test_root_is_the_nearest_folder_with_dvc_yaml(tmp_path: Path) -> None:
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    (tmp_path / "src" / "pkg").mkdir(parents=True)
+    assert tracking.repo_root(tmp_path / "src" / "pkg") == tmp_path
+
+
+def test_tracking_uri_default_and_override(tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    assert tracking.tracking_uri() == f"sqlite:///{tmp_path.resolve() / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
+    assert tracking.tracking_uri() == "http://127.0.0.1:5000"
