@@ -35,6 +35,7 @@ from hapticguide.metrics import summarize
 from hapticguide.models.gru import PackedGRU, ResidualGRU
 from hapticguide.normalize import MinMaxNormalizer, norm_path
 from hapticguide.predictions import prediction_path, read_predictions
+from hapticguide.predictor import Predictor
 from hapticguide.windows import (
     load_windows,
     window_arrays,
@@ -86,7 +87,7 @@ def params(dataset: Params, empty_store: Path, tmp_path: Path,
 @pytest.fixture
 def no_model_logging(monkeypatch: pytest.MonkeyPatch) -> None:
     """Skip the MLflow model artifact (slow); one end-to-end test keeps it."""
-    monkeypatch.setattr(tracking, "log_gru_model", lambda model, config: None)
+    monkeypatch.setattr(tracking, "log_gru_model", lambda model, config, checkpoint: None)
 
 
 def load(params: Params):
@@ -313,6 +314,9 @@ def test_train_fold_end_to_end(params: Params, monkeypatch: pytest.MonkeyPatch) 
     d = train.fold_inputs(test, "RH", norm, None)
     pred = train.predict_world(model, d, norm, torch.device("cpu"))
     np.testing.assert_array_equal(pred, p.pred)
+    # the logged MLflow model carries the checkpoint: its URI loads a Predictor
+    served = Predictor.load(f"runs:/{run.info.run_id}/model")
+    assert served.config == cfg and served.norm.to_dict() == norm.to_dict()
     assert train.evaluate_loss(model, seen["val"], torch.device("cpu")) == \
         pytest.approx(min(val), rel=1e-6)
 

@@ -107,10 +107,9 @@ class Predictor:
 
     @classmethod
     def load(cls, model: Path | str, vae: Path | str | None = None) -> Predictor:
-        """From a GRU checkpoint (``models/gru/...pt``) or an MLflow artifact URI of one.
+        """From a GRU checkpoint (``models/gru/...pt``) or the MLflow model a fold run logged.
 
-        MLflow fold runs store their checkpoint under the artifact path ``checkpoint/``, so
-        ``runs:/<run_id>/checkpoint/fold-0.pt`` works as well as a local path.
+        ``runs:/<run_id>/model`` works as well as a local path (see :func:`_local`).
         """
         from hapticguide.depth_latents import load_vae
         from hapticguide.train import load_checkpoint
@@ -193,15 +192,27 @@ class Predictor:
 
 
 def _local(source: Path | str) -> Path:
-    """A local file for ``source``: a path, or an MLflow artifact URI downloaded first."""
+    """A local checkpoint file for ``source``: a path, or an MLflow URI downloaded first.
+
+    An MLflow model logged by the train stage (``runs:/<run_id>/model``, ``models:/...``)
+    carries its checkpoint under ``extra_files/``; an artifact URI of a ``.pt`` file works
+    as well.
+    """
     text = str(source)
-    if "://" in text or text.startswith("runs:/") or text.startswith("models:/"):
+    if "://" in text or text.startswith(("runs:/", "models:/")):
         import mlflow.artifacts
 
         from hapticguide import tracking
 
         tracking.setup()
-        return Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
+        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
+        if local.is_dir():
+            found = sorted(local.glob("extra_files/*.pt"))
+            if len(found) != 1:
+                raise FileNotFoundError(f"MLflow model {text} holds no single hapticguide "
+                                        f"checkpoint under extra_files/ (found {found})")
+            local = found[0]
+        return local
     path = Path(source)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")

@@ -134,9 +134,11 @@ def update_parent(parent_id: str, keys: tuple[str, ...] = ("MDE", "FDE", "MAE", 
     return agg
 
 
-def log_gru_model(model, config: dict) -> None:
+def log_gru_model(model, config: dict, checkpoint: Path) -> None:
     """Log a trained GRU (as :class:`~hapticguide.models.gru.PackedGRU`) with a signature.
 
+    The checkpoint file goes with it (``extra_files/``), so the logged model's URI (e.g.
+    ``runs:/<run_id>/model``) is all :meth:`hapticguide.predictor.Predictor.load` needs.
     Requirements are given explicitly so MLflow does not scan the environment.
     """
     import mlflow.pytorch
@@ -152,5 +154,5 @@ def log_gru_model(model, config: dict) -> None:
         out = packed(torch.from_numpy(example)).numpy()
     mlflow.pytorch.log_model(
         packed, name="model", signature=infer_signature(example, out),
-        serialization_format="pickle",
+        serialization_format="pickle", extra_files=[str(checkpoint)],
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"])

@@ -266,8 +266,7 @@ def train_fold(params: Params, protocol: str, modality: str, fold: dict, wa: Win
         ckpt = checkpoint_path(params, protocol, modality, k)
         save_checkpoint(ckpt, model.cpu(), config, norm,
                         {**info, "protocol": protocol, "fold": k, "seed": seed})
-        mlflow.log_artifact(str(ckpt), artifact_path="checkpoint")  # for Predictor.load(URI)
-        tracking.log_gru_model(model, config)
+        tracking.log_gru_model(model, config, ckpt)
     return {**metrics, **info}
 
 
