@@ -133,3 +133,32 @@ def test_cli_predict_and_export(recording, model: Path, tmp_path: Path,
     assert "no checkpoint" in capsys.readouterr().err
     assert cli.main(["export", str(model), "--out", str(tmp_path / "m.pt2")]) == 0
     assert (tmp_path / "m.pt2").exists()
+
+
+def test_depth_variant_encodes_each_tick_with_the_vae(recording, tmp_path: Path) -> None:
+    """R+D: the tick's frame goes through the fold's VAE; refused without one."""
+    from hapticguide.depth_latents import save_checkpoint
+    from hapticguide.models.vae import DepthVAE, encode_frames
+    from hapticguide.windows import FEATURE_GROUPS, list_column
+
+    params, path = recording
+    w, h = params.ingest.depth_size
+    torch.manual_seed(0)
+    vae = DepthVAE(h, w, 5).eval()
+    vae_path = save_checkpoint({"state_dict": vae.state_dict(), "config": vae.config()},
+                               tmp_path / "vae.pt")
+    _, table = synced_ticks(path, params.ingest)
+    frames, ok = list_column(table, "depth", (h, w), fill=0)
+    sw = session_windows(table, 8, 12, 4)
+    norm = MinMaxNormalizer({**FEATURE_GROUPS, "D": tuple(f"z{i}" for i in range(5))})
+    norm.fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8], "D": encode_frames(vae, frames[ok])})
+    config = {"modality": "RD", "n_robot": 5, "n_state": 8, "hidden": 16, "obs_steps": 8,
+              "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "D"]}
+    ckpt = tmp_path / "rd.pt"
+    train.save_checkpoint(ckpt, ResidualGRU(5, 8, 16), config, norm, {})
+    with pytest.raises(ValueError, match="VAE checkpoint"):
+        run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest)
+    s = run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest, vae=vae_path)
+    assert s["predicted"] > 0
+    assert s["ticks"] == s["predicted"] + s["filling_history"] + s["no_recorded_future"] + \
+        sum(s["rejected"].values())
