@@ -10,7 +10,9 @@ Figures (written to the results file), all on this machine in one run:
 * sync, two workers: :func:`run_sync` on the same files, and its speed-up over one worker;
 * peak memory (max RSS) of one worker syncing a 10-minute session, in a fresh process.
 Targets (issue 3): >= 70 % of the raw read rate per core, >= 1.7x on 2 workers, < 1 GiB.
-Each timing is the best of ``--repeats`` runs, to damp noise from other processes.
+Each timing is the best of ``--repeats`` runs, to damp noise from other processes; the raw
+read and the one-worker sync take turns within each repeat, so that a slow spell of other
+processes on the machine hits both alike rather than only the one whose turn it is.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -34,12 +37,14 @@ from hapticguide.sim.simulate import simulate_session
 LONG_SESSION_S = 600.0
 
 
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
+def _best(fns: list[Callable[[], object]], repeats: int) -> list[float]:
+    """Best wall time of each of ``fns`` over ``repeats`` rounds, each round running all."""
+    best = [float("inf")] * len(fns)
     for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t)
     return best
 
 
@@ -100,7 +105,6 @@ def main() -> None:
         files = sample_files(params, args.files, tmp)
         mb = sum(f.stat().st_size for f in files) / 1e6
         messages = raw_read(files)
-        t_raw = _best(lambda: raw_read(files), args.repeats)
         ing = params.ingest.model_copy(update={"out_dir": str(tmp / "synced"),
                                                "report": str(tmp / "sync.json")})
         frames = 0
@@ -109,13 +113,14 @@ def main() -> None:
             nonlocal frames
             frames = sum(sync_file(f, f.parent.parent, ing)["depth"]["frames"] for f in files)
 
-        t_one = _best(sync_one, args.repeats)
+        sync_one()  # warm-up, as ``raw_read`` above: imports, page cache
+        t_raw, t_one = _best([lambda: raw_read(files), sync_one], args.repeats)
         raw_dir = tmp / "linked"
         for f in files:
             (raw_dir / f.parent.name).mkdir(parents=True, exist_ok=True)
             (raw_dir / f.parent.name / f.name).symlink_to(f.resolve())
         two = ing.model_copy(update={"raw_dir": str(raw_dir), "workers": 2})
-        t_two = _best(lambda: run_sync(two, progress=False), args.repeats)
+        (t_two,) = _best([lambda: run_sync(two, progress=False)], args.repeats)
         memory = None
         if not args.skip_memory:
             long = long_session(params, tmp)

@@ -44,6 +44,7 @@ TYPES = {
     "haptic": "geometry_msgs/msg/PointStamped",
 }
 DEPTH_TYPES = {"16UC1": "sensor_msgs/msg/Image", "32FC1": "sensor_msgs/msg/Image",
+               "rgb8": "sensor_msgs/msg/Image",  # a colour image: not depth, must be refused
                "png16": "sensor_msgs/msg/CompressedImage",
                "png32": "sensor_msgs/msg/CompressedImage"}
 DEPTH_SHAPE = (96, 128)  # raw frame height, width (2x the 48 x 64 VAE input)
@@ -162,6 +163,9 @@ def _depth_msg(encoding: str, mm: np.ndarray, header: dict) -> dict:
         m = np.where(mm > 0, mm.astype(np.float32) / np.float32(1000), np.nan)
         return {"header": header, "height": h, "width": w, "encoding": "32FC1",
                 "is_bigendian": 0, "step": w * 4, "data": m.astype("<f4").tobytes()}
+    if encoding == "rgb8":
+        return {"header": header, "height": h, "width": w, "encoding": "rgb8",
+                "is_bigendian": 0, "step": w * 3, "data": bytes(h * w * 3)}
     if encoding == "png16":
         ok, png = cv2.imencode(".png", mm.astype(np.uint16))
         assert ok

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import mmap
 import shutil
 from pathlib import Path
 
@@ -18,11 +19,14 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
 from hapticguide.cli import main
 from hapticguide.config import IngestParams, Params
-from hapticguide.ingest.depth import downsample
+from hapticguide.ingest import depth, mcap_scan
+from hapticguide.ingest.depth import Downsampler, downsample
 from hapticguide.ingest.sync import SyncError, run_sync, sync_file
 from hapticguide.schema import synced_schema
 from hapticguide.sim.recorder import session_start_ns
@@ -282,6 +286,27 @@ def test_downsample_averages_valid_pixels_only():
     assert downsample(mm, (2, 2)).tolist() == [[2000, 0], [600, 4000]]
 
 
+def test_downsample_uint16_path_is_bit_identical_to_the_float_path(monkeypatch):
+    """uint16 frames that the output tiles in whole blocks take the uint16-mask path; the
+    result must be the float path's, bit for bit (also past 2**24 block sums), and a
+    session's frames reduced together (in batches) must be each frame's own result."""
+    monkeypatch.setattr(depth, "_BATCH", 4)
+    rng = np.random.default_rng(3)
+    frames, sizes = [], ((32, 24), (64, 48), (50, 37))
+    for size in sizes:
+        for top in (9000, 65535):
+            mm = np.where(rng.random((480, 640)) < 0.55, rng.integers(1, top, (480, 640)), 0)
+            mm = mm.astype(np.uint16)
+            np.testing.assert_array_equal(downsample(mm, size),
+                                          downsample(mm.astype(np.float32), size))
+            frames.append(mm)
+    session = Downsampler(sizes[0])
+    for mm in frames:
+        session.add(mm)
+    np.testing.assert_array_equal(session.frames(),
+                                  np.stack([downsample(mm, sizes[0]) for mm in frames]))
+
+
 @pytest.fixture(scope="module")
 def depth_encodings(real_params, tmp_path_factory):
     root = tmp_path_factory.mktemp("depth_enc")
@@ -294,6 +319,16 @@ def depth_encodings(real_params, tmp_path_factory):
         assert e["status"] == "ok", e
         out[enc] = table(e)
     return out
+
+
+def test_a_colour_image_on_the_depth_topic_is_refused_by_name(real_params, tmp_path):
+    """A decoding error is not file damage: the reason names the encoding, not truncation."""
+    p = ingest(real_params, tmp_path, min_ticks=5)
+    e = sync_one(p, mf.write_mcap(tmp_path / "raw" / "px" / "rgb.mcap",
+                                  mf.build_session(4.0, depth="rgb8", session="rgb")))
+    assert e["status"] == "skipped"
+    assert "encoding 'rgb8' is not supported" in e["reason"]
+    assert "truncated" not in e["reason"]
 
 
 def test_depth_16uc1_frames_are_the_matching_downsampled_frame(depth_encodings):
@@ -318,6 +353,36 @@ def test_depth_compressed_32fc1_inverse_depth_png(depth_encodings):
     ref, other = frames(depth_encodings["16UC1"]), frames(depth_encodings["png32"])
     assert np.array_equal(ref == 0, other == 0)
     assert np.abs(ref.astype(int) - other.astype(int)).max() <= 2  # quantisation
+
+
+# --- the scanner -------------------------------------------------------------------------
+def test_scan_delivers_every_message_in_file_order(tiny_run, monkeypatch):
+    """The scan's own record parser against ``mcap``'s StreamReader: the same messages in
+    the same order, numbered by file position; giving file pages back to the OS on the way
+    (done every 16 MiB, here after every chunk) changes nothing."""
+    path = Path(tiny_run[1][0].path)
+    topics, want = {}, []
+    with path.open("rb") as fh:
+        for rec in StreamReader(fh).records:
+            if isinstance(rec, Channel):
+                topics[rec.id] = rec.topic
+            elif isinstance(rec, Message):
+                want.append((topics[rec.channel_id], rec.log_time, rec.data))
+
+    def read() -> tuple[list, mcap_scan.ScanResult]:
+        got: list = []
+
+        def keep(topic: str):
+            return lambda seq, log_time, data: got.append((seq, topic, log_time, bytes(data)))
+
+        return got, mcap_scan.scan(path, {t: keep(t) for t in set(topics.values())})
+
+    got, result = read()
+    assert [g[0] for g in got] == list(range(len(want)))
+    assert [g[1:] for g in got] == want
+    assert not result.damage.damaged and sum(result.messages.values()) == len(want)
+    monkeypatch.setattr(mcap_scan, "_RELEASE_BYTES", mmap.PAGESIZE)
+    assert read()[0] == got
 
 
 # --- damaged files -----------------------------------------------------------------------

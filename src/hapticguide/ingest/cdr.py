@@ -88,12 +88,13 @@ def decode_fixed(msg_type: str, datas: list[bytes]) -> tuple[np.ndarray | None, 
     n = len(datas)
     stamps = np.zeros(n, np.int64) if layout.stamped else None
     values = np.zeros((n, len(layout.take)))
-    lengths = np.fromiter((len(d) for d in datas), np.int64, n)
+    lengths = np.fromiter(map(len, datas), np.int64, n)
     for length in np.unique(lengths):
         idx = np.flatnonzero(lengths == length)
-        first = datas[idx[0]]
+        group = datas if idx.size == n else [datas[i] for i in idx.tolist()]
+        first = group[0]
         floats, strlens, _ = _offsets(layout, first)
-        buf = np.frombuffer(b"".join(datas[i] for i in idx), np.uint8).reshape(idx.size, -1)
+        buf = np.frombuffer(b"".join(group), np.uint8).reshape(idx.size, -1)
         body = buf[:, 4:]
         little = first[1] == 1
         if np.any(buf[:, 1] != first[1]):

@@ -26,7 +26,7 @@ from mcap.reader import make_reader
 
 from hapticguide.geometry import quaternion_to_yaw
 from hapticguide.ingest import cdr
-from hapticguide.ingest.depth import DepthFormatError, downsample, parse_depth_cdr, to_mm
+from hapticguide.ingest.depth import DepthFormatError, Downsampler, parse_depth_cdr, to_mm
 from hapticguide.ingest.mcap_scan import Damage, NotMcapError, scan
 
 
@@ -167,19 +167,26 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
     path = Path(path)
     present = channel_types(path)
     wanted = _check_mapping(path, present, topics)
-    raw: dict[str, list[tuple[int, int, bytes]]] = {
-        t: [] for n, t in wanted.items() if n != "depth"}
+    # per topic of the small messages: file positions, log times, payloads
+    raw: dict[str, tuple[list[int], list[int], list[bytes]]] = {
+        t: ([], [], []) for n, t in wanted.items() if n != "depth"}
     depth_t: list[int] = []
     depth_seq: list[int] = []
-    depth_frames: list[np.ndarray] = []
     depth_topic = wanted.get("depth")
     depth_type = present[depth_topic][0] if depth_topic else ""
+    depth_frames = Downsampler(depth_size)
 
     def on_small(topic: str):
-        buf = raw[topic]
-        return lambda seq, log_time, data: buf.append((seq, log_time, data))
+        seqs, logs, datas = raw[topic]
 
-    def on_depth(seq: int, log_time: int, data: bytes) -> None:
+        def add(seq: int, log_time: int, data: memoryview) -> None:
+            seqs.append(seq)
+            logs.append(log_time)
+            datas.append(bytes(data))  # a copy: the scan reuses the buffer behind the view
+
+        return add
+
+    def on_depth(seq: int, log_time: int, data: memoryview) -> None:
         try:
             msg = parse_depth_cdr(depth_type, data)
             mm = to_mm(depth_type, msg)
@@ -187,7 +194,7 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
             raise IngestError(path, f"topic {depth_topic} (depth): {err}") from None
         depth_t.append(msg.stamp_ns if time_source == "header" else log_time)
         depth_seq.append(seq)
-        depth_frames.append(downsample(mm, depth_size))
+        depth_frames.add(mm)
 
     callbacks = {topic: on_small(topic) for topic in raw}
     if depth_topic:
@@ -200,18 +207,15 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
     for name, topic in wanted.items():
         msg_type = present[topic][0]
         if name == "depth":
-            frames = np.stack(depth_frames) if depth_frames else \
-                np.zeros((0, depth_size[1], depth_size[0]), np.uint16)
-            streams[name] = _finish(name, topic, msg_type, np.asarray(depth_t, np.int64), frames,
-                                    np.asarray(depth_seq, np.int64))
+            streams[name] = _finish(name, topic, msg_type, np.asarray(depth_t, np.int64),
+                                    depth_frames.frames(), np.asarray(depth_seq, np.int64))
             continue
-        items = raw[topic]
+        seqs, logs, datas = raw[topic]
         try:
-            stamps, vals = cdr.decode_fixed(msg_type, [d for _, _, d in items])
+            stamps, vals = cdr.decode_fixed(msg_type, datas)
         except cdr.CdrLayoutError as err:
             raise IngestError(path, f"topic {topic} ({name}, {msg_type}): {err}") from None
-        log_t = np.fromiter((t for _, t, _ in items), np.int64, len(items))
-        seq = np.fromiter((q for q, _, _ in items), np.int64, len(items))
+        log_t, seq = np.array(logs, np.int64), np.array(seqs, np.int64)
         t = stamps if (stamps is not None and time_source == "header") else log_t
         streams[name] = _finish(name, topic, msg_type, t, vals[:, COLUMNS[name][msg_type]], seq)
     return SessionStreams(path, streams, result.metadata, result.damage)
