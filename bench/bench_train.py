@@ -265,8 +265,9 @@ def main() -> None:
         "paper_profile_projection": {
             "fold_runs": fold_runs, "epochs": 500, "windows": PAPER_WINDOWS,
             "gru_training_hours": round(paper_s / 3600, 1),
-            "dominated_by": "GRU training: per-step Python/ATen overhead of the 19-step "
-                            "recurrence at hidden 64 (tiny matmuls)"},
+            "dominated_by": "GRU training: the 19-step recurrence's matrix products (about "
+                            "a third of a batch, see op_floor) and its per-step gate math "
+                            "and autograd bookkeeping"},
     }
     write_results(figures, args.out)
 
