@@ -35,9 +35,11 @@ def test_message_by_message_equals_the_sync_stage(recording) -> None:
     live = LiveSync(params.ingest)
     got = [t for _, name, t_ns, v in messages(path, params) for t in live.add(name, t_ns, v)]
     ref = ticks_of(synced_ticks(path, params.ingest)[1])
-    # the last ticks of the recording are final only once later samples would arrive
-    assert len(ref) - 3 <= len(got) <= len(ref)
-    for a, b in zip(got, ref, strict=False):
+    # the last ticks of the recording are final only once later samples would arrive ...
+    assert len(ref) - 3 <= len(got) < len(ref)
+    got += live.finish()  # ... or the stream is declared over
+    assert len(got) == len(ref)
+    for a, b in zip(got, ref, strict=True):
         assert a.t_ns == b.t_ns
         for f in ("robot", "human", "wheels", "haptic", "depth"):
             x, y = getattr(a, f), getattr(b, f)

@@ -4,7 +4,8 @@ The sync stage resamples a whole recording at once; a robot has to do it message
 message. :class:`LiveSync` keeps a short buffer per stream and, as soon as a tick can no
 longer change, computes it with the sync stage's own resampling functions
 (:mod:`hapticguide.ingest.resample`) and wheel-speed conversion, so a recording fed through
-it message by message gives the same ticks as ``hapticguide sync`` (tested).
+it message by message, then :meth:`LiveSync.finish`, gives the same ticks as
+``hapticguide sync`` (tested).
 
 Samples are given already decoded, in the units of the synced table: poses ``(x, y, yaw)``,
 the command ``(v, omega)``, haptic ``(r_x, r_y)``, depth a frame at the VAE's input size.
@@ -82,6 +83,22 @@ class LiveSync:
         ts.insert(i, t_ns)
         self._v[stream].insert(i, value)
         return self._emit()
+
+    def finish(self) -> list[Tick]:
+        """The ticks still pending when the stream ends, up to the last pose sample.
+
+        They are computed with what has arrived, as the sync stage ends a recording.
+        """
+        out: list[Tick] = []
+        if self._next is None:
+            return out
+        end = min(self._t[s][-1] for s in _POSES)
+        while self._next <= end:
+            tick = self._compute(self._next)
+            if tick is not None:
+                out.append(tick)
+            self._next += self.tick_ns
+        return out
 
     def _emit(self) -> list[Tick]:
         if any(not self._t[s] for s in REQUIRED):
