@@ -772,6 +772,21 @@ def test_clock_jump_is_not_counted_as_dropped_depth_frames(clock_jump):
     assert clock_jump[1]["depth"]["dropped_estimate"] == 0
 
 
+def test_header_only_clock_jump_is_reported_not_silent(real_params, tmp_path):
+    """Stamped streams jump back, the command (a Twist: log time) does not: the epoch after
+    the jump has no common time base. Its loss must be reported, the file salvaged."""
+    s = mf.build_session(16.0)
+    for e in s.entries:
+        if e.stamp_ns >= JUMP_AT_NS:
+            e.stamp_ns -= JUMP_NS  # header stamps only; log times run on
+    p = ingest(real_params, tmp_path)
+    e = sync_one(p, mf.write_mcap(tmp_path / "raw" / "px" / "mixed.mcap", s))
+    assert e["status"] == "salvaged"
+    assert "yield no ticks" in e["reason"] and e["epochs_without_ticks"]
+    t = table(e).column("t_ns").to_numpy()
+    assert t.min() >= mf.T0_NS and t.max() < JUMP_AT_NS  # the ticks before the jump remain
+
+
 def test_depth_channel_without_frames_gives_null_depth(real_params, tmp_path):
     s = mf.build_session(8.0)
     s.empty_topics = ("depth",)

@@ -91,13 +91,23 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
     cols: dict[str, list] = {k: [] for k in ("t_ns", "segment", "robot", "human", "cmd",
                                              "haptic", "haptic_ok", "depth_idx", "depth_ok")}
     grid_ticks, seg_offset = 0, 0
-    for lo, hi in itertools.pairwise(bounds):
+    lost: list[str] = []  # epochs that yield no tick, and why (reported, never silent)
+    for epoch, (lo, hi) in enumerate(itertools.pairwise(bounds)):
         parts = {k: _epoch(st[k], lo, hi) for k in st}
-        if any(parts[k][0].size < 2 for k in REQUIRED):
+        few = {s: int(parts[s][0].size) for s in REQUIRED if parts[s][0].size < 2}
+        if few:
+            if any(parts[s][0].size for s in REQUIRED):  # not an empty stretch of file
+                lost.append(f"epoch {epoch} (from message {lo}): too few samples {few}")
             continue
         start = max(parts[k][0][0] for k in REQUIRED)
         end = min(parts[k][0][-1] for k in ("robot_pose", "human_pose"))
         ticks = resample.tick_grid(int(start), int(end), tick_ns)
+        if ticks.size == 0:
+            spans = {s: [round(parts[s][0][0] / 1e9, 3), round(parts[s][0][-1] / 1e9, 3)]
+                     for s in REQUIRED}
+            lost.append(f"epoch {epoch} (from message {lo}): required streams do not overlap in "
+                        f"time (stamps, s: {spans})")
+            continue
         grid_ticks += ticks.size
         robot, ok_r = resample.interp_pose(parts["robot_pose"][0], _pose(parts["robot_pose"]),
                                            ticks, gap_ns)
@@ -124,7 +134,7 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
     out = {k: (np.concatenate(v) if v else None) for k, v in cols.items()}
     stats = {"clock_jumps": len(cuts), "epoch_cuts": cuts, "grid_ticks": grid_ticks,
              "ticks": 0 if out["t_ns"] is None else int(out["t_ns"].size),
-             "segments": seg_offset}
+             "segments": seg_offset, "epochs_without_ticks": lost}
     return out, stats
 
 
@@ -240,6 +250,11 @@ def _sync_file(path: Path, raw_dir: Path, p: IngestParams, finalize: bool) -> di
     lost = []
     if ss.damage.damaged:
         lost.append(ss.damage.describe())
+    if stats["epochs_without_ticks"]:
+        n = len(stats["epochs_without_ticks"])
+        lost.append(f"{n} clock epoch(s) yield no ticks (streams on different clocks? "
+                    "ingest.time_source: log puts all on the recorder's clock), first: "
+                    f"{stats['epochs_without_ticks'][0]}")
     nonfinite = {k: s.nonfinite for k, s in ss.streams.items() if s.nonfinite}
     if nonfinite:
         lost.append(f"non-finite samples dropped: {nonfinite}")
