@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
@@ -71,17 +72,21 @@ def _windows(args: argparse.Namespace) -> int:
     return 0
 
 
-def _vae(args: argparse.Namespace) -> int:
-    from hapticguide.depth_latents import run_vae_stage
+#: per-protocol stages: command -> (module, function taking (params, protocol), help)
+PROTOCOL_STAGES = {
+    "vae": ("hapticguide.depth_latents", "run_vae_stage",
+            "train the depth VAE of every fold of a protocol (params: vae)"),
+    "latents": ("hapticguide.depth_latents", "run_latents_stage",
+                "encode all depth frames with each fold's VAE"),
+    "baselines": ("hapticguide.baseline_stage", "run_baselines",
+                  "baseline predictions for every fold (params: baselines)"),
+}
 
-    run_vae_stage(load_params(args.params), args.protocol)
-    return 0
 
-
-def _latents(args: argparse.Namespace) -> int:
-    from hapticguide.depth_latents import run_latents_stage
-
-    run_latents_stage(load_params(args.params), args.protocol)
+def _protocol_stage(args: argparse.Namespace) -> int:
+    module, function, _ = PROTOCOL_STAGES[args.command]
+    run = getattr(importlib.import_module(module), function)  # imported on use: fast --help
+    run(load_params(args.params), args.protocol)
     return 0
 
 
@@ -93,13 +98,6 @@ def _train(args: argparse.Namespace) -> int:
         print(f"{args.protocol} {DISPLAY[args.modality]} fold {fold}: MDE {m['MDE']:.4f} m, "
               f"FDE {m['FDE']:.4f} m, MAE {m['MAE']:.2f} deg, FAE {m['FAE']:.2f} deg "
               f"(best epoch {m['best_epoch']})")
-    return 0
-
-
-def _baselines(args: argparse.Namespace) -> int:
-    from hapticguide.baseline_stage import run_baselines
-
-    run_baselines(load_params(args.params), args.protocol)
     return 0
 
 
@@ -180,13 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     win = sub.add_parser("windows", help="synced sessions -> 20-tick window shards, folds, "
                                          "normalizers (params: windows, folds)")
     win.set_defaults(func=_windows)
-    for name, func, text in (
-            ("vae", _vae, "train the depth VAE of every fold of a protocol (params: vae)"),
-            ("latents", _latents, "encode all depth frames with each fold's VAE"),
-            ("baselines", _baselines, "baseline predictions for every fold (params: baselines)")):
+    for name, (_, _, text) in PROTOCOL_STAGES.items():
         cmd = sub.add_parser(name, help=text)
         cmd.add_argument("protocol", choices=["seen", "unseen"])
-        cmd.set_defaults(func=func)
+        cmd.set_defaults(func=_protocol_stage)
     tr = sub.add_parser("train", help="train the residual GRU on every fold (params: train)")
     tr.add_argument("protocol", choices=["seen", "unseen"])
     tr.add_argument("modality", choices=["R", "RH", "RD", "RHD"])
