@@ -31,7 +31,7 @@ from hapticguide.train import DISPLAY
 
 
 def session_ticks(synced_dir: Path, n: int) -> tuple[list[Tick], str]:
-    """``n`` ticks of the first synced session (repeated if short), else a synthetic walk."""
+    """The ticks of the first synced session, else ``n`` ticks of a synthetic walk."""
     files = sorted(synced_dir.glob("*/*.parquet"))
     if files:
         ticks = ticks_of(pq.read_table(files[0]))
@@ -70,13 +70,13 @@ def bench_variant(pr: Predictor, ticks: list[Tick], reps: int) -> dict:
     if last <= pr.obs:
         raise SystemExit(f"session too short for a prediction: {len(ticks)} ticks")
     timed = TimedKernel(pr.kernel)
+    robot, wheels = np.stack([k.robot for k in ticks]), np.stack([k.wheels for k in ticks])
+    plans = [RobotPlan(robot[i + 1: i + 1 + pred], wheels[i + 1: i + 1 + pred])
+             for i in range(last)]
     total, inside = [], []
     while len(total) < reps:
         stream = Predictor(timed, pr.config, pr.norm, pr.vae)
-        for i in range(last):
-            future = ticks[i + 1: i + 1 + pred]
-            plan = RobotPlan(np.stack([k.robot for k in future]),
-                             np.stack([k.wheels for k in future]))
+        for i, plan in enumerate(plans):
             before = timed.seconds
             t = time.perf_counter()
             if stream.push(ticks[i]):

@@ -126,9 +126,8 @@ class LiveSync:
                    for s in ("robot_cmd", *self.optional))
 
     def _arrays(self, s: str) -> tuple[np.ndarray, np.ndarray]:
+        """Stamps and values of a pose, command or haptic buffer (depth: see _compute)."""
         t = np.asarray(self._t[s], np.int64)
-        if s == "depth":
-            return t, np.stack(self._v[s]) if self._v[s] else np.zeros((0, 1, 1), np.uint16)
         width = 3 if s in _POSES else 2
         return t, (np.stack(self._v[s]).astype(np.float64) if self._v[s]
                    else np.zeros((0, width)))
@@ -145,9 +144,9 @@ class LiveSync:
             hap, ok = resample.interp_linear(*self._arrays("haptic"), at, self.gap_ns)
             haptic = hap[0] if ok[0] else None
         if "depth" in self.optional:
-            dt, frames = self._arrays("depth")
-            j, ok = resample.nearest(dt, at, self.tol_ns)
-            depth = frames[j[0]] if ok[0] else None
+            # the nearest frame by stamp alone: the frames themselves are not stacked
+            j, ok = resample.nearest(np.asarray(self._t["depth"], np.int64), at, self.tol_ns)
+            depth = self._v["depth"][j[0]] if ok[0] else None
         wheels = wheel_speeds(cmd, self.p.wheel_base_m)[0]
         return Tick(t, robot[0], human[0], wheels, haptic, depth)
 

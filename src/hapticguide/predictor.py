@@ -47,6 +47,7 @@ import numpy as np
 
 from hapticguide.geometry import compose
 from hapticguide.models.gru_kernel import GRUKernel
+from hapticguide.models.vae import encode_frames
 from hapticguide.normalize import MinMaxNormalizer
 from hapticguide.windows import person_features, robot_features
 
@@ -103,7 +104,6 @@ class Predictor:
         self._ticks: deque[tuple[Tick, np.ndarray | None]] = deque(maxlen=self.obs + 1)
         self.breaks: Counter[str] = Counter()  # gap / clock jump -> count (history restarted)
         self.rejected: Counter[str] = Counter()  # unusable ticks by reason (dropped)
-        self.ticks_seen = 0
 
     @classmethod
     def load(cls, model: Path | str, vae: Path | str | None = None) -> Predictor:
@@ -126,7 +126,6 @@ class Predictor:
 
     def push(self, tick: Tick) -> bool:
         """Add the next tick; returns :attr:`ready`. A tick that breaks the stream resets it."""
-        self.ticks_seen += 1
         problem = self._problem(tick)
         if problem is not None:
             self._ticks.clear()
@@ -136,8 +135,6 @@ class Predictor:
             self.breaks[problem] += 1  # the tick itself is good: it starts the new history
         latent = None
         if self.vae is not None:
-            from hapticguide.models.vae import encode_frames
-
             latent = encode_frames(self.vae, tick.depth[None])[0].astype(np.float64)
         self._ticks.append((tick, latent))
         return self.ready

@@ -19,7 +19,8 @@ Outputs (formats in ``data/README.md``):
   tick) for people without Foxglove.
 
 The summary accounts for every tick: predicted, waiting for history, stream breaks by
-reason (:attr:`Predictor.events`), and no recorded future at the end of a segment.
+reason (:attr:`Predictor.breaks`, :attr:`Predictor.rejected`), and no recorded
+future at the end of a segment.
 """
 
 from __future__ import annotations
@@ -130,11 +131,14 @@ def replay(predictor: Predictor, ticks: list[Tick]) -> tuple[list[dict], dict[st
 # --- output MCAP ---------------------------------------------------------------------------
 
 
+def _quaternion(yaw: float) -> dict:
+    return dict(zip("xyzw", yaw_to_quaternion(yaw).tolist(), strict=True))
+
+
 def _pose_msg(t_ns: int, frame: str, pose: np.ndarray) -> dict:
-    q = yaw_to_quaternion(pose[2])
     return {"header": {"stamp": stamp(t_ns), "frame_id": frame},
             "pose": {"position": {"x": float(pose[0]), "y": float(pose[1]), "z": 0.0},
-                     "orientation": dict(zip("xyzw", q.tolist(), strict=True))}}
+                     "orientation": _quaternion(pose[2])}}
 
 
 def path_msg(t_ns: int, frame: str, stamps: np.ndarray, poses: np.ndarray) -> dict:
@@ -145,12 +149,11 @@ def path_msg(t_ns: int, frame: str, stamps: np.ndarray, poses: np.ndarray) -> di
 
 def tf_msg(t_ns: int, robot: np.ndarray) -> dict:
     """``tf2_msgs/TFMessage`` with the robot's pose as world -> :data:`ROBOT_FRAME`."""
-    q = yaw_to_quaternion(robot[2])
     return {"transforms": [{
         "header": {"stamp": stamp(t_ns), "frame_id": WORLD_FRAME},
         "child_frame_id": ROBOT_FRAME,
         "transform": {"translation": {"x": float(robot[0]), "y": float(robot[1]), "z": 0.0},
-                      "rotation": dict(zip("xyzw", q.tolist(), strict=True))}}]}
+                      "rotation": _quaternion(robot[2])}}]}
 
 
 def _replay_messages(ticks: list[Tick], records: list[dict],
@@ -208,8 +211,11 @@ def copy_records(src: Path, writer: Writer) -> str | None:
 
 
 def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tick_ns: int,
-               summary: dict[str, Any]) -> str | None:
-    """The output MCAP (module docstring), written atomically; returns the copy problem."""
+               summary: dict[str, Any]) -> str:
+    """The output MCAP (module docstring), written atomically.
+
+    Returns ``"complete"`` or what stopped the copy of the input (:func:`copy_records`).
+    """
     from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2's Writer uses
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -217,7 +223,7 @@ def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tic
     with tmp.open("wb") as fh:
         writer = Writer(fh, compression=CompressionType.ZSTD)
         writer.start(profile="ros2", library="hapticguide predict")
-        problem = copy_records(src, writer)
+        copied = copy_records(src, writer) or "complete"
         schemas, channels, encoders = {}, {}, {}
         for topic, ros_type in TOPICS.items():
             text = schema_text(ros_type)
@@ -230,12 +236,12 @@ def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tic
             writer.add_message(channels[topic], t_ns, encoders[topic](msg), t_ns,
                                counts.get(topic, 0))
             counts[topic] = counts.get(topic, 0) + 1
-        meta = {**summary, "input_copy": problem or "complete"}
+        meta = {**summary, "input_copy": copied}
         writer.add_metadata("hapticguide_predict", {
             k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()})
         writer.finish()
     os.replace(tmp, out)
-    return problem
+    return copied
 
 
 def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestParams, *,
@@ -266,7 +272,7 @@ def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestPar
     summary = {"recording": str(recording), "model": str(model), "sync_status": entry["status"],
                "sync_reason": entry.get("reason", ""), **accounting, "metrics": metrics}
     summary["input_copy"] = write_mcap(recording, out, ticks, records, predictor.tick_ns,
-                                       summary) or "complete"
+                                       summary)
     title = f"{entry.get('participant', '?')}/{entry.get('session', '?')}"
     if png is not None:
         plot_replay(ticks, records, 1 / ingest.tick_hz, png, title)
