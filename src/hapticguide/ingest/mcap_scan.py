@@ -134,7 +134,7 @@ class _Chunks:
         damage (:class:`CRCValidationError`, ``zstandard.ZstdError``, ...), so a skipped
         chunk is reported with the same reason.
         """
-        _, _, size, crc, n = _CHUNK.unpack_from(body, 0)
+        start_ns, end_ns, size, crc, n = _CHUNK.unpack_from(body, 0)
         compression = str(body[32:32 + n], "utf-8")
         (length,) = _U64.unpack_from(body, 32 + n)
         start = 40 + n
@@ -154,7 +154,6 @@ class _Chunks:
         if crc != 0:
             actual = zlib.crc32(data)
             if actual != crc:
-                start_ns, end_ns = _TIMES.unpack_from(body)
                 chunk = Chunk(compression=compression, data=b"", message_end_time=end_ns,
                               message_start_time=start_ns, uncompressed_crc=crc,
                               uncompressed_size=size)
@@ -212,9 +211,14 @@ def _parse_records(data: bytes | memoryview) -> _Parsed:
     return out
 
 
-def _call(callback: OnMessage, seq: int, log_time: int, data: memoryview | bytes) -> None:
+def _guarded(fn: Callable, *args) -> None:
+    """``fn(*args)``, any exception wrapped as :class:`_CallbackError`.
+
+    Used around :func:`scan`'s ``deliver`` / ``register``, which raise only through the
+    callbacks: one ``try`` per chunk or record, not per message.
+    """
     try:
-        callback(seq, log_time, data)
+        fn(*args)
     except Exception as err:
         raise _CallbackError from err
 
@@ -250,7 +254,7 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
             targets.append(target)
         for log_time, data in pending.pop(rec.id, []):
             if target[0] is not None:
-                _call(target[0], seq, log_time, data)
+                target[0](seq, log_time, data)
                 target[1] += 1
             seq += 1
 
@@ -266,7 +270,7 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
                 pending.setdefault(channel_id, []).append((log_time, bytes(data[start:stop])))
                 continue
             if target[0] is not None:
-                _call(target[0], seq, log_time, data[start:stop])
+                target[0](seq, log_time, data[start:stop])
                 target[1] += 1
             seq += 1
 
@@ -305,7 +309,7 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
                         "start_ns": times[0], "end_ns": times[1],
                     })
                     continue
-                deliver(records, data)
+                _guarded(deliver, records, data)
                 if pos - released >= _RELEASE_BYTES:  # keep RSS flat on long sessions
                     upto = pos - pos % mmap.PAGESIZE
                     mapped.madvise(mmap.MADV_DONTNEED, released, upto - released)
@@ -314,7 +318,7 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
                 if length < _MSG_FIXED:
                     raise McapError(f"message record of {length} bytes")
                 channel_id, log_time = _MSG.unpack_from(body, 0)
-                deliver([(channel_id, log_time, _MSG_FIXED, length)], body)
+                _guarded(deliver, [(channel_id, log_time, _MSG_FIXED, length)], body)
             elif op == _METADATA:
                 rec = Metadata.read(_stream(body))
                 metadata[rec.name] = dict(rec.metadata)
@@ -324,7 +328,8 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
                     raise McapError("no MCAP magic after the footer")
                 break
             else:
-                register((Channel if op == _CHANNEL else Schema).read(_stream(body)))
+                rec = (Channel if op == _CHANNEL else Schema).read(_stream(body))
+                _guarded(register, rec)
     except _CallbackError as failed:
         raise failed.__cause__ from None
     except (McapError, EOFError, struct.error, ValueError):

@@ -75,10 +75,14 @@ def clock_epochs(streams: dict[str, Stream], max_gap_ns: int) -> list[int]:
 
 
 def _epoch(s: Stream, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-    """Samples of ``s`` written in file positions [lo, hi), sorted by stamp."""
-    m = (s.seq >= lo) & (s.seq < hi)
-    order = np.argsort(s.t_ns[m], kind="stable")
-    return s.t_ns[m][order], s.values[m][order]
+    """Samples of ``s`` written in file positions [lo, hi), sorted by stamp.
+
+    Depth values (the frames) are not copied: the epoch needs only their stamps, and
+    :func:`_global_index` maps matched stamps back to frames of the whole stream.
+    """
+    idx = np.flatnonzero((s.seq >= lo) & (s.seq < hi))
+    idx = idx[np.argsort(s.t_ns[idx], kind="stable")]
+    return s.t_ns[idx], (s.values[idx] if s.name != "depth" else np.zeros((idx.size, 0)))
 
 
 def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
