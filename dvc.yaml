@@ -100,15 +100,52 @@ stages:
       - ${folds.norm_dir}
       - ${vae.latents_dir}/${item.protocol}
       - src/hapticguide/train.py
+      - src/hapticguide/stacked_training.py
       - src/hapticguide/models/gru.py
+      - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/baselines.py
       - src/hapticguide/predictions.py
       - src/hapticguide/tracking.py
+      - src/hapticguide/windows.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/config.py
     params:
       - train
+      - ingest.tick_hz
     outs:
       - ${train.models_dir}/${item.protocol}-${item.modality}
       - ${train.predictions_dir}/${item.protocol}/${item.modality}
+  ridge:
+    matrix:
+      protocol: [seen, unseen]
+    cmd: python stages/ridge.py ${item.protocol}
+    deps:
+      - stages/ridge.py
+      - ${windows.out_dir}
+      - ${folds.out}
+      - ${folds.norm_dir}
+      - ${vae.latents_dir}/${item.protocol}
+      - src/hapticguide/ridge.py
+      - src/hapticguide/train.py
+      - src/hapticguide/baselines.py
+      - src/hapticguide/baseline_stage.py
+      - src/hapticguide/predictions.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/windows.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/config.py
+    params:
+      - ridge
+      - train.modalities
+    outs:
+      - ${train.predictions_dir}/${item.protocol}/ridge_R
+      - ${train.predictions_dir}/${item.protocol}/ridge_RH
+      - ${train.predictions_dir}/${item.protocol}/ridge_RD
+      - ${train.predictions_dir}/${item.protocol}/ridge_RHD
   baselines:
     matrix:
       protocol: [seen, unseen]
@@ -160,7 +197,7 @@ plots:
       template: linear
       x: step
       y:
-        reports/plots/horizon_seen_DE_m.csv: [Baseline, R, R+H, R+D, R+H+D, const_velocity, const_relative]
+        reports/plots/horizon_seen_DE_m.csv: [Baseline, R, R+H, R+D, R+H+D, ridge_R, ridge_R+H, ridge_R+D, ridge_R+H+D, const_velocity, const_relative]
       title: "seen: displacement error per prediction step [m]"
       x_label: prediction step (250 ms)
       y_label: DE [m]
@@ -168,7 +205,7 @@ plots:
       template: linear
       x: step
       y:
-        reports/plots/horizon_seen_AE_deg.csv: [Baseline, R, R+H, R+D, R+H+D, const_velocity, const_relative]
+        reports/plots/horizon_seen_AE_deg.csv: [Baseline, R, R+H, R+D, R+H+D, ridge_R, ridge_R+H, ridge_R+D, ridge_R+H+D, const_velocity, const_relative]
       title: "seen: angle error per prediction step [deg]"
       x_label: prediction step (250 ms)
       y_label: AE [deg]
@@ -176,7 +213,7 @@ plots:
       template: linear
       x: step
       y:
-        reports/plots/horizon_unseen_DE_m.csv: [Baseline, R, R+H, R+D, R+H+D, const_velocity, const_relative]
+        reports/plots/horizon_unseen_DE_m.csv: [Baseline, R, R+H, R+D, R+H+D, ridge_R, ridge_R+H, ridge_R+D, ridge_R+H+D, const_velocity, const_relative]
       title: "unseen: displacement error per prediction step [m]"
       x_label: prediction step (250 ms)
       y_label: DE [m]
@@ -184,7 +221,7 @@ plots:
       template: linear
       x: step
       y:
-        reports/plots/horizon_unseen_AE_deg.csv: [Baseline, R, R+H, R+D, R+H+D, const_velocity, const_relative]
+        reports/plots/horizon_unseen_AE_deg.csv: [Baseline, R, R+H, R+D, R+H+D, ridge_R, ridge_R+H, ridge_R+D, ridge_R+H+D, const_velocity, const_relative]
       title: "unseen: angle error per prediction step [deg]"
       x_label: prediction step (250 ms)
       y_label: AE [deg]

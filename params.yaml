@@ -120,20 +120,28 @@ vae:                              # depth VAE, one per fold, training-session fr
 
 train:                            # the paper's residual two-layer GRU
   modalities: [R, RH, RD, RHD]    # variants: R, R+H, R+D, R+H+D
-  epochs: 15                      # paper: 500 (checkpoint chosen on validation sessions)
-  batch_size: 128                 # not stated in the paper
-  lr: 0.001                       # paper: Adam 1e-3
+  max_epochs: 500                 # paper: 500 (ours: the checkpoint is the best validation epoch)
+  patience: 8                     # ours: stop after this many epochs without a better val loss
+  batch_size: 32                  # not in the paper. Measured on seen R (5 folds): 32 reaches
+                                  #   the lowest val loss in the least time (89 s; 64: 95 s,
+                                  #   128: 124 s, each with its best lr): more, smaller steps
+  lr: 0.003                       # paper: Adam 1e-3 (ours 3e-3: converges in fewer epochs)
+  lr_factor: 0.5                  # ours: lr x factor after more than lr_patience epochs
+  lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)
   hidden: 64                      # paper: 64 for both GRU cells
-  grad_clip: 5.0                  # paper: gradient-norm clip 5
-  seed: 1
+  grad_clip: 5.0                  # paper: gradient-norm clip 5, per model
+  seeds: 1                        # a count (seeds 1..N) or a list; one model per fold and seed
   device: auto                    # auto: CUDA when present, else CPU
-  threads: 1                      # CPU threads: the GRU's small ops run slower on two
+  threads: 2                      # CPU threads: the stacked GRU's batched products use both
   models_dir: models/gru
   predictions_dir: data/predictions
 
 baselines:
   methods: [delayed_robot, const_velocity, const_relative]
   max_delay_steps: 11             # delayed-robot n search range (<= obs - 1 + robot history)
+
+ridge:                            # ours: linear reference on each GRU variant's inputs
+  penalties: [0.001, 0.01, 0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0]  # chosen on val sessions
 
 calibration:
   max_delay_steps: 16             # search range of the delayed-robot baseline's n

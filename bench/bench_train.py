@@ -3,30 +3,29 @@
 Usage: ``python bench/bench_train.py [--out bench/results/train.json]``
 
 Figures (written to the results file), all measured in the same run:
-* training throughput (windows/s, batch ``train.batch_size``, ``train.threads`` threads) of
-  the model as trained (:class:`ResidualGRU`: two ``nn.GRUCell`` stepped in Python), next
-  to two alternatives measured as candidates: a fused ``nn.GRU`` encoder and the
-  TorchScript-compiled model; the loss curves of all three over the same batches, from
-  the same initial weights, must agree within float tolerance;
-* achieved GFLOP/s of training (analytic FLOPs of the GRU) next to a 1024^3 matmul;
-* the op floor: a training batch reduced to its matrix products and its gate math, timed
-  alone, which bounds what any PyTorch-op implementation of the same math can reach;
+* training throughput of the **stacked engine** the train stage uses
+  (:mod:`hapticguide.stacked_training`: ``M`` models as one network, batch
+  ``train.batch_size`` each, ``train.threads`` threads) in model-windows/s, for the stack
+  sizes of the default profile (folds x seeds of each protocol), next to the **eager
+  reference** (one ``ResidualGRU``, ``nn.GRUCell`` stepped in Python, ``torch.optim.Adam``,
+  ``clip_grad_norm_``, batch 128, the same threads);
+* achieved GFLOP/s of both (analytic FLOPs of the GRU) next to a 1024^3 sgemm on the same
+  threads;
 * inference latency for one window (8 observed, 12 predicted), batch 1, one thread:
   median and p99, eager, TorchScript, and the compiled kernel the Predictor serves with;
-* per-stage start-up cost (import torch + mlflow, open the store) against one fold's
-  training, the measurement behind running folds inside one stage;
-* projected wall time of the paper-scale profile (500 epochs, 6 x 150 sessions).
-Targets (issue 4): >= 3x the eager reference, median inference <= 200 us.
+* per-stage start-up cost (import torch + mlflow, open the store);
+* projected GRU training time of the paper-scale profile (44 k training windows per fold,
+  11 folds x 4 variants, the 500-epoch cap) with the stacked engine.
+Targets: stacked >= 3x the reference's model-windows/s and >= 40 % of the sgemm GFLOP/s;
+paper projection <= 12 h; median inference <= 200 us.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -36,34 +35,9 @@ from torch import nn
 from hapticguide.config import load_params
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.gru_kernel import GRUKernel
+from hapticguide.stacked_training import Job, ModelData, Settings, Stack
 
 OBS, PRED, N_ROBOT, N_STATE, HIDDEN = 8, 12, 5, 3, 64
-PAPER_WINDOWS = 55_599  # paper §IV-A
-
-
-class FusedEncoderGRU(nn.Module):
-    """Candidate: the same equations with a fused 2-layer ``nn.GRU`` (weights copied)."""
-
-    def __init__(self, ref: ResidualGRU):
-        super().__init__()
-        self.gru = nn.GRU(N_ROBOT + N_STATE, HIDDEN, num_layers=2, batch_first=True)
-        self.head = nn.Linear(HIDDEN, N_STATE)
-        with torch.no_grad():
-            for cell, k in ((ref.cell1, 0), (ref.cell2, 1)):
-                for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
-                    getattr(self.gru, f"{name}_l{k}").copy_(getattr(cell, name))
-            self.head.load_state_dict(ref.head.state_dict())
-
-    def forward(self, robot: torch.Tensor, state_obs: torch.Tensor, pred: int) -> torch.Tensor:
-        obs = state_obs.shape[1]
-        seq, h = self.gru(torch.cat([robot[:, :obs], state_obs], dim=-1))
-        y = self.head(seq[:, -1]) + state_obs[:, -1]
-        outs = [y]
-        for t in range(obs, obs + pred - 1):
-            step, h = self.gru(torch.cat([robot[:, t], y], dim=-1).unsqueeze(1), h)
-            y = self.head(step[:, 0]) + y
-            outs.append(y)
-        return torch.stack(outs, dim=1)
 
 
 def flops_per_window() -> float:
@@ -123,59 +97,25 @@ def inference_latency(model: ResidualGRU) -> dict:
                     lambda: kernel(robot_np, state_np, PRED))}
 
 
-def op_floor_s(batch: int, reps: int = 20) -> dict[str, float]:
-    """Seconds per training batch of the unavoidable PyTorch ops of the same math, alone.
+def stacked_windows_per_s(m: int, batch: int, steps: int) -> float:
+    """Model-windows/s of ``m`` stacked models training on random data (warm, timed)."""
+    rng = np.random.default_rng(0)
 
-    ``gemm``: per recurrent step the model has 5 linear maps (two per GRU cell, the head);
-    training needs 3 products for each (forward, input gradient, weight gradient): 285
-    ``torch.mm`` calls per batch at their real shapes. ``gates``: the elementwise gate math
-    of both cells written with the fewest ops PyTorch offers (forward: add, sigmoid,
-    addcmul, tanh, lerp; a hand-derived backward: 12 more), 19 steps. Any implementation
-    that issues PyTorch ops per step (eager, TorchScript, a hand-written backward) needs at
-    least ``gemm + gates``; only a fused custom kernel could go below it.
-    """
-    g = 3 * HIDDEN
-    shapes = [(N_ROBOT + N_STATE, g), (HIDDEN, g), (HIDDEN, g), (HIDDEN, g), (HIDDEN, N_STATE)]
-    ops = []
-    for fan_in, fan_out in shapes:
-        x, w, dy = torch.randn(batch, fan_in), torch.randn(fan_out, fan_in), \
-            torch.randn(batch, fan_out)
-        ops += [(x, w.t()), (dy, w), (dy.t(), x)]  # y = x W^T, dx = dy W, dW = dy^T x
-    outs = [torch.empty(a.shape[0], b.shape[1]) for a, b in ops]
-    gi, gh, h, dh = (torch.randn(batch, g), torch.randn(batch, g),
-                     torch.randn(batch, HIDDEN), torch.randn(batch, HIDDEN))
-    steps = OBS + PRED - 1
+    def data(n: int) -> ModelData:
+        return ModelData(rng.uniform(-1, 1, (n, OBS + PRED, N_ROBOT)).astype(np.float32),
+                         rng.uniform(-1, 1, (n, OBS, N_STATE)).astype(np.float32),
+                         rng.uniform(-1, 1, (n, PRED, N_STATE)).astype(np.float32))
 
-    def gemms() -> None:
-        for _ in range(steps):
-            for (a, b), o in zip(ops, outs, strict=True):
-                torch.mm(a, b, out=o)
-
-    def gates() -> None:
-        hid = HIDDEN
-        for _ in range(2 * steps):
-            rz = torch.sigmoid(gi[:, : 2 * hid] + gh[:, : 2 * hid])
-            r, z = rz[:, :hid], rz[:, hid:]
-            n = torch.tanh(torch.addcmul(gi[:, 2 * hid:], r, gh[:, 2 * hid:]))
-            torch.lerp(n, h, z)
-            dn = dh * (1 - z)
-            dz = dh * (h - n)
-            dn_pre = dn * (1 - n * n)
-            dr = dn_pre * gh[:, 2 * hid:]
-            d_gh_n = dn_pre * r
-            drz = torch.cat([dr, dz], dim=1) * rz * (1 - rz)
-            torch.cat([drz, dn_pre], dim=1)
-            torch.cat([drz, d_gh_n], dim=1)
-            dh * z
-
-    out = {}
-    for name, fn in (("gemm", gemms), ("gates", gates)):
-        fn()
-        t = time.perf_counter()
-        for _ in range(reps):
-            fn()
-        out[name] = (time.perf_counter() - t) / reps
-    return out
+    jobs = [Job(i, data(batch), data(batch)) for i in range(m)]
+    stack = Stack(jobs, Settings(HIDDEN, 1e-3, batch, 5.0, 1, 1), torch.device("cpu"))
+    rows = [np.arange(batch)] * m
+    active = torch.ones(m, dtype=torch.bool)
+    for _ in range(3):
+        stack.step(stack.train.batch(rows, batch), active)
+    t = time.perf_counter()
+    for _ in range(steps):
+        stack.step(stack.train.batch(rows, batch), active)
+    return m * batch * steps / (time.perf_counter() - t)
 
 
 def startup_s() -> float:
@@ -193,81 +133,57 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=60)
     ap.add_argument("--out", default="bench/results/train.json")
     args = ap.parse_args()
-    tp = load_params(args.params).train
+    params = load_params(args.params)
+    tp = params.train
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
-    batches = [(torch.randn(tp.batch_size, OBS + PRED, N_ROBOT, generator=g),
-                torch.randn(tp.batch_size, OBS, N_STATE, generator=g),
-                torch.randn(tp.batch_size, PRED, N_STATE, generator=g))
+    ref_batch = 128
+    batches = [(torch.randn(ref_batch, OBS + PRED, N_ROBOT, generator=g),
+                torch.randn(ref_batch, OBS, N_STATE, generator=g),
+                torch.randn(ref_batch, PRED, N_STATE, generator=g))
                for _ in range(args.batches)]
     torch.set_num_threads(tp.threads)
-    ref = ResidualGRU(N_ROBOT, N_STATE, HIDDEN)
-    init = {k: v.clone() for k, v in ref.state_dict().items()}
-    fused = FusedEncoderGRU(ref)
-    scripted = ResidualGRU(N_ROBOT, N_STATE, HIDDEN)
-    scripted.load_state_dict(init)
-    scripted = torch.jit.script(scripted)
-    results, curves = {}, {}
-    for model in (ref, fused, scripted):
-        train_curve(model, batches[:5], tp.lr, tp.grad_clip)  # warm-up (also for the JIT)
-    for name in ("model_cells", "fused_nn_gru", "torchscript"):
-        fresh = ResidualGRU(N_ROBOT, N_STATE, HIDDEN)
-        fresh.load_state_dict(init)
-        m = {"model_cells": fresh, "fused_nn_gru": FusedEncoderGRU(fresh),
-             "torchscript": torch.jit.script(fresh)}[name]
-        losses, secs = train_curve(m, batches, tp.lr, tp.grad_clip)
-        wps = len(batches) * tp.batch_size / secs
-        curves[name] = losses
-        results[name] = {"windows_per_s": round(wps, 1),
-                         "gflops": round(wps * flops_per_window() / 1e9, 3)}
-    base = results["model_cells"]["windows_per_s"]
-    for name in results:
-        results[name]["speedup_vs_cells"] = round(results[name]["windows_per_s"] / base, 2)
-        results[name]["max_loss_diff"] = float(np.max(np.abs(np.subtract(
-            curves[name], curves["model_cells"]))))
+    train_curve(ResidualGRU(N_ROBOT, N_STATE, HIDDEN), batches[:5], tp.lr, tp.grad_clip)
+    _, secs = train_curve(ResidualGRU(N_ROBOT, N_STATE, HIDDEN), batches, tp.lr, tp.grad_clip)
+    ref = len(batches) * ref_batch / secs
+    seeds = len(tp.seed_list)
+    sizes = sorted({params.folds.seen_folds * seeds, len(params.sim.participants) * seeds,
+                    params.folds.seen_folds, len(params.sim.participants)})
+    stacked = {m: stacked_windows_per_s(m, tp.batch_size, max(5, args.batches // m))
+               for m in sizes}
+    mm = matmul_gflops()
+    fpw = flops_per_window()
+    stage_m = params.folds.seen_folds * seeds
+    training = {
+        "reference_eager_batch128": {"windows_per_s": round(ref, 1),
+                                     "gflops": round(ref * fpw / 1e9, 2)},
+        "stacked": {str(m): {"model_windows_per_s": round(w, 1),
+                             "gflops": round(w * fpw / 1e9, 2),
+                             "speedup_vs_reference": round(w / ref, 2),
+                             "share_of_sgemm": round(w * fpw / 1e9 / mm, 3)}
+                    for m, w in stacked.items()},
+    }
     torch.set_num_threads(1)
     eager = ResidualGRU(N_ROBOT, N_STATE, HIDDEN).eval()
     latency = inference_latency(eager)
     torch.set_num_threads(tp.threads)
-    floor = op_floor_s(tp.batch_size)
-    torch.set_num_threads(1)
-    mm = matmul_gflops()
     start = startup_s()
-    params = load_params(args.params)
-    our_windows = None
-    manifest = Path(params.windows.out_dir) / "manifest.json"
-    if manifest.is_file():
-        our_windows = json.loads(manifest.read_text())["total_windows"]
-    train_share = 0.8 * 0.85  # training sessions of a fold (k-fold share x (1 - val share))
-    fold_runs = (params.folds.seen_folds + len(params.sim.participants)) * len(
-        tp.modalities)
-    paper_s = fold_runs * 500 * PAPER_WINDOWS * train_share / base
+    # paper scale: per variant one stack of 5 (seen) and one of 6 (unseen) folds x seeds
+    paper_windows = 44_000
+    per_variant_s = sum(m * paper_windows * 500 / stacked_windows_per_s(m, tp.batch_size, 5)
+                        for m in (params.folds.seen_folds, len(params.sim.participants)))
     figures = {
-        "threads": tp.threads, "batch_size": tp.batch_size, "batches": len(batches),
-        "training": results, "target_speedup": 3.0,
-        "op_floor": {
-            "gemm_ms_per_batch": round(floor["gemm"] * 1e3, 2),
-            "gates_ms_per_batch": round(floor["gates"] * 1e3, 2),
-            "reference_ms_per_batch": round(tp.batch_size / base * 1e3, 2),
-            "gemm_gflops": round(flops_per_window() * tp.batch_size / floor["gemm"] / 1e9, 1),
-            "max_speedup_gemm_only": round(tp.batch_size / base / floor["gemm"], 2),
-            "max_speedup_pytorch_ops": round(
-                tp.batch_size / base / (floor["gemm"] + floor["gates"]), 2),
-            "what": "the matrix products (285 torch.mm) and the gate math (fewest ops, "
-                    "forward and hand-derived backward) of one batch, timed alone: a lower "
-                    "bound on the batch time of any implementation built from PyTorch ops "
-                    "(loss, Adam and clipping not even counted)"},
-        "matmul_1024_gflops": round(mm, 1), "flops_per_window_train": flops_per_window(),
+        "threads": tp.threads, "batch_size": tp.batch_size, "reference_batch_size": ref_batch,
+        "training": training, "stage_stack_size_seen": stage_m,
+        "targets": {"speedup": 3.0, "share_of_sgemm": 0.4, "paper_projection_h": 12},
+        "sgemm_1024_gflops_same_threads": round(mm, 1), "flops_per_window_train": fpw,
         "inference_batch1_one_thread": latency, "target_median_us": 200,
         "stage_startup_s": round(start, 2),
-        "one_fold_default_profile_s": (round(params.train.epochs * our_windows * train_share
-                                             / base, 1) if our_windows else None),
         "paper_profile_projection": {
-            "fold_runs": fold_runs, "epochs": 500, "windows": PAPER_WINDOWS,
-            "gru_training_hours": round(paper_s / 3600, 1),
-            "dominated_by": "GRU training: the 19-step recurrence's matrix products (about "
-                            "a third of a batch, see op_floor) and its per-step gate math "
-                            "and autograd bookkeeping"},
+            "stacks": "per variant: seen (5 folds) and unseen (6 folds), one seed",
+            "train_windows_per_fold": paper_windows, "epochs_cap": 500, "variants": 4,
+            "gru_training_hours": round(4 * per_variant_s / 3600, 1),
+            "note": "at the 500-epoch cap; early stopping ends most models sooner"},
     }
     write_results(figures, args.out)
 

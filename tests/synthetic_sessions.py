@@ -106,7 +106,8 @@ def build_dataset(real_params: Params, root: Path) -> Params:
     write_folds(folds, fp.out)
     write_normalizers(fp, folds, load_windows(wp.out_dir))
     tp = real_params.train.model_copy(update={
-        "epochs": EPOCHS, "hidden": HIDDEN, "batch_size": 32, "threads": 1, "device": "cpu",
+        "max_epochs": EPOCHS, "patience": EPOCHS, "seeds": 1, "hidden": HIDDEN,
+        "batch_size": 32, "threads": 1, "device": "cpu",
         "models_dir": str(root / "models"), "predictions_dir": str(root / "pred")})
     vp = real_params.vae.model_copy(update={"latents_dir": str(root / "latents"),
                                             "models_dir": str(root / "vae")})

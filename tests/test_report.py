@@ -228,7 +228,8 @@ def test_metrics_json_layout(world: dict) -> None:
     assert set(metrics) == {"seen", "ablation"}
     assert list(metrics["seen"]) == ["delayed_robot", "R", "RHD"]  # the paper's order
     for entry in metrics["seen"].values():
-        assert set(entry) == {"MDE", "FDE", "MAE", "FAE", "folds", "windows"}
+        assert set(entry) == {"MDE", "FDE", "MAE", "FAE", "folds", "seeds", "windows"}
+        assert entry["seeds"] == 1
         assert all(set(entry[m]) == {"mean", "std"} for m in rp.METRICS)
     abl = metrics["ablation"]["seen"]
     assert set(abl) == {"RHD_vs_R", "R_vs_delayed_robot"}  # RH/RD were not run
@@ -313,6 +314,52 @@ def test_trajectory_windows_are_seeded_and_in_every_method(world: dict) -> None:
     a = rp.choose_windows(evals, 4, seed=0)
     b = rp.choose_windows(evals, 4, seed=0)
     assert a[0] == b[0] and a[2].equals(b[2])
+
+
+def seed_files(world: dict, tmp_path: Path) -> Path:
+    """The world's R predictions as two seeds (noise added to the second), per fold."""
+    dst = tmp_path / "pred"
+    shutil.copytree(world["params"].train.predictions_dir, dst)
+    for k in (0, 1):
+        r = world["written"][("R", k)]
+        prediction_path(dst, "seen", "R", k).unlink()
+        write_predictions(replace(r, seed=1), dst)
+        write_predictions(replace(r, seed=2, pred=r.pred + np.array([0.01, 0.0, 0.0])), dst)
+    return dst
+
+
+def test_seeds_are_averaged_per_window_within_each_fold(world: dict, tmp_path: Path) -> None:
+    dst = seed_files(world, tmp_path)
+    evals = rp.evaluate_predictions(dst)["seen"]
+    for k in (0, 1):
+        ev = evals["R"][k]
+        seeds = [rp.evaluate_file(prediction_path(dst, "seen", "R", k, s)) for s in (1, 2)]
+        assert ev.seeds == 2
+        np.testing.assert_allclose(ev.de, (seeds[0].de + seeds[1].de) / 2)
+        assert ev.metrics["MDE"] == pytest.approx(np.mean([e.metrics["MDE"] for e in seeds]))
+        assert ev.metrics["MDE"] > seeds[0].metrics["MDE"]  # the noisy seed counts
+    agg = rp.aggregate({"seen": evals})["seen"]
+    assert agg["R"]["seeds"] == 2 and agg["R"]["folds"] == 2
+    assert agg["delayed_robot"]["seeds"] == 1
+
+
+def test_a_seed_missing_for_one_fold_stops_the_report(world: dict, tmp_path: Path) -> None:
+    dst = seed_files(world, tmp_path)
+    prediction_path(dst, "seen", "R", 1, 2).unlink()
+    with pytest.raises(ValueError, match=r"seen R: folds have different numbers of seed"):
+        rp.evaluate_predictions(dst)
+
+
+def test_seeds_that_scored_different_windows_stop_the_report(world: dict,
+                                                             tmp_path: Path) -> None:
+    dst = seed_files(world, tmp_path)
+    r = read_predictions(prediction_path(dst, "seen", "R", 0, 2))
+    keep = slice(1, None)
+    write_predictions(replace(r, participant=r.participant[keep], session=r.session[keep],
+                              start_t_ns=r.start_t_ns[keep], t_ns=r.t_ns[keep],
+                              pred=r.pred[keep], true=r.true[keep]), dst)
+    with pytest.raises(ValueError, match=r"seen R fold 0: .*score different windows"):
+        rp.evaluate_predictions(dst)
 
 
 def test_pairing_matches_windows_by_key_not_by_row(world: dict, tmp_path: Path) -> None:

@@ -104,10 +104,6 @@ def runs(filter_string: str):
                               filter_string=filter_string, output_format="list")
 
 
-def parent(protocol: str, modality: str) -> str:
-    return tracking.parent_run("gru", protocol, train.DISPLAY[modality], "test")
-
-
 def ids(wa) -> set[str]:
     return set(wa.session_id.tolist())
 
@@ -245,52 +241,65 @@ def test_haptic_normalizer_is_fitted_on_real_haptic_values_only(dataset: Params)
         assert norm.min["H"][0] >= real.min() - 1e-12, fold["name"]
 
 
-# --- one fold end to end -----------------------------------------------------------------
+# --- the stage end to end --------------------------------------------------------------
 
 
-def test_train_fold_end_to_end(params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture
+def spy_jobs(monkeypatch: pytest.MonkeyPatch) -> list:
+    """The jobs the stage hands to the stacked trainer (then trained for real)."""
+    seen: list = []
+    real = train.train_stack
+
+    def spy(jobs, *args, **kwargs):
+        seen.extend(jobs)
+        return real(jobs, *args, **kwargs)
+
+    monkeypatch.setattr(train, "train_stack", spy)
+    return seen
+
+
+def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     from mlflow.tracking import MlflowClient
 
     wa, folds = load(params)
+    out = train.run_train_stage(params, "unseen", "RH", progress=False)
+    fold_list = folds["protocols"]["unseen"]
+    assert set(out) == {(f["fold"], 1) for f in fold_list}
+    assert len(spy_jobs) == len(fold_list)  # one model per (fold, seed), one stack
+    for job, fold in zip(spy_jobs, fold_list, strict=True):
+        k = fold["fold"]
+        assert job.seed == train.model_seed(1, k)
+        # the test sessions never reach training or model selection
+        assert ids(job.train.windows) <= set(fold["train"])
+        assert ids(job.val.windows) <= set(fold["val"])
+        assert not (ids(job.train.windows) | ids(job.val.windows)) & set(fold["test"])
+        assert len(job.train.target) == int(
+            (wa.in_sessions(fold["train"]) & wa.has_haptic).sum())
+        assert not np.isnan(job.train.state).any()
+
     fold = get_fold(folds, "unseen", 0)
-    seen: dict[str, train.FoldData] = {}
-    real_train_model = train.train_model
-
-    def spy(d_train, d_val, *args, **kwargs):
-        seen["train"], seen["val"] = d_train, d_val
-        return real_train_model(d_train, d_val, *args, **kwargs)
-
-    monkeypatch.setattr(train, "train_model", spy)
-    pid = parent("unseen", "RH")
-    out = train.train_fold(params, "unseen", "RH", fold, wa, pid, "train@unseen-RH")
-
-    # the test sessions never reach training or model selection
-    assert ids(seen["train"].windows) <= set(fold["train"])
-    assert ids(seen["val"].windows) <= set(fold["val"])
-    assert not (ids(seen["train"].windows) | ids(seen["val"].windows)) & set(fold["test"])
-    assert len(seen["train"].target) == int((wa.in_sessions(fold["train"]) & wa.has_haptic).sum())
-    assert not np.isnan(seen["train"].state).any()
-
     # prediction file: the fold's evaluation windows, metrics as logged
-    p = read_predictions(prediction_path(params.train.predictions_dir, "unseen", "RH", 0))
+    p = read_predictions(prediction_path(params.train.predictions_dir, "unseen", "RH", 0, 1))
     test = wa.select(evaluation_windows(wa, fold))
-    assert (p.protocol, p.fold, p.method) == ("unseen", 0, "RH")
+    assert (p.protocol, p.fold, p.method, p.seed) == ("unseen", 0, "RH", 1)
     assert len(p.start_t_ns) == len(test) > 0
     np.testing.assert_array_equal(p.start_t_ns, test.start_t_ns)
     np.testing.assert_array_equal(p.t_ns, test.t_ns[:, OBS:])
     np.testing.assert_array_equal(p.true, test.human_world[:, OBS:])
     metrics = summarize(p.pred, p.true)
-    (run,) = runs("tags.role = 'fold'")
-    assert run.info.status == "FINISHED"
-    assert run.info.run_id != pid and run.data.tags["mlflow.parentRunId"] == pid
+    (run,) = runs("tags.role = 'fold' and tags.fold = '0'")
+    pid = run.data.tags["mlflow.parentRunId"]
+    (par,) = runs("tags.role = 'parent'")
+    assert par.info.run_id == pid
     for key, v in metrics.items():
         assert run.data.metrics[f"test_{key}"] == pytest.approx(v, rel=1e-12, abs=0)
-        assert out[key] == v
+        assert out[(0, 1)][key] == v
     tags = run.data.tags
-    assert (tags["protocol"], tags["modality"], tags["fold"], tags["stage"]) == \
-        ("unseen", "R+H", "0", "train@unseen-RH")
+    assert (tags["protocol"], tags["modality"], tags["fold"], tags["seed"], tags["stage"]) == \
+        ("unseen", "R+H", "0", "1", "train@unseen-RH")
     assert tags["git_commit"] == tracking.git_commit()
-    assert run.data.params["train_windows"] == str(len(seen["train"].target))
+    assert tags["stopped_by"] == out[(0, 1)]["stopped_by"] == "max_epochs"
+    assert run.data.params["train_windows"] == str(len(spy_jobs[0].train.target))
     assert run.data.params["test_windows"] == str(len(test))
 
     # one train/val loss per epoch; the kept epoch is the best validation epoch
@@ -299,13 +308,15 @@ def test_train_fold_end_to_end(params: Params, monkeypatch: pytest.MonkeyPatch) 
     for h in hist.values():
         assert sorted(x.step for x in h) == list(range(EPOCHS))
     val = [x.value for x in sorted(hist["val_loss"], key=lambda x: x.step)]
-    assert out["best_epoch"] == int(np.argmin(val))
+    assert out[(0, 1)]["best_epoch"] == int(np.argmin(val))
     assert run.data.metrics["best_val_loss"] == pytest.approx(min(val))
+    assert run.data.metrics["stop_epoch"] == EPOCHS - 1
 
     # the checkpoint opens without unpickling code and reproduces the predictions exactly
-    path = train.checkpoint_path(params, "unseen", "RH", 0)
+    path = train.checkpoint_path(params, "unseen", "RH", 0, 1)
     raw = torch.load(path, weights_only=True)
     assert set(raw) == {"state_dict", "config", "normalizer", "info"}
+    assert raw["info"]["seed"] == 1 and raw["info"]["best_epoch"] == out[(0, 1)]["best_epoch"]
     model, cfg, norm = train.load_checkpoint(path)
     assert (cfg["n_robot"], cfg["n_state"], cfg["hidden"]) == (5, 5, HIDDEN)
     assert (cfg["obs_steps"], cfg["pred_steps"], cfg["groups"]) == (OBS, PRED, ["P", "H"])
@@ -317,60 +328,50 @@ def test_train_fold_end_to_end(params: Params, monkeypatch: pytest.MonkeyPatch) 
     # the logged MLflow model carries the checkpoint: its URI loads a Predictor
     served = Predictor.load(f"runs:/{run.info.run_id}/model")
     assert served.config == cfg and served.norm.to_dict() == norm.to_dict()
-    assert train.evaluate_loss(model, seen["val"], torch.device("cpu")) == \
-        pytest.approx(min(val), rel=1e-6)
 
 
-def test_train_model_keeps_the_best_validation_epoch(
-        params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
-    wa, folds = load(params)
-    fold = get_fold(folds, "seen", 0)
-    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", 0))
-    d_train = train.fold_inputs(wa.select(wa.in_sessions(fold["train"])), "R", norm, None)
-    d_val = train.fold_inputs(wa.select(wa.in_sessions(fold["val"])), "R", norm, None)
-    scripted, states = iter([3.0, 1.0, 2.0]), []
-
-    def fake_loss(model, d, dev, batch=1024):
-        states.append({k: v.clone() for k, v in model.state_dict().items()})
-        return next(scripted)
-
-    monkeypatch.setattr(train, "evaluate_loss", fake_loss)
-    p = params.model_copy(update={"train": params.train.model_copy(update={"epochs": 3})})
-    model, info = train.train_model(d_train, d_val, p, 5, torch.device("cpu"))
-    assert info == {"best_epoch": 1, "best_val_loss": 1.0}
-    kept = model.state_dict()
-    assert all(torch.equal(kept[k], states[1][k]) for k in kept)
-    assert not all(torch.equal(kept[k], states[2][k]) for k in kept)
+def test_every_seed_of_every_fold_is_trained_and_written(
+        params: Params, no_model_logging: None, spy_jobs: list) -> None:
+    p = params.model_copy(update={"train": params.train.model_copy(update={"seeds": [4, 9]})})
+    out = train.run_train_stage(p, "seen", "R", progress=False)
+    assert set(out) == {(k, s) for k in (0, 1) for s in (4, 9)}
+    assert sorted(j.seed for j in spy_jobs) == sorted(
+        train.model_seed(s, k) for k in (0, 1) for s in (4, 9))
+    for k in (0, 1):
+        a, b = (read_predictions(prediction_path(p.train.predictions_dir, "seen", "R", k, s))
+                for s in (4, 9))
+        np.testing.assert_array_equal(a.start_t_ns, b.start_t_ns)
+        assert not np.array_equal(a.pred, b.pred)  # different seeds, different models
+        assert train.checkpoint_path(p, "seen", "R", k, 9).is_file()
+    (par,) = runs("tags.role = 'parent'")
+    assert par.data.metrics["folds"] == 2
+    assert par.data.metrics["test_MDE_mean"] == pytest.approx(np.mean(
+        [np.mean([out[(k, s)]["MDE"] for s in (4, 9)]) for k in (0, 1)]))
 
 
 def test_same_seed_same_metrics(params: Params, no_model_logging: None,
                                 tmp_path: Path) -> None:
-    wa, folds = load(params)
-    fold = get_fold(folds, "seen", 1)
-    pid = parent("seen", "R")
-    first = train.train_fold(params, "seen", "R", fold, wa, pid, "s")
-    again = train.train_fold(params, "seen", "R", fold, wa, pid, "s")
+    first = train.run_train_stage(params, "seen", "R", progress=False)
+    again = train.run_train_stage(params, "seen", "R", progress=False)
     assert again == first
     other = params.model_copy(update={"train": params.train.model_copy(update={
-        "seed": params.train.seed + 1, "predictions_dir": str(tmp_path / "other")})})
-    assert train.train_fold(other, "seen", "R", fold, wa, pid, "s")["MDE"] != first["MDE"]
+        "seeds": [2], "predictions_dir": str(tmp_path / "other"),
+        "models_dir": str(tmp_path / "other_models")})})
+    out = train.run_train_stage(other, "seen", "R", progress=False)
+    assert out[(1, 2)]["MDE"] != first[(1, 1)]["MDE"]
 
 
-def test_failed_training_marks_the_run_failed_and_reraises(
+def test_failed_model_marks_its_run_failed_and_reraises(
         params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
-    wa, folds = load(params)
-    fold = get_fold(folds, "unseen", 1)
-
     def boom(*args, **kwargs):
-        raise RuntimeError("diverged")
+        raise RuntimeError("disk full")
 
-    monkeypatch.setattr(train, "train_model", boom)
-    with pytest.raises(RuntimeError, match="diverged"):
-        train.train_fold(params, "unseen", "R", fold, wa, parent("unseen", "R"), "s")
+    monkeypatch.setattr(train, "write_predictions", boom)
+    with pytest.raises(RuntimeError, match="disk full"):
+        train.run_train_stage(params, "unseen", "R", progress=False)
     (run,) = runs("tags.role = 'fold'")
     assert run.info.status == "FAILED"
-    assert not prediction_path(params.train.predictions_dir, "unseen", "R", 1).exists()
-    assert not train.checkpoint_path(params, "unseen", "R", 1).exists()
+    assert not train.checkpoint_path(params, "unseen", "R", 0, 1).exists()
     import mlflow
 
     assert mlflow.active_run() is None
@@ -402,7 +403,7 @@ def write_latents(params: Params, protocol: str, k: int, fold: dict, wa,
 
 
 def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
-        params: Params, no_model_logging: None, monkeypatch: pytest.MonkeyPatch) -> None:
+        params: Params, no_model_logging: None, spy_jobs: list) -> None:
     wa, folds = load(params)
     fold = get_fold(folds, "unseen", 0)
     gap_session = fold["train"][0]
@@ -418,20 +419,13 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     assert lost.any() and usable[~wa.in_sessions([gap_session])].all()
     np.testing.assert_array_equal(train.usable(wa, "RHD", lat), usable & wa.has_haptic)
 
-    seen = {}
-    real_train_model = train.train_model
-
-    def spy(d_train, d_val, *args, **kwargs):
-        seen["train"] = d_train
-        return real_train_model(d_train, d_val, *args, **kwargs)
-
-    monkeypatch.setattr(train, "train_model", spy)
-    train.train_fold(params, "unseen", "RHD", fold, wa, parent("unseen", "RHD"), "s")
-    d = seen["train"]
+    write_latents(params, "unseen", 1, get_fold(folds, "unseen", 1), wa, set())
+    train.run_train_stage(params, "unseen", "RHD", progress=False)
+    d = spy_jobs[0].train
     assert d.state.shape[-1] == 3 + 2 + 5
     assert len(d.target) == int((wa.in_sessions(fold["train"]) & usable & wa.has_haptic).sum())
     assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
-    _, cfg, norm = train.load_checkpoint(train.checkpoint_path(params, "unseen", "RHD", 0))
+    _, cfg, norm = train.load_checkpoint(train.checkpoint_path(params, "unseen", "RHD", 0, 1))
     assert cfg["groups"] == ["P", "H", "D"] and cfg["n_state"] == 10
     # val/test latents are offset by 100: a D range fitted on them would show it
     assert norm.is_fitted("D") and float(norm.max["D"].max()) < 50
@@ -452,7 +446,7 @@ def test_stage_rejects_a_modality_not_in_train_modalities(
     def never(*args, **kwargs):
         raise AssertionError("trained")
 
-    monkeypatch.setattr(train, "train_fold", never)
+    monkeypatch.setattr(train, "train_stack", never)
     p = params.model_copy(update={"train": params.train.model_copy(update={"modalities": ["R"]})})
     with pytest.raises(ValueError, match=r"'RH' is not in train\.modalities"):
         train.run_train_stage(p, "seen", "RH", progress=False)
@@ -465,7 +459,7 @@ def test_stage_rejects_a_haptic_variant_on_data_without_haptic(
     def never(*args, **kwargs):
         raise AssertionError("trained")
 
-    monkeypatch.setattr(train, "train_fold", never)
+    monkeypatch.setattr(train, "train_stack", never)
     wp = params.windows.model_copy(update={
         "out_dir": str(Path(params.windows.out_dir).with_name("windows_nohaptic"))})
     p = params.model_copy(update={"windows": wp})
@@ -478,20 +472,22 @@ def test_stage_rejects_a_haptic_variant_on_data_without_haptic(
 def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) -> None:
     first = train.run_train_stage(params, "unseen", "R", progress=False)
     root = Path(params.train.predictions_dir)
-    stale = prediction_path(root, "unseen", "R", 7)  # a fold of an older folds.json
-    stale.write_bytes(prediction_path(root, "unseen", "R", 0).read_bytes())
+    stale = prediction_path(root, "unseen", "R", 7, 1)  # a fold of an older folds.json
+    stale.write_bytes(prediction_path(root, "unseen", "R", 0, 1).read_bytes())
+    old_seed = train.checkpoint_path(params, "unseen", "R", 0, 5)  # a seed no longer trained
+    old_seed.write_bytes(train.checkpoint_path(params, "unseen", "R", 0, 1).read_bytes())
     again = train.run_train_stage(params, "unseen", "R", progress=False)
-    assert set(first) == set(again) == {0, 1}
+    assert set(first) == set(again) == {(0, 1), (1, 1)}
     assert again == first
-    assert not stale.exists()
+    assert not stale.exists() and not old_seed.exists()
     assert sorted(p.name for p in (root / "unseen" / "R").iterdir()) == \
-        ["fold-0.parquet", "fold-1.parquet"]
+        ["fold-0-seed-1.parquet", "fold-1-seed-1.parquet"]
     (par,) = runs("tags.role = 'parent'")
     assert (par.data.tags["kind"], par.data.tags["modality"]) == ("gru", "R")
     children = runs(f"tags.mlflow.parentRunId = '{par.info.run_id}'")
     assert len(children) == 4 and {r.info.status for r in children} == {"FINISHED"}
     assert par.data.metrics["folds"] == 2
     assert par.data.metrics["test_MDE_mean"] == pytest.approx(
-        np.mean([again[k]["MDE"] for k in (0, 1)]))
+        np.mean([again[(k, 1)]["MDE"] for k in (0, 1)]))
     for k in (0, 1):
-        assert train.checkpoint_path(params, "unseen", "R", k).is_file()
+        assert train.checkpoint_path(params, "unseen", "R", k, 1).is_file()

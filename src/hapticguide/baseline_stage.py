@@ -50,7 +50,8 @@ from hapticguide.predictions import (
 )
 from hapticguide.windows import WindowArrays, load_windows, window_arrays
 
-__all__ = ["KIND", "evaluation_windows", "predictions_of", "remove_stale", "run_baselines",
+__all__ = ["KIND", "evaluation_windows", "log_fold", "predictions_of", "remove_stale",
+           "run_baselines",
            "stage_name", "test_windows"]
 
 KIND = "baseline"
@@ -85,7 +86,7 @@ def remove_stale(root: Path | str, protocol: str, methods: Sequence[str],
     return removed
 
 
-def _log_fold(parent: str, method: str, protocol: str, fold: int, stage: str,
+def log_fold(parent: str, method: str, protocol: str, fold: int, stage: str,
               params: dict[str, Any], metrics: dict[str, float],
               curves: dict[str, dict[int, float]]) -> None:
     """One nested MLflow run: params, final metrics (step 0) and curves (step = x)."""
@@ -174,7 +175,7 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
                 run_params.update(n=fitted["n"],
                                   max_delay_steps=params.baselines.max_delay_steps)
                 curves["train_delay_distance_m"] = fitted["curve"]
-            _log_fold(parents[method], method, protocol, k, stage, run_params,
+            log_fold(parents[method], method, protocol, k, stage, run_params,
                       {f"test_{key}": v for key, v in metrics.items()}, curves)
         summary["folds"][k] = info
     summary["removed"] = [str(p) for p in remove_stale(root, protocol, methods, fold_ids)]

@@ -80,6 +80,8 @@ PROTOCOL_STAGES = {
                 "encode all depth frames with each fold's VAE"),
     "baselines": ("hapticguide.baseline_stage", "run_baselines",
                   "baseline predictions for every fold (params: baselines)"),
+    "ridge": ("hapticguide.ridge", "run_ridge_stage",
+              "ridge reference on each GRU variant's inputs, every fold (params: ridge)"),
 }
 
 
@@ -94,10 +96,11 @@ def _train(args: argparse.Namespace) -> int:
     from hapticguide.train import DISPLAY, run_train_stage
 
     results = run_train_stage(load_params(args.params), args.protocol, args.modality)
-    for fold, m in results.items():
-        print(f"{args.protocol} {DISPLAY[args.modality]} fold {fold}: MDE {m['MDE']:.4f} m, "
-              f"FDE {m['FDE']:.4f} m, MAE {m['MAE']:.2f} deg, FAE {m['FAE']:.2f} deg "
-              f"(best epoch {m['best_epoch']})")
+    for (fold, seed), m in results.items():
+        print(f"{args.protocol} {DISPLAY[args.modality]} fold {fold} seed {seed}: "
+              f"MDE {m['MDE']:.4f} m, FDE {m['FDE']:.4f} m, MAE {m['MAE']:.2f} deg, "
+              f"FAE {m['FAE']:.2f} deg (best epoch {m['best_epoch']}, stopped at "
+              f"{m['stop_epoch']} by {m['stopped_by']})")
     return 0
 
 

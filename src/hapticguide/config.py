@@ -11,7 +11,15 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 
 class ParamsError(ValueError):
@@ -199,19 +207,37 @@ Modality = Literal["R", "RH", "RD", "RHD"]
 
 
 class TrainParams(_Strict):
-    """The ``train`` section: the paper's residual GRU, one run per protocol/modality/fold."""
+    """The ``train`` section: the paper's residual GRU, one model per fold and seed."""
 
     modalities: Annotated[list[Modality], Field(min_length=1)]
-    epochs: Annotated[int, Field(ge=1)]
+    max_epochs: Annotated[int, Field(ge=1)]
+    patience: Annotated[int, Field(ge=1)]
     batch_size: Annotated[int, Field(ge=1)]
     lr: Pos
+    lr_factor: Annotated[float, Field(gt=0, le=1)]
+    lr_patience: Annotated[int, Field(ge=0)]
     hidden: Annotated[int, Field(ge=1)]
     grad_clip: Pos
-    seed: int
+    seeds: Annotated[int, Field(ge=1)] | Annotated[
+        list[Annotated[int, Field(ge=0)]], Field(min_length=1)]
     device: Literal["auto", "cpu", "cuda"]
     threads: Annotated[int, Field(ge=1)]
     models_dir: str
     predictions_dir: str
+
+    @model_validator(mode="after")
+    def _check(self) -> TrainParams:
+        if self.patience > self.max_epochs:
+            raise ValueError(f"train.patience ({self.patience}) must not exceed "
+                             f"train.max_epochs ({self.max_epochs})")
+        if isinstance(self.seeds, list) and len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"train.seeds lists a seed twice: {self.seeds}")
+        return self
+
+    @property
+    def seed_list(self) -> list[int]:
+        """The seeds trained: ``seeds`` itself, or ``1 .. seeds`` when it is a count."""
+        return list(range(1, self.seeds + 1)) if isinstance(self.seeds, int) else self.seeds
 
 
 class BaselineParams(_Strict):
@@ -220,6 +246,12 @@ class BaselineParams(_Strict):
     methods: Annotated[list[Literal["delayed_robot", "const_velocity", "const_relative"]],
                        Field(min_length=1)]
     max_delay_steps: Annotated[int, Field(ge=0)]
+
+
+class RidgeParams(_Strict):
+    """The ``ridge`` section: the closed-form linear reference on each variant's inputs."""
+
+    penalties: Annotated[list[Pos], Field(min_length=1)]
 
 
 class CalibrationParams(_Strict):
@@ -240,6 +272,7 @@ class Params(_Strict):
     vae: VaeParams
     train: TrainParams
     baselines: BaselineParams
+    ridge: RidgeParams
     calibration: CalibrationParams
 
 

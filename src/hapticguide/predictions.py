@@ -1,6 +1,8 @@
 """Write and read prediction files (schema: :func:`hapticguide.schema.predictions_schema`).
 
-Every method writes ``data/predictions/<protocol>/<method>/fold-<k>.parquet``; metrics are
+Every method writes ``data/predictions/<protocol>/<method>/fold-<k>.parquet``, a method
+trained with several seeds (the GRU) one file per seed, ``fold-<k>-seed-<s>.parquet``
+(:func:`prediction_path`); metrics are
 always computed from these files (the training runs log the same numbers, computed by the
 same :func:`hapticguide.metrics.summarize` on the same arrays).
 """
@@ -31,16 +33,21 @@ class Predictions:
     t_ns: np.ndarray  # (n, pred) int64
     pred: np.ndarray  # (n, pred, 3) world x, y, yaw
     true: np.ndarray  # (n, pred, 3)
+    seed: int | None = None  # training seed; None for a deterministic method
 
 
-def prediction_path(root: Path | str, protocol: str, method: str, fold: int) -> Path:
-    return Path(root) / protocol / method / f"fold-{fold}.parquet"
+def prediction_path(root: Path | str, protocol: str, method: str, fold: int,
+                    seed: int | None = None) -> Path:
+    name = f"fold-{fold}.parquet" if seed is None else f"fold-{fold}-seed-{seed}.parquet"
+    return Path(root) / protocol / method / name
 
 
 def write_predictions(p: Predictions, root: Path | str) -> Path:
     """Write atomically (temp file, then rename)."""
     steps = p.t_ns.shape[1]
     meta = {"protocol": p.protocol, "fold": p.fold, "method": p.method, "pred_steps": steps}
+    if p.seed is not None:
+        meta["seed"] = p.seed
     schema = predictions_schema(steps, meta)
 
     def fixed(a: np.ndarray, width: int, typ: pa.DataType) -> pa.Array:
@@ -53,7 +60,7 @@ def write_predictions(p: Predictions, root: Path | str) -> Path:
         fixed(p.pred.astype(np.float64), steps * 3, pa.float64()),
         fixed(p.true.astype(np.float64), steps * 3, pa.float64()),
     ], schema=schema)
-    path = prediction_path(root, p.protocol, p.method, p.fold)
+    path = prediction_path(root, p.protocol, p.method, p.fold, p.seed)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     pq.write_table(table, tmp)
@@ -76,4 +83,5 @@ def read_predictions(path: Path | str) -> Predictions:
         session=np.asarray(table.column("session").to_pylist()),
         start_t_ns=table.column("start_t_ns").to_numpy(),
         t_ns=arr("t_ns", (steps,)), pred=arr("pred", (steps, 3)), true=arr("true", (steps, 3)),
+        seed=int(meta["seed"]) if "seed" in meta else None,
     )

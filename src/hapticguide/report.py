@@ -1,7 +1,7 @@
 """Report stage: the paper's tables, the modality ablation, horizon curves and Fig. 5 analogues.
 
 Everything here is computed from the prediction files alone
-(``<train.predictions_dir>/<protocol>/<method>/fold-<k>.parquet``,
+(``<train.predictions_dir>/<protocol>/<method>/fold-<k>[-seed-<s>].parquet``,
 :func:`hapticguide.predictions.read_predictions`) with the same metric functions the
 training and baseline stages log (:func:`hapticguide.metrics.summarize`), so the report, the
 MLflow runs and ``dvc metrics show`` agree by construction. Only the trajectory figures read
@@ -15,8 +15,10 @@ Outputs (``out_dir``, default ``reports/``):
     Methods are the ids of the prediction folders (``delayed_robot``, ``R``, ``RH``, ``RD``,
     ``RHD``, ``const_velocity``, ``const_relative``); MDE/FDE in metres, MAE/FAE in degrees;
     ``mean``/``std`` over folds of the per-fold values (``std`` with ``ddof=0``, as the MLflow
-    parent runs); ``windows`` is the total over folds. Ablation entries: see
-    :func:`compare_methods`.
+    parent runs); ``windows`` is the total over folds. A method trained with several seeds
+    counts each fold once with its *seed mean*: per window, the errors are averaged over
+    the seeds (so a fold's MDE is the mean of its seeds' MDEs); ``seeds`` is the number of
+    seeds per fold. Ablation entries: see :func:`compare_methods`.
 ``metrics_per_fold.csv``
     One row per prediction file: ``protocol, method, fold, windows, MDE, FDE, MAE, FAE``.
 ``table1.md`` / ``table2.md``
@@ -36,7 +38,8 @@ Outputs (``out_dir``, default ``reports/``):
     which DVC's stock ``linear`` template draws as one line per method. Every method of
     :data:`METHOD_ORDER` has a column; one that was not run is empty.
 ``plots/horizon_<protocol>.png``, ``plots/trajectories_<protocol>.png``
-    Per-horizon error curves; Fig. 5 analogue (a few seeded test windows, world frame).
+    Per-horizon error curves; Fig. 5 analogue (a few seeded test windows, world frame; a
+    method with several seeds is drawn with its first seed's predictions).
 
 **Statistics (our addition; the paper reports fold means only).** Windows are cut with
 stride 1, so neighbouring windows of a session share 19 of 20 ticks and are far from
@@ -70,7 +73,7 @@ from hapticguide.metrics import (
     summarize,
     wilcoxon_p,
 )
-from hapticguide.predictions import read_predictions
+from hapticguide.predictions import prediction_path, read_predictions
 
 __all__ = ["METHOD_ORDER", "PAPER_TABLES", "FoldEval", "ablation", "aggregate", "check_parents",
            "choose_windows", "compare_methods", "evaluate_predictions", "format_table",
@@ -78,22 +81,30 @@ __all__ = ["METHOD_ORDER", "PAPER_TABLES", "FoldEval", "ablation", "aggregate", 
 
 METRICS = ("MDE", "FDE", "MAE", "FAE")
 UNITS = {"MDE": "m", "FDE": "m", "MAE": "deg", "FAE": "deg"}
-#: Rows of the tables, in the paper's order, then our extra baselines.
-METHOD_ORDER = ("delayed_robot", "R", "RH", "RD", "RHD", "const_velocity", "const_relative")
-LABELS = {"delayed_robot": "Baseline (delayed robot)", "R": "R", "RH": "R+H", "RD": "R+D",
-          "RHD": "R+H+D", "const_velocity": "Constant velocity",
+VARIANTS = ("R", "RH", "RD", "RHD")
+VARIANT_LABELS = {"R": "R", "RH": "R+H", "RD": "R+D", "RHD": "R+H+D"}
+#: Rows of the tables, in the paper's order, then our references: the ridge of each
+#: variant's inputs and the extra baselines.
+METHOD_ORDER = ("delayed_robot", *VARIANTS, *(f"ridge_{v}" for v in VARIANTS),
+                "const_velocity", "const_relative")
+LABELS = {"delayed_robot": "Baseline (delayed robot)", **VARIANT_LABELS,
+          **{f"ridge_{v}": f"Ridge ({VARIANT_LABELS[v]} inputs)" for v in VARIANTS},
+          "const_velocity": "Constant velocity",
           "const_relative": "Constant robot-relative pose"}
 #: Column names of the wide horizon CSVs (short, no spaces: they are DVC plot fields).
-PLOT_NAMES = {"delayed_robot": "Baseline", "R": "R", "RH": "R+H", "RD": "R+D",
-              "RHD": "R+H+D", "const_velocity": "const_velocity",
-              "const_relative": "const_relative"}
-#: One colour per method in every figure.
+PLOT_NAMES = {"delayed_robot": "Baseline", **VARIANT_LABELS,
+              **{f"ridge_{v}": f"ridge_{VARIANT_LABELS[v]}" for v in VARIANTS},
+              "const_velocity": "const_velocity", "const_relative": "const_relative"}
+#: One colour per method in every figure (a ridge: its variant's colour, drawn dashed).
 COLORS = {"delayed_robot": "tab:red", "R": "tab:blue", "RH": "tab:orange", "RD": "tab:purple",
           "RHD": "tab:green", "const_velocity": "tab:brown", "const_relative": "tab:gray"}
+COLORS.update({f"ridge_{v}": COLORS[v] for v in VARIANTS})
 #: The paper's Fig. 5 shows its baseline, R and R+H+D.
 TRAJECTORY_METHODS = ("delayed_robot", "R", "RHD")
-#: (B, A) pairs of the ablation: each variant against R, and R against the paper's baseline.
-COMPARISONS = (("RH", "R"), ("RD", "R"), ("RHD", "R"), ("R", "delayed_robot"))
+#: (B, A) pairs of the ablation: each variant against R, R against the paper's baseline,
+#: and each GRU variant against the ridge of the same inputs.
+COMPARISONS = (("RH", "R"), ("RD", "R"), ("RHD", "R"), ("R", "delayed_robot"),
+               *((v, f"ridge_{v}") for v in VARIANTS))
 TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by session"),
           "unseen": ("table2.md", "Table II",
                      "unseen participants: leave one participant out")}
@@ -145,8 +156,9 @@ class FoldEval:
     keys: pd.DataFrame  # participant, session, start_t_ns per window (file order)
     de: np.ndarray  # (n, steps) displacement error, m
     ae: np.ndarray  # (n, steps) angle error, deg
-    metrics: dict[str, float]  # summarize() of the file
+    metrics: dict[str, float]  # summarize() of the file (the seed mean: see seed_mean)
     tick_s: float  # time step of the predicted ticks, s
+    seeds: int = 1  # training seeds averaged (path: the first seed's file)
 
     @property
     def windows(self) -> int:
@@ -164,7 +176,8 @@ def label(method: str) -> str:
 
 
 def prediction_files(root: Path | str) -> list[Path]:
-    """Every ``<protocol>/<method>/fold-<k>.parquet`` under ``root`` (temp files excluded)."""
+    """Every ``<protocol>/<method>/fold-<k>[-seed-<s>].parquet`` under ``root`` (temp files
+    excluded)."""
     return sorted(Path(root).glob("*/*/fold-*.parquet"))
 
 
@@ -172,9 +185,11 @@ def evaluate_file(path: Path) -> FoldEval:
     """Read one prediction file and score it; the path must agree with its metadata."""
     p = read_predictions(path)
     where = (path.parent.parent.name, path.parent.name, path.name)
-    if where != (p.protocol, p.method, f"fold-{p.fold}.parquet"):
+    expected = prediction_path(".", p.protocol, p.method, p.fold, p.seed)
+    if where != (p.protocol, p.method, expected.name):
         raise ValueError(f"{path}: metadata says protocol {p.protocol!r}, method "
-                         f"{p.method!r}, fold {p.fold}, which disagrees with its path")
+                         f"{p.method!r}, fold {p.fold}, seed {p.seed}, which disagrees with "
+                         "its path")
     if len(p.start_t_ns) == 0:
         raise ValueError(f"{path}: no windows")
     if not (np.isfinite(p.pred).all() and np.isfinite(p.true).all()):
@@ -191,13 +206,37 @@ def evaluate_file(path: Path) -> FoldEval:
                     metrics=summarize(p.pred, p.true), tick_s=tick_s)
 
 
+def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
+    """One method's fold over its seeds: per-window errors and metrics averaged.
+
+    The seeds must have scored exactly the same windows, else the mean would mix sets.
+    """
+    first = evs[0]
+    for ev in evs[1:]:
+        if not ev.keys.equals(first.keys) or ev.de.shape != first.de.shape:
+            raise ValueError(f"{first.protocol} {first.method} fold {first.fold}: "
+                             f"{ev.path.name} and {first.path.name} score different windows "
+                             "(rerun the train stage)")
+    if len(evs) == 1:
+        return first
+    return FoldEval(protocol=first.protocol, method=first.method, fold=first.fold,
+                    path=first.path, keys=first.keys,
+                    de=np.mean([ev.de for ev in evs], axis=0),
+                    ae=np.mean([ev.ae for ev in evs], axis=0),
+                    metrics={m: float(np.mean([ev.metrics[m] for ev in evs]))
+                             for m in first.metrics},
+                    tick_s=first.tick_s, seeds=len(evs))
+
+
 def evaluate_predictions(root: Path | str) -> dict[str, dict[str, dict[int, FoldEval]]]:
-    """``{protocol: {method: {fold: FoldEval}}}`` of every prediction file under ``root``."""
+    """``{protocol: {method: {fold: FoldEval}}}`` of every prediction file under ``root``;
+    a fold with several seed files is their :func:`seed_mean`. Every fold of a method must
+    have the same number of seeds."""
     files = prediction_files(root)
     if not files:
         raise ValueError(f"no prediction files (<protocol>/<method>/fold-<k>.parquet) "
                          f"under {root}: run the train and baselines stages first")
-    out: dict[str, dict[str, dict[int, FoldEval]]] = {}
+    per_seed: dict[str, dict[str, dict[int, list[FoldEval]]]] = {}
     steps: dict[str, tuple[int, Path]] = {}
     for f in files:
         ev = evaluate_file(f)
@@ -207,7 +246,18 @@ def evaluate_predictions(root: Path | str) -> dict[str, dict[str, dict[int, Fold
             raise ValueError(f"{f} predicts {n_steps} steps but {first[1]} predicts "
                              f"{first[0]}: prediction files of one protocol must share the "
                              "window settings (rerun the stale stage)")
-        out.setdefault(ev.protocol, {}).setdefault(ev.method, {})[ev.fold] = ev
+        per_seed.setdefault(ev.protocol, {}).setdefault(ev.method, {}).setdefault(
+            ev.fold, []).append(ev)
+    out: dict[str, dict[str, dict[int, FoldEval]]] = {}
+    for protocol, methods in per_seed.items():
+        for method, folds in methods.items():
+            counts = {k: len(evs) for k, evs in folds.items()}
+            if len(set(counts.values())) > 1:
+                raise ValueError(f"{protocol} {method}: folds have different numbers of "
+                                 f"seed files {counts} (a seed missing for some folds; "
+                                 "rerun the train stage)")
+            out.setdefault(protocol, {})[method] = {k: seed_mean(evs)
+                                                    for k, evs in sorted(folds.items())}
     return out
 
 
@@ -223,6 +273,7 @@ def aggregate(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> dict
                 vals = np.array([folds[k].metrics[m] for k in sorted(folds)])
                 entry[m] = {"mean": float(vals.mean()), "std": float(vals.std())}
             entry["folds"] = len(folds)
+            entry["seeds"] = next(iter(folds.values())).seeds
             entry["windows"] = int(sum(ev.windows for ev in folds.values()))
             out[protocol][method] = entry
     return out
@@ -525,7 +576,8 @@ def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -
         d = long[long["method"] == method]
         for ax, col in ((axes[0], "DE_m"), (axes[1], "AE_deg")):
             (line,) = ax.plot(d["step"], d[col], marker="o", ms=3, label=label(method),
-                              color=COLORS.get(method))
+                              color=COLORS.get(method),
+                              ls="--" if method.startswith("ridge_") else "-")
             ax.fill_between(d["step"], d[col] - d[f"{col}_std"], d[col] + d[f"{col}_std"],
                             color=line.get_color(), alpha=0.15, lw=0)
     dt = f" (Δt = {tick_s * 1000:.0f} ms)" if math.isfinite(tick_s) else ""

@@ -8,7 +8,8 @@
 * Experiment ``hapticguide``. Every run is tagged ``protocol``, ``modality`` (or method),
   ``fold``, ``stage`` (the DVC stage) and ``git_commit``.
 * Each (kind, protocol, modality) has one parent run (found again by its tags, so reruns do
-  not pile up parents) holding the fold mean and std of its children's test metrics.
+  not pile up parents) holding the fold mean and std of its children's test metrics; a
+  fold trained with several seeds (tag ``seed``) counts once, with its seed mean.
 """
 
 from __future__ import annotations
@@ -91,21 +92,26 @@ def parent_run(kind: str, protocol: str, modality: str, stage: str) -> str:
 
 @contextmanager
 def fold_run(parent_id: str, kind: str, protocol: str, modality: str, fold: int, stage: str,
-             params: dict) -> Iterator[mlflow.ActiveRun]:
-    """A nested run for one fold; an exception marks it FAILED and propagates."""
+             params: dict, seed: int | None = None) -> Iterator[mlflow.ActiveRun]:
+    """A nested run for one fold (and seed); an exception marks it FAILED and propagates."""
     setup()
     tags = {"role": "fold", "kind": kind, "protocol": protocol, "modality": modality,
             "fold": str(fold), "stage": stage, "git_commit": git_commit(),
             "mlflow.parentRunId": parent_id}
-    with mlflow.start_run(run_name=f"{kind}-{protocol}-{modality}-fold{fold}", tags=tags) as run:
+    name = f"{kind}-{protocol}-{modality}-fold{fold}"
+    if seed is not None:
+        tags["seed"] = str(seed)
+        name += f"-seed{seed}"
+    with mlflow.start_run(run_name=name, tags=tags) as run:
         mlflow.log_params(params)
         yield run
 
 
 def update_parent(parent_id: str, keys: tuple[str, ...] = ("MDE", "FDE", "MAE", "FAE"),
                   folds: Iterable[int] | None = None) -> dict:
-    """Fold mean/std of the newest finished child run per fold, logged on the parent.
+    """Fold mean/std of the newest finished child runs, logged on the parent.
 
+    A fold's value is the mean over its seeds of the newest finished run per (fold, seed).
     Only ``folds`` count when given (a fold of an older ``folds.json`` does not), and the
     aggregate is logged with the current time so the UI shows the newest values.
     """
@@ -116,18 +122,22 @@ def update_parent(parent_id: str, keys: tuple[str, ...] = ("MDE", "FDE", "MAE", 
         filter_string=f"tags.mlflow.parentRunId = '{parent_id}' and attributes.status = "
                       "'FINISHED'", order_by=["attributes.start_time DESC"])
     wanted = None if folds is None else {str(k) for k in folds}
-    latest: dict[str, dict] = {}
+    latest: dict[tuple[str, str], dict] = {}
     for c in children:
         fold = c.data.tags.get("fold", "?")
         if wanted is None or fold in wanted:
-            latest.setdefault(fold, c.data.metrics)
+            latest.setdefault((fold, c.data.tags.get("seed", "")), c.data.metrics)
+    per_fold: dict[str, list[dict]] = {}
+    for (fold, _), metrics in latest.items():
+        per_fold.setdefault(fold, []).append(metrics)
     agg = {}
     for k in keys:
-        vals = [m[f"test_{k}"] for m in latest.values() if f"test_{k}" in m]
+        vals = [np.mean([m[f"test_{k}"] for m in runs]) for runs in per_fold.values()
+                if all(f"test_{k}" in m for m in runs)]
         if vals:
             agg[f"test_{k}_mean"] = float(np.mean(vals))
             agg[f"test_{k}_std"] = float(np.std(vals))
-    agg["folds"] = float(len(latest))
+    agg["folds"] = float(len(per_fold))
     now = int(time.time() * 1000)
     client.log_batch(parent_id, metrics=[mlflow.entities.Metric(k, v, now, 0)
                                          for k, v in agg.items()])

@@ -1,28 +1,31 @@
-"""The ``train`` stage: the residual GRU for one (protocol, modality), every fold inside.
+"""The ``train`` stage: the residual GRU for one (protocol, modality), every fold and seed.
 
 Per fold: build inputs from the window shards, normalize with the fold's normalizer
 (``data/norm``; R, P, H fitted on training sessions) and, for depth variants, a latent
-normalizer fitted here on the training windows' latents (from the fold's own VAE); train on
-the training sessions; after every epoch compute the loss on the fold's *validation*
-sessions and keep the best epoch's weights (**our addition**: the paper trains a fixed 500
-epochs and states no selection); predict the fold's test windows
-(:func:`hapticguide.baselines.evaluation_windows`, shared with the baselines so every
-method is scored on the same windows) and write them in physical units
-(``data/predictions/<protocol>/<modality>/fold-<k>.parquet``).
+normalizer fitted here on the training windows' latents (from the fold's own VAE). Every
+(fold, seed) model is then trained at once as one stacked network
+(:mod:`hapticguide.stacked_training`): each on its fold's training sessions, with the loss
+on the fold's *validation* sessions after every epoch, stopped when that loss has not
+improved for ``train.patience`` epochs (at most ``train.max_epochs``), and its best epoch
+kept (**our addition**: the paper trains a fixed 500 epochs and states no selection).
+Each model predicts its fold's test windows (:func:`hapticguide.baselines.evaluation_windows`,
+shared with the baselines so every method is scored on the same windows), written in
+physical units to ``data/predictions/<protocol>/<modality>/fold-<k>-seed-<s>.parquet``.
 
-Why the folds run inside one stage instead of one DVC stage per fold: importing torch and
-mlflow and opening the tracking store costs about 5 s per process, more than one fold's
-training on the default profile, so 44 per-fold stages would spend most of their time
-starting up (``bench/results/train.json`` records the measured figures).
+Why all folds and seeds run inside one stage: they share one stacked network (the models
+are small; one batched product for all of them costs far less than one per model), and
+importing torch and mlflow costs seconds per process (``bench/results/train.json``).
 
-Checkpoints (``models/gru/<protocol>-<modality>/fold-<k>.pt``) hold the state dict, the
-model config and both normalizers as plain types, so ``torch.load(weights_only=True)``
-opens them and a checkpoint is usable on new data alone (:func:`load_checkpoint`).
+Checkpoints (``models/gru/<protocol>-<modality>/fold-<k>-seed-<s>.pt``) hold the state
+dict, the model config and both normalizers as plain types, so
+``torch.load(weights_only=True)`` opens them and a checkpoint is usable on new data alone
+(:func:`load_checkpoint`).
 """
 
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +43,7 @@ from hapticguide.metrics import summarize
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.normalize import MinMaxNormalizer, norm_path
 from hapticguide.predictions import Predictions, prediction_path, write_predictions
+from hapticguide.stacked_training import Job, ModelData, Trained, settings_of, train_stack
 from hapticguide.windows import WindowArrays, load_windows, window_arrays
 
 GROUPS = {"R": ("P",), "RH": ("P", "H"), "RD": ("P", "D"), "RHD": ("P", "H", "D")}
@@ -75,13 +79,15 @@ def window_latents(wa: WindowArrays, path: Path) -> np.ndarray:
 
 
 @dataclass
-class FoldData:
-    """Normalized model inputs of one set of windows."""
+class FoldData(ModelData):
+    """Normalized model inputs of one set of windows, and the windows themselves.
+
+    ``robot (n, steps, 5)``: normalized R on every tick (known robot data); ``state
+    (n, obs, k)``: normalized P ⊕ H ⊕ D on the observed ticks; ``target (n, pred, 3)``:
+    normalized P on the predicted ticks.
+    """
 
     windows: WindowArrays
-    robot: np.ndarray  # (n, steps, 5) normalized R for every tick (known robot data)
-    state: np.ndarray  # (n, obs, k) normalized P ⊕ H ⊕ D on the observed ticks
-    target: np.ndarray  # (n, pred, 3) normalized P on the predicted ticks
 
 
 def usable(wa: WindowArrays, modality: str, latents: np.ndarray | None) -> np.ndarray:
@@ -101,27 +107,12 @@ def fold_inputs(wa: WindowArrays, modality: str, norm: MinMaxNormalizer,
     parts = {"P": wa.P, "H": wa.H, "D": latents}
     state = np.concatenate([norm.transform(parts[g][:, :obs], g) for g in GROUPS[modality]],
                            axis=-1)
-    return FoldData(wa, norm.transform(wa.R, "R"), state, norm.transform(wa.P[:, obs:], "P"))
+    return FoldData(robot=norm.transform(wa.R, "R"), state=state,
+                    target=norm.transform(wa.P[:, obs:], "P"), windows=wa)
 
 
 def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
     return torch.as_tensor(a, dtype=torch.float32, device=dev)
-
-
-def _loss(model: ResidualGRU, d: FoldData, idx: np.ndarray, dev: torch.device) -> torch.Tensor:
-    """MSE of the predicted P (the paper's loss) on windows ``idx``."""
-    pred = model(_tensor(d.robot[idx], dev), _tensor(d.state[idx], dev), d.target.shape[1])
-    return torch.mean((pred[..., :3] - _tensor(d.target[idx], dev)) ** 2)
-
-
-def evaluate_loss(model: ResidualGRU, d: FoldData, dev: torch.device, batch: int = 1024) -> float:
-    model.eval()
-    total = 0.0
-    with torch.inference_mode():
-        for i in range(0, len(d.target), batch):
-            idx = np.arange(i, min(i + batch, len(d.target)))
-            total += float(_loss(model, d, idx, dev)) * idx.size
-    return total / max(len(d.target), 1)
 
 
 def predict_world(model: ResidualGRU, d: FoldData, norm: MinMaxNormalizer,
@@ -134,41 +125,15 @@ def predict_world(model: ResidualGRU, d: FoldData, norm: MinMaxNormalizer,
     return compose(d.windows.robot_window[:, d.windows.obs_steps:], rel)
 
 
-def train_model(d_train: FoldData, d_val: FoldData, params: Params, seed: int,
-                dev: torch.device, on_epoch=None) -> tuple[ResidualGRU, dict]:
-    """Adam, gradient-norm clip, best validation epoch kept; deterministic for ``seed``."""
-    tp = params.train
-    torch.manual_seed(seed)
-    model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=tp.lr)
-    rng = np.random.default_rng(seed)
-    best = {"val_loss": float("inf"), "epoch": -1, "state": None}
-    n = len(d_train.target)
-    for epoch in range(tp.epochs):
-        model.train()
-        order = rng.permutation(n)
-        total = 0.0
-        for i in range(0, n, tp.batch_size):
-            idx = order[i:i + tp.batch_size]
-            opt.zero_grad()
-            loss = _loss(model, d_train, idx, dev)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), tp.grad_clip)
-            opt.step()
-            total += loss.item() * idx.size
-        train_loss = total / n
-        val_loss = evaluate_loss(model, d_val, dev)
-        if on_epoch:
-            on_epoch(epoch, train_loss, val_loss)
-        if val_loss < best["val_loss"]:
-            best = {"val_loss": val_loss, "epoch": epoch,
-                    "state": {k: v.detach().clone() for k, v in model.state_dict().items()}}
-    model.load_state_dict(best["state"])
-    return model, {"best_epoch": best["epoch"], "best_val_loss": best["val_loss"]}
+def model_seed(seed: int, fold: int) -> int:
+    """The torch/numpy seed of one (seed, fold) model."""
+    return seed * 1000 + fold
 
 
-def checkpoint_path(params: Params, protocol: str, modality: str, fold: int) -> Path:
-    return Path(params.train.models_dir) / f"{protocol}-{modality}" / f"fold-{fold}.pt"
+def checkpoint_path(params: Params, protocol: str, modality: str, fold: int,
+                    seed: int) -> Path:
+    return Path(params.train.models_dir) / f"{protocol}-{modality}" / \
+        f"fold-{fold}-seed-{seed}.pt"
 
 
 def save_checkpoint(path: Path, model: ResidualGRU, config: dict, norm: MinMaxNormalizer,
@@ -208,15 +173,22 @@ def fold_normalizer(params: Params, protocol: str, k: int, fold: dict, wa: Windo
     return MinMaxNormalizer.from_dict(_merge(norm.to_dict(), lat.to_dict()))
 
 
-def train_fold(params: Params, protocol: str, modality: str, fold: dict, wa: WindowArrays,
-               parent_id: str, stage: str) -> dict:
-    """Train, select, predict and log one fold; returns its test metrics."""
-    import mlflow
+@dataclass
+class FoldSetup:
+    """One fold's normalizer and normalized train / validation / test inputs."""
 
-    from hapticguide import tracking
+    fold: int
+    norm: MinMaxNormalizer
+    train: FoldData
+    val: FoldData
+    test: FoldData
+    excluded: int  # test-session windows outside the evaluation set
 
+
+def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
+                 wa: WindowArrays) -> FoldSetup:
+    """Inputs of one fold; only its training sessions reach its normalizers."""
     k = int(fold["fold"])
-    dev = device_for(params.train.device)
     latents = (window_latents(wa, latents_path(params, protocol, k))
                if "D" in GROUPS[modality] else None)
     norm = fold_normalizer(params, protocol, k, fold, wa, latents)
@@ -227,57 +199,97 @@ def train_fold(params: Params, protocol: str, modality: str, fold: dict, wa: Win
                            latents[mask] if latents is not None else None)
 
     test_mask = evaluation_windows(wa, fold)
-    excluded = int((wa.in_sessions(fold["test"]) & ~test_mask).sum())
     if not ok[test_mask].all():
         raise ValueError(f"{protocol}-{k}: {int((~ok[test_mask]).sum())} evaluation windows "
                          f"lack a modality {DISPLAY[modality]} needs")
-    d_train = subset(wa.in_sessions(fold["train"]) & ok)
-    d_val = subset(wa.in_sessions(fold["val"]) & ok)
-    d_test = subset(test_mask)
-    if len(d_train.target) == 0 or len(d_val.target) == 0:
+    setup = FoldSetup(k, norm, subset(wa.in_sessions(fold["train"]) & ok),
+                      subset(wa.in_sessions(fold["val"]) & ok), subset(test_mask),
+                      int((wa.in_sessions(fold["test"]) & ~test_mask).sum()))
+    if len(setup.train.target) == 0 or len(setup.val.target) == 0:
         raise ValueError(f"{protocol}-{k}: no training or validation windows with "
                          f"{DISPLAY[modality]}'s modalities")
-    seed = params.train.seed * 1000 + k
-    run_params = {**params.train.model_dump(exclude={"modalities"}), "protocol": protocol,
-                  "modality": DISPLAY[modality], "fold": k, "train_windows": len(d_train.target),
-                  "val_windows": len(d_val.target), "test_windows": len(d_test.target),
-                  "test_windows_excluded": excluded,
-                  "device": str(dev)}
-    with tracking.fold_run(parent_id, "gru", protocol, DISPLAY[modality], k, stage, run_params):
-
-        def log_epoch(epoch: int, train_loss: float, val_loss: float) -> None:
-            mlflow.log_metrics({"train_loss": train_loss, "val_loss": val_loss}, step=epoch)
-
-        model, info = train_model(d_train, d_val, params, seed, dev, log_epoch)
-        obs = wa.obs_steps
-        preds = Predictions(protocol, k, modality, d_test.windows.participant,
-                            d_test.windows.session, d_test.windows.start_t_ns,
-                            d_test.windows.t_ns[:, obs:], predict_world(model, d_test, norm, dev),
-                            d_test.windows.human_world[:, obs:])
-        write_predictions(preds, params.train.predictions_dir)
-        metrics = summarize(preds.pred, preds.true)
-        mlflow.log_metrics({f"test_{m}": v for m, v in metrics.items()})
-        mlflow.log_metrics({"best_epoch": info["best_epoch"],
-                            "best_val_loss": info["best_val_loss"]})
-        config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
-                  "n_state": d_train.state.shape[-1], "hidden": params.train.hidden,
-                  "obs_steps": obs, "pred_steps": wa.pred_steps, "tick_hz": params.ingest.tick_hz,
-                  "groups": list(GROUPS[modality])}
-        ckpt = checkpoint_path(params, protocol, modality, k)
-        save_checkpoint(ckpt, model.cpu(), config, norm,
-                        {**info, "protocol": protocol, "fold": k, "seed": seed})
-        tracking.log_gru_model(model, config, ckpt)
-    return {**metrics, **info}
+    return setup
 
 
-def run_train_stage(params: Params, protocol: str, modality: str, progress: bool = True) -> dict:
-    """Train every fold of ``protocol`` for variant ``modality``; returns per-fold metrics."""
+def _log_history(run_id: str, trained: Trained) -> None:
+    """Per-epoch train/val loss of one model, in batches MLflow accepts."""
+    import mlflow
+
+    now = int(time.time() * 1000)
+    ms = [mlflow.entities.Metric(name, float(v), now, epoch)
+          for name, hist in (("train_loss", trained.train_loss), ("val_loss", trained.val_loss))
+          for epoch, v in enumerate(hist)]
+    client = mlflow.tracking.MlflowClient()
+    for i in range(0, len(ms), 1000):
+        client.log_batch(run_id, metrics=ms[i:i + 1000])
+
+
+def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup, seed: int,
+                 trained: Trained, parent_id: str, stage: str, dev: torch.device) -> dict:
+    """Log, predict and save one trained (fold, seed) model; returns its test metrics."""
+    import mlflow
+
     from hapticguide import tracking
 
-    if modality not in params.train.modalities:
+    k, tp = setup.fold, params.train
+    d_train, d_test = setup.train, setup.test
+    run_params = {**tp.model_dump(exclude={"modalities", "seeds"}), "seed": seed,
+                  "model_seed": model_seed(seed, k), "protocol": protocol,
+                  "modality": DISPLAY[modality], "fold": k,
+                  "train_windows": len(d_train.target), "val_windows": len(setup.val.target),
+                  "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
+                  "device": str(dev)}
+    with tracking.fold_run(parent_id, "gru", protocol, DISPLAY[modality], k, stage, run_params,
+                           seed=seed) as run:
+        _log_history(run.info.run_id, trained)
+        model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden)
+        model.load_state_dict(trained.state_dict)
+        obs = d_test.windows.obs_steps
+        preds = Predictions(protocol, k, modality, d_test.windows.participant,
+                            d_test.windows.session, d_test.windows.start_t_ns,
+                            d_test.windows.t_ns[:, obs:],
+                            predict_world(model, d_test, setup.norm, torch.device("cpu")),
+                            d_test.windows.human_world[:, obs:], seed=seed)
+        write_predictions(preds, tp.predictions_dir)
+        metrics = summarize(preds.pred, preds.true)
+        info = {"best_epoch": trained.best_epoch, "stop_epoch": trained.stop_epoch,
+                "best_val_loss": trained.best_val_loss}
+        mlflow.log_metrics({**{f"test_{m}": v for m, v in metrics.items()}, **info})
+        mlflow.set_tag("stopped_by", trained.stopped_by)
+        config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
+                  "n_state": d_train.state.shape[-1], "hidden": tp.hidden,
+                  "obs_steps": obs, "pred_steps": d_test.windows.pred_steps,
+                  "tick_hz": params.ingest.tick_hz, "groups": list(GROUPS[modality])}
+        ckpt = checkpoint_path(params, protocol, modality, k, seed)
+        save_checkpoint(ckpt, model, config, setup.norm,
+                        {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
+                         "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
+        tracking.log_gru_model(model, config, ckpt)
+    return {**metrics, **info, "stopped_by": trained.stopped_by}
+
+
+def _remove_stale(params: Params, protocol: str, modality: str, keep: set[Path]) -> None:
+    """Prediction files and checkpoints of folds or seeds this run does not write."""
+    dirs = (Path(params.train.predictions_dir, protocol, modality),
+            Path(params.train.models_dir, f"{protocol}-{modality}"))
+    for old in [*dirs[0].glob("fold-*.parquet"), *dirs[1].glob("fold-*.pt")]:
+        if old not in keep:
+            old.unlink()
+
+
+def run_train_stage(params: Params, protocol: str, modality: str,
+                    progress: bool = True) -> dict[tuple[int, int], dict]:
+    """Train every (fold, seed) of ``protocol`` for variant ``modality`` as one stack.
+
+    Returns the test metrics, best and stop epoch of each model, keyed ``(fold, seed)``.
+    """
+    from hapticguide import tracking
+
+    tp = params.train
+    if modality not in tp.modalities:
         raise ValueError(f"modality {modality!r} is not in train.modalities "
-                         f"{params.train.modalities}")
-    torch.set_num_threads(params.train.threads)
+                         f"{tp.modalities}")
+    torch.set_num_threads(tp.threads)
     torch.use_deterministic_algorithms(True)
     folds = load_folds(params.folds.out)
     fold_list = list(iter_folds(folds, protocol))
@@ -289,15 +301,26 @@ def run_train_stage(params: Params, protocol: str, modality: str, progress: bool
             raise ValueError(f"variant {DISPLAY[modality]} needs {what} data, but no window "
                              "has it (sessions without that modality serve R only)")
     stage = f"train@{protocol}-{modality}"
+    setups = [prepare_fold(params, protocol, modality, f, wa) for f in fold_list]
+    models = [(setup, seed) for setup in setups for seed in tp.seed_list]
+    jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val) for setup, seed in models]
+    dev = device_for(tp.device)
+    bar = tqdm(total=tp.max_epochs, desc=stage, unit="epoch", disable=not progress)
+
+    def on_epoch(epoch: int, live: int) -> None:
+        bar.update(1)
+        bar.set_postfix_str(f"{live}/{len(jobs)} models training")
+
+    trained = train_stack(jobs, settings_of(tp), dev, on_epoch=on_epoch,
+                          notify=bar.write)
+    bar.close()
     parent = tracking.parent_run("gru", protocol, DISPLAY[modality], stage)
-    keep = {prediction_path(params.train.predictions_dir, protocol, modality, int(f["fold"]))
-            for f in fold_list}
-    for old in Path(params.train.predictions_dir, protocol, modality).glob("fold-*.parquet"):
-        if old not in keep:
-            old.unlink()
-    results = {}
-    for fold in tqdm(fold_list, desc=stage, unit="fold", disable=not progress):
-        results[int(fold["fold"])] = train_fold(params, protocol, modality, fold, wa, parent,
-                                                stage)
-    tracking.update_parent(parent, folds=results)
+    keep = {p for setup, seed in models for p in (
+        prediction_path(tp.predictions_dir, protocol, modality, setup.fold, seed),
+        checkpoint_path(params, protocol, modality, setup.fold, seed))}
+    _remove_stale(params, protocol, modality, keep)
+    results = {(setup.fold, seed): finish_model(params, protocol, modality, setup, seed, t,
+                                                parent, stage, dev)
+               for (setup, seed), t in zip(models, trained, strict=True)}
+    tracking.update_parent(parent, folds=[s.fold for s in setups])
     return results

@@ -1,0 +1,193 @@
+"""The stacked GRU engine: gradients equal autograd, and a stack equals its models trained
+one by one (:func:`hapticguide.stacked_training.train_one`), step for step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hapticguide import stacked_training as st
+from hapticguide.config import ParamsError, load_params, parse_params
+from hapticguide.models import stacked_gru
+from hapticguide.models.gru import ResidualGRU
+
+OBS, PRED, N_ROBOT = 8, 12, 5
+CPU = torch.device("cpu")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def windows(n: int, n_state: int, seed: int, noise: float = 0.0) -> st.ModelData:
+    """A person state that drifts with the robot's deltas (learnable), plus noise."""
+    rng = np.random.default_rng(seed)
+    robot = rng.uniform(-1, 1, (n, OBS + PRED, N_ROBOT)).astype(np.float32)
+    state = rng.uniform(-1, 1, (n, OBS, n_state)).astype(np.float32)
+    drift = 0.05 * np.cumsum(robot[:, OBS - 1:-1, :3], axis=1)
+    target = state[:, -1:, :3] + drift + noise * rng.standard_normal((n, PRED, 3))
+    return st.ModelData(robot, state, target.astype(np.float32))
+
+
+def time_major(a: torch.Tensor) -> torch.Tensor:
+    """``(M, B, steps, F)`` -> the engine's ``(steps, M, F, B)``."""
+    return a.permute(2, 0, 3, 1).contiguous()
+
+
+@pytest.mark.parametrize("n_state", [3, 5, 10])
+def test_stacked_gradients_equal_autograd_model_by_model(n_state: int) -> None:
+    torch.manual_seed(n_state)
+    m, b, hidden = 3, 7, 16
+    models = [ResidualGRU(N_ROBOT, n_state, hidden) for _ in range(m)]
+    for net in models:  # larger weights: saturated gates, a stronger test of the backward
+        for p in net.parameters():
+            p.data.mul_(3)
+    w = {k: torch.stack([net.state_dict()[k] for net in models]) for k in stacked_gru.NAMES}
+    robot, state = torch.randn(m, b, OBS + PRED, N_ROBOT), torch.randn(m, b, OBS, n_state)
+    target = torch.randn(m, b, PRED, 3)
+    mask = torch.ones(m, b)
+    mask[1, 4:] = 0  # model 1's batch is padded: 4 real rows
+    loss, grads = stacked_gru.loss_and_grads(w, time_major(robot), time_major(state),
+                                             time_major(target), mask)
+    for i, net in enumerate(models):
+        n = int(mask[i].sum())
+        ref = torch.mean((net(robot[i, :n], state[i, :n], PRED)[..., :3] - target[i, :n]) ** 2)
+        ref.backward()
+        assert float(loss[i]) == pytest.approx(float(ref.detach()), rel=1e-5)
+        for name, p in net.named_parameters():
+            torch.testing.assert_close(grads[name][i], p.grad, rtol=1e-4,
+                                       atol=1e-5 * float(p.grad.abs().max()))
+
+
+def test_stacked_forward_equals_the_module() -> None:
+    torch.manual_seed(1)
+    models = [ResidualGRU(N_ROBOT, 5, 8) for _ in range(2)]
+    w = {k: torch.stack([net.state_dict()[k] for net in models]) for k in stacked_gru.NAMES}
+    robot, state = torch.randn(2, 6, OBS + PRED, N_ROBOT), torch.randn(2, 6, OBS, 5)
+    out, _ = stacked_gru.forward(w, time_major(robot), time_major(state), PRED)
+    with torch.no_grad():
+        for i, net in enumerate(models):
+            torch.testing.assert_close(out[:, i].permute(2, 0, 1), net(robot[i], state[i], PRED),
+                                       rtol=1e-5, atol=1e-6)
+
+
+def settings(**kw) -> st.Settings:
+    base = {"hidden": 16, "lr": 3e-3, "batch_size": 32, "grad_clip": 0.5, "max_epochs": 14,
+            "patience": 4, "lr_factor": 0.5, "lr_patience": 1}
+    return st.Settings(**{**base, **kw})
+
+
+def jobs() -> list[st.Job]:
+    """Models of different data sizes (different steps per epoch), one that stops early
+    (noise-only targets on tiny validation data), clipping active (``grad_clip`` 0.5)."""
+    return [st.Job(11, windows(70, 3, 1), windows(20, 3, 2)),
+            st.Job(12, windows(45, 3, 3), windows(33, 3, 4)),
+            st.Job(13, windows(90, 3, 5, noise=0.5), windows(6, 3, 6, noise=0.5)),
+            st.Job(14, windows(33, 3, 7), windows(10, 3, 8))]
+
+
+def assert_same_training(a: st.Trained, b: st.Trained) -> None:
+    assert (a.best_epoch, a.stop_epoch, a.stopped_by) == (b.best_epoch, b.stop_epoch,
+                                                         b.stopped_by)
+    np.testing.assert_allclose(a.val_loss, b.val_loss, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(a.train_loss, b.train_loss, rtol=1e-4, atol=1e-7)
+    for k in a.state_dict:
+        torch.testing.assert_close(a.state_dict[k], b.state_dict[k], rtol=1e-3, atol=1e-4)
+
+
+def test_a_stack_equals_its_models_trained_one_by_one() -> None:
+    s = settings()
+    stacked = st.train_stack(jobs(), s, CPU)
+    alone = [st.train_one(job, s, CPU) for job in jobs()]
+    for a, b in zip(stacked, alone, strict=True):
+        assert_same_training(a, b)
+    # the scenario exercises what it claims: an early stop (the stack shrinks) and a cap
+    assert {t.stopped_by for t in stacked} == {"patience", "max_epochs"}
+    early = [t for t in stacked if t.stopped_by == "patience"]
+    assert all(t.stop_epoch - t.best_epoch == s.patience for t in early)
+    assert all(t.stop_epoch + 1 == len(t.val_loss) for t in stacked)
+
+
+def test_learning_rate_plateau_rule_follows_torch_reduce_lr_on_plateau() -> None:
+    """With a noisy model the plateau rule fires; the stack still equals torch's scheduler."""
+    s = settings(lr_patience=0, patience=6, max_epochs=10)
+    job = st.Job(21, windows(40, 3, 9, noise=1.0), windows(8, 3, 10, noise=1.0))
+    stop = st._Stopping(s)
+    for epoch, v in enumerate([1.0, 0.9, 0.95, 0.8, 0.85, 0.86]):
+        stop.update(epoch, 0.0, v, dict)
+    assert stop.lr == pytest.approx(s.lr * 0.5 ** 3)  # halved after each bad epoch
+    assert_same_training(st.train_stack([job], s, CPU)[0], st.train_one(job, s, CPU))
+
+
+def test_best_epoch_weights_are_kept(monkeypatch: pytest.MonkeyPatch) -> None:
+    scripted = iter([3.0, 1.0, 2.0])
+    kept = []
+    real = st.Stack.val_loss
+
+    def fake(self, chunk: int = 1024):
+        kept.append({k: v[0].clone() for k, v in self.w.items()})
+        real(self, chunk)
+        return torch.tensor([next(scripted)], dtype=torch.float64)
+
+    monkeypatch.setattr(st.Stack, "val_loss", fake)
+    (t,) = st.train_stack(jobs()[:1], settings(max_epochs=3, patience=3), CPU)
+    assert (t.best_epoch, t.best_val_loss, t.stopped_by) == (1, 1.0, "max_epochs")
+    assert all(torch.equal(t.state_dict[k], kept[1][k]) for k in kept[1])
+    assert not all(torch.equal(t.state_dict[k], kept[2][k]) for k in kept[2])
+
+
+def test_a_stack_too_large_for_memory_is_split_not_dropped(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    s = settings(max_epochs=3, patience=3)
+    whole = st.train_stack(jobs(), s, CPU)
+    need = max(st.bytes_per_model(j.train, s.batch_size, s.hidden) for j in jobs())
+    monkeypatch.setattr(st, "free_bytes", lambda dev: 2 * need * 2 + 1)  # room for two
+    messages: list[str] = []
+    split = st.train_stack(jobs(), s, CPU, notify=messages.append)
+    assert len(split) == len(whole) == 4
+    assert len(messages) == 1 and "2 consecutive stacks of at most 2" in messages[0]
+    for a, b in zip(split, whole, strict=True):
+        assert_same_training(a, b)
+
+
+def test_same_seed_same_result_other_seed_other_result() -> None:
+    s = settings(max_epochs=2, patience=2)
+    first, again = (st.train_stack(jobs()[:2], s, CPU) for _ in range(2))
+    for a, b in zip(first, again, strict=True):
+        assert a.val_loss == b.val_loss
+        assert all(torch.equal(a.state_dict[k], b.state_dict[k]) for k in a.state_dict)
+    other = st.train_stack([st.Job(99, jobs()[0].train, jobs()[0].val)], s, CPU)[0]
+    assert other.val_loss != first[0].val_loss
+
+
+# --- parameters ---------------------------------------------------------------------------
+
+
+def train_params(**override) -> dict:
+    data = load_params().model_dump()
+    data["train"].update(override)
+    return data
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ({"seeds": []}, "train.seeds"),
+    ({"seeds": 0}, "train.seeds"),
+    ({"seeds": [1, -2]}, "train.seeds"),
+    ({"seeds": [3, 3]}, "lists a seed twice"),
+    ({"patience": 0}, "train.patience"),
+    ({"patience": 30, "max_epochs": 20}, "must not exceed train.max_epochs"),
+    ({"lr_factor": 1.5}, "train.lr_factor"),
+])
+def test_bad_training_params_name_the_key(override: dict, message: str) -> None:
+    with pytest.raises(ParamsError, match=message):
+        parse_params(train_params(**override))
+
+
+def test_seeds_as_a_count_or_a_list() -> None:
+    assert parse_params(train_params(seeds=3)).train.seed_list == [1, 2, 3]
+    assert parse_params(train_params(seeds=[7, 2])).train.seed_list == [7, 2]
