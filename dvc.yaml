@@ -111,6 +111,8 @@ stages:
       - src/hapticguide/folds.py
       - src/hapticguide/geometry.py
       - src/hapticguide/config.py
+      - src/hapticguide/metrics.py
+      - src/hapticguide/schema.py
     params:
       - train
       - ingest.tick_hz
@@ -129,6 +131,11 @@ stages:
       - ${vae.latents_dir}/${item.protocol}
       - src/hapticguide/ridge.py
       - src/hapticguide/train.py
+      - src/hapticguide/stacked_training.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/models/stacked_gru.py
+      - src/hapticguide/schema.py
+      - src/hapticguide/metrics.py
       - src/hapticguide/baselines.py
       - src/hapticguide/baseline_stage.py
       - src/hapticguide/predictions.py
@@ -158,6 +165,12 @@ stages:
       - src/hapticguide/baseline_stage.py
       - src/hapticguide/predictions.py
       - src/hapticguide/tracking.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/windows.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/metrics.py
+      - src/hapticguide/config.py
+      - src/hapticguide/schema.py
     params:
       - baselines
     outs:
@@ -174,6 +187,10 @@ stages:
       - src/hapticguide/metrics.py
       - src/hapticguide/predictions.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/windows.py
+      - src/hapticguide/config.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/schema.py
     params:
       - train.predictions_dir
       - windows.out_dir

@@ -138,30 +138,44 @@ def main() -> None:
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     ref_batch = 128
-    batches = [(torch.randn(ref_batch, OBS + PRED, N_ROBOT, generator=g),
-                torch.randn(ref_batch, OBS, N_STATE, generator=g),
-                torch.randn(ref_batch, PRED, N_STATE, generator=g))
-               for _ in range(args.batches)]
-    torch.set_num_threads(tp.threads)
-    train_curve(ResidualGRU(N_ROBOT, N_STATE, HIDDEN), batches[:5], tp.lr, tp.grad_clip)
-    _, secs = train_curve(ResidualGRU(N_ROBOT, N_STATE, HIDDEN), batches, tp.lr, tp.grad_clip)
-    ref = len(batches) * ref_batch / secs
+
+    def reference(threads: int, batch: int = ref_batch) -> float:
+        """Windows/s of the eager one-model reference."""
+        batches = [(torch.randn(batch, OBS + PRED, N_ROBOT, generator=g),
+                    torch.randn(batch, OBS, N_STATE, generator=g),
+                    torch.randn(batch, PRED, N_STATE, generator=g))
+                   for _ in range(args.batches)]
+        torch.set_num_threads(threads)
+        train_curve(ResidualGRU(N_ROBOT, N_STATE, HIDDEN), batches[:5], tp.lr, tp.grad_clip)
+        _, secs = train_curve(ResidualGRU(N_ROBOT, N_STATE, HIDDEN), batches, tp.lr,
+                              tp.grad_clip)
+        return len(batches) * batch / secs
+
+    ref_one_thread = reference(1)
+    ref_stage_batch = reference(tp.threads, tp.batch_size)
+    ref = reference(tp.threads)
     seeds = len(tp.seed_list)
     sizes = sorted({params.folds.seen_folds * seeds, len(params.sim.participants) * seeds,
-                    params.folds.seen_folds, len(params.sim.participants)})
-    stacked = {m: stacked_windows_per_s(m, tp.batch_size, max(5, args.batches // m))
-               for m in sizes}
+                    params.folds.seen_folds, len(params.sim.participants),
+                    len(params.sim.participants) * 3})
+    stacked = {(m, b): stacked_windows_per_s(m, b, max(5, args.batches * 32 // (m * b)))
+               for b in sorted({tp.batch_size, ref_batch}) for m in sizes}
     mm = matmul_gflops()
     fpw = flops_per_window()
     stage_m = params.folds.seen_folds * seeds
     training = {
         "reference_eager_batch128": {"windows_per_s": round(ref, 1),
-                                     "gflops": round(ref * fpw / 1e9, 2)},
-        "stacked": {str(m): {"model_windows_per_s": round(w, 1),
-                             "gflops": round(w * fpw / 1e9, 2),
-                             "speedup_vs_reference": round(w / ref, 2),
-                             "share_of_sgemm": round(w * fpw / 1e9 / mm, 3)}
-                    for m, w in stacked.items()},
+                                     "gflops": round(ref * fpw / 1e9, 2),
+                                     "one_thread_windows_per_s": round(ref_one_thread, 1),
+                                     f"batch{tp.batch_size}_windows_per_s": round(
+                                         ref_stage_batch, 1)},
+        "stacked": {f"M{m}_batch{b}": {"model_windows_per_s": round(w, 1),
+                                       "gflops": round(w * fpw / 1e9, 2),
+                                       "speedup_vs_reference": round(w / ref, 2),
+                                       "speedup_vs_reference_same_batch": round(
+                                           w / (ref if b == ref_batch else ref_stage_batch), 2),
+                                       "share_of_sgemm": round(w * fpw / 1e9 / mm, 3)}
+                    for (m, b), w in stacked.items()},
     }
     torch.set_num_threads(1)
     eager = ResidualGRU(N_ROBOT, N_STATE, HIDDEN).eval()
@@ -170,7 +184,7 @@ def main() -> None:
     start = startup_s()
     # paper scale: per variant one stack of 5 (seen) and one of 6 (unseen) folds x seeds
     paper_windows = 44_000
-    per_variant_s = sum(m * paper_windows * 500 / stacked_windows_per_s(m, tp.batch_size, 5)
+    per_variant_s = sum(m * paper_windows * 500 / stacked[(m, ref_batch)]
                         for m in (params.folds.seen_folds, len(params.sim.participants)))
     figures = {
         "threads": tp.threads, "batch_size": tp.batch_size, "reference_batch_size": ref_batch,
@@ -180,7 +194,7 @@ def main() -> None:
         "inference_batch1_one_thread": latency, "target_median_us": 200,
         "stage_startup_s": round(start, 2),
         "paper_profile_projection": {
-            "stacks": "per variant: seen (5 folds) and unseen (6 folds), one seed",
+            "stacks": "per variant: seen (5 folds) and unseen (6 folds), one seed, batch 128",
             "train_windows_per_fold": paper_windows, "epochs_cap": 500, "variants": 4,
             "gru_training_hours": round(4 * per_variant_s / 3600, 1),
             "note": "at the 500-epoch cap; early stopping ends most models sooner"},

@@ -290,6 +290,8 @@ def run_train_stage(params: Params, protocol: str, modality: str,
         raise ValueError(f"modality {modality!r} is not in train.modalities "
                          f"{tp.modalities}")
     torch.set_num_threads(tp.threads)
+    # deterministic cuBLAS needs a fixed workspace (PyTorch's reproducibility notes)
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(True)
     folds = load_folds(params.folds.out)
     fold_list = list(iter_folds(folds, protocol))
