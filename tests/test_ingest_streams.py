@@ -6,22 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from real_fixtures import NAV2_MAP, fixture
 
 from hapticguide.cli import main
 from hapticguide.config import TopicMap
 from hapticguide.ingest.inspect import inspect_file
 from hapticguide.ingest.streams import IngestError, pose_xyyaw, read_streams
-
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
-NAV2_MAP = {"robot_pose": "/odom", "human_pose": "/amcl_pose", "robot_cmd": "/odom",
-            "haptic": None, "depth": None}
-
-
-def fixture(name: str) -> Path:
-    path = FIXTURES / name
-    if not path.is_file():
-        pytest.skip(f"real fixture {path} not available")
-    return path
 
 
 def test_sim_session_streams(tiny_run):

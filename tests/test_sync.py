@@ -22,6 +22,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
+from real_fixtures import NAV2_MAP, fixture
 
 from hapticguide.cli import main
 from hapticguide.config import IngestParams, Params
@@ -31,21 +32,11 @@ from hapticguide.ingest.sync import SyncError, run_sync, sync_file
 from hapticguide.schema import synced_schema
 from hapticguide.sim.recorder import session_start_ns
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
-NAV2_MAP = {"robot_pose": "/odom", "human_pose": "/amcl_pose", "robot_cmd": "/odom",
-            "haptic": None, "depth": None}
 TICK_NS = 250_000_000
 POSES = ("robot_x", "robot_y", "robot_yaw", "human_x", "human_y", "human_yaw")
 
 
 # --- helpers -----------------------------------------------------------------------------
-def fixture(name: str) -> Path:
-    path = FIXTURES / name
-    if not path.is_file():
-        pytest.skip(f"real fixture {path} not available")
-    return path
-
-
 def ingest(params: Params, root: Path, raw: Path | None = None, **update) -> IngestParams:
     """``params.ingest`` with its paths under ``root`` and one worker."""
     topics = update.pop("topics", None)

@@ -456,15 +456,18 @@ def table_markdown(protocol: str, metrics: Mapping[str, Any], root: Path | str,
         "",
         f"Ours: test windows of every fold, **mean ± std over folds** (std with ddof = 0, as "
         f"the MLflow parent runs), best per column in bold; {DASH}: not run (no prediction "
-        f"files); †: fewer folds than the other methods. Computed from "
-        f"`{Path(root) / protocol}/<method>/fold-<k>.parquet` only. Data: "
+        f"files); †: fewer folds than the other methods. A GRU trained with several seeds "
+        f"counts each fold once, with its seed mean. Computed from "
+        f"`{Path(root) / protocol}/<method>/fold-<k>[-seed-<s>].parquet` only. Data: "
         f"{_source_note(sources)}.",
         "",
         format_table(ours),
         "",
         "Baseline (delayed robot) is the paper's baseline (delay n fitted on each fold's "
-        "training sessions); constant velocity and constant robot-relative pose are our "
-        "extra baselines.",
+        "training sessions); the ridge rows (ours) are closed-form linear maps of exactly "
+        "the inputs of each GRU variant, fitted on the training sessions with the penalty "
+        "chosen on the validation sessions; constant velocity and constant robot-relative "
+        "pose are our extra baselines.",
         "",
         f"## The paper's {name} (for reference)",
         "",
