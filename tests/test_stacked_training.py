@@ -129,7 +129,7 @@ def test_best_epoch_weights_are_kept(monkeypatch: pytest.MonkeyPatch) -> None:
     kept = []
     real = st.Stack.val_loss
 
-    def fake(self, chunk: int = 1024):
+    def fake(self, chunk: int = st.VAL_CHUNK):
         kept.append({k: v[0].clone() for k, v in self.w.items()})
         real(self, chunk)
         return torch.tensor([next(scripted)], dtype=torch.float64)
@@ -145,7 +145,7 @@ def test_a_stack_too_large_for_memory_is_split_not_dropped(
         monkeypatch: pytest.MonkeyPatch) -> None:
     s = settings(max_epochs=3, patience=3)
     whole = st.train_stack(jobs(), s, CPU)
-    need = max(st.bytes_per_model(j.train, s.batch_size, s.hidden) for j in jobs())
+    need = max(st.bytes_per_model(j, s.batch_size, s.hidden) for j in jobs())
     monkeypatch.setattr(st, "free_bytes", lambda dev: 2 * need * 2 + 1)  # room for two
     messages: list[str] = []
     split = st.train_stack(jobs(), s, CPU, notify=messages.append)

@@ -43,6 +43,7 @@ from hapticguide.models.gru import ResidualGRU
 BETAS = (0.9, 0.999)  # torch.optim.Adam defaults, as the reference uses
 EPS = 1e-8
 CLIP_EPS = 1e-6  # torch.nn.utils.clip_grad_norm_'s
+VAL_CHUNK = 1024  # validation windows per model and forward pass
 
 
 @dataclass
@@ -106,13 +107,17 @@ def initial_weights(n_robot: int, n_state: int, hidden: int, seed: int) -> Resid
     return ResidualGRU(n_robot, n_state, hidden)
 
 
-def bytes_per_model(data: ModelData, batch_size: int, hidden: int) -> int:
-    """Approximate float32 bytes one model occupies in a stacked training step."""
-    steps, n_robot = data.robot.shape[1:]
-    n_state = data.state.shape[-1]
+def bytes_per_model(job: Job, batch_size: int, hidden: int) -> int:
+    """Approximate float32 bytes one model of a stack occupies: its windows (kept on the
+    device) and the activations of its largest pass (a training batch, or a validation
+    chunk, whose forward keeps the same tape)."""
+    steps, n_robot = job.train.robot.shape[1:]
+    n_state = job.train.state.shape[-1]
+    window = steps * n_robot + job.train.state[0].size + job.train.target[0].size
     # tape: inputs, two hidden sequences, 6H of gates; backward: 4 x 3H gate gradients
     per_row = steps * (n_robot + 2 * n_state + 2 * hidden + 4 * hidden + 12 * hidden)
-    return 4 * batch_size * per_row * 2  # x2: temporaries of the step
+    rows = max(batch_size, min(VAL_CHUNK, len(job.val)))
+    return 4 * (window * (len(job.train) + len(job.val)) + 2 * rows * per_row)
 
 
 def free_bytes(dev: torch.device) -> int:
@@ -123,7 +128,7 @@ def free_bytes(dev: torch.device) -> int:
 
 def stack_size(jobs: Sequence[Job], s: Settings, dev: torch.device) -> int:
     """How many models one stack holds within half of the free memory (at least one)."""
-    need = max(bytes_per_model(j.train, s.batch_size, s.hidden) for j in jobs)
+    need = max(bytes_per_model(j, s.batch_size, s.hidden) for j in jobs)
     return max(1, min(len(jobs), free_bytes(dev) // 2 // need))
 
 
@@ -178,7 +183,7 @@ class Stack:
             self.w[k].sub_(self.m[k] / denom * step_size.to(g.dtype).view(shape))
         return loss
 
-    def val_loss(self, chunk: int = 1024) -> torch.Tensor:
+    def val_loss(self, chunk: int = VAL_CHUNK) -> torch.Tensor:
         """Each model's mean validation loss (MSE of P over its validation windows)."""
         total = torch.zeros(len(self.slots), dtype=torch.float64, device=self.dev)
         longest = max(self.val.sizes)
@@ -353,9 +358,9 @@ def train_one(job: Job, s: Settings, dev: torch.device) -> Trained:
             total += loss.item() * idx.size
         model.eval()
         with torch.inference_mode():
-            val = sum(float(_mse(model, job.val, np.arange(i, min(i + 1024, len(job.val))),
-                                 dev)) * min(1024, len(job.val) - i)
-                      for i in range(0, len(job.val), 1024)) / len(job.val)
+            val = sum(float(_mse(model, job.val, np.arange(i, min(i + VAL_CHUNK, len(job.val))),
+                                 dev)) * min(VAL_CHUNK, len(job.val) - i)
+                      for i in range(0, len(job.val), VAL_CHUNK)) / len(job.val)
         done = stop.update(epoch, total / n, val, lambda: {
             k: v.detach().cpu().clone() for k, v in model.state_dict().items()})
         if done:

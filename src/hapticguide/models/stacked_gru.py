@@ -9,10 +9,9 @@ models with the per-call overhead of one.
 Why a hand-written backward instead of autograd: per step autograd records about thirty
 small nodes and saves their inputs; here the forward keeps only what the gradient needs
 (gates, candidate, hidden states), the backward walks the 19 steps once, and the weight
-gradients are not accumulated step by step but computed at the end as one batched matmul
-over all ``steps x batch`` rows per weight, the largest and most efficient product shape
-available. :func:`loss_and_grads` is tested equal to autograd on ``ResidualGRU`` model by
-model (``tests/test_stacked_gru.py``).
+gradients are not accumulated step by step but computed at the end, one batched product
+over all (step, model) pairs per weight. :func:`loss_and_grads` is tested equal to
+autograd on ``ResidualGRU`` model by model (``tests/test_stacked_training.py``).
 
 Layout: weights are a dict keyed like ``ResidualGRU.state_dict()`` (``cell1.weight_ih`` of
 shape ``(M, 3H, n_robot + n_state)``, ...). Activations are time-major and feature-major,
