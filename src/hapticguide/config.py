@@ -42,7 +42,7 @@ class _Strict(BaseModel):
 
 
 class RobotParams(_Strict):
-    """Differential-drive guide and its path follower (design §4)."""
+    """Differential-drive guide and its path follower."""
 
     wheel_base_m: Pos
     speed_m_s: Range

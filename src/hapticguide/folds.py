@@ -1,4 +1,4 @@
-"""Cross-validation folds of the two protocols (design §3), written to ``folds.out``.
+"""Cross-validation folds of the two protocols, written to ``folds.out``.
 
 - ``seen`` (Table I analogue): ``folds.seen_folds`` folds split by *session*, stratified by
   participant. Each participant's sessions are shuffled with a generator seeded by

@@ -1,4 +1,4 @@
-"""Per-fold min/max normalizers of the window features (design §2 contract, paper §III-B).
+"""Per-fold min/max normalizers of the window features (paper §III-B).
 
 The paper normalizes every input to [-1, 1]. The statistics must come from the fold's
 *training* sessions only (not val, not test), otherwise test ranges leak into the model;

@@ -437,14 +437,14 @@ def format_paper_table(protocol: str) -> str:
 
 def _source_note(sources: set[str]) -> str:
     if sources == {"sim"}:
-        return ("simulated sessions (the `simulate` stage's recorder, design §4), not the "
-                "paper's recordings")
+        return ("simulated sessions (the `simulate` stage's recorder, `src/hapticguide/sim/`), "
+                "not the paper's recordings")
     if sources == {"real"}:
         return "real recordings (synced sessions with `source = real`)"
     if sources:
         return f"a mix of data sources ({', '.join(sorted(sources))})"
     return ("data whose source is not recorded (the default profile simulates its sessions, "
-            "design §4)")
+            "`src/hapticguide/sim/`)")
 
 
 def table_markdown(protocol: str, metrics: Mapping[str, Any], root: Path | str,

@@ -4,7 +4,7 @@ Input: the synced sessions ``<windows.synced_dir>/<participant>/<session>.parque
 (:func:`hapticguide.schema.synced_schema`). Output: Parquet shards under ``windows.out_dir``
 with the schema :data:`WINDOW_SCHEMA` (one row per window) plus ``manifest.json``.
 
-Features at tick ``t`` (design §3, paper §III-B), all in physical SI units:
+Features at tick ``t`` (paper §III-B), all in physical SI units:
 
 - robot ``R = (v_l, v_r, dx_R, dy_R, dth_R)``: wheel speeds (m/s) and the robot pose at ``t``
   expressed in the robot frame at ``t - 1`` (m, m, rad; ``relative_pose(robot[t-1], robot[t])``);
