@@ -17,8 +17,6 @@ stages:
       - calibration
     outs:
       - ${sim.out_dir}
-      - ${calibration.report_md}:
-          cache: false
     metrics:
       - ${calibration.report_json}:
           cache: false
@@ -184,6 +182,8 @@ stages:
       - ${train.predictions_dir}
       - ${windows.out_dir}
       - src/hapticguide/report.py
+      - src/hapticguide/sim/calibration.py
+      - ${calibration.report_json}
       - src/hapticguide/metrics.py
       - src/hapticguide/predictions.py
       - src/hapticguide/geometry.py
@@ -194,12 +194,15 @@ stages:
     params:
       - train.predictions_dir
       - windows.out_dir
+      - calibration.report_json
     outs:
       - reports/table1.md:
           cache: false
       - reports/table2.md:
           cache: false
       - reports/ablation.md:
+          cache: false
+      - reports/sim_calibration.md:
           cache: false
       - reports/metrics_per_fold.csv:
           cache: false

@@ -47,11 +47,22 @@ sim:
     max_speed_m_s: [0.9, 1.2]
     arm_reach_m: [0.40, 0.52]             # hand ahead of the torso (preferred distance)
     hand_lateral_m: [-0.20, -0.12]        # right hand: torso walks left of the handle
-    sway_pp_m: [0.05, 0.075]              # lateral sway peak-to-peak at 0.45 m/s
+    step_width_m: [0.11, 0.16]            # lateral distance between the feet (sets sway)
     yaw_osc_deg: [3.0, 5.5]               # torso yaw oscillation amplitude
-    cadence_scale: [0.9, 1.1]             # x (1.1 Hz at 0.3 m/s ... 1.8 Hz at 1 m/s)
+    cadence_scale: [0.9, 1.1]             # x (1.1 steps/s at 0.3 m/s ... 1.8 at 1 m/s)
     lean_m_per_n: [0.0005, 0.0015]        # forward lean per newton of pull
     body_scale: [0.92, 1.08]              # body size (depth rendering, marker height)
+    step_time_cv: [0.03, 0.06]            # step-to-step variation of step time (relative)
+    step_width_sd_m: [0.01, 0.02]         # lateral foot-placement error per step
+    step_length_cv: [0.03, 0.07]          # step-to-step variation of step length (relative)
+    pace_noise_m_s: [0.08, 0.12]          # preferred-pace drift (Ornstein-Uhlenbeck std)
+    pace_noise_tau_s: [1.0, 2.0]          #   and its time constant
+    turn_noise_deg_s: [8.0, 14.0]         # preferred-turn-rate drift (OU std, deg/s)
+    turn_noise_tau_s: [0.7, 1.3]          #   and its time constant
+    hesitation_probability: [0.2, 0.5]    # chance to hesitate at a turn onset or a stop
+    hesitation_s: [0.3, 0.7]              # mean hesitation length
+    turn_gain_sd: [0.1, 0.25]             # over-/under-turning: heading gain std per turn
+    session_variation: 0.06               # day-to-day relative std of every trait but size
   sensors:
     mocap_hz: 100.0
     mocap_noise_m: 0.0008
@@ -64,8 +75,11 @@ sim:
     haptic_latency_ms: [0.5, 2.0]
     cmd_hz: 10.0
     cmd_latency_ms: [0.5, 3.0]
-    depth_hz: 4.0
-    depth_jitter_ms: 8.0
+    depth_hz: 4.0                         # frames per second (triggered: once per tick)
+    depth_camera: triggered               # triggered at the tick (the paper's synchronized
+                                          #   acquisition) or free (free-running, random phase)
+    depth_exposure_ms: 6.0                # triggered: stamped mid-exposure, before the tick
+    depth_jitter_ms: 8.0                  # free: stamp jitter
     depth_latency_ms: [25.0, 60.0]
     depth_drop_probability: 0.01
     stamp_jitter_ms: 0.3
@@ -84,9 +98,11 @@ ingest:
     depth: /camera/depth/image_raw  # null when the robot has no depth camera
   wheel_base_m: 0.30              # converts (v, omega) commands to wheel speeds v_l, v_r
   max_gap_s: 0.5                  # no interpolation across a longer gap: segment split
-  depth_tolerance_s: 0.15         # nearest depth frame within this of the tick, else null
-                                  # (a bit over half a tick: an unsynchronised 4 fps camera)
-  depth_size: [32, 24]            # width, height of the downsampled depth (VAE input)
+  depth_tolerance_s: 0.3          # newest depth frame at most this old at the tick, else
+                                  # null (over one 4 fps frame period: a free-running camera)
+  depth_size: [64, 48]            # width, height of the downsampled depth (VAE input): the
+                                  #   feet fill a cell in 98 % of frames (32x24: 78 %), for 4x
+                                  #   the VAE cost (bench/results/depth_visibility.json)
   min_ticks: 20                   # a session with fewer valid ticks is skipped (too short)
   on_error: fail                  # fail: stop at the first bad file; skip: report and go on
   workers: 2
@@ -145,5 +161,7 @@ ridge:                            # ours: linear reference on each GRU variant's
 
 calibration:
   max_delay_steps: 16             # search range of the delayed-robot baseline's n
+  spread_points: 2                # intrinsic spread: branch instants per session,
+  spread_replicas: 6              #   person-noise replicas per instant,
+  spread_horizon_s: 3.0           #   and how far ahead the spread is measured
   report_json: reports/sim_calibration.json
-  report_md: reports/sim_calibration.md

@@ -52,8 +52,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         sim = params.sim.model_copy(update={"out_dir": f"{tmp}/raw",
                                             "sessions_per_participant": args.sessions})
-        cal = params.calibration.model_copy(update={"report_json": f"{tmp}/c.json",
-                                                    "report_md": f"{tmp}/c.md"})
+        cal = params.calibration.model_copy(update={"report_json": f"{tmp}/c.json"})
         timed = params.model_copy(update={"sim": sim, "calibration": cal})
         t = time.perf_counter()
         results = run_simulation(timed, progress=False)

@@ -26,7 +26,6 @@ def tiny_profile(params: Params, root: Path) -> Params:
     calibration = params.calibration.model_copy(
         update={
             "report_json": str(root / "reports" / "sim_calibration.json"),
-            "report_md": str(root / "reports" / "sim_calibration.md"),
         }
     )
     return params.model_copy(update={"sim": sim, "calibration": calibration})

@@ -83,6 +83,13 @@ def test_round_trip_through_model_dump(raw: dict) -> None:
         ("sim.robot.stop_probability", 1.5, "less than or equal to 1"),
         ("sim.haptic.stiffness_n_m", "stiff", "number"),
         ("windows.obs_steps", 0, "greater than or equal to 1"),
+        ("sim.population.pace_noise_m_s", [-0.1, 0.1], "must not be negative"),
+        ("sim.population.turn_noise_tau_s", [0.0, 1.0], "must be positive"),
+        ("sim.population.hesitation_probability", [0.2, 1.5], "in [0, 1]"),
+        ("sim.population.session_variation", -0.1, "greater than or equal to 0"),
+        ("sim.sensors.depth_camera", "global_shutter", "'triggered' or 'free'"),
+        ("sim.sensors.depth_exposure_ms", -1, "greater than or equal to 0"),
+        ("calibration.spread_replicas", 1, "greater than or equal to 2"),
     ],
 )
 def test_bad_value_names_the_key(raw: dict, key: str, value: object, needle: str) -> None:
@@ -91,6 +98,15 @@ def test_bad_value_names_the_key(raw: dict, key: str, value: object, needle: str
     line = next((ln for ln in msg.splitlines() if ln.strip().startswith(f"{key}")), None)
     assert line is not None, msg
     assert needle in line
+
+
+def test_triggered_camera_needs_a_tolerance_of_half_an_exposure(raw: dict) -> None:
+    data = edited(edited(raw, "sim.sensors.depth_exposure_ms", 20.0), "ingest.depth_tolerance_s",
+                  0.005)
+    msg = error_of(data)
+    assert "ingest.depth_tolerance_s" in msg and "sim.sensors.depth_exposure_ms" in msg
+    # real recordings (raw_dir elsewhere) are not held to the simulated camera
+    parse_params(edited(data, "ingest.raw_dir", "data/raw/robot"), "test.yaml")
 
 
 @pytest.mark.parametrize("key", ["typo", "sim.typo", "sim.robot.typo", "sim.haptic.dampng_ns_m",

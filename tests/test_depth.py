@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -38,14 +39,14 @@ def camera() -> DepthCamera:
     return DepthCamera(CAM, ROOM)
 
 
-def expected_pixel(dist: float, height: float) -> tuple[float, float]:
+def expected_pixel(dist: float, height: float, cam: CameraModel = CAM) -> tuple[float, float]:
     """Pixel of a point straight behind the camera at horizontal ``dist`` and ``height``,
     worked out by hand from the tilted pinhole model."""
-    tilt = math.radians(CAM.tilt_deg)
-    dz = height - CAM.mount_z_m
+    tilt = math.radians(cam.tilt_deg)
+    dz = height - cam.mount_z_m
     z_c = dist * math.cos(tilt) + dz * math.sin(tilt)
     y_c = dist * math.sin(tilt) - dz * math.cos(tilt)  # image-down component
-    return CAM.cx, CAM.cy + CAM.fy * y_c / z_c
+    return cam.cx, cam.cy + cam.fy * y_c / z_c
 
 
 def test_output_shape_and_dtype(camera: DepthCamera) -> None:
@@ -108,9 +109,14 @@ def test_deterministic_given_seed(camera: DepthCamera) -> None:
     assert np.count_nonzero(a != c) > 0.1 * a.size
 
 
+def person_mask(camera: DepthCamera, body: BodyState) -> np.ndarray:
+    """Pixels of the person: nearer than the empty room (the floor is in view too)."""
+    room = camera.render_clean(ROBOT, None, SHAPE)
+    return camera.render_clean(ROBOT, body, SHAPE) < room - 0.01
+
+
 def _body_centroid_u(camera: DepthCamera, body: BodyState) -> float:
-    clean = camera.render_clean(ROBOT, body, SHAPE)
-    _, cols = np.nonzero(clean < 2.0)  # the room is far; only the person is this close
+    _, cols = np.nonzero(person_mask(camera, body))
     assert cols.size > 1000
     return float(cols.mean())
 
@@ -155,14 +161,16 @@ def test_wall_zdepth_is_along_optical_axis() -> None:
 
 
 def test_silhouette_edges_are_grazing_invalid() -> None:
-    camera = DepthCamera(CAM, ROOM, speckle_fraction=0.0, shadow_baseline_m=0.0, free_arm=False)
+    # a narrow lens (the paper's Xtion) resolves the outline finely enough to test the rule
+    cam = dataclasses.replace(CAM, fx=570.3, fy=570.3, mount_z_m=1.05, tilt_deg=15.0)
+    camera = DepthCamera(cam, ROOM, speckle_fraction=0.0, shadow_baseline_m=0.0, free_arm=False)
     body = follower(1.0)
-    clean = camera.render_clean(ROBOT, body, SHAPE)
+    mask = person_mask(camera, body)
     img = camera.render(ROBOT, body, SHAPE, np.random.default_rng(3))
-    _, v = expected_pixel(1.0, SHAPE.torso_center_height)
-    rows = range(round(v) - 40, round(v) + 41)
+    _, v = expected_pixel(1.0, SHAPE.torso_center_height, cam)
+    rows = range(round(v) - 15, round(v) + 16)
     # The torso's outline on the image right (the person's left) is seen edge-on.
-    edge = [img[r, np.nonzero(clean[r] < 2.0)[0][-1]] for r in rows]
+    edge = [img[r, np.nonzero(mask[r])[0][-1]] for r in rows]
     assert np.mean(np.array(edge) == 0) > 0.9
     assert img[round(v), round(CAM.cx)] > 0  # the frontal surface is fine
 
@@ -170,8 +178,7 @@ def test_silhouette_edges_are_grazing_invalid() -> None:
 def test_projector_shadow_left_of_person() -> None:
     body = follower(1.2)
     _, v = expected_pixel(1.2, SHAPE.torso_center_height)
-    clean = DepthCamera(CAM, ROOM).render_clean(ROBOT, body, SHAPE)
-    cols = np.nonzero(clean[round(v)] < 2.0)[0]
+    cols = np.nonzero(person_mask(DepthCamera(CAM, ROOM), body)[round(v)])[0]
     left_edge = int(cols[0])
     with_shadow = DepthCamera(CAM, ROOM, speckle_fraction=0.0)
     without = DepthCamera(CAM, ROOM, speckle_fraction=0.0, shadow_baseline_m=0.0)
@@ -197,9 +204,10 @@ def test_lean_brings_head_closer(camera: DepthCamera) -> None:
 
 def test_rotation_invariance() -> None:
     """Rotating robot and person together about the robot centre changes nothing visible
-    (the walls are out of range from the middle of this room, the ceiling is flat)."""
-    room = DepthCamera(CAM, 14.0)
-    rc = (7.0, 7.0)
+    (the walls are out of range from the middle of this room, even at the wide lens's
+    edges, and the floor and ceiling are flat)."""
+    room = DepthCamera(CAM, 20.0)
+    rc = (10.0, 10.0)
 
     def scene(yaw: float) -> np.ndarray:
         c, s = math.cos(yaw), math.sin(yaw)
@@ -265,3 +273,29 @@ def test_matches_brute_force_reference(camera: DepthCamera) -> None:
     both = fo & fr
     assert np.mean(np.abs(ours[both] - ref[both]) > 1e-3) < 1e-3
     assert np.count_nonzero(ours < 2.5) > 5000  # the person is actually in view
+
+
+def test_feet_are_in_view_and_rendered_where_they_are(camera: DepthCamera) -> None:
+    """A follower 0.9 m behind the camera: both feet in the image; moving one foot forward by
+    a step moves its pixels, which lie where the foot projects."""
+    body = follower(0.9)
+    standing = ((body.x, body.y + 0.07, 0.0), (body.x, body.y - 0.07, 0.0))
+    stepping = ((body.x + 0.3, body.y + 0.07, 0.0), standing[1])
+    a = camera.render_clean(ROBOT, replace_feet(body, standing), SHAPE)
+    b = camera.render_clean(ROBOT, replace_feet(body, stepping), SHAPE)
+    for foot in (*standing, stepping[0]):
+        u, v, z = camera.project(ROBOT, np.array([[foot[0] + 0.05, foot[1], 0.03]]))[0]
+        assert z > 0 and 0 <= u < CAM.width and 0 <= v < CAM.height, foot
+    changed = np.abs(np.nan_to_num(a - b, posinf=9, neginf=-9)) > 0.02
+    assert changed.sum() > 200
+    u, v, _ = camera.project(ROBOT, np.array([[stepping[0][0] + 0.05, stepping[0][1], 0.03]]))[0]
+    rows, cols = np.nonzero(changed)
+    assert np.min(np.hypot(rows - v, cols - u)) < 10  # the change is at the moved foot
+    # the swing foot's lift is visible too
+    lifted = ((body.x + 0.15, body.y + 0.07, 0.06), standing[1])
+    c = camera.render_clean(ROBOT, replace_feet(body, lifted), SHAPE)
+    assert np.sum(np.abs(np.nan_to_num(c - a, posinf=9, neginf=-9)) > 0.02) > 100
+
+
+def replace_feet(body: BodyState, feet) -> BodyState:
+    return dataclasses.replace(body, feet=feet)

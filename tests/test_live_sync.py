@@ -11,6 +11,7 @@ from hapticguide.config import Params
 from hapticguide.ingest.streams import pose_xyyaw, read_streams
 from hapticguide.live_sync import LiveSync
 from hapticguide.replay import synced_ticks, ticks_of
+from hapticguide.sim.simulate import simulate_session
 
 
 def messages(path: Path, params: Params) -> list[tuple[int, str, int, np.ndarray]]:
@@ -26,17 +27,30 @@ def messages(path: Path, params: Params) -> list[tuple[int, str, int, np.ndarray
 
 @pytest.fixture(scope="module")
 def recording(tiny_run) -> tuple[Params, Path]:
+    """A session of the tiny profile: depth camera triggered at the ticks."""
     params, results = tiny_run
     return params, Path(results[1].path)
 
 
-def test_message_by_message_equals_the_sync_stage(recording) -> None:
-    params, path = recording
+@pytest.fixture(scope="module")
+def free_running(tiny_params: Params, tmp_path_factory) -> tuple[Params, Path]:
+    """The same session recorded with a free-running depth camera (random phase)."""
+    sensors = tiny_params.sim.sensors.model_copy(update={"depth_camera": "free"})
+    sim = tiny_params.sim.model_copy(update={
+        "sensors": sensors, "out_dir": str(tmp_path_factory.mktemp("free"))})
+    params = tiny_params.model_copy(update={"sim": sim})
+    return params, Path(simulate_session(params, sim.participants[0], 1, 1).path)
+
+
+@pytest.mark.parametrize("camera", ["recording", "free_running"])
+def test_message_by_message_equals_the_sync_stage(camera, request) -> None:
+    params, path = request.getfixturevalue(camera)
     live = LiveSync(params.ingest)
     got = [t for _, name, t_ns, v in messages(path, params) for t in live.add(name, t_ns, v)]
     ref = ticks_of(synced_ticks(path, params.ingest)[1])
-    # the last ticks of the recording are final only once later samples would arrive ...
-    assert len(ref) - 3 <= len(got) < len(ref)
+    # the last ticks of the recording may be final only once later samples would arrive ...
+    assert len(ref) - 3 <= len(got) <= len(ref)
+    assert sum(t.depth is not None for t in ref) > 0.9 * len(ref)
     got += live.finish()  # ... or the stream is declared over
     assert len(got) == len(ref)
     for a, b in zip(got, ref, strict=True):
@@ -47,6 +61,23 @@ def test_message_by_message_equals_the_sync_stage(recording) -> None:
             if x is not None:
                 np.testing.assert_array_equal(x, y, err_msg=f)
     assert not live.dropped and live.clock_jumps == 0
+
+
+def test_a_tick_never_waits_for_a_later_depth_frame(recording) -> None:
+    """Triggered camera: each tick is emitted with its own frame, before the next frame
+    (stamped a tick later) has arrived."""
+    params, path = recording
+    live = LiveSync(params.ingest)
+    newest_depth = -1
+    emitted = 0
+    for _, name, t_ns, v in messages(path, params):
+        if name == "depth":
+            newest_depth = max(newest_depth, t_ns)
+        for tick in live.add(name, t_ns, v):
+            emitted += 1
+            assert newest_depth <= tick.t_ns, "a frame stamped after the tick was waited for"
+            assert tick.depth is not None
+    assert emitted > 10
 
 
 def test_bad_samples_are_dropped_and_counted(recording) -> None:

@@ -172,8 +172,9 @@ def method_predictions(wa, method: str, fold: int, rows: np.ndarray) -> Predicti
 
 
 @pytest.fixture(scope="module")
-def world(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """Window shards of 2 x 4 sessions, predictions of 3 methods x 2 folds, one report."""
+def world(real_params: Params, tiny_run, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Window shards of 2 x 4 sessions, predictions of 3 methods x 2 folds, one report (with
+    the tiny simulated profile's calibration figures)."""
     root = tmp_path_factory.mktemp("report")
     seed = 0
     for p, n in SESSIONS.items():
@@ -195,12 +196,35 @@ def world(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> dict
             write_predictions(p, pred_dir)
             written[(method, fold)] = p
     params = real_params.model_copy(update={
-        "windows": wp,
+        "windows": wp, "calibration": tiny_run[0].calibration,
         "train": real_params.train.model_copy(update={"predictions_dir": str(pred_dir)})})
     out = root / "reports"
     summary = rp.run_report(params, out, track=False)
     return {"root": root, "params": params, "written": written, "out": out,
             "summary": summary, "wa": wa}
+
+
+def test_sim_calibration_page_has_the_figures_and_the_probes(world: dict) -> None:
+    text = (world["out"] / "sim_calibration.md").read_text()
+    cal = json.loads(Path(world["params"].calibration.report_json).read_text())
+    for p in ("all", *cal["participants"]):
+        assert f"| {p} | {cal['participants'].get(p, cal['overall'])['sessions']} |" in text
+    assert f"{cal['overall']['intrinsic_spread_m']:.3f}" in text
+    assert "no ridge predictions of the variants" in text  # this world has no ridge
+    probe = {"window_dMDE_m": -0.0021, "ci95_low": -0.003, "ci95_high": -0.001,
+             "p_sign_flip": 0.0004, "verdict": "better", "sessions": 8}
+    page = rp.calibration_markdown(cal, {"seen": {"ridge_RH_vs_ridge_R": probe}})
+    assert "| seen | R + P + H | -0.0021 | [-0.0030, -0.0010] | 0.0004 | better | 8 |" in page
+    assert "no ridge predictions" not in page
+
+
+def test_report_without_calibration_figures_says_so(world: dict, tmp_path: Path) -> None:
+    params = world["params"].model_copy(update={"calibration": world["params"].calibration
+                                                .model_copy(update={"report_json": str(
+                                                    tmp_path / "absent.json")})})
+    s = rp.run_report(params, tmp_path / "rep", track=False, trajectories=False)
+    assert any(k.startswith("sim_calibration.md: no calibration figures") for k in s["skipped"])
+    assert not (tmp_path / "rep" / "sim_calibration.md").exists()
 
 
 def test_report_recomputes_summarize_from_the_files(world: dict) -> None:

@@ -11,7 +11,7 @@ from hapticguide.ingest.resample import (
     hold,
     interp_linear,
     interp_pose,
-    nearest,
+    latest,
     segments,
     tick_grid,
 )
@@ -149,28 +149,31 @@ def test_hold_never_looks_ahead():
     assert ok.tolist() == [False, False]
 
 
-# --- nearest -----------------------------------------------------------------------------
-def test_nearest_within_tolerance():
+# --- latest (depth) ----------------------------------------------------------------------
+def test_latest_takes_the_newest_frame_at_or_before_the_tick():
     t = arr(0, 100, 300)
-    ticks = arr(-50, 10, 70, 200, 250, 360, 400)
-    j, ok = nearest(t, ticks, 60)
-    assert ok.tolist() == [True, True, True, False, True, True, False]
-    assert j[ok].tolist() == [0, 0, 1, 2, 2]  # 360 is exactly the tolerance from 300
+    ticks = arr(-50, 0, 10, 99, 100, 200, 250, 299, 360, 361)
+    j, ok = latest(t, ticks, 60)
+    assert ok.tolist() == [False, True, True, False, True, False, False, False, True, False]
+    assert j[ok].tolist() == [0, 0, 1, 2]  # 360 is exactly the tolerance after 300
 
 
-def test_nearest_tie_picks_one_of_the_two_equidistant_frames():
-    t = arr(0, 100)
-    j, ok = nearest(t, arr(50), 50)
-    assert ok[0] and j[0] in (0, 1)
-    assert abs(int(t[j[0]]) - 50) == 50
-    j2, _ = nearest(t, arr(50), 50)
-    assert j2[0] == j[0]  # deterministic
+def test_latest_never_uses_a_frame_stamped_after_the_tick():
+    t = arr(100, 201)
+    j, ok = latest(t, arr(200), 1000)
+    assert ok[0] and t[j[0]] == 100  # 201 is 1 ns late: the older frame, never the closer one
+    rng = np.random.default_rng(3)
+    t = np.sort(rng.integers(0, 10_000, 200))
+    ticks = np.arange(0, 10_000, 37)
+    j, ok = latest(t, ticks, 500)
+    assert np.all(t[j[ok]] <= ticks[ok])
+    assert np.all(ticks[ok] - t[j[ok]] <= 500)
 
 
-def test_nearest_single_and_empty():
-    j, ok = nearest(arr(100), arr(90, 300), 20)
-    assert j.tolist() == [0, 0] and ok.tolist() == [True, False]
-    _, ok = nearest(arr(), arr(0, 1), 1000)
+def test_latest_single_and_empty():
+    _, ok = latest(arr(100), arr(90, 100, 300), 20)
+    assert ok.tolist() == [False, True, False]
+    _, ok = latest(arr(), arr(0, 1), 1000)
     assert ok.tolist() == [False, False]
 
 

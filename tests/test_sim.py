@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 from collections import Counter
@@ -17,9 +18,10 @@ from mcap_ros2.decoder import DecoderFactory
 from hapticguide.cli import main
 from hapticguide.config import Params
 from hapticguide.geometry import quaternion_to_yaw, relative_pose
-from hapticguide.sim.calibration import PAPER_BASELINE, TARGETS
-from hapticguide.sim.participants import draw_participant, seed_sequence
-from hapticguide.sim.physics import MIN_SEPARATION_M, Truth, simulate_truth
+from hapticguide.sim.calibration import PAPER_BASELINE, TARGETS, calibration_markdown
+from hapticguide.sim.intent import PersonNoise
+from hapticguide.sim.participants import draw_participant, seed_sequence, session_traits
+from hapticguide.sim.physics import MIN_SEPARATION_M, Truth, physics_steps, simulate_truth
 from hapticguide.sim.recorder import TOPICS, session_start_ns
 from hapticguide.sim.simulate import SessionResult, session_name, simulate_session
 
@@ -84,11 +86,13 @@ def nearest(t_ref: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def truth_session(sim, participant: str, index: int, duration: float,
-                  person=None) -> Truth:
-    """Physics truth of one session, seeded the way ``simulate_session`` seeds it."""
+                  person=None, noise_seed: int = 0) -> Truth:
+    """Physics truth of one session, seeded the way ``simulate_session`` seeds the robot."""
     person = person or draw_participant(participant, sim.population, sim.seed)
     rng = np.random.default_rng(seed_sequence(sim.seed, participant, 1, index))
-    return simulate_truth(sim, person, duration, rng)
+    noise = PersonNoise.draw(np.random.default_rng(seed_sequence(noise_seed, participant, 2)),
+                             physics_steps(sim, duration))
+    return simulate_truth(sim, person, duration, rng, noise)
 
 
 def with_seed(params: Params, out_dir: Path, seed: int | None = None) -> Params:
@@ -287,16 +291,20 @@ def test_force_law_on_logged_signals(tiny_run, decoded) -> None:
     """F = -k r - b dr/dt, with dr/dt from central differences of the logged positions."""
     params, _ = tiny_run
     hp = params.sim.haptic
-    rows, forces = [], []
+    rows, forces, at_stop = [], [], []
     for _, topics in decoded:
         t = topics[HAPTIC].stamp / NS
         r = np.array([(m.point.x, m.point.y) for m in topics[HAPTIC].msgs])
         f = np.array([(m.wrench.force.x, m.wrench.force.y) for m in topics[FORCE].msgs])
         assert np.array_equal(topics[HAPTIC].stamp, topics[FORCE].stamp)
         v = (r[2:] - r[:-2]) / (t[2:] - t[:-2])[:, None]
+        # the central difference straddles an arrival at (or departure from) the stop
+        stop = np.hypot(*r.T) > hp.workspace_radius_m - 1e-4
+        near = stop[:-2] | stop[1:-1] | stop[2:]
         for axis in (0, 1):
             rows.append(np.column_stack([r[1:-1, axis], v[:, axis]]))
             forces.append(f[1:-1, axis])
+            at_stop.append(near & ~(stop[:-2] & stop[1:-1] & stop[2:]))
     A, y = np.concatenate(rows), np.concatenate(forces)
     assert np.std(y) > 1.0, "the hand must actually load the device"
     (neg_k, neg_b), *_ = np.linalg.lstsq(A, y, rcond=None)
@@ -304,11 +312,11 @@ def test_force_law_on_logged_signals(tiny_run, decoded) -> None:
     assert -neg_b == pytest.approx(hp.damping_ns_m, rel=0.15)
     resid = np.abs(y - A @ np.array([-hp.stiffness_n_m, -hp.damping_ns_m]))
     # What is left is sensor noise (1e-5 m -> ~0.02 N through the differentiated damping
-    # term) plus the error of differentiating on the 100 Hz grid, which is large only for the
-    # few samples where the handle hits the workspace stop (a velocity step).
+    # term) plus the error of differentiating on the 100 Hz grid, which is large only where
+    # the difference straddles the handle hitting or leaving the workspace stop (a step).
     median = float(np.median(resid))
     assert median < 0.04, f"median force law residual {median:.3f} N"
-    assert np.mean(resid > 0.5) < 0.01
+    assert np.mean(resid[~np.concatenate(at_stop)] > 0.5) < 0.002
 
 
 def test_handle_stays_inside_workspace(tiny_run, decoded) -> None:
@@ -382,6 +390,7 @@ def test_participant_traits_differ_and_are_stable(real_params: Params) -> None:
         values = [t[k] for t in traits]
         assert len(set(values)) == len(values), f"{k} repeated across participants"
     pop = sim.population.model_dump()
+    del pop["session_variation"]  # a scalar: how sessions differ, not a trait
     for person in people.values():
         d = person.as_dict()
         for k, (lo, hi) in pop.items():
@@ -432,16 +441,111 @@ def test_longer_arm_walks_farther_behind(real_params: Params) -> None:
     assert gain == pytest.approx(hi - lo, rel=0.5)
 
 
-def test_sway_follows_the_trait(real_params: Params) -> None:
+def test_sway_follows_the_step_width(real_params: Params) -> None:
+    """The inverted pendulum sways in proportion to how far apart the feet land."""
     sim = real_params.sim
     base = draw_participant("p01", sim.population, sim.seed)
     sway = {}
-    for pp in (0.05, 0.075):
-        tr = truth_session(sim, "p01", 0, 12.0, person=dataclasses.replace(base, sway_pp_m=pp))
+    for width in (0.10, 0.15):
+        person = dataclasses.replace(base, step_width_m=width)
+        tr = truth_session(sim, "p01", 0, 12.0, person=person)
+        walking = relative_pose(tr.walk, tr.torso)[tr.t > 3.0, 1]
+        sway[width] = np.percentile(walking, 95) - np.percentile(walking, 5)
+    assert sway[0.10] > 0.02
+    assert sway[0.15] / sway[0.10] == pytest.approx(1.5, rel=0.15)
+
+
+def test_where_the_foot_lands_tells_the_next_sway(real_params: Params) -> None:
+    """At each landing, the new stance foot's lateral offset from the path predicts how far
+    the torso sways toward it over the step that follows, better than the torso's own state."""
+    sim = real_params.sim
+    feet_lat, torso_now, sway_next = [], [], []
+    for index in range(3):
+        tr = truth_session(sim, "p02", index, 20.0)
         lateral = relative_pose(tr.walk, tr.torso)[:, 1]
-        sway[pp] = np.ptp(lateral[tr.t > 3.0])
-    assert sway[0.05] > 0.02
-    assert sway[0.075] / sway[0.05] == pytest.approx(1.5, rel=0.1)
+        for side in (0, 1):
+            z = tr.feet[:, side, 2]
+            landings = np.flatnonzero((z[:-1] > 0) & (z[1:] == 0)) + 1
+            for i, j in itertools.pairwise(landings):
+                # the other foot lands halfway in between: this foot's stance is [i, mid)
+                mid = (i + j) // 2
+                if tr.t[i] < 3.0 or mid - i < 20:
+                    continue
+                foot = relative_pose(tr.walk[i : i + 1], np.r_[tr.feet[i, side, :2], 0][None])
+                feet_lat.append(foot[0, 1])
+                torso_now.append(lateral[i])
+                sway_next.append(lateral[i:mid].max() if foot[0, 1] > 0 else lateral[i:mid].min())
+    foot_x, now_x, y = map(np.asarray, (feet_lat, torso_now, sway_next))
+    assert len(y) > 40
+    r_foot = np.corrcoef(foot_x, y)[0, 1]
+    r_now = np.corrcoef(now_x, y)[0, 1]
+    assert r_foot > 0.8 and r_foot > abs(r_now) + 0.2, (r_foot, r_now)
+
+
+def test_feet_step_and_swing(real_params: Params) -> None:
+    sim = real_params.sim
+    tr = truth_session(sim, "p01", 0, 15.0)
+    walking = tr.t > 3.0
+    lift = tr.feet[walking, :, 2]
+    assert lift.max() == pytest.approx(0.06, abs=0.005)  # mid-swing clearance
+    assert np.all((lift[:, 0] == 0) | (lift[:, 1] == 0))  # never both feet in the air
+    gap = np.hypot(*(tr.feet[walking, 0, :2] - tr.feet[walking, 1, :2]).T)
+    assert 0.05 < np.median(gap) < 0.6
+
+
+def test_person_noise_branch_keeps_the_past_and_changes_the_future(real_params: Params) -> None:
+    sim = real_params.sim
+    person = draw_participant("p01", sim.population, sim.seed)
+    duration = 12.0
+    noise = PersonNoise.draw(np.random.default_rng(0), physics_steps(sim, duration))
+    i = physics_steps(sim, 6.0)
+    fork = noise.branch(i, np.random.default_rng(1))
+
+    def run(n: PersonNoise) -> Truth:
+        return simulate_truth(sim, person, duration,
+                              np.random.default_rng(seed_sequence(sim.seed, "p01", 1, 0)), n)
+
+    a, b = run(noise), run(fork)
+    np.testing.assert_array_equal(a.robot, b.robot)  # the guide does not depend on the person
+    np.testing.assert_array_equal(a.torso[:i], b.torso[:i])
+    assert np.hypot(*(a.torso[-1, :2] - b.torso[-1, :2])) > 0.005
+    with pytest.raises(ValueError, match="person noise has"):
+        simulate_truth(sim, person, duration + 1, np.random.default_rng(0), noise)
+
+
+def test_intent_noise_makes_the_future_uncertain(real_params: Params) -> None:
+    """Same robot path, different person noise: the walks part (by cm, not m)."""
+    sim = real_params.sim
+    ends = np.array([truth_session(sim, "p01", 0, 15.0, noise_seed=k).torso[-1, :2]
+                     for k in range(4)])
+    spread = np.sqrt(np.mean(np.sum((ends - ends.mean(0)) ** 2, axis=1)))
+    assert 0.01 < spread < 0.5
+
+
+def test_hesitations_slow_the_person(real_params: Params) -> None:
+    sim = real_params.sim
+    base = draw_participant("p01", sim.population, sim.seed)
+    never = dataclasses.replace(base, hesitation_probability=0.0)
+    always = dataclasses.replace(base, hesitation_probability=1.0, hesitation_s=1.0)
+    a = truth_session(sim, "p01", 0, 20.0, person=never)
+    b = truth_session(sim, "p01", 0, 20.0, person=always)
+    assert not a.hesitating.any()
+    assert b.hesitating.mean() > 0.03
+
+    def speed(tr: Truth) -> np.ndarray:
+        return np.hypot(*np.diff(tr.walk[:, :2], axis=0).T) * sim.physics_hz
+
+    assert speed(b)[b.hesitating[1:]].mean() < speed(b)[~b.hesitating[1:]].mean()
+
+
+def test_session_traits_vary_around_the_person(real_params: Params) -> None:
+    sim = real_params.sim
+    base = draw_participant("p01", sim.population, sim.seed)
+    days = [session_traits(base, 0.06, np.random.default_rng(k)) for k in range(20)]
+    assert all(d.body_scale == base.body_scale and d.id == base.id for d in days)
+    delays = np.array([d.reaction_delay_s for d in days]) / base.reaction_delay_s
+    assert 0.02 < delays.std() < 0.1 and abs(delays.mean() - 1) < 0.05
+    assert session_traits(base, 0.0, np.random.default_rng(0)) == base
 
 
 def test_calibration_figures_differ_between_participants(tiny_run) -> None:
@@ -456,9 +560,8 @@ def test_calibration_figures_differ_between_participants(tiny_run) -> None:
 # --------------------------------------------------------------------------- calibration
 def test_calibration_report(tiny_run) -> None:
     params, results = tiny_run
-    js, md = Path(params.calibration.report_json), Path(params.calibration.report_md)
+    js = Path(params.calibration.report_json)
     assert js.is_file()
-    assert md.is_file()
     report = json.loads(js.read_text())
     assert {"overall", "participants", "profile"} <= report.keys()
     assert report["paper_baseline"] == PAPER_BASELINE
@@ -471,16 +574,20 @@ def test_calibration_report(tiny_run) -> None:
     assert profile["recorded_s"] == pytest.approx(sum(r.duration_s for r in results), abs=0.06)
     groups = {"overall": report["overall"], **report["participants"]}
     for name, g in groups.items():
-        assert {"best_n", "baseline", "sway_pp_m", "speed_m_s", "meets"} <= g.keys(), name
+        assert {"best_n", "baseline", "sway_pp_m", "speed_m_s", "intrinsic_spread_m",
+                "hesitations_per_min", "meets"} <= g.keys(), name
         assert set(g["baseline"]) == {"MDE", "FDE", "MAE", "FAE"}
         assert all(math.isfinite(v) and v > 0 for v in g["baseline"].values())
         assert 0 <= g["best_n"] <= params.calibration.max_delay_steps
         assert g["windows"] > 0
         assert 0 < g["sway_pp_m"] < 0.2
         assert 0.1 < g["speed_m_s"] < 1.5
+        assert 0.002 < g["intrinsic_spread_m"] < 0.3  # the future is uncertain, not chaotic
+        assert g["spread_branches"] == g["sessions"] * params.calibration.spread_points
         meets = g["meets"]
-        assert set(meets) == {"best_n", "sway_pp_m", "speed_m_s", "MDE", "FDE", "MAE", "FAE"}
-        for k in ("best_n", "sway_pp_m", "speed_m_s"):
+        assert set(meets) == {"best_n", "sway_pp_m", "speed_m_s", "intrinsic_spread_m",
+                              "MDE", "FDE", "MAE", "FAE"}
+        for k in ("best_n", "sway_pp_m", "speed_m_s", "intrinsic_spread_m"):
             lo, hi = TARGETS[k]
             assert meets[k] == (lo <= g[k] <= hi), (name, k)
     sessions = Counter(r.participant for r in results)
@@ -488,9 +595,10 @@ def test_calibration_report(tiny_run) -> None:
         assert g["sessions"] == sessions[p] == params.sim.sessions_per_participant
     assert report["overall"]["sessions"] == sum(g["sessions"] for g in
                                                 report["participants"].values())
-    text = md.read_text()
+    text = calibration_markdown(report, {})
     for p in ("all", *params.sim.participants):
         assert f"| {p} |" in text
+    assert "no ridge predictions" in text
 
 
 # --------------------------------------------------------------------------- CLI
@@ -518,7 +626,6 @@ def test_cli_simulates(tiny_params: Params, tmp_path: Path, capsys) -> None:
     data = tiny_params.model_dump(mode="json")
     data["sim"]["participants"] = ["p01"]
     data["calibration"]["report_json"] = str(tmp_path / "cal.json")
-    data["calibration"]["report_md"] = str(tmp_path / "cal.md")
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(data))
     out = tmp_path / "cli_out"
@@ -541,8 +648,7 @@ def test_cli_rejects_invalid_overrides(tiny_params: Params, tmp_path: Path, caps
     data = tiny_params.model_dump(mode="json")
     data["sim"].update(participants=["p01"], sessions_per_participant=1, duration_s=[6.0, 6.0],
                        out_dir=str(tmp_path / "out"))
-    data["calibration"].update(report_json=str(tmp_path / "c.json"),
-                               report_md=str(tmp_path / "c.md"))
+    data["calibration"].update(report_json=str(tmp_path / "c.json"))
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(data))
     keep = tmp_path / "out" / "p01" / "s001.mcap"

@@ -243,7 +243,11 @@ def test_tiny_depth_and_haptic_columns(synced_tiny):
         dt = tab.column("depth_t_ns").to_numpy(zero_copy_only=False)
         has = tab.column("depth").is_valid().to_numpy(zero_copy_only=False)
         assert np.array_equal(has, ~np.isnan(dt))
-        assert np.all(np.abs(dt[has] - t[has]) <= p.depth_tolerance_s * 1e9)
+        # causal: the newest frame at or before the tick, never one stamped after it; the
+        # tiny profile's camera is triggered, so that is the tick's own frame (mid-exposure)
+        assert np.all(dt[has] <= t[has])
+        assert np.all(t[has] - dt[has] <= p.depth_tolerance_s * 1e9)
+        assert np.median(t[has] - dt[has]) <= 5e6
         assert e["depth"]["frames"] == e["streams"]["depth"]["kept"]
         assert 0 < e["depth"]["used"] <= e["depth"]["frames"]
         rx = tab.column("r_x").to_numpy(zero_copy_only=False)
@@ -612,8 +616,10 @@ def test_custom_session_matches_analytic_truth(real_params, tmp_path):
 
 def test_command_gap_splits_and_missing_depth_frame_is_null(real_params, tmp_path):
     """Commands at 17 ms + k * 100 ms; none published in [3.0, 4.2) s: the held command
-    at 2.917 s is too old (> max_gap 0.5 s) for the ticks 3.5, 3.75 and 4.0 s. Depth frame
-    20 (stamped 5.01 s) is missing: the tick at 5.0 s has no frame within 125 ms."""
+    at 2.917 s is too old (> max_gap 0.5 s) for the ticks 3.5, 3.75 and 4.0 s. Depth frames
+    are stamped 10 ms after each tick, so a tick uses the frame of the tick before (the newest
+    at or before it, 240 ms old). Frame 20 (stamped 5.01 s) is missing: the tick at 5.25 s
+    would use it; the one before (4.76 s) is older than the tolerance (0.3 s), so no depth."""
     s = mf.build_session(8.0, depth="16UC1")
     s.entries = [e for e in s.entries if not (
         (e.stream == "robot_cmd" and 3.0e9 <= e.stamp_ns - mf.T0_NS < 4.2e9)
@@ -632,7 +638,9 @@ def test_command_gap_splits_and_missing_depth_frame_is_null(real_params, tmp_pat
     v, om = mf.cmd_truth(np.array([2.917]))[0]
     assert tab.column("v_l")[i].as_py() == pytest.approx(v - om * p.wheel_base_m / 2, abs=1e-12)
     has = tab.column("depth").is_valid().to_numpy(zero_copy_only=False)
-    assert has[~np.isclose(t_s, 5.0)].all() and not has[np.isclose(t_s, 5.0)].any()
+    assert has[~np.isclose(t_s, 5.25)].all() and not has[np.isclose(t_s, 5.25)].any()
+    depth_t = tab.column("depth_t_ns").to_numpy(zero_copy_only=False)[has]
+    np.testing.assert_allclose((tab.column("t_ns").to_numpy()[has] - depth_t) / 1e9, 0.24)
     assert e["depth"]["dropped_estimate"] == 1
     assert e["depth"]["frames"] == 31 and e["depth"]["used"] == 27
 
@@ -752,7 +760,8 @@ def test_clock_jump_splits_the_session(clock_jump):
     truth = mf.robot_truth((true_t - mf.T0_NS) / 1e9)
     np.testing.assert_allclose(tab.column("robot_x").to_numpy(), truth[:, 0], atol=1e-4)
     dt = tab.column("depth_t_ns").to_numpy(zero_copy_only=False)
-    assert np.nanmax(np.abs(dt - t)) <= p.depth_tolerance_s * 1e9
+    assert np.nanmax(t - dt) <= p.depth_tolerance_s * 1e9
+    assert not np.any(dt > t)  # never a frame stamped after the tick
 
 
 def test_clock_jump_is_counted_once(clock_jump):
@@ -820,3 +829,21 @@ def test_cli_sync_exit_codes(real_params, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "error" in err and str(bad) in err
     assert json.loads(rep.read_text())["skipped"] == 1
+
+
+def test_a_tolerance_below_the_frame_age_is_reported_and_warned(real_params, tmp_path, capsys):
+    """Frames stamped 10 ms after each tick and a tolerance of 0.2 s: every tick's newest
+    earlier frame is 240 ms old, so no tick gets depth; sync says how many, by key."""
+    mf.write_mcap(tmp_path / "raw" / "px" / "late.mcap", mf.build_session(6.0, depth="16UC1"))
+    data = real_params.model_dump(mode="json")
+    data["ingest"].update(ingest(real_params, tmp_path, depth_tolerance_s=0.2).model_dump(
+        mode="json"))
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["--params", str(path), "sync", "--quiet"]) == 0
+    report = json.loads((tmp_path / "reports" / "sync.json").read_text())
+    assert report["ticks_without_depth"] == report["ticks"] > 0
+    assert report["sessions"][0]["depth"]["ticks_without_frame"] == report["ticks"]
+    err = capsys.readouterr().err
+    assert f"warning: {report['ticks']} of {report['ticks']} ticks have no depth" in err
+    assert "ingest.depth_tolerance_s = 0.2" in err

@@ -34,7 +34,7 @@ def _simulate(args: argparse.Namespace) -> int:
     results = run_simulation(params, progress=not args.quiet)
     size = sum(r.bytes for r in results) / 2**20
     print(f"wrote {len(results)} sessions ({size:.1f} MiB) under {params.sim.out_dir}; "
-          f"calibration: {params.calibration.report_md}")
+          f"calibration figures: {params.calibration.report_json}")
     return 0
 
 
@@ -60,6 +60,11 @@ def _sync(args: argparse.Namespace) -> int:
     print(f"{report['files']} files: {report['ok']} ok, {report['salvaged']} salvaged, "
           f"{report['skipped']} skipped; {report['ticks']} ticks -> {params.ingest.out_dir}; "
           f"report: {params.ingest.report}")
+    if report["ticks_without_depth"]:
+        print(f"warning: {report['ticks_without_depth']} of {report['ticks']} ticks have no depth "
+              f"frame at most ingest.depth_tolerance_s = {params.ingest.depth_tolerance_s} s old "
+              "(null depth: a window that observes such a tick has no D); a free-running camera "
+              "needs a tolerance of at least one frame period", file=sys.stderr)
     return 0
 
 

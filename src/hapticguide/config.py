@@ -32,7 +32,27 @@ def _ordered(r: tuple[float, float]) -> tuple[float, float]:
     return r
 
 
+def _non_negative(r: tuple[float, float]) -> tuple[float, float]:
+    if r[0] < 0:
+        raise ValueError(f"range must not be negative, got {list(r)}")
+    return r
+
+
+def _positive(r: tuple[float, float]) -> tuple[float, float]:
+    if r[0] <= 0:
+        raise ValueError(f"range must be positive, got {list(r)}")
+    return r
+
+
+def _probabilities(r: tuple[float, float]) -> tuple[float, float]:
+    if r[0] < 0 or r[1] > 1:
+        raise ValueError(f"probabilities must lie in [0, 1], got {list(r)}")
+    return r
+
+
 Range = Annotated[tuple[float, float], AfterValidator(_ordered)]
+NonNegRange = Annotated[Range, AfterValidator(_non_negative)]
+PosRange = Annotated[Range, AfterValidator(_positive)]
 Pos = Annotated[float, Field(gt=0)]
 NonNeg = Annotated[float, Field(ge=0)]
 
@@ -83,11 +103,22 @@ class PopulationParams(_Strict):
     max_speed_m_s: Range
     arm_reach_m: Range
     hand_lateral_m: Range
-    sway_pp_m: Range
+    step_width_m: NonNegRange
     yaw_osc_deg: Range
     cadence_scale: Range
     lean_m_per_n: Range
     body_scale: Range
+    step_time_cv: NonNegRange
+    step_width_sd_m: NonNegRange
+    step_length_cv: NonNegRange
+    pace_noise_m_s: NonNegRange
+    pace_noise_tau_s: PosRange
+    turn_noise_deg_s: NonNegRange
+    turn_noise_tau_s: PosRange
+    hesitation_probability: Annotated[Range, AfterValidator(_probabilities)]
+    hesitation_s: NonNegRange
+    turn_gain_sd: NonNegRange
+    session_variation: Annotated[float, Field(ge=0, le=0.3)]
 
 
 class SensorParams(_Strict):
@@ -105,6 +136,8 @@ class SensorParams(_Strict):
     cmd_hz: Pos
     cmd_latency_ms: Range
     depth_hz: Pos
+    depth_camera: Literal["triggered", "free"]
+    depth_exposure_ms: NonNeg
     depth_jitter_ms: NonNeg
     depth_latency_ms: Range
     depth_drop_probability: Annotated[float, Field(ge=0, le=1)]
@@ -255,11 +288,13 @@ class RidgeParams(_Strict):
 
 
 class CalibrationParams(_Strict):
-    """Delayed-robot baseline search range used by the simulator calibration report."""
+    """Settings of the simulator calibration report (delayed-robot baseline, spread)."""
 
     max_delay_steps: Annotated[int, Field(ge=1)]
+    spread_points: Annotated[int, Field(ge=1)]  # branch instants per session
+    spread_replicas: Annotated[int, Field(ge=2)]  # person-noise replicas per instant
+    spread_horizon_s: Pos
     report_json: str
-    report_md: str
 
 
 class Params(_Strict):
@@ -274,6 +309,18 @@ class Params(_Strict):
     baselines: BaselineParams
     ridge: RidgeParams
     calibration: CalibrationParams
+
+    @model_validator(mode="after")
+    def _check(self) -> Params:
+        sensors = self.sim.sensors
+        if (self.ingest.raw_dir == self.sim.out_dir and sensors.depth_camera == "triggered"
+                and self.ingest.depth_tolerance_s * 1000 < sensors.depth_exposure_ms / 2):
+            raise ValueError(
+                f"ingest.depth_tolerance_s ({self.ingest.depth_tolerance_s} s) is shorter than "
+                f"half of sim.sensors.depth_exposure_ms ({sensors.depth_exposure_ms} ms): the "
+                "triggered camera's frames are stamped mid-exposure, before the tick, so no "
+                "tick would get depth")
+        return self
 
 
 def _format_error(path: Path, err: ValidationError) -> str:

@@ -11,8 +11,13 @@ Samples are given already decoded, in the units of the synced table: poses ``(x,
 the command ``(v, omega)``, haptic ``(r_x, r_y)``, depth a frame at the VAE's input size.
 
 When is tick ``T`` final? When every required stream (robot pose, human pose, command)
-has a sample at or after ``T`` and every optional stream the topic map names (haptic,
-depth) has one at or after ``T`` (depth: ``T + depth_tolerance``). A stream that stalls
+and the haptic stream, if the topic map names it, have a sample at or after ``T``, and the
+depth stream, if named, can no longer deliver a frame stamped at or before ``T``. A tick
+uses the newest frame stamped at or before it (never a later one), so depth waits for no
+later frame: it is settled once the newest frame is within three quarters of the camera's
+frame period before ``T`` (the next frame, a period later, is stamped after ``T``), or
+once a frame stamped after ``T`` has arrived. A triggered camera (one frame per tick,
+stamped just before it) is settled by the tick's own frame. A stream that stalls
 does not block the others for long: once the poses are ``max_gap`` past ``T``, the tick is
 computed with what is there (the missing stream is then invalid or absent by the same
 rules as in sync: no interpolation across a gap, a command older than ``max_gap`` no longer
@@ -121,9 +126,19 @@ class LiveSync:
             return False
         if min(newest[s] for s in _POSES) >= t + self.gap_ns:
             return True  # poses are far past the tick: do not wait for a stalled stream
-        ahead = {"robot_cmd": t, "haptic": t, "depth": t + self.tol_ns}
-        return all(newest[s] is not None and newest[s] >= ahead[s]
-                   for s in ("robot_cmd", *self.optional))
+        streams = ("robot_cmd", *(s for s in self.optional if s != "depth"))
+        if any(newest[s] is None or newest[s] < t for s in streams):
+            return False
+        return "depth" not in self.optional or self._depth_settled(t)
+
+    def _depth_settled(self, t: int) -> bool:
+        """No frame stamped at or before ``t`` is still to come (module docstring)."""
+        ts = self._t["depth"]
+        if not ts:
+            return False
+        if ts[-1] > t:
+            return True
+        return len(ts) >= 2 and ts[-1] + 0.75 * (ts[-1] - ts[-2]) > t
 
     def _arrays(self, s: str) -> tuple[np.ndarray, np.ndarray]:
         """Stamps and values of a pose, command or haptic buffer (depth: see _compute)."""
@@ -144,8 +159,8 @@ class LiveSync:
             hap, ok = resample.interp_linear(*self._arrays("haptic"), at, self.gap_ns)
             haptic = hap[0] if ok[0] else None
         if "depth" in self.optional:
-            # the nearest frame by stamp alone: the frames themselves are not stacked
-            j, ok = resample.nearest(np.asarray(self._t["depth"], np.int64), at, self.tol_ns)
+            # the newest frame at or before the tick, by stamp alone (frames are not stacked)
+            j, ok = resample.latest(np.asarray(self._t["depth"], np.int64), at, self.tol_ns)
             depth = self._v["depth"][j[0]] if ok[0] else None
         wheels = wheel_speeds(cmd, self.p.wheel_base_m)[0]
         return Tick(t, robot[0], human[0], wheels, haptic, depth)

@@ -29,6 +29,11 @@ Outputs (``out_dir``, default ``reports/``):
     Each variant vs R (and R vs the paper's baseline): per-fold paired differences, a
     session-clustered sign-flip permutation test and bootstrap 95 % CI on per-window mean
     displacement error, and a window-level Wilcoxon signed-rank test.
+``sim_calibration.md``
+    The simulator's model-free calibration figures (``calibration.report_json``, written by
+    the simulate stage) with the linear probes: the ridge of each variant against the ridge
+    of R (:func:`hapticguide.sim.calibration.calibration_markdown`). Skipped, with a note,
+    when the figures file is absent.
 ``plots/horizon_<protocol>.csv``
     Long format, one row per (method, step): ``method, step, DE_m, AE_deg, DE_m_std,
     AE_deg_std, label`` (mean and std over folds of each fold's per-step mean error; the mean
@@ -74,8 +79,10 @@ from hapticguide.metrics import (
     wilcoxon_p,
 )
 from hapticguide.predictions import prediction_path, read_predictions
+from hapticguide.sim.calibration import calibration_markdown
 
-__all__ = ["METHOD_ORDER", "PAPER_TABLES", "FoldEval", "ablation", "aggregate", "check_parents",
+__all__ = ["METHOD_ORDER", "PAPER_TABLES", "FoldEval", "ablation", "aggregate",
+           "calibration_markdown", "check_parents",
            "choose_windows", "compare_methods", "evaluate_predictions", "format_table",
            "horizon_frame", "label", "run_report"]
 
@@ -104,7 +111,9 @@ TRAJECTORY_METHODS = ("delayed_robot", "R", "RHD")
 #: (B, A) pairs of the ablation: each variant against R, R against the paper's baseline,
 #: and each GRU variant against the ridge of the same inputs.
 COMPARISONS = (("RH", "R"), ("RD", "R"), ("RHD", "R"), ("R", "delayed_robot"),
-               *((v, f"ridge_{v}") for v in VARIANTS))
+               *((v, f"ridge_{v}") for v in VARIANTS),
+               # linear probes of the data: does a modality help a linear model?
+               *((f"ridge_{v}", "ridge_R") for v in VARIANTS[1:]))
 TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by session"),
           "unseen": ("table2.md", "Table II",
                      "unseen participants: leave one participant out")}
@@ -869,8 +878,14 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
     for protocol, (name, _, _) in TABLES.items():
         write(out / name, table_markdown(protocol, metrics, root, sources))
     write(out / "ablation.md", ablation_markdown(abl))
-
     skipped: list[str] = []
+    cal = Path(params.calibration.report_json)
+    if cal.is_file():
+        write(out / "sim_calibration.md",
+              calibration_markdown(json.loads(cal.read_text()), abl))
+    else:
+        skipped.append(f"sim_calibration.md: no calibration figures at {cal}")
+
     traj: dict[str, Any] = {}
     for protocol, pe in evals.items():
         long = horizon_frame(pe)

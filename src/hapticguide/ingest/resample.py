@@ -6,7 +6,9 @@
 * **Commands** are held: the last command at or before the tick, if it is at most
   ``max_gap`` old (a controller that stopped publishing is not still commanding).
 * **Haptic** positions are interpolated like poses (no angle).
-* **Depth** is the nearest frame within ``tolerance`` of the tick, else none.
+* **Depth** is the newest frame stamped at or before the tick, if at most ``tolerance``
+  old, else none: an observation never uses a frame taken after its tick (causality), so a
+  frame stamped 1 ms after the tick belongs to the next one.
 
 Every function returns the values and a validity mask; the caller decides what an invalid
 tick means (a segment split for required streams, null for optional modalities).
@@ -73,16 +75,15 @@ def hold(t: np.ndarray, values: np.ndarray, ticks: np.ndarray,
     return values[jc], valid
 
 
-def nearest(t: np.ndarray, ticks: np.ndarray, tolerance_ns: int) -> tuple[np.ndarray, np.ndarray]:
-    """Index of the sample nearest each tick, valid if within ``tolerance``."""
-    if t.size == 0:
-        return np.zeros(ticks.size, np.int64), np.zeros(ticks.size, bool)
-    j = np.clip(np.searchsorted(t, ticks), 1, t.size - 1) if t.size > 1 else \
-        np.zeros(ticks.size, np.int64)
-    if t.size > 1:
-        left_closer = (ticks - t[j - 1]) <= (t[j] - ticks)
-        j = np.where(left_closer, j - 1, j)
-    return j, np.abs(t[j] - ticks) <= tolerance_ns
+def latest(t: np.ndarray, ticks: np.ndarray, tolerance_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the newest sample stamped at or before each tick, valid if at most
+    ``tolerance`` old (``t`` sorted)."""
+    j = np.searchsorted(t, ticks, side="right") - 1
+    valid = j >= 0
+    j = np.clip(j, 0, max(t.size - 1, 0))
+    if t.size:
+        valid &= (ticks - t[j]) <= tolerance_ns
+    return j, valid
 
 
 def segments(valid: np.ndarray) -> np.ndarray:

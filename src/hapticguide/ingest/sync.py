@@ -125,8 +125,8 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
         else:
             hap, ok_hap = np.full((ticks.size, 2), np.nan), np.zeros(ticks.size, bool)
         if "depth" in parts:
-            didx, ok_d = resample.nearest(parts["depth"][0], ticks,
-                                          round(p.depth_tolerance_s * 1e9))
+            didx, ok_d = resample.latest(parts["depth"][0], ticks,
+                                         round(p.depth_tolerance_s * 1e9))
             didx = _global_index(st["depth"], parts["depth"][0], didx, ok_d)
         else:
             didx, ok_d = np.full(ticks.size, -1), np.zeros(ticks.size, bool)
@@ -160,7 +160,7 @@ def _global_index(depth: Stream, epoch_t: np.ndarray, idx: np.ndarray,
 def _depth_stats(depth: Stream | None, used: np.ndarray | None, cuts: list[int]) -> dict:
     """Frames received and used, and drops estimated from gaps within each clock epoch."""
     if depth is None:
-        return {"frames": 0, "used": 0, "dropped_estimate": 0}
+        return {"frames": 0, "used": 0, "dropped_estimate": 0, "ticks_without_frame": 0}
     dropped = 0
     bounds = [0, *cuts, np.iinfo(np.int64).max]
     for lo, hi in itertools.pairwise(bounds):
@@ -169,7 +169,9 @@ def _depth_stats(depth: Stream | None, used: np.ndarray | None, cuts: list[int])
             med = np.median(dt)
             dropped += int(np.sum(np.maximum(np.rint(dt / med) - 1, 0)[dt > 1.5 * med]))
     n_used = int(np.unique(used[used >= 0]).size) if used is not None else 0
-    return {"frames": int(depth.t_ns.size), "used": n_used, "dropped_estimate": dropped}
+    without = int(np.sum(used < 0)) if used is not None else 0
+    return {"frames": int(depth.t_ns.size), "used": n_used, "dropped_estimate": dropped,
+            "ticks_without_frame": without}
 
 
 def wheel_speeds(cmd: np.ndarray, wheel_base_m: float) -> np.ndarray:
@@ -337,6 +339,8 @@ def _write_report(p: IngestParams, files: list[Path], entries: list[dict]) -> di
         "raw_dir": p.raw_dir, "out_dir": p.out_dir, "tick_hz": p.tick_hz,
         "files": len(files), **counts, "not_processed": not_run,
         "ticks": sum(e.get("ticks", 0) for e in entries if e["status"] != "skipped"),
+        "ticks_without_depth": sum(e["depth"]["ticks_without_frame"] for e in entries
+                                   if e["status"] != "skipped" and e["modalities"]["depth"]),
         "sessions": entries,
     }
     path = Path(p.report)

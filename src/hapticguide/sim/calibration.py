@@ -1,9 +1,17 @@
-"""Does the simulator look like the paper's data? Figures on 4 Hz samples of the truth.
+"""Does the simulator look like the paper's data? Model-free figures, no trained model.
 
-Per participant: mean walking speed, lateral sway peak-to-peak, torso yaw oscillation, and
-the paper's delayed-robot baseline (``n`` fitted on that participant's sessions, evaluated on
-20-tick windows: 8 observed, 12 predicted). The targets come from the paper's Table I and
-the gait literature quoted in design §4.
+Per participant, on 4 Hz samples of the truth: mean walking speed, lateral sway
+peak-to-peak, torso yaw oscillation, and the paper's delayed-robot baseline (``n`` fitted on
+that participant's sessions, evaluated on 20-tick windows: 8 observed, 12 predicted). From
+the simulator itself: the intrinsic spread of the future (the same robot path and past,
+other person noise; :func:`hapticguide.sim.simulate.intrinsic_spread`). From the pipeline's
+ridge references: linear probes of what H and D carry beyond R and P
+(:func:`calibration_markdown`, rendered by the report stage).
+
+The targets come from the paper's Table I (baseline within ``TOLERANCE``), gait figures of
+slow guided walking (sway 4-8 cm, 0.3-0.6 m/s) and, for the spread, the paper's own best
+FDE (0.057 m, which bounds the irreducible part from above) and a floor that keeps the
+future from being a deterministic function of the robot's path.
 """
 
 from __future__ import annotations
@@ -18,7 +26,9 @@ from hapticguide.metrics import summarize
 
 PAPER_BASELINE = {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978}
 TOLERANCE = 0.35
-TARGETS = {"best_n": (6, 10), "sway_pp_m": (0.04, 0.08), "speed_m_s": (0.3, 0.6)}
+TARGETS = {"best_n": (6, 10), "sway_pp_m": (0.04, 0.08), "speed_m_s": (0.3, 0.6),
+           "intrinsic_spread_m": (0.02, 0.06)}
+RANGE_TARGETS = ("best_n", "sway_pp_m", "speed_m_s", "intrinsic_spread_m")
 
 
 @dataclass
@@ -93,12 +103,85 @@ def calibrate(
 
 def check_targets(fig: dict[str, object]) -> dict[str, bool]:
     """Which calibration targets one group of sessions meets."""
-    ok = {
-        "best_n": TARGETS["best_n"][0] <= fig["best_n"] <= TARGETS["best_n"][1],
-        "sway_pp_m": TARGETS["sway_pp_m"][0] <= fig["sway_pp_m"] <= TARGETS["sway_pp_m"][1],
-        "speed_m_s": TARGETS["speed_m_s"][0] <= fig["speed_m_s"] <= TARGETS["speed_m_s"][1],
-    }
+    ok = {k: TARGETS[k][0] <= fig[k] <= TARGETS[k][1] for k in RANGE_TARGETS}
     base = fig["baseline"] or {}
     for k, paper in PAPER_BASELINE.items():
         ok[k] = k in base and abs(base[k] - paper) <= TOLERANCE * paper
     return ok
+
+
+#: Linear probes: the ridge of a variant against the ridge of R (R + observed P).
+PROBES = {"RH": "+ H", "RD": "+ D", "RHD": "+ H + D"}
+
+
+def _probe_lines(probes: dict[str, dict[str, dict]]) -> list[str]:
+    lines = [
+        "## Linear probes: information per modality",
+        "",
+        "A ridge regression on the observed inputs of each variant (fitted on the training",
+        "sessions of each fold, penalty chosen on its validation sessions, scored on the test",
+        "sessions), compared with the ridge of R + P on the same windows. Negative ΔMDE: the",
+        "modality carries information a linear model can use. 95 % CI: session-cluster",
+        "bootstrap; p: session-level sign-flip test. This shows whether the information is",
+        "there; whether the GRU uses it is the experiment (`reports/ablation.md`).",
+        "",
+        "| protocol | probe | ΔMDE [m] | 95 % CI [m] | p | verdict | sessions |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for protocol in sorted(probes):
+        for v, name in PROBES.items():
+            c = probes[protocol].get(f"ridge_{v}_vs_ridge_R")
+            if c is None:
+                continue
+            lines.append(
+                f"| {protocol} | R + P {name} | {c['window_dMDE_m']:+.4f} | "
+                f"[{c['ci95_low']:+.4f}, {c['ci95_high']:+.4f}] | {c['p_sign_flip']:.4f} | "
+                f"{c['verdict']} | {c['sessions']} |")
+    if len(lines) == 11:
+        lines.append("| — | no ridge predictions of the variants | | | | | |")
+    return lines
+
+
+def calibration_markdown(report: dict, probes: dict[str, dict[str, dict]]) -> str:
+    """``reports/sim_calibration.md``: the simulate stage's figures and the linear probes
+    (the ablation comparisons ``ridge_<v>_vs_ridge_R`` per protocol)."""
+    rows = [("all", report["overall"]), *list(report["participants"].items())]
+    pb = PAPER_BASELINE
+    sp = report["spread"]
+    lines = [
+        "# Simulator calibration",
+        "",
+        "Model-free yardsticks of the simulated recordings. The paper's delayed-robot baseline",
+        "and gait figures on 4 Hz samples of the simulated poses (20-tick windows, 8 observed,",
+        f"12 predicted). Targets: baseline within ±{report['tolerance']:.0%} of the paper "
+        f"(MDE {pb['MDE']} m, FDE {pb['FDE']} m, MAE {pb['MAE']}°, FAE {pb['FAE']}°), best n "
+        f"in {TARGETS['best_n']}, sway {TARGETS['sway_pp_m']} m, speed {TARGETS['speed_m_s']} "
+        f"m/s, intrinsic spread {TARGETS['intrinsic_spread_m']} m.",
+        "",
+        f"*Intrinsic spread*: at {sp['points_per_session']} instants of every session the",
+        f"person is replayed {sp['replicas'] - 1} times with the same robot path and the same",
+        "past but other person noise (pace and turn preferences, hesitations, steps); the RMS",
+        f"distance of the torso from the replicas' mean {sp['horizon_s']:g} s later is what no",
+        "predictor can remove (the paper's best FDE, 0.057 m, bounds it from above).",
+        "A `*` marks a figure outside its target.",
+        "",
+        "| group | sessions | windows | n | MDE [m] | FDE [m] | MAE [°] | FAE [°] "
+        "| sway p-p [m] | yaw osc [°] | speed [m/s] | spread [m] | hesitations / min |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, f in rows:
+        ok, b = f["meets"], f["baseline"] or {}
+
+        def cell(key: str, value: float, fmt: str, ok: dict = ok) -> str:
+            return f"{value:{fmt}}" + ("" if ok.get(key, True) else " *")
+
+        lines.append(
+            f"| {name} | {f['sessions']} | {f['windows']} | {cell('best_n', f['best_n'], 'd')} | "
+            + " | ".join(cell(k, b.get(k, float("nan")), ".4f" if k.endswith("DE") else ".2f")
+                         for k in ("MDE", "FDE", "MAE", "FAE"))
+            + f" | {cell('sway_pp_m', f['sway_pp_m'], '.3f')} | {f['yaw_osc_deg']:.2f} "
+            f"| {cell('speed_m_s', f['speed_m_s'], '.2f')} "
+            f"| {cell('intrinsic_spread_m', f['intrinsic_spread_m'], '.3f')} "
+            f"| {f['hesitations_per_min']:.1f} |"
+        )
+    return "\n".join([*lines, "", *_probe_lines(probes)]) + "\n"

@@ -1,7 +1,11 @@
 """Simulated backward-facing depth camera on the robotic guide.
 
-The robot carries an ASUS-Xtion-2-like structured-light camera (640x480, 16UC1 millimetres) on
-its back, looking at the blindfolded person who follows it while holding the haptic handle.
+The robot carries a wide-angle structured-light depth camera (640x480, 16UC1 millimetres) on a
+mast, looking back and down at the blindfolded person who follows it while holding the
+haptic handle. The paper's Xtion 2 framed the torso; this camera frames the whole body, feet
+included, because where the next foot lands is what depth can tell that motion capture of
+the torso cannot (the feet are visible at the pipeline's 64x48 VAE input, measured by
+``bench/bench_depth_visibility.py``).
 This module renders what that camera reports: the person (torso, head, pelvis, legs and arms
 as ellipsoids) in front of the floor, the four walls and the ceiling of a square room, with
 the sensor's characteristic artefacts (depth-dependent noise, out-of-range, grazing-angle,
@@ -50,7 +54,13 @@ _UPPER_ARM_M = 0.29  # shoulder -> elbow; sets how far the elbow sags below the 
 _MAX_ELBOW_SAG_M = 0.12
 _MIN_ELBOW_SAG_M = 0.02
 _FREE_ARM_LENGTH_M = 0.58  # the non-holding arm hangs straight down along the torso
-_LEG_RADIUS_M = 0.07
+_LEG_RADIUS_M = 0.065  # thigh; the shank is thinner
+_SHANK_RADIUS_M = 0.05
+_LEG_SEGMENT_M = 0.43  # thigh and shank length, times the body scale (torso height 0.60)
+_ANKLE_HEIGHT_M = 0.08
+_FOOT_HALF_LENGTH_M = 0.12
+_FOOT_HALF_WIDTH_M = 0.045
+_FOOT_HALF_HEIGHT_M = 0.035
 _HIP_OVERLAP = 0.4  # fraction of hip_half_height the pelvis overlaps the torso bottom
 
 # Structured-light noise model (metres): sigma(z) = a + b * (z - z0)^2.
@@ -73,19 +83,20 @@ def depth_noise_sigma(z: np.ndarray | float) -> np.ndarray | float:
 class CameraModel:
     """Pinhole intrinsics and mounting of the backward-facing depth camera.
 
-    The defaults are the Xtion's nominal VGA depth intrinsics and a mount on the robot's
-    back, pitched up so that the follower's torso and head are centred in the image.
+    The defaults are a wide-angle lens (104 x 88 degrees at VGA) on a mast 1.3 m high near
+    the robot's centre, pitched down so that the follower is in view from the head to the
+    feet (about 0.9 m behind the robot: torso at the image centre, feet in the lower third).
     """
 
     width: int = 640
     height: int = 480
-    fx: float = 570.3
-    fy: float = 570.3
+    fx: float = 250.0
+    fy: float = 250.0
     cx: float = 319.5
     cy: float = 239.5
-    mount_x_m: float = -0.05  # camera x in the robot frame (on a mast above the device)
-    mount_z_m: float = 1.05  # height of the optical centre above the floor
-    tilt_deg: float = 15.0  # upward pitch of the optical axis
+    mount_x_m: float = 0.10  # camera x in the robot frame (on a mast)
+    mount_z_m: float = 1.30  # height of the optical centre above the floor
+    tilt_deg: float = -25.0  # pitch of the optical axis, up positive
     min_range_m: float = 0.35  # closer than this -> 0 (invalid)
     max_range_m: float = 4.5  # farther than this -> 0 (invalid)
 
@@ -115,6 +126,8 @@ class BodyState:
     lean_m: float  # forward displacement of the torso top / head along yaw (forward lean)
     shoulder: tuple[float, float, float]  # 3-D shoulder of the holding arm
     hand: tuple[float, float, float]  # 3-D hand position (on the haptic handle)
+    #: left and right foot on the floor (x, y, lift); None: standing under the hips
+    feet: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
 
 class Ellipsoid(NamedTuple):
@@ -146,6 +159,24 @@ def _segment_ellipsoid(name: str, a: np.ndarray, b: np.ndarray, radius: float) -
     return Ellipsoid(name, center, np.column_stack([e1, e2, e3]), radii)
 
 
+def _leg(side: str, hip: np.ndarray, ankle: np.ndarray, fwd: np.ndarray,
+         segment: float) -> list[Ellipsoid]:
+    """Thigh, shank and foot of one leg: the knee bends forward in the plane of the leg."""
+    span = ankle - hip
+    d = float(np.linalg.norm(span))
+    bend = math.sqrt(max(segment**2 - (0.5 * d) ** 2, 0.0))
+    axis = span / max(d, 1e-9)
+    ahead = fwd - float(np.dot(fwd, axis)) * axis
+    ahead = ahead / max(float(np.linalg.norm(ahead)), 1e-9)
+    knee = 0.5 * (hip + ankle) + bend * ahead
+    up = np.array([0.0, 0.0, 1.0])
+    foot_center = ankle + 0.4 * _FOOT_HALF_LENGTH_M * fwd - 0.5 * _ANKLE_HEIGHT_M * up
+    foot = Ellipsoid(f"foot_{side}", foot_center, np.column_stack([fwd, np.cross(up, fwd), up]),
+                     np.array([_FOOT_HALF_LENGTH_M, _FOOT_HALF_WIDTH_M, _FOOT_HALF_HEIGHT_M]))
+    return [_segment_ellipsoid(f"thigh_{side}", hip, knee, _LEG_RADIUS_M),
+            _segment_ellipsoid(f"shank_{side}", knee, ankle, _SHANK_RADIUS_M), foot]
+
+
 def body_ellipsoids(
     body: BodyState, shape: BodyShape, *, legs: bool = True, free_arm: bool = True
 ) -> list[Ellipsoid]:
@@ -154,8 +185,10 @@ def body_ellipsoids(
     The torso pivots at its bottom (the hips stay over ``(x, y)``) so that its top, and the
     head above it, are displaced by exactly ``lean_m`` along the facing direction.  The
     holding arm is shoulder -> elbow -> hand with the elbow sagging below the straight line
-    as a real arm of fixed length would; the free arm hangs on the opposite side.  Legs are
-    static columns (BodyState carries no gait phase).
+    as a real arm of fixed length would; the free arm hangs on the opposite side.  Each leg
+    is hip -> knee -> ankle with a foot, the knee bending forward as a leg of two fixed
+    segments must to reach the foot where the gait put it (swing or stance), so the image
+    shows the step.
     """
     cy, sy = math.cos(body.yaw), math.sin(body.yaw)
     fwd = np.array([cy, sy, 0.0])
@@ -195,10 +228,14 @@ def body_ellipsoids(
         )
     )
     if legs:
-        for side, sign in (("left", 1.0), ("right", -1.0)):
-            foot = np.array([body.x, body.y, 0.0]) + sign * 0.5 * shape.hip_half_width * left
-            knee_top = foot + hip_center[2] * up
-            out.append(_segment_ellipsoid(f"leg_{side}", foot, knee_top, _LEG_RADIUS_M))
+        feet = body.feet or tuple(
+            (body.x + sign * 0.5 * shape.hip_half_width * left[0],
+             body.y + sign * 0.5 * shape.hip_half_width * left[1], 0.0) for sign in (1.0, -1.0))
+        segment = _LEG_SEGMENT_M * shape.torso_half_height / 0.30
+        for side, sign, foot in zip(("left", "right"), (1.0, -1.0), feet, strict=True):
+            hip = hip_center + sign * 0.5 * shape.hip_half_width * left
+            ankle = np.array([foot[0], foot[1], foot[2] + _ANKLE_HEIGHT_M])
+            out.extend(_leg(side, hip, ankle, fwd, segment))
 
     shoulder = np.asarray(body.shoulder, dtype=np.float64)
     hand = np.asarray(body.hand, dtype=np.float64)
@@ -306,7 +343,7 @@ class DepthCamera:
         """World position (3,) of the optical centre and camera-to-world rotation (3, 3).
 
         Columns of the rotation are the camera's x (image right = robot left), y (image
-        down) and z (optical axis: robot backward, pitched up by ``tilt_deg``).
+        down) and z (optical axis: robot backward, pitched up by ``tilt_deg``, down if negative).
         """
         rx, ry, ryaw = robot_pose
         c, s = math.cos(ryaw), math.sin(ryaw)

@@ -2,14 +2,16 @@
 
 Keeping traits separate from sessions means every session of one participant shares the
 same person (delay, gain, gait, arm), which is what makes the ``unseen`` protocol harder
-than ``seen``.
+than ``seen``. A person is not the same every day either: :func:`session_traits` perturbs
+the traits of each session by ``population.session_variation`` (relative standard
+deviation), so even ``seen`` participants are not exactly repeatable.
 """
 
 from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -39,39 +41,59 @@ class Participant:
     max_speed_m_s: float
     arm_reach_m: float
     hand_lateral_m: float
-    sway_pp_m: float
+    step_width_m: float
     yaw_osc_rad: float
     cadence_scale: float
     lean_m_per_n: float
     body_scale: float
+    step_time_cv: float
+    step_width_sd_m: float
+    step_length_cv: float
+    pace_noise_m_s: float
+    pace_noise_tau_s: float
+    turn_noise_rad_s: float
+    turn_noise_tau_s: float
+    hesitation_probability: float
+    hesitation_s: float
+    turn_gain_sd: float
 
     def as_dict(self) -> dict[str, float | str]:
         return asdict(self)
 
 
+#: Traits drawn in degrees from the population and kept in radians.
+DEGREE_TRAITS = {"max_turn_rate_rad_s": "max_turn_rate_deg_s", "yaw_osc_rad": "yaw_osc_deg",
+                 "turn_noise_rad_s": "turn_noise_deg_s"}
+
+
 def draw_participant(participant: str, population: PopulationParams, seed: int) -> Participant:
-    """Draw one participant's traits uniformly inside each population range."""
+    """Draw one participant's traits uniformly inside each population range, in the order
+    of :class:`Participant`'s fields (a trait added at the end leaves the others as drawn)."""
     rng = np.random.default_rng(seed_sequence(seed, participant, 0))
+    traits: dict[str, float] = {}
+    for f in fields(Participant):
+        if f.name == "id":
+            continue
+        lo, hi = getattr(population, DEGREE_TRAITS.get(f.name, f.name))
+        value = float(rng.uniform(lo, hi))
+        traits[f.name] = math.radians(value) if f.name in DEGREE_TRAITS else value
+    return Participant(id=participant, **traits)
 
-    def u(r: tuple[float, float]) -> float:
-        return float(rng.uniform(r[0], r[1]))
 
-    p = population
-    return Participant(
-        id=participant,
-        reaction_delay_s=u(p.reaction_delay_s),
-        force_gain_m_s_per_n=u(p.force_gain_m_s_per_n),
-        pace_time_constant_s=u(p.pace_time_constant_s),
-        pace_adaptation_s=u(p.pace_adaptation_s),
-        heading_gain_per_s=u(p.heading_gain_per_s),
-        anticipation_s=u(p.anticipation_s),
-        max_turn_rate_rad_s=math.radians(u(p.max_turn_rate_deg_s)),
-        max_speed_m_s=u(p.max_speed_m_s),
-        arm_reach_m=u(p.arm_reach_m),
-        hand_lateral_m=u(p.hand_lateral_m),
-        sway_pp_m=u(p.sway_pp_m),
-        yaw_osc_rad=math.radians(u(p.yaw_osc_deg)),
-        cadence_scale=u(p.cadence_scale),
-        lean_m_per_n=u(p.lean_m_per_n),
-        body_scale=u(p.body_scale),
-    )
+#: Traits that do not change from day to day (the body itself).
+STABLE_TRAITS = ("id", "body_scale")
+
+
+def session_traits(person: Participant, variation: float,
+                   rng: np.random.Generator) -> Participant:
+    """The person on the day of one session: every behavioural trait times ``1 + v z``.
+
+    ``z`` is standard normal, clipped to +-2 so a trait keeps its sign; the hand's lateral
+    offset, which is negative (right hand), scales the same way.
+    """
+    names = [f.name for f in fields(person) if f.name not in STABLE_TRAITS]
+    z = np.clip(rng.standard_normal(len(names)), -2.0, 2.0)
+    day = {n: getattr(person, n) * (1.0 + variation * float(k))
+           for n, k in zip(names, z, strict=True)}
+    day["hesitation_probability"] = min(day["hesitation_probability"], 1.0)
+    return replace(person, **day)

@@ -15,9 +15,12 @@ Three coupled systems are stepped together with explicit Euler:
   walked speed, plus a delayed force gain. A pace that reacted to the spring with its full
   stiffness through the delay would oscillate; real people do not. Heading: turn toward
   where the felt lateral pull says the handle is, plus an internal model that keeps turning
-  as the guide keeps turning (integral action), limited in turn rate. Gait (cadence growing
-  with speed, lateral sway at stride frequency, torso yaw oscillation) and forward lean are
-  added on top of the walking path to give the torso pose that motion capture sees.
+  as the guide keeps turning (integral action), limited in turn rate. What the person
+  intends and no sensor shows (drifting pace and turn preferences, hesitations at turn
+  onsets and stops, over- and under-turning) comes from :mod:`hapticguide.sim.intent`.
+  The torso moves sideways over discrete foot placements (:mod:`hapticguide.sim.gait`, a
+  linear inverted pendulum with step-to-step variation); torso yaw oscillation at stride
+  frequency and forward lean are added to give the torso pose that motion capture sees.
 
 Simulating at 200 Hz and sampling the sensors from it means that a 4 Hz tick grid aliases the
 ~0.6 Hz sway and the step rhythm the way a real recording does.
@@ -31,6 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hapticguide.config import SimParams
+from hapticguide.sim.gait import SteppingGait
+from hapticguide.sim.intent import Intent, PersonNoise
 from hapticguide.sim.participants import Participant
 
 ARM_STIFFNESS_N_M = 300.0  # felt stiffness of the arm once the handle is at its stop
@@ -57,6 +62,8 @@ class Truth:
     force: np.ndarray  # (N, 2) force the device renders on the hand, device frame, N
     hand: np.ndarray  # (N, 3) hand position in the world (on the handle), m
     shoulder: np.ndarray  # (N, 3) shoulder of the holding arm in the world, m
+    feet: np.ndarray  # (N, 2, 3) left and right ankle in the world (z: lift), m
+    hesitating: np.ndarray  # (N,) bool: the person hesitates (intent, not sensed)
     cmd_t: np.ndarray  # (M,) command times, s
     cmd: np.ndarray  # (M, 2) commanded linear (m/s) and angular (rad/s) velocity
 
@@ -112,13 +119,26 @@ def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
+def physics_steps(params: SimParams, duration_s: float) -> int:
+    """Number of physics steps of a session of ``duration_s`` seconds."""
+    return round(duration_s * params.physics_hz) + 1
+
+
 def simulate_truth(
-    params: SimParams, person: Participant, duration_s: float, rng: np.random.Generator
+    params: SimParams, person: Participant, duration_s: float, rng: np.random.Generator,
+    noise: PersonNoise,
 ) -> Truth:
-    """Integrate one session of ``duration_s`` seconds for ``person``."""
+    """Integrate one session of ``duration_s`` seconds for ``person``.
+
+    ``rng`` drives the robot (path, speeds, stops, wheel slip) and ``noise`` every random
+    choice of the person (at least :func:`physics_steps` rows): the two never share draws,
+    so a person can be replayed with another future over the same robot path.
+    """
     rp, hp = params.robot, params.haptic
     dt = 1.0 / params.physics_hz
-    n = round(duration_s * params.physics_hz) + 1
+    n = physics_steps(params, duration_s)
+    if len(noise.normal) < n:
+        raise ValueError(f"person noise has {len(noise.normal)} rows for {n} physics steps")
     cmd_every = max(1, round(params.physics_hz / params.sensors.cmd_hz))
     delay_steps = max(1, round(person.reaction_delay_s * params.physics_hz))
     half_wb = rp.wheel_base_m / 2
@@ -149,13 +169,16 @@ def simulate_truth(
     v_h = 0.0
     v_hab = 0.0
     omega_h = 0.0
-    phase = float(rng.uniform(0, 2 * math.pi))
+    intent = Intent(person, noise, dt)
+    gait = SteppingGait(person, noise, hx, hy, hyaw)
     r_prev = (0.0, 0.0)
     turn_int = 0.0
     felt_x = felt_y = 0.0  # low-passed felt force (its derivative drives anticipation)
     hist = np.zeros((n + delay_steps, 4))  # delay line: filtered and raw felt force
 
     out = {k: np.zeros((n, 3)) for k in ("robot", "walk", "torso", "hand", "shoulder")}
+    feet = np.zeros((n, 2, 3))
+    hesitating = np.zeros(n, bool)
     wheels, r_arr, rd_arr, f_arr = (np.zeros((n, 2)) for _ in range(4))
     lean_arr = np.zeros(n)
     cmd_t, cmd = [], []
@@ -236,25 +259,26 @@ def simulate_truth(
         ant = person.anticipation_s
         f_long = (pf_x + ant * dfx) * ch + (pf_y + ant * dfy) * sh
         f_lat = -(pf_x + ant * dfx) * sh + (pf_y + ant * dfy) * ch
-        v_hab += (v_h - v_hab) * dt / person.pace_adaptation_s
-        v_goal_h = v_hab + person.force_gain_m_s_per_n * f_long
-        v_h += (v_goal_h - v_h) * dt / person.pace_time_constant_s
-        v_h = _clip(v_h, 0.0, person.max_speed_m_s)
         # bearing of the handle as the lateral pull tells it (small-angle lever: the arm)
         bearing = f_lat / (hp.stiffness_n_m * a_f)
+        intent.step(i, t, bearing, f_long)
+        v_hab += (v_h - v_hab) * dt / person.pace_adaptation_s
+        v_goal_h = (v_hab + person.force_gain_m_s_per_n * f_long + intent.pace) \
+            * intent.pace_factor(t)
+        v_h += (v_goal_h - v_h) * dt / person.pace_time_constant_s
+        v_h = _clip(v_h, 0.0, person.max_speed_m_s)
         turn_int += bearing * dt / TURN_INTEGRAL_S  # internal model: keep turning as the guide
-        w_goal_h = person.heading_gain_per_s * (bearing + turn_int)
+        w_goal_h = person.heading_gain_per_s * intent.turn_gain * (bearing + turn_int) \
+            + intent.turn
         w_goal_h = _clip(w_goal_h, -person.max_turn_rate_rad_s, person.max_turn_rate_rad_s)
         omega_h += (w_goal_h - omega_h) * dt / TURN_LAG_S
         f_long = pf_x * ch + pf_y * sh
 
-        # gait and lean on top of the walking path
-        f_step = person.cadence_scale * _clip(1.1 + (v_h - 0.3), 0.8, 2.0)
+        # stepping gait and lean on top of the walking path
+        v_h = _clip(v_h + gait.update(i, dt, hx, hy, hyaw, v_h, omega_h), 0.0, person.max_speed_m_s)
         walking = _clip(v_h / 0.15, 0.0, 1.0)
-        phase += 2 * math.pi * f_step * dt * walking
-        pp = person.sway_pp_m * _clip(1 + 0.8 * (0.45 - v_h), 0.6, 1.5) * walking
-        sway = 0.5 * pp * math.sin(phase / 2)
-        yaw_osc = person.yaw_osc_rad * walking * math.sin(phase / 2 + 0.6)
+        sway = gait.lat
+        yaw_osc = person.yaw_osc_rad * walking * math.sin(gait.phase + 0.6)
         lean = _clip(person.lean_m_per_n * f_long, -0.02, 0.05)
 
         out["robot"][i] = (rx, ry, ryaw)
@@ -271,6 +295,8 @@ def simulate_truth(
             hy + lean * sh + (a_l * 0.9 + sway) * ch,
             1.42 * bs,
         )
+        feet[i] = gait.feet
+        hesitating[i] = intent.pace_factor(t) < 1.0
         wheels[i] = (vl, vr)
         r_arr[i] = (r_x, r_y)
         rd_arr[i] = (rdx, rdy)
@@ -296,6 +322,8 @@ def simulate_truth(
         t=np.arange(n) * dt,
         wheels=wheels,
         lean=lean_arr,
+        feet=feet,
+        hesitating=hesitating,
         r=r_arr,
         r_dot=rd_arr,
         force=f_arr,

@@ -2,7 +2,10 @@
 
 Each sensor samples the truth at its own native rate and clock phase; header stamps carry
 the acquisition time (with a little jitter) and log times add a per-stream transport
-latency, as rosbag2 records them. Motion capture loses markers during occlusions (no
+latency, as rosbag2 records them. The depth camera is either triggered at every tick of the
+robot's 4 Hz clock (``sensors.depth_camera: triggered``, the paper's synchronized
+acquisition: stamped mid-exposure, just before the tick) or free-running with a random
+phase and stamp jitter (``free``). Motion capture loses markers during occlusions (no
 message, like a Vicon bridge), the depth camera occasionally drops a frame. Messages are
 written in log-time order into zstd chunks with CRCs.
 
@@ -68,6 +71,16 @@ def _grid(rng: np.random.Generator, hz: float, duration: float, jitter_s: float)
     return np.clip(t + rng.normal(0, jitter_s, t.size), 0, duration)
 
 
+def _triggered(hz: float, duration: float, exposure_s: float, t0_ns: int) -> np.ndarray:
+    """Frames of a camera triggered at every absolute multiple of its period (the robot's
+    tick clock), stamped mid-exposure: half an exposure before the trigger completes, so a
+    tick's frame is stamped at or just before the tick (never after it)."""
+    period_ns = round(1e9 / hz)
+    first = -(-t0_ns // period_ns) * period_ns - t0_ns  # first trigger, ns after the start
+    triggers = np.arange(first, round(duration * 1e9) + 1, period_ns) / 1e9
+    return np.clip(triggers - exposure_s / 2, 0, duration)
+
+
 def _occlude(rng: np.random.Generator, t: np.ndarray, rate_hz: float, dur: tuple) -> np.ndarray:
     """Mask of samples that survive random occlusion intervals."""
     keep = np.ones(t.size, bool)
@@ -116,7 +129,10 @@ class SessionRecorder:
             self.streams[key] = Stream(t, _latency(rng, t.size, lat))
         self.streams["force"] = self.streams["haptic"]
         self.streams["cmd"] = Stream(truth.cmd_t, _latency(rng, truth.cmd_t.size, s.cmd_latency_ms))
-        t = _grid(rng, s.depth_hz, dur, s.depth_jitter_ms / 1000)
+        if s.depth_camera == "triggered":
+            t = _triggered(s.depth_hz, dur, s.depth_exposure_ms / 1000, t0_ns)
+        else:
+            t = _grid(rng, s.depth_hz, dur, s.depth_jitter_ms / 1000)
         t = t[rng.random(t.size) >= s.depth_drop_probability]
         self.streams["depth"] = Stream(t, _latency(rng, t.size, s.depth_latency_ms))
         bs = person.body_scale
@@ -186,7 +202,8 @@ class SessionRecorder:
             k = int(np.clip(np.searchsorted(tr.t, st.t[i]), 0, tr.t.size - 1))
             body = BodyState(x=tr.torso[k, 0], y=tr.torso[k, 1], yaw=tr.torso[k, 2],
                              lean_m=tr.lean[k], shoulder=tuple(tr.shoulder[k]),
-                             hand=tuple(tr.hand[k]))
+                             hand=tuple(tr.hand[k]),
+                             feet=(tuple(tr.feet[k, 0]), tuple(tr.feet[k, 1])))
             img = self.camera.render(tuple(tr.robot[k]), body, self.shape, self.rng)
             yield st.t[i] + st.log_delay[i], {
                 "header": self._header(st.t[i], "camera_depth_optical_frame"),

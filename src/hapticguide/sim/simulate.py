@@ -1,4 +1,4 @@
-"""The ``simulate`` stage: generate every session of the profile and its calibration report.
+"""The ``simulate`` stage: generate every session of the profile and its calibration figures.
 
 Sessions are independent and seeded by (seed, participant, session), so they run in worker
 processes in any order and still give identical files.
@@ -7,6 +7,7 @@ processes in any order and still give identical files.
 from __future__ import annotations
 
 import json
+import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +24,14 @@ from hapticguide.sim.calibration import (
     calibrate,
     check_targets,
 )
-from hapticguide.sim.participants import draw_participant, seed_sequence
-from hapticguide.sim.physics import simulate_truth
+from hapticguide.sim.intent import PersonNoise
+from hapticguide.sim.participants import (
+    Participant,
+    draw_participant,
+    seed_sequence,
+    session_traits,
+)
+from hapticguide.sim.physics import Truth, physics_steps, simulate_truth
 from hapticguide.sim.recorder import SessionRecorder, session_start_ns
 
 
@@ -39,32 +46,82 @@ class SessionResult:
     bytes: int
     messages: dict[str, int]
     ticks: TickSamples
+    spread_m: list[float]  # intrinsic spread at each branch instant (RMS about the mean)
+    hesitations: int
 
 
 def session_name(index: int) -> str:
     return f"s{index + 1:03d}"
 
 
+def session_person(params: Params, participant: str, index: int) -> Participant:
+    """The participant as they are on the day of session ``index``."""
+    sim = params.sim
+    person = draw_participant(participant, sim.population, sim.seed)
+    rng = np.random.default_rng(seed_sequence(sim.seed, participant, 3, index))
+    return session_traits(person, sim.population.session_variation, rng)
+
+
+def _robot_rng(params: Params, participant: str, index: int) -> tuple[np.random.Generator, float]:
+    """The robot's generator of one session after drawing the session length from it."""
+    rng = np.random.default_rng(seed_sequence(params.sim.seed, participant, 1, index))
+    return rng, float(rng.uniform(*params.sim.duration_s))
+
+
+def intrinsic_spread(params: Params, participant: str, index: int, person: Participant,
+                     noise: PersonNoise, truth: Truth) -> list[float]:
+    """Spread of the person's position ``spread_horizon_s`` after each branch instant.
+
+    The session is replayed ``spread_replicas - 1`` times with the same robot path and the
+    same person noise up to the instant, fresh person noise after it; the figure is the
+    RMS distance of the torso, over all replicas and the original, from their mean. No
+    sensor and no model is involved: it bounds what any predictor can reach.
+    """
+    cal, sim = params.calibration, params.sim
+    duration = float(truth.t[-1])
+    span = duration - cal.spread_horizon_s
+    out = []
+    for b in range(cal.spread_points):
+        t_b = span * (b + 1) / (cal.spread_points + 1)
+        i_b = round(t_b * sim.physics_hz)
+        i_end = i_b + round(cal.spread_horizon_s * sim.physics_hz)
+        ends = [truth.torso[i_end, :2]]
+        for k in range(1, cal.spread_replicas):
+            rng, _ = _robot_rng(params, participant, index)
+            fork = noise.branch(i_b, np.random.default_rng(
+                seed_sequence(sim.seed, participant, 4, index, b, k)))
+            replica = simulate_truth(sim, person, i_end / sim.physics_hz, rng, fork)
+            ends.append(replica.torso[i_end, :2])
+        ends_a = np.asarray(ends)
+        out.append(float(np.sqrt(np.mean(np.sum((ends_a - ends_a.mean(0)) ** 2, axis=1)))))
+    return out
+
+
 def simulate_session(params: Params, participant: str, index: int, order: int) -> SessionResult:
     """Simulate and record session ``index`` of ``participant`` (``order``: global position)."""
     sim = params.sim
-    person = draw_participant(participant, sim.population, sim.seed)
-    rng = np.random.default_rng(seed_sequence(sim.seed, participant, 1, index))
-    duration = float(rng.uniform(*sim.duration_s))
-    truth = simulate_truth(sim, person, duration, rng)
+    person = session_person(params, participant, index)
+    rng, duration = _robot_rng(params, participant, index)
+    noise = PersonNoise.draw(np.random.default_rng(seed_sequence(sim.seed, participant, 2, index)),
+                             physics_steps(sim, duration))
+    truth = simulate_truth(sim, person, duration, rng, noise)
     out = Path(sim.out_dir) / participant / f"{session_name(index)}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
+    base = draw_participant(participant, sim.population, sim.seed)
     meta = {
         "session": {"participant": participant, "session": session_name(index),
                     "source": "sim", "seed": str(sim.seed)},
-        "participant_traits": {k: str(v) for k, v in person.as_dict().items()},
+        "participant_traits": {k: str(v) for k, v in base.as_dict().items()},
+        "session_traits": {k: str(v) for k, v in person.as_dict().items()},
     }
     counts = SessionRecorder(sim, person, truth, rng, session_start_ns(sim, order)).write(out, meta)
     step = 1.0 / params.ingest.tick_hz
     idx = np.searchsorted(truth.t, np.arange(0, truth.t[-1] + 1e-9, step))
     ticks = TickSamples(truth.robot[idx], truth.torso[idx], truth.walk[idx])
+    spread = intrinsic_spread(params, participant, index, person, noise, truth)
+    hesitations = int(np.sum(truth.hesitating[1:] & ~truth.hesitating[:-1]))
     return SessionResult(participant, session_name(index), str(out), duration,
-                         out.stat().st_size, counts, ticks)
+                         out.stat().st_size, counts, ticks, spread, hesitations)
 
 
 def _clean(out_dir: Path, participants: list[str]) -> None:
@@ -77,7 +134,7 @@ def _clean(out_dir: Path, participants: list[str]) -> None:
 
 
 def run_simulation(params: Params, progress: bool = True) -> list[SessionResult]:
-    """Generate all sessions (in parallel workers) and write the calibration reports."""
+    """Generate all sessions (in parallel workers) and write the calibration figures."""
     sim = params.sim
     out_dir = Path(sim.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -104,69 +161,50 @@ def run_simulation(params: Params, progress: bool = True) -> list[SessionResult]
     return results
 
 
+def _spread(results: list[SessionResult]) -> dict[str, float | int]:
+    values = np.concatenate([r.spread_m for r in results])
+    minutes = sum(r.duration_s for r in results) / 60
+    return {"intrinsic_spread_m": float(np.sqrt(np.mean(values**2))),
+            "spread_branches": int(values.size),
+            "hesitations_per_min": float(sum(r.hesitations for r in results) / minutes)}
+
+
 def calibration_report(params: Params, results: list[SessionResult]) -> dict:
     """Calibration figures per participant and overall, with the targets they are held to."""
     args = (params.ingest.tick_hz, params.windows.obs_steps, params.windows.pred_steps,
             params.calibration.max_delay_steps)
-    groups = {p: [r.ticks for r in results if r.participant == p] for p in params.sim.participants}
+    groups = {p: [r for r in results if r.participant == p] for p in params.sim.participants}
     per = {}
-    for p, ticks in groups.items():
-        fig = calibrate(ticks, *args)
+    for p, rs in groups.items():
+        fig = {**calibrate([r.ticks for r in rs], *args), **_spread(rs)}
         per[p] = {**fig, "meets": check_targets(fig)}
-    overall = calibrate([r.ticks for r in results], *args)
+    overall = {**calibrate([r.ticks for r in results], *args), **_spread(results)}
     overall["meets"] = check_targets(overall)
+    cal = params.calibration
     return {
         "paper_baseline": PAPER_BASELINE,
         "tolerance": TOLERANCE,
         "targets": {k: list(v) for k, v in TARGETS.items()},
+        "spread": {"horizon_s": cal.spread_horizon_s, "points_per_session": cal.spread_points,
+                   "replicas": cal.spread_replicas},
         "profile": {
             "participants": len(params.sim.participants),
             "sessions": len(results),
             "recorded_s": round(sum(r.duration_s for r in results), 1),
             "disk_bytes": sum(r.bytes for r in results),
+            "depth_camera": params.sim.sensors.depth_camera,
         },
         "overall": overall,
         "participants": per,
     }
 
 
-def _md(report: dict) -> str:
-    rows = [("all", report["overall"]), *list(report["participants"].items())]
-    lines = [
-        "# Simulator calibration",
-        "",
-        "The paper's delayed-robot baseline and gait figures on 4 Hz samples of the simulated",
-        f"poses (20-tick windows, 8 observed, 12 predicted). Targets: baseline within "
-        f"±{report['tolerance']:.0%} of the paper "
-        f"(MDE {PAPER_BASELINE['MDE']} m, FDE {PAPER_BASELINE['FDE']} m, "
-        f"MAE {PAPER_BASELINE['MAE']}°, FAE {PAPER_BASELINE['FAE']}°), best n in "
-        f"{TARGETS['best_n']}, sway {TARGETS['sway_pp_m']} m, speed {TARGETS['speed_m_s']} m/s.",
-        "A `*` marks a figure outside its target.",
-        "",
-        "| group | sessions | windows | n | MDE [m] | FDE [m] | MAE [°] | FAE [°] "
-        "| sway p-p [m] | yaw osc [°] | speed [m/s] |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for name, f in rows:
-        ok, b = f["meets"], f["baseline"] or {}
-
-        def cell(key: str, value: float, fmt: str, ok: dict = ok) -> str:
-            return f"{value:{fmt}}" + ("" if ok.get(key, True) else " *")
-
-        lines.append(
-            f"| {name} | {f['sessions']} | {f['windows']} | {cell('best_n', f['best_n'], 'd')} | "
-            + " | ".join(cell(k, b.get(k, float("nan")), ".4f" if k.endswith("DE") else ".2f")
-                         for k in ("MDE", "FDE", "MAE", "FAE"))
-            + f" | {cell('sway_pp_m', f['sway_pp_m'], '.3f')} | {f['yaw_osc_deg']:.2f} "
-            f"| {cell('speed_m_s', f['speed_m_s'], '.2f')} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
 def write_calibration(params: Params, results: list[SessionResult]) -> dict:
+    """Write the calibration figures (JSON); the report stage renders them with the probes."""
     report = calibration_report(params, results)
-    js, md = Path(params.calibration.report_json), Path(params.calibration.report_md)
+    js = Path(params.calibration.report_json)
     js.parent.mkdir(parents=True, exist_ok=True)
-    js.write_text(json.dumps(report, indent=2) + "\n")
-    md.write_text(_md(report))
+    tmp = js.with_name(js.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2) + "\n")
+    os.replace(tmp, js)
     return report

@@ -1,0 +1,111 @@
+"""Benchmark: are the feet visible at the VAE's input size, and what does a larger size cost?
+
+Usage: ``python bench/bench_depth_visibility.py [--out bench/results/depth_visibility.json]``
+
+On simulated walks of the default profile (one session per participant, a frame every
+0.5 s once walking), the camera's frames are rendered twice: the whole scene, and the
+empty room with only the feet. A pixel belongs to a foot where the foot is nearer than the
+room and is what the camera sees. For each candidate ``ingest.depth_size`` the foot mask
+is area-averaged like the pipeline's downsampling; a cell "shows a foot" when more than
+half of it is foot. Figures: feet cells per frame, the share of frames in which a foot
+fills at least one cell, and the cost of one VAE epoch on 2,000 frames at that size
+(``vae.threads`` threads), the price of a larger input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import cv2
+import numpy as np
+from results_file import write_results
+
+from hapticguide.config import load_params
+from hapticguide.depth_latents import fit_vae, torch_settings
+from hapticguide.sim.depth import BodyState, DepthCamera, body_ellipsoids
+from hapticguide.sim.intent import PersonNoise
+from hapticguide.sim.participants import seed_sequence
+from hapticguide.sim.physics import physics_steps, simulate_truth
+from hapticguide.sim.recorder import SessionRecorder
+from hapticguide.sim.simulate import _robot_rng, session_person
+
+SIZES = ((16, 12), (32, 24), (64, 48), (128, 96))
+
+
+def foot_masks(params, participant: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Foot masks and rendered frames (mm) of one simulated session, every 0.5 s."""
+    sim = params.sim
+    person = session_person(params, participant, 0)
+    rng, duration = _robot_rng(params, participant, 0)
+    noise = PersonNoise.draw(np.random.default_rng(seed_sequence(sim.seed, participant, 2, 0)),
+                             physics_steps(sim, duration))
+    tr = simulate_truth(sim, person, duration, rng, noise)
+    rec = SessionRecorder(sim, person, tr, np.random.default_rng(0), 0)
+    cam: DepthCamera = rec.camera
+    masks, frames = [], []
+    for k in range(round(3.0 * sim.physics_hz), len(tr.t), round(0.5 * sim.physics_hz)):
+        body = BodyState(x=tr.torso[k, 0], y=tr.torso[k, 1], yaw=tr.torso[k, 2],
+                         lean_m=tr.lean[k], shoulder=tuple(tr.shoulder[k]),
+                         hand=tuple(tr.hand[k]), feet=(tuple(tr.feet[k, 0]), tuple(tr.feet[k, 1])))
+        robot = tuple(tr.robot[k])
+        full = cam.render_clean(robot, body, rec.shape)
+        pos, rot = cam.camera_pose(robot)
+        cam._trace_room(pos, rot)
+        room = cam._depth.copy()
+        for ell in body_ellipsoids(body, rec.shape):
+            if ell.name.startswith("foot"):
+                cam._trace_ellipsoid(pos, rot, ell)
+        feet = cam._depth
+        masks.append((feet < room - 0.005) & (np.abs(feet - full) < 0.005))
+        frames.append(cam.render(robot, body, rec.shape, np.random.default_rng(k)))
+    return masks, frames
+
+
+def vae_epoch_s(frames: np.ndarray, size: tuple[int, int], params) -> float:
+    small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+    reps = np.resize(small, (2000, *small.shape[1:]))
+    vp = params.vae
+    with torch_settings(vp.threads):
+        t = time.perf_counter()
+        fit_vae(reps, reps[:200], epochs=1, batch_size=vp.batch_size, lr=vp.lr, beta=vp.beta,
+                latent_dim=vp.latent_dim, max_depth_mm=vp.max_depth_mm, seed=0)
+        return time.perf_counter() - t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--params", default="params.yaml")
+    ap.add_argument("--out", default="bench/results/depth_visibility.json")
+    args = ap.parse_args()
+    params = load_params(args.params)
+    masks, frames = [], []
+    for p in params.sim.participants:
+        m, f = foot_masks(params, p)
+        masks += m
+        frames += f
+    full = np.stack(masks).astype(np.float32)
+    sizes = {}
+    for w, h in SIZES:
+        share = np.stack([cv2.resize(m, (w, h), interpolation=cv2.INTER_AREA) for m in full])
+        cells = (share > 0.5).sum(axis=(1, 2))
+        sizes[f"{w}x{h}"] = {
+            "foot_cells_per_frame": round(float(cells.mean()), 2),
+            "frames_with_a_foot_cell": round(float((cells > 0).mean()), 3),
+            "vae_epoch_s_2000_frames": round(vae_epoch_s(np.stack(frames), (w, h), params), 2),
+        }
+    figures = {
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                    "python": platform.python_version()},
+        "frames": len(masks),
+        "foot_pixels_per_frame_640x480": round(float(full.sum(axis=(1, 2)).mean()), 1),
+        "chosen_depth_size": list(params.ingest.depth_size),
+        "sizes": sizes,
+    }
+    write_results(figures, args.out)
+
+
+if __name__ == "__main__":
+    main()
