@@ -17,8 +17,8 @@ sim:
   start_time_ns: 1700000000000000000   # clock of the first session; sessions 1 h apart
   robot:                          # differential-drive guide + random-waypoint follower
     wheel_base_m: 0.30
-    speed_m_s: [0.25, 0.5]        # cruise speeds the follower chooses from
-    speed_change_m_s: 0.05        # std of the cruise-speed change at each waypoint
+    speed_m_s: [0.22, 0.45]       # cruise speeds the follower chooses from
+    speed_change_m_s: 0.04        # std of the cruise-speed change at each waypoint
     max_turn_rate_rad_s: 0.6
     min_turn_radius_m: 0.6
     max_accel_m_s2: 0.2
@@ -47,7 +47,7 @@ sim:
     max_speed_m_s: [0.9, 1.2]
     arm_reach_m: [0.40, 0.52]             # hand ahead of the torso (preferred distance)
     hand_lateral_m: [-0.20, -0.12]        # right hand: torso walks left of the handle
-    step_width_m: [0.11, 0.16]            # lateral distance between the feet (sets sway)
+    step_width_m: [0.10, 0.15]            # lateral distance between the feet (sets sway)
     yaw_osc_deg: [3.0, 5.5]               # torso yaw oscillation amplitude
     cadence_scale: [0.9, 1.1]             # x (1.1 steps/s at 0.3 m/s ... 1.8 at 1 m/s)
     lean_m_per_n: [0.0005, 0.0015]        # forward lean per newton of pull
