@@ -182,6 +182,8 @@ stages:
       - ${train.predictions_dir}
       - ${windows.out_dir}
       - src/hapticguide/report.py
+      - src/hapticguide/paper_ratios.py
+      - src/hapticguide/unseen_participants.py
       - src/hapticguide/sim/calibration.py
       - ${calibration.report_json}
       - src/hapticguide/metrics.py
@@ -203,6 +205,10 @@ stages:
       - reports/ablation.md:
           cache: false
       - reports/sim_calibration.md:
+          cache: false
+      - reports/ratios.md:
+          cache: false
+      - reports/unseen_participants.md:
           cache: false
       - reports/metrics_per_fold.csv:
           cache: false

@@ -249,17 +249,19 @@ def test_report_recomputes_summarize_from_the_files(world: dict) -> None:
 
 def test_metrics_json_layout(world: dict) -> None:
     metrics = json.loads((world["out"] / "metrics.json").read_text())
-    assert set(metrics) == {"seen", "ablation"}
+    assert set(metrics) == {"seen", "ablation", "ratios"}
     assert list(metrics["seen"]) == ["delayed_robot", "R", "RHD"]  # the paper's order
     for entry in metrics["seen"].values():
         assert set(entry) == {"MDE", "FDE", "MAE", "FAE", "folds", "seeds", "windows"}
         assert entry["seeds"] == 1
-        assert all(set(entry[m]) == {"mean", "std"} for m in rp.METRICS)
+        assert all(set(entry[m]) == {"mean", "std", "seed_sd"} for m in rp.METRICS)
+        assert entry["MDE"]["seed_sd"] == 0.0  # these files carry no seed: deterministic
     abl = metrics["ablation"]["seen"]
     assert set(abl) == {"RHD_vs_R", "R_vs_delayed_robot"}  # RH/RD were not run
     r = abl["RHD_vs_R"]
     assert {"folds", "windows", "unmatched", "sessions", "dMDE", "dFDE", "window_dMDE_m",
-            "ci95_low", "ci95_high", "p_sign_flip", "p_wilcoxon", "verdict"} <= set(r)
+            "ci95_low", "ci95_high", "p_sign_flip", "p_wilcoxon", "seeds", "seed_sd_dMDE_m",
+            "verdict"} <= set(r)
     assert r["folds"] == 2 and r["windows"] == len(world["wa"]) and r["unmatched"] == 0
     assert r["sessions"] == 8
     assert r["dMDE"]["mean"] < 0 and r["ci95_high"] < 0 and r["verdict"] == "better"
@@ -274,7 +276,7 @@ def test_tables_bold_best_and_dash_for_missing(world: dict) -> None:
             if line.startswith("| ") and not line.startswith(("| Method", "| ---"))}
     assert list(rows) == [rp.label(m) for m in rp.METHOD_ORDER]
     for missing in ("RH", "RD", "const_velocity", "const_relative"):
-        assert rows[rp.label(missing)].count("—") == 5
+        assert rows[rp.label(missing)].count("—") == 6
     best = rows["R+H+D"]
     assert best.count("**") == 8  # all four metric columns bold
     assert "**" not in rows["R"] and "**" not in rows["Baseline (delayed robot)"]
@@ -283,7 +285,7 @@ def test_tables_bold_best_and_dash_for_missing(world: dict) -> None:
     assert "| R+D | 0.0420 | **0.0574** | 4.112 | **5.685** |" in paper
     t2 = (world["out"] / "table2.md").read_text()  # no unseen files: every row a dash
     ours2, paper2 = t2.split("## The paper's Table II")
-    assert ours2.count("| — | — | — | — | — |") == len(rp.METHOD_ORDER)
+    assert ours2.count("| — | — | — | — | — | — |") == len(rp.METHOD_ORDER)
     assert "| R+H | **0.0493** | 0.0700 | 4.936 | 7.054 |" in paper2
     abl = (world["out"] / "ablation.md").read_text()
     assert "R+H+D vs R" in abl and "better" in abl
@@ -291,14 +293,15 @@ def test_tables_bold_best_and_dash_for_missing(world: dict) -> None:
 
 def test_format_table_ties_and_partial_folds() -> None:
     def entry(mde: float, folds: int = 3) -> dict:
-        return {**{m: {"mean": mde, "std": 0.001} for m in rp.METRICS}, "folds": folds,
-                "windows": 10}
+        return {**{m: {"mean": mde, "std": 0.001, "seed_sd": 0.0005} for m in rp.METRICS},
+                "folds": folds, "windows": 10, "seeds": 3}
 
     text = rp.format_table({"R": entry(0.04), "RH": entry(0.04), "RD": entry(0.05, 2)})
     lines = {line.split("|")[1].strip(): line for line in text.splitlines()[2:]}
     assert lines["R"].count("**") == 8 and lines["R+H"].count("**") == 8  # tie: both bold
     assert "**" not in lines["R+D"] and "2 † (10)" in lines["R+D"]
-    assert lines["Baseline (delayed robot)"].count("—") == 5
+    assert lines["Baseline (delayed robot)"].count("—") == 6
+    assert "| 3 (0.0005) |" in lines["R"]
 
 
 def test_horizon_plots_and_csv(world: dict) -> None:
@@ -367,6 +370,61 @@ def test_seeds_are_averaged_per_window_within_each_fold(world: dict, tmp_path: P
     assert agg["delayed_robot"]["seeds"] == 1
 
 
+def test_seed_sd_and_the_seed_rule_of_the_verdict(world: dict, tmp_path: Path) -> None:
+    """R as two seeds, the second 0.2 m off: R+H+D beats R's seed mean by the session test,
+    but the difference moves by more than itself from one seed to the other."""
+    dst = tmp_path / "pred"
+    shutil.copytree(world["params"].train.predictions_dir, dst)
+    for k in (0, 1):
+        r = world["written"][("R", k)]
+        prediction_path(dst, "seen", "R", k).unlink()
+        write_predictions(replace(r, seed=1), dst)
+        write_predictions(replace(r, seed=2, pred=r.pred + np.array([0.2, 0.0, 0.0])), dst)
+    evals = rp.evaluate_predictions(dst)["seen"]
+    agg = rp.aggregate({"seen": evals})["seen"]
+    fold_sd = [np.std([evals["R"][k].seed_metrics[s]["MDE"] for s in (0, 1)], ddof=1)
+               for k in (0, 1)]
+    assert agg["R"]["MDE"]["seed_sd"] == pytest.approx(np.mean(fold_sd))
+    assert agg["RHD"]["MDE"]["seed_sd"] == 0.0
+    res = rp.compare_methods(evals["RHD"], evals["R"])
+    per_seed = []
+    for s in (1, 2):
+        d = [rp.evaluate_file(prediction_path(dst, "seen", "RHD", k)).de.mean(axis=1)
+             - rp.evaluate_file(prediction_path(dst, "seen", "R", k, s)).de.mean(axis=1)
+             for k in (0, 1)]
+        per_seed.append(np.concatenate(d).mean())
+    assert res["seeds"] == 2
+    assert res["seed_sd_dMDE_m"] == pytest.approx(np.std(per_seed, ddof=1))
+    assert res["p_sign_flip"] < rp.ALPHA and res["ci95_high"] < 0  # the test alone: better
+    assert abs(res["window_dMDE_m"]) < 2 * res["seed_sd_dMDE_m"]
+    assert res["verdict"] == "no clear difference"
+    # with a small seed-to-seed difference the same comparison is decided
+    for k in (0, 1):
+        r = world["written"][("R", k)]
+        write_predictions(replace(r, seed=2, pred=r.pred + np.array([0.001, 0.0, 0.0])), dst)
+    res = rp.compare_methods(*(rp.evaluate_predictions(dst)["seen"][m] for m in ("RHD", "R")))
+    assert res["verdict"] == "better" and abs(res["window_dMDE_m"]) > 2 * res["seed_sd_dMDE_m"]
+
+
+def test_one_seed_of_a_trained_method_leaves_the_verdict_undecided(world: dict,
+                                                                    tmp_path: Path) -> None:
+    dst = tmp_path / "pred"
+    shutil.copytree(world["params"].train.predictions_dir, dst)
+    for k in (0, 1):
+        prediction_path(dst, "seen", "R", k).unlink()
+        write_predictions(replace(world["written"][("R", k)], seed=1), dst)
+    evals = rp.evaluate_predictions(dst)
+    res = rp.compare_methods(evals["seen"]["RHD"], evals["seen"]["R"])
+    assert res["seed_sd_dMDE_m"] is None and res["p_sign_flip"] < rp.ALPHA
+    assert res["verdict"] == "undecided (1 seed)"
+    agg = rp.aggregate(evals)
+    assert agg["seen"]["R"]["MDE"]["seed_sd"] is None
+    table = rp.format_table(agg["seen"])
+    assert re.search(r"\| R \|.*\| 1 \(—\) \|", table)
+    assert re.search(r"\| R\+H\+D \|.*\| deterministic \|", table)
+    assert "| 1 (—) | undecided (1 seed) |" in rp.ablation_markdown(rp.ablation(evals))
+
+
 def test_a_seed_missing_for_one_fold_stops_the_report(world: dict, tmp_path: Path) -> None:
     dst = seed_files(world, tmp_path)
     prediction_path(dst, "seen", "R", 1, 2).unlink()
@@ -384,6 +442,37 @@ def test_seeds_that_scored_different_windows_stop_the_report(world: dict,
                               pred=r.pred[keep], true=r.true[keep]), dst)
     with pytest.raises(ValueError, match=r"seen R fold 0: .*score different windows"):
         rp.evaluate_predictions(dst)
+
+
+def test_ratios_beside_the_paper(world: dict) -> None:
+    metrics = json.loads((world["out"] / "metrics.json").read_text())
+    rows = {r["quantity"]: r for r in metrics["ratios"]}
+    seen = metrics["seen"]
+    assert rows["R / baseline, MDE"]["ours"] == pytest.approx(
+        seen["R"]["MDE"]["mean"] / seen["delayed_robot"]["MDE"]["mean"])
+    assert rows["R / baseline, MDE"]["paper"] == pytest.approx(0.0434 / 0.0813)
+    assert rows["FDE / MDE of R"]["paper"] == pytest.approx(0.0599 / 0.0434)
+    assert rows["unseen / seen, R MDE"]["paper"] == pytest.approx(0.0498 / 0.0434)
+    assert rows["R+H / R, MDE"]["ours"] is None  # R+H was not run in this world
+    assert rows["unseen / seen, R MDE"]["ours"] is None  # nor the unseen protocol
+    text = (world["out"] / "ratios.md").read_text()
+    assert f"| R / baseline, MDE | {rows['R / baseline, MDE']['ours']:.3f} | 0.534 |" in text
+    assert "| R+H / R, MDE | — | 0.975 |" in text
+
+
+def test_per_participant_rows(world: dict) -> None:
+    evals = rp.evaluate_predictions(world["params"].train.predictions_dir)["seen"]
+    rows = rp.participant_rows(evals)
+    assert [r["fold"] for r in rows] == [0, 1]
+    for r in rows:
+        ev = evals["R"][r["fold"]]
+        assert r["participant"] == "p01+p02" and r["windows"] == ev.windows
+        assert r["R_MDE"] == ev.metrics["MDE"]
+        assert r["RHD_FDE"] == evals["RHD"][r["fold"]].metrics["FDE"]
+        assert r["best_variant"] == "RHD"  # the world's least noisy variant
+    text = rp.participants_markdown(rows, rp.LABELS)
+    assert "| p01+p02 |" in text and "R+H+D" in text
+    assert (world["out"] / "unseen_participants.md").read_text().count("no `unseen`") == 1
 
 
 def test_pairing_matches_windows_by_key_not_by_row(world: dict, tmp_path: Path) -> None:
@@ -454,6 +543,11 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
     assert run.data.tags["git_commit"]
     assert run.data.metrics["seen/RHD_vs_R/window_dMDE_m"] < 0
     assert not any(k.startswith("test_") for k in run.data.metrics)  # parents hold those
+    parent = client.get_run(good).data  # the ablation is on the parents too
+    abl = world["summary"]["metrics"]["ablation"]["seen"]["R_vs_delayed_robot"]
+    assert parent.tags["verdict_vs_delayed_robot"] == abl["verdict"]
+    assert parent.metrics["dMDE_vs_delayed_robot"] == pytest.approx(abl["window_dMDE_m"])
+    assert parent.metrics["test_MDE_seed_sd"] == 0.0
     assert run.data.metrics["parents_disagreeing"] == 1
     names = {a.path for a in client.list_artifacts(s["run_id"], "report")}
     assert {"report/metrics.json", "report/table1.md", "report/ablation.md"} <= names

@@ -110,12 +110,12 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from hapticguide.report import label, run_report
+    from hapticguide.report import SUMMARY_KEYS, label, run_report
 
     s = run_report(load_params(args.params), args.out_dir, track=not args.no_mlflow,
                    predictions_dir=args.predictions_dir, windows_dir=args.windows_dir)
     for protocol, methods in s["metrics"].items():
-        if protocol == "ablation":
+        if protocol in SUMMARY_KEYS:
             continue
         for method, m in methods.items():
             print(f"{protocol} {label(method)}: MDE {m['MDE']['mean']:.4f} ± "

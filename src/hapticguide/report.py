@@ -11,7 +11,8 @@ Outputs (``out_dir``, default ``reports/``):
 
 ``metrics.json`` (DVC metric)
     ``{protocol: {method: {"MDE": {"mean", "std"}, "FDE": ..., "MAE": ..., "FAE": ...,
-    "folds": int, "windows": int}}, "ablation": {protocol: {"<B>_vs_<A>": {...}}}}``.
+    "folds": int, "windows": int, "seeds": int}}, "ablation": {protocol: {"<B>_vs_<A>":
+    {...}}}, "ratios": [...]}``; each metric also has ``seed_sd`` (:func:`seed_sd`).
     Methods are the ids of the prediction folders (``delayed_robot``, ``R``, ``RH``, ``RD``,
     ``RHD``, ``const_velocity``, ``const_relative``); MDE/FDE in metres, MAE/FAE in degrees;
     ``mean``/``std`` over folds of the per-fold values (``std`` with ``ddof=0``, as the MLflow
@@ -29,6 +30,12 @@ Outputs (``out_dir``, default ``reports/``):
     Each variant vs R (and R vs the paper's baseline): per-fold paired differences, a
     session-clustered sign-flip permutation test and bootstrap 95 % CI on per-window mean
     displacement error, and a window-level Wilcoxon signed-rank test.
+``ratios.md``
+    The quantities that transfer across data sets (R / baseline, R+H / R, FDE / MDE,
+    unseen / seen, ...) beside the paper's (:mod:`hapticguide.paper_ratios`); also under
+    ``"ratios"`` in ``metrics.json``.
+``unseen_participants.md``
+    Each held-out participant's MDE / FDE per method (:mod:`hapticguide.unseen_participants`).
 ``sim_calibration.md``
     The simulator's model-free calibration figures (``calibration.report_json``, written by
     the simulate stage) with the linear probes: the ridge of each variant against the ridge
@@ -36,8 +43,9 @@ Outputs (``out_dir``, default ``reports/``):
     when the figures file is absent.
 ``plots/horizon_<protocol>.csv``
     Long format, one row per (method, step): ``method, step, DE_m, AE_deg, DE_m_std,
-    AE_deg_std, label`` (mean and std over folds of each fold's per-step mean error; the mean
-    of a method's ``DE_m`` over steps is its MDE in the table, the last step its FDE).
+    AE_deg_std, DE_m_seed_sd, label`` (mean and std over folds of each fold's per-step mean
+    error; the mean of a method's ``DE_m`` over steps is its MDE in the table, the last step
+    its FDE; ``DE_m_seed_sd``: see :func:`horizon_frame`).
 ``plots/horizon_<protocol>_DE_m.csv`` / ``plots/horizon_<protocol>_AE_deg.csv``
     The same curves wide (``step`` plus one column per method, named by :data:`PLOT_NAMES`),
     which DVC's stock ``linear`` template draws as one line per method. Every method of
@@ -78,13 +86,30 @@ from hapticguide.metrics import (
     summarize,
     wilcoxon_p,
 )
+from hapticguide.paper_ratios import ratios, ratios_markdown
 from hapticguide.predictions import prediction_path, read_predictions
 from hapticguide.sim.calibration import calibration_markdown
+from hapticguide.unseen_participants import participant_rows, participants_markdown
 
-__all__ = ["METHOD_ORDER", "PAPER_TABLES", "FoldEval", "ablation", "aggregate",
-           "calibration_markdown", "check_parents",
-           "choose_windows", "compare_methods", "evaluate_predictions", "format_table",
-           "horizon_frame", "label", "run_report"]
+__all__ = [
+    "METHOD_ORDER",
+    "PAPER_TABLES",
+    "FoldEval",
+    "ablation",
+    "aggregate",
+    "calibration_markdown",
+    "check_parents",
+    "choose_windows",
+    "compare_methods",
+    "evaluate_predictions",
+    "format_table",
+    "horizon_frame",
+    "label",
+    "participant_rows",
+    "participants_markdown",
+    "run_report",
+    "seed_sd",
+]
 
 METRICS = ("MDE", "FDE", "MAE", "FAE")
 UNITS = {"MDE": "m", "FDE": "m", "MAE": "deg", "FAE": "deg"}
@@ -143,6 +168,8 @@ N_BOOT = 2_000
 N_TRAJECTORIES = 4
 ALPHA = 0.05
 KEY = ["participant", "session", "start_t_ns"]
+#: Keys of ``metrics.json`` beside the protocols.
+SUMMARY_KEYS = ("ablation", "ratios")
 
 
 # --------------------------------------------------------------------------------------
@@ -167,7 +194,16 @@ class FoldEval:
     ae: np.ndarray  # (n, steps) angle error, deg
     metrics: dict[str, float]  # summarize() of the file (the seed mean: see seed_mean)
     tick_s: float  # time step of the predicted ticks, s
+    seeded: bool = False  # a trained model's file (metadata ``seed``): seed-to-seed noise
     seeds: int = 1  # training seeds averaged (path: the first seed's file)
+    seed_de: np.ndarray | None = None  # (seeds, n, steps) per-seed displacement errors
+    seed_metrics: tuple[dict[str, float], ...] = ()  # summarize() of each seed's file
+
+    def __post_init__(self) -> None:
+        if self.seed_de is None:
+            self.seed_de = self.de[None]
+        if not self.seed_metrics:
+            self.seed_metrics = (self.metrics,)
 
     @property
     def windows(self) -> int:
@@ -212,7 +248,8 @@ def evaluate_file(path: Path) -> FoldEval:
     tick_s = float(np.median(dt)) / 1e9 if dt.size else math.nan
     return FoldEval(protocol=p.protocol, method=p.method, fold=p.fold, path=path, keys=keys,
                     de=displacement_errors(p.pred, p.true), ae=angle_errors_deg(p.pred, p.true),
-                    metrics=summarize(p.pred, p.true), tick_s=tick_s)
+                    metrics=summarize(p.pred, p.true), tick_s=tick_s,
+                    seeded=p.seed is not None)
 
 
 def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
@@ -234,7 +271,9 @@ def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
                     ae=np.mean([ev.ae for ev in evs], axis=0),
                     metrics={m: float(np.mean([ev.metrics[m] for ev in evs]))
                              for m in first.metrics},
-                    tick_s=first.tick_s, seeds=len(evs))
+                    tick_s=first.tick_s, seeded=first.seeded, seeds=len(evs),
+                    seed_de=np.stack([ev.de for ev in evs]),
+                    seed_metrics=tuple(ev.metrics for ev in evs))
 
 
 def evaluate_predictions(root: Path | str) -> dict[str, dict[str, dict[int, FoldEval]]]:
@@ -280,12 +319,26 @@ def aggregate(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> dict
             entry: dict[str, Any] = {}
             for m in METRICS:
                 vals = np.array([folds[k].metrics[m] for k in sorted(folds)])
-                entry[m] = {"mean": float(vals.mean()), "std": float(vals.std())}
+                entry[m] = {"mean": float(vals.mean()), "std": float(vals.std()),
+                            "seed_sd": seed_sd(folds.values(), m)}
             entry["folds"] = len(folds)
             entry["seeds"] = next(iter(folds.values())).seeds
             entry["windows"] = int(sum(ev.windows for ev in folds.values()))
             out[protocol][method] = entry
     return out
+
+
+def seed_sd(folds: Iterable[FoldEval], metric: str) -> float | None:
+    """Mean over folds of the standard deviation (ddof = 1) over seeds of the fold's
+    ``metric``: how much retraining with another seed moves it. ``None`` for a trained
+    method with one seed (not measured); 0 for a deterministic method (no seed)."""
+    folds = list(folds)
+    if not folds[0].seeded:
+        return 0.0
+    if folds[0].seeds < 2:
+        return None
+    return float(np.mean([np.std([sm[metric] for sm in f.seed_metrics], ddof=1)
+                          for f in folds]))
 
 
 def per_fold_frame(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> pd.DataFrame:
@@ -320,15 +373,27 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
     (mean over all matched windows of the per-window MDE difference), "ci95_low",
     "ci95_high" (session-cluster bootstrap of that mean), "p_sign_flip" (session-cluster
     sign-flip test), "p_wilcoxon" (window-level Wilcoxon, ``None`` without scipy),
-    "verdict"}``. ``verdict`` is ``"better"``/``"worse"`` (B's error lower/higher) when the
-    sign-flip p is below ``alpha`` and the CI excludes 0, else ``"no clear difference"``.
+    "seeds", "seed_sd_dMDE_m", "verdict"}``.
+
+    Seeds: per window, each method's errors are averaged over its seeds before the test
+    (:func:`seed_mean`). ``seed_sd_dMDE_m`` is the standard deviation (ddof = 1) over seeds
+    of the per-window mean difference, seed ``s`` of B against seed ``s`` of A (or A's only
+    file when A is deterministic): how far the difference moves when the models are
+    retrained. It is 0 when neither method has seeds (deterministic), and ``None`` when a
+    trained method has a single seed (not measured).
+
+    ``verdict`` is ``"better"``/``"worse"`` (B's error lower/higher) when the sign-flip p is
+    below ``alpha``, the CI excludes 0 **and** ``|window_dMDE_m|`` exceeds twice the seed
+    SD; ``"undecided (1 seed)"`` when the test alone would decide but the seed SD was not
+    measured; else ``"no clear difference"``.
     """
     common = sorted(set(folds_b) & set(folds_a))
     if not common:
         raise ValueError("the two methods share no fold")
     per_fold: dict[str, list[float]] = {m: [] for m in METRICS}
-    diffs, clusters = [], []
+    diffs, clusters, seed_diffs = [], [], []
     matched = unmatched = 0
+    n_seeds = _paired_seeds(folds_b[common[0]], folds_a[common[0]])
     for k in common:
         a, b = folds_a[k], folds_b[k]
         ia, ib = match_windows(a, b)
@@ -342,16 +407,31 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
         per_fold["MAE"].append(float(ae_b.mean() - ae_a.mean()))
         per_fold["FAE"].append(float(ae_b[:, -1].mean() - ae_a[:, -1].mean()))
         diffs.append(de_b.mean(axis=1) - de_a.mean(axis=1))
+        seed_diffs.append([b.seed_de[min(s, b.seeds - 1)][ib].mean(axis=1)
+                           - a.seed_de[min(s, a.seeds - 1)][ia].mean(axis=1)
+                           for s in range(n_seeds)])
         keys = a.keys.iloc[ia]
         clusters.append((f"{k}/" + keys["participant"] + "/" + keys["session"]).to_numpy())
     diff = np.concatenate(diffs)
     groups = np.concatenate(clusters).astype(str)
     lo, hi = bootstrap_mean_ci(diff, groups, n_boot=n_boot, seed=seed)
     p = paired_sign_flip_test(diff, groups, n_perm=n_perm, seed=seed)
-    if p < alpha and hi < 0:
-        verdict = "better"
-    elif p < alpha and lo > 0:
-        verdict = "worse"
+    a0, b0 = folds_a[common[0]], folds_b[common[0]]
+    if not (a0.seeded or b0.seeded):
+        sd: float | None = 0.0
+    elif n_seeds < 2:
+        sd = None
+    else:
+        per_seed = [float(np.concatenate([f[s] for f in seed_diffs]).mean())
+                    for s in range(n_seeds)]
+        sd = float(np.std(per_seed, ddof=1))
+    test = "better" if p < alpha and hi < 0 else "worse" if p < alpha and lo > 0 else None
+    if test is None:
+        verdict = "no clear difference"
+    elif sd is None:
+        verdict = "undecided (1 seed)"
+    elif abs(float(diff.mean())) > 2 * sd:
+        verdict = test
     else:
         verdict = "no clear difference"
     out: dict[str, Any] = {"folds": len(common), "windows": int(matched),
@@ -361,8 +441,18 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
         vals = np.array(per_fold[m])
         out[f"d{m}"] = {"mean": float(vals.mean()), "std": float(vals.std())}
     out.update(window_dMDE_m=float(diff.mean()), ci95_low=lo, ci95_high=hi, p_sign_flip=p,
-               p_wilcoxon=wilcoxon_p(diff), verdict=verdict)
+               p_wilcoxon=wilcoxon_p(diff), seeds=n_seeds, seed_sd_dMDE_m=sd,
+               verdict=verdict)
     return out
+
+
+def _paired_seeds(b: FoldEval, a: FoldEval) -> int:
+    """Seeds paired in a comparison: the common count, or the count of the one that has
+    several when the other has one file (a deterministic method, or a single seed)."""
+    if a.seeds > 1 and b.seeds > 1 and a.seeds != b.seeds:
+        raise ValueError(f"{b.protocol}: {b.method} has {b.seeds} seeds and {a.method} "
+                         f"{a.seeds}: retrain them with the same train.seeds to compare")
+    return max(a.seeds, b.seeds)
 
 
 def ablation(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]],
@@ -414,12 +504,13 @@ def format_table(protocol_metrics: Mapping[str, Mapping[str, Any]],
     most = max((e["folds"] for e in protocol_metrics.values()), default=0)
     best = {m: _best({r: protocol_metrics[r][m]["mean"] if r in protocol_metrics else None
                       for r in rows}) for m in METRICS}
-    lines = ["| Method | MDE [m] | FDE [m] | MAE [deg] | FAE [deg] | Folds (windows) |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = ["| Method | MDE [m] | FDE [m] | MAE [deg] | FAE [deg] | Folds (windows) "
+             "| Seeds (seed SD of MDE [m]) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         e = protocol_metrics.get(r)
         if e is None:
-            lines.append(f"| {label(r)} | " + " | ".join([DASH] * 5) + " |")
+            lines.append(f"| {label(r)} | " + " | ".join([DASH] * 6) + " |")
             continue
         cells = []
         for m in METRICS:
@@ -427,6 +518,8 @@ def format_table(protocol_metrics: Mapping[str, Mapping[str, Any]],
             cells.append(_bold(f"{e[m]['mean']:.{d}f} ± {e[m]['std']:.{d}f}", r in best[m]))
         partial = " †" if e["folds"] < most else ""
         cells.append(f"{e['folds']}{partial} ({e['windows']})")
+        sd = e["MDE"].get("seed_sd")
+        cells.append("deterministic" if sd == 0.0 else f"{e['seeds']} ({_sd(sd)})")
         lines.append(f"| {label(r)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -466,7 +559,9 @@ def table_markdown(protocol: str, metrics: Mapping[str, Any], root: Path | str,
         f"Ours: test windows of every fold, **mean ± std over folds** (std with ddof = 0, as "
         f"the MLflow parent runs), best per column in bold; {DASH}: not run (no prediction "
         f"files); †: fewer folds than the other methods. A GRU trained with several seeds "
-        f"counts each fold once, with its seed mean. Computed from "
+        f"counts each fold once, with its seed mean; its seed SD is the mean over folds of "
+        f"the standard deviation over seeds of the fold's MDE ({DASH}: one seed, not "
+        f"measured). Computed from "
         f"`{Path(root) / protocol}/<method>/fold-<k>[-seed-<s>].parquet` only. Data: "
         f"{_source_note(sources)}.",
         "",
@@ -502,6 +597,10 @@ def _p(v: float | None) -> str:
     return f"{v:.2g}" if v >= 1e-3 else f"{v:.1e}"
 
 
+def _sd(v: float | None) -> str:
+    return DASH if v is None else f"{v:.4f}"
+
+
 def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
     parts = [
         "# Does a modality help? Paired comparisons",
@@ -515,8 +614,14 @@ def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
         "mean, flipping whole sessions (exact when a protocol has at most 16 sessions, else "
         f"{N_PERM} seeded draws). Windows overlap (stride 1), so windows of one session are "
         "not independent: the session-level test and CI carry the verdict; the window-level "
-        "Wilcoxon signed-rank p is shown for reference and is optimistic. Verdict: "
-        f"better/worse when p (sign-flip) < {ALPHA} and the CI excludes 0.",
+        "Wilcoxon signed-rank p is shown for reference and is optimistic. A method trained "
+        "with several seeds enters with its seed mean per window; seed SD: the standard "
+        "deviation over seeds of the per-window ΔMDE (seed s of B against seed s of A), how "
+        "far the difference moves when the models are retrained (0: both deterministic; "
+        f"{DASH}: one seed, not measured). Verdict: better/worse when p (sign-flip) < "
+        f"{ALPHA}, the CI excludes 0 and |ΔMDE| exceeds twice the seed SD; undecided (1 "
+        "seed) when the test would decide but the seed SD is not measured (train more "
+        "seeds: `dvc exp run -S train.seeds=3`).",
         "",
     ]
     for protocol, rows in abl.items():
@@ -526,8 +631,8 @@ def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
             continue
         parts += ["| B vs A | Folds | Windows (sessions) | ΔMDE [m] per fold | "
                   "ΔFDE [m] per fold | ΔMDE [m] per window (95 % CI) | p (sign-flip, "
-                  "sessions) | p (Wilcoxon, windows) | Verdict |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  "sessions) | p (Wilcoxon, windows) | Seeds (seed SD of ΔMDE [m]) | Verdict |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for key, r in rows.items():
             b, a = key.split("_vs_")
             parts.append(
@@ -535,10 +640,11 @@ def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
                 f"({r['sessions']}) | {r['dMDE']['mean']:+.4f} ± {r['dMDE']['std']:.4f} | "
                 f"{r['dFDE']['mean']:+.4f} ± {r['dFDE']['std']:.4f} | "
                 f"{r['window_dMDE_m']:+.4f} [{r['ci95_low']:+.4f}, {r['ci95_high']:+.4f}] | "
-                f"{_p(r['p_sign_flip'])} | {_p(r['p_wilcoxon'])} | {r['verdict']} |")
+                f"{_p(r['p_sign_flip'])} | {_p(r['p_wilcoxon'])} | "
+                f"{r['seeds']} ({_sd(r['seed_sd_dMDE_m'])}) | {r['verdict']} |")
             if r["unmatched"]:
                 parts.append(f"|  | ({r['unmatched']} windows evaluated by only one of the "
-                             "two were left out) | | | | | | | |")
+                             "two were left out) | | | | | | | | |")
         parts.append("")
     return "\n".join(parts)
 
@@ -549,19 +655,28 @@ def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def horizon_frame(protocol_evals: Mapping[str, Mapping[int, FoldEval]]) -> pd.DataFrame:
-    """Long per-step errors of one protocol (mean and std over folds of fold means)."""
+    """Long per-step errors of one protocol (mean and std over folds of fold means, and the
+    seed SD of the displacement error: mean over folds of the std over seeds of the fold's
+    per-step mean, NaN for a trained method with one seed, 0 for a deterministic one)."""
     rows = []
     for method in sorted(protocol_evals, key=method_rank):
-        folds = protocol_evals[method]
-        de = np.stack([folds[k].de.mean(axis=0) for k in sorted(folds)])
-        ae = np.stack([folds[k].ae.mean(axis=0) for k in sorted(folds)])
+        folds = [protocol_evals[method][k] for k in sorted(protocol_evals[method])]
+        de = np.stack([f.de.mean(axis=0) for f in folds])
+        ae = np.stack([f.ae.mean(axis=0) for f in folds])
+        if not folds[0].seeded:
+            seed_sd_de = np.zeros(de.shape[1])
+        elif folds[0].seeds < 2:
+            seed_sd_de = np.full(de.shape[1], np.nan)
+        else:
+            seed_sd_de = np.mean([f.seed_de.mean(axis=1).std(axis=0, ddof=1) for f in folds],
+                                 axis=0)
         for s in range(de.shape[1]):
             rows.append({"method": method, "step": s + 1,
                          "DE_m": float(de[:, s].mean()), "AE_deg": float(ae[:, s].mean()),
                          "DE_m_std": float(de[:, s].std()), "AE_deg_std": float(ae[:, s].std()),
-                         "label": label(method)})
+                         "DE_m_seed_sd": float(seed_sd_de[s]), "label": label(method)})
     return pd.DataFrame(rows, columns=["method", "step", "DE_m", "AE_deg", "DE_m_std",
-                                       "AE_deg_std", "label"])
+                                       "AE_deg_std", "DE_m_seed_sd", "label"])
 
 
 def horizon_wide(long: pd.DataFrame, value: str) -> pd.DataFrame:
@@ -592,6 +707,10 @@ def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -
                               ls="--" if method.startswith("ridge_") else "-")
             ax.fill_between(d["step"], d[col] - d[f"{col}_std"], d[col] + d[f"{col}_std"],
                             color=line.get_color(), alpha=0.15, lw=0)
+            if col == "DE_m" and (d["DE_m_seed_sd"] > 0).any():  # seed band: retraining
+                ax.fill_between(d["step"], d[col] - d["DE_m_seed_sd"],
+                                d[col] + d["DE_m_seed_sd"], color=line.get_color(), alpha=0.4,
+                                lw=0)
     dt = f" (Δt = {tick_s * 1000:.0f} ms)" if math.isfinite(tick_s) else ""
     for ax, what in ((axes[0], "displacement error [m]"), (axes[1], "angle error [deg]")):
         ax.set_xlabel(f"prediction step{dt}")
@@ -599,7 +718,8 @@ def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -
         ax.grid(alpha=0.3)
         ax.set_xticks(sorted(long["step"].unique()))
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{protocol}: error per prediction step, mean ± std over folds")
+    fig.suptitle(f"{protocol}: error per prediction step, mean ± std over folds (dark band: "
+                 "± seed SD, where several seeds were trained)")
     fig.savefig(path, dpi=120)
 
 
@@ -798,7 +918,7 @@ def check_parents(metrics: Mapping[str, Any], rel_tol: float = 1e-6) -> dict[str
         protocol = t.get("protocol", "")
         method = _method_of_parent(t.get("kind", ""), t.get("modality", ""))
         ours = metrics.get(protocol, {}).get(method)
-        if ours is None or protocol == "ablation":
+        if ours is None or protocol in SUMMARY_KEYS:
             continue
         theirs = {m: run.data.metrics.get(f"test_{m}_mean") for m in METRICS}
         if any(v is None for v in theirs.values()):
@@ -809,6 +929,31 @@ def check_parents(metrics: Mapping[str, Any], rel_tol: float = 1e-6) -> dict[str
     return out
 
 
+def annotate_parents(parents: Mapping[str, Mapping[str, Any]], metrics: Mapping[str, Any],
+                     abl: Mapping[str, Mapping[str, Any]]) -> None:
+    """Put the seed SD and the ablation verdicts on the parent runs, so the UI's run
+    comparison shows them beside the fold means: metric ``test_MDE_seed_sd`` (when
+    measured), tags ``verdict_vs_<A>`` and metrics ``dMDE_vs_<A>`` for each comparison
+    whose B is the parent's method."""
+    from mlflow.entities import Metric, RunTag
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    for key, parent in parents.items():
+        protocol, method = key.split("/", 1)
+        run_metrics, tags = [], []
+        sd = metrics[protocol][method]["MDE"].get("seed_sd")
+        if sd is not None:
+            run_metrics.append(Metric("test_MDE_seed_sd", float(sd), 0, 0))
+        for name, r in abl.get(protocol, {}).items():
+            b, a = name.split("_vs_")
+            if b == method:
+                tags.append(RunTag(f"verdict_vs_{a}", r["verdict"]))
+                run_metrics.append(Metric(f"dMDE_vs_{a}", float(r["window_dMDE_m"]), 0, 0))
+        if run_metrics or tags:
+            client.log_batch(parent["run_id"], metrics=run_metrics, tags=tags)
+
+
 def _log_mlflow(files: Sequence[Path], out_dir: Path, abl: Mapping[str, Any],
                 summary: dict[str, Any], pred_files: Sequence[Path]) -> str:
     import mlflow
@@ -817,6 +962,7 @@ def _log_mlflow(files: Sequence[Path], out_dir: Path, abl: Mapping[str, Any],
 
     tracking.setup()
     parents = check_parents(summary["metrics"])
+    annotate_parents(parents, summary["metrics"], abl)
     summary["parents"] = parents
     tags = {"role": "report", "stage": "report", "git_commit": tracking.git_commit(),
             "predictions_sha256": _digest(pred_files)}
@@ -872,12 +1018,17 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
         _atomic_write(path, text)
         files.append(path)
 
-    write(out / "metrics.json", json.dumps(metrics_json, indent=2) + "\n")
     write(out / "metrics_per_fold.csv", per_fold_frame(evals).to_csv(index=False))
     sources = data_sources(wdir)
     for protocol, (name, _, _) in TABLES.items():
         write(out / name, table_markdown(protocol, metrics, root, sources))
     write(out / "ablation.md", ablation_markdown(abl))
+    ratio_rows = ratios(metrics, PAPER_TABLES)
+    metrics_json["ratios"] = ratio_rows
+    write(out / "ratios.md", ratios_markdown(ratio_rows, _source_note(sources)))
+    write(out / "unseen_participants.md",
+          participants_markdown(participant_rows(evals.get("unseen", {})), LABELS))
+    write(out / "metrics.json", json.dumps(metrics_json, indent=2) + "\n")
     skipped: list[str] = []
     cal = Path(params.calibration.report_json)
     if cal.is_file():
