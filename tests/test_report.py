@@ -343,15 +343,18 @@ def test_trajectory_windows_are_seeded_and_in_every_method(world: dict) -> None:
     assert a[0] == b[0] and a[2].equals(b[2])
 
 
-def seed_files(world: dict, tmp_path: Path) -> Path:
-    """The world's R predictions as two seeds (noise added to the second), per fold."""
+def seed_files(world: dict, tmp_path: Path, offset: float | None = 0.01) -> Path:
+    """The world's R predictions as two seeds, the second ``offset`` m off in x, per fold
+    (``offset=None``: one seed only)."""
     dst = tmp_path / "pred"
     shutil.copytree(world["params"].train.predictions_dir, dst)
     for k in (0, 1):
         r = world["written"][("R", k)]
         prediction_path(dst, "seen", "R", k).unlink()
         write_predictions(replace(r, seed=1), dst)
-        write_predictions(replace(r, seed=2, pred=r.pred + np.array([0.01, 0.0, 0.0])), dst)
+        if offset is not None:
+            write_predictions(replace(r, seed=2, pred=r.pred + np.array([offset, 0.0, 0.0])),
+                              dst)
     return dst
 
 
@@ -373,13 +376,7 @@ def test_seeds_are_averaged_per_window_within_each_fold(world: dict, tmp_path: P
 def test_seed_sd_and_the_seed_rule_of_the_verdict(world: dict, tmp_path: Path) -> None:
     """R as two seeds, the second 0.2 m off: R+H+D beats R's seed mean by the session test,
     but the difference moves by more than itself from one seed to the other."""
-    dst = tmp_path / "pred"
-    shutil.copytree(world["params"].train.predictions_dir, dst)
-    for k in (0, 1):
-        r = world["written"][("R", k)]
-        prediction_path(dst, "seen", "R", k).unlink()
-        write_predictions(replace(r, seed=1), dst)
-        write_predictions(replace(r, seed=2, pred=r.pred + np.array([0.2, 0.0, 0.0])), dst)
+    dst = seed_files(world, tmp_path, offset=0.2)
     evals = rp.evaluate_predictions(dst)["seen"]
     agg = rp.aggregate({"seen": evals})["seen"]
     fold_sd = [np.std([evals["R"][k].seed_metrics[s]["MDE"] for s in (0, 1)], ddof=1)
@@ -399,20 +396,14 @@ def test_seed_sd_and_the_seed_rule_of_the_verdict(world: dict, tmp_path: Path) -
     assert abs(res["window_dMDE_m"]) < 2 * res["seed_sd_dMDE_m"]
     assert res["verdict"] == "no clear difference"
     # with a small seed-to-seed difference the same comparison is decided
-    for k in (0, 1):
-        r = world["written"][("R", k)]
-        write_predictions(replace(r, seed=2, pred=r.pred + np.array([0.001, 0.0, 0.0])), dst)
+    dst = seed_files(world, tmp_path / "small", offset=0.001)
     res = rp.compare_methods(*(rp.evaluate_predictions(dst)["seen"][m] for m in ("RHD", "R")))
     assert res["verdict"] == "better" and abs(res["window_dMDE_m"]) > 2 * res["seed_sd_dMDE_m"]
 
 
 def test_one_seed_of_a_trained_method_leaves_the_verdict_undecided(world: dict,
                                                                     tmp_path: Path) -> None:
-    dst = tmp_path / "pred"
-    shutil.copytree(world["params"].train.predictions_dir, dst)
-    for k in (0, 1):
-        prediction_path(dst, "seen", "R", k).unlink()
-        write_predictions(replace(world["written"][("R", k)], seed=1), dst)
+    dst = seed_files(world, tmp_path, offset=None)
     evals = rp.evaluate_predictions(dst)
     res = rp.compare_methods(evals["seen"]["RHD"], evals["seen"]["R"])
     assert res["seed_sd_dMDE_m"] is None and res["p_sign_flip"] < rp.ALPHA
