@@ -60,7 +60,7 @@ Schema metadata: ``format_version``, ``protocol``, ``fold``, ``latent_dim``,
 Layout: one folder per protocol (``models/vae/seen/fold-0.pt``,
 ``data/latents/seen/fold-0.parquet``), so that the per-protocol DVC stages ``vae@<protocol>``
 and ``latents@<protocol>`` own non-overlapping outputs (DVC refuses two stages writing the
-same folder); design §2 wrote ``<protocol>-<fold>``. Every file is written to a temporary
+same folder). Every file is written to a temporary
 name and renamed; files of folds that no longer exist are removed by the stage functions.
 """
 

@@ -1,4 +1,4 @@
-"""MLflow conventions (design §6): where runs go, how they are tagged and nested.
+"""MLflow conventions (README, "Experiment tracking"): where runs go, how they are tagged.
 
 * Tracking URI: ``MLFLOW_TRACKING_URI`` if set (a team server), else the embedded SQLite
   database ``mlflow.db`` at the repository root, as an absolute URI. DVC runs queued

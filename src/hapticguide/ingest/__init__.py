@@ -1,1 +1,1 @@
-"""Ingest: MCAP session logs -> typed streams -> synchronized 4 Hz tables (design §2, §5)."""
+"""Ingest: MCAP session logs -> typed streams -> synchronized 4 Hz tables (data/README.md)."""

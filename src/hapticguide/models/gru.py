@@ -1,4 +1,4 @@
-"""The paper's residual two-layer GRU sequence-to-sequence model (design §3, paper §III-B).
+"""The paper's residual two-layer GRU sequence-to-sequence model (paper §III-B).
 
 ``Input^t = R^t ⊕ S^t`` with ``S = P ⊕ H ⊕ D`` (only the variant's modalities), two stacked
 GRU cells (hidden 64), a linear layer to the change ``C^t``, and the residual

@@ -1,4 +1,4 @@
-"""Convolutional VAE of the downsampled depth frames (paper §III-B, design §3).
+"""Convolutional VAE of the downsampled depth frames (paper §III-B).
 
 The paper uses the encoder of a pre-trained VAE ([24] of the paper, latent size 5) to turn
 each depth image into the feature ``D = z``. Its exact architecture is not published, so

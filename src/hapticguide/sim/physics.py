@@ -1,4 +1,4 @@
-"""Ground-truth physics of one guided walk, integrated at ``sim.physics_hz`` (design §4).
+"""Ground-truth physics of one guided walk, integrated at ``sim.physics_hz`` (docs/simulator.md).
 
 Three coupled systems are stepped together with explicit Euler:
 
