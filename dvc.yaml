@@ -1,15 +1,21 @@
-# The data flow, top to bottom. Each stage lists exactly the params it reads.
+# The data flow, top to bottom. Each stage lists exactly the params it reads and the
+# modules its code imports (tests/test_stage_deps.py checks both ways).
 stages:
   simulate:
     cmd: python stages/simulate.py
     deps:
       - stages/simulate.py
-      - src/hapticguide/sim
-      - src/hapticguide/config.py
-      - src/hapticguide/ros2msgs.py
-      - src/hapticguide/geometry.py
+      - src/hapticguide/__init__.py
       - src/hapticguide/baselines.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
       - src/hapticguide/metrics.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/ros2msgs.py
+      - src/hapticguide/sim
+      - src/hapticguide/windows.py
     params:
       - sim
       - ingest.tick_hz
@@ -24,11 +30,19 @@ stages:
     cmd: python stages/sync.py
     deps:
       - stages/sync.py
-      - ${ingest.raw_dir}
-      - src/hapticguide/ingest
-      - src/hapticguide/schema.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/cli.py
       - src/hapticguide/config.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/ingest/__init__.py
+      - src/hapticguide/ingest/cdr.py
+      - src/hapticguide/ingest/depth.py
+      - src/hapticguide/ingest/mcap_scan.py
+      - src/hapticguide/ingest/resample.py
+      - src/hapticguide/ingest/streams.py
+      - src/hapticguide/ingest/sync.py
+      - src/hapticguide/schema.py
+      - ${ingest.raw_dir}
     params:
       - ingest
     outs:
@@ -40,12 +54,14 @@ stages:
     cmd: python stages/windows.py
     deps:
       - stages/windows.py
-      - ${windows.synced_dir}
-      - src/hapticguide/windows.py
-      - src/hapticguide/folds.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/geometry.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/cli.py
       - src/hapticguide/config.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/windows.py
+      - ${windows.synced_dir}
     params:
       - windows
       - folds
@@ -59,13 +75,21 @@ stages:
     cmd: python stages/vae.py ${item.protocol}
     deps:
       - stages/vae.py
-      - ${windows.synced_dir}
-      - ${folds.out}
-      - src/hapticguide/models/vae.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
       - src/hapticguide/depth_latents.py
       - src/hapticguide/folds.py
-      - src/hapticguide/config.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/models/vae.py
+      - src/hapticguide/normalize.py
       - src/hapticguide/tracking.py
+      - src/hapticguide/windows.py
+      - ${windows.synced_dir}
+      - ${folds.out}
     params:
       - vae
     outs:
@@ -76,12 +100,22 @@ stages:
     cmd: python stages/latents.py ${item.protocol}
     deps:
       - stages/latents.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/depth_latents.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/models/vae.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/windows.py
       - ${windows.synced_dir}
       - ${folds.out}
       - ${vae.models_dir}/${item.protocol}
-      - src/hapticguide/models/vae.py
-      - src/hapticguide/depth_latents.py
-      - src/hapticguide/folds.py
     params:
       - vae
     outs:
@@ -93,24 +127,28 @@ stages:
     cmd: python stages/train.py ${item.protocol} ${item.modality}
     deps:
       - stages/train.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/baselines.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/metrics.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/models/stacked_gru.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/predictions.py
+      - src/hapticguide/schema.py
+      - src/hapticguide/stacked_training.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/train.py
+      - src/hapticguide/windows.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
       - ${vae.latents_dir}/${item.protocol}
-      - src/hapticguide/train.py
-      - src/hapticguide/stacked_training.py
-      - src/hapticguide/models/gru.py
-      - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/baselines.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/windows.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/folds.py
-      - src/hapticguide/geometry.py
-      - src/hapticguide/config.py
-      - src/hapticguide/metrics.py
-      - src/hapticguide/schema.py
     params:
       - train
       - ingest.tick_hz
@@ -123,26 +161,30 @@ stages:
     cmd: python stages/ridge.py ${item.protocol}
     deps:
       - stages/ridge.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/baseline_stage.py
+      - src/hapticguide/baselines.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/metrics.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/models/stacked_gru.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/predictions.py
+      - src/hapticguide/ridge.py
+      - src/hapticguide/schema.py
+      - src/hapticguide/stacked_training.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/train.py
+      - src/hapticguide/windows.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
       - ${vae.latents_dir}/${item.protocol}
-      - src/hapticguide/ridge.py
-      - src/hapticguide/train.py
-      - src/hapticguide/stacked_training.py
-      - src/hapticguide/models/gru.py
-      - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/schema.py
-      - src/hapticguide/metrics.py
-      - src/hapticguide/baselines.py
-      - src/hapticguide/baseline_stage.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/windows.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/folds.py
-      - src/hapticguide/geometry.py
-      - src/hapticguide/config.py
     params:
       - ridge
       - train.modalities
@@ -157,18 +199,23 @@ stages:
     cmd: python stages/baselines.py ${item.protocol}
     deps:
       - stages/baselines.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/baseline_stage.py
+      - src/hapticguide/baselines.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/metrics.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/predictions.py
+      - src/hapticguide/schema.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/windows.py
       - ${windows.out_dir}
       - ${folds.out}
-      - src/hapticguide/baselines.py
-      - src/hapticguide/baseline_stage.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/geometry.py
-      - src/hapticguide/windows.py
-      - src/hapticguide/folds.py
-      - src/hapticguide/metrics.py
-      - src/hapticguide/config.py
-      - src/hapticguide/schema.py
     params:
       - baselines
     outs:
@@ -179,20 +226,28 @@ stages:
     cmd: python stages/report.py
     deps:
       - stages/report.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/baselines.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/metrics.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/paper_ratios.py
+      - src/hapticguide/predictions.py
+      - src/hapticguide/report.py
+      - src/hapticguide/schema.py
+      - src/hapticguide/sim/__init__.py
+      - src/hapticguide/sim/calibration.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/unseen_participants.py
+      - src/hapticguide/windows.py
       - ${train.predictions_dir}
       - ${windows.out_dir}
-      - src/hapticguide/report.py
-      - src/hapticguide/paper_ratios.py
-      - src/hapticguide/unseen_participants.py
-      - src/hapticguide/sim/calibration.py
       - ${calibration.report_json}
-      - src/hapticguide/metrics.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/geometry.py
-      - src/hapticguide/windows.py
-      - src/hapticguide/config.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/schema.py
     params:
       - train.predictions_dir
       - windows.out_dir

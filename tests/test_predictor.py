@@ -18,8 +18,10 @@ import torch
 from synthetic_sessions import OBS, PRED, TICK_NS, build_dataset
 
 from hapticguide import tracking, train
+from hapticguide.cli import main
 from hapticguide.config import Params
 from hapticguide.export import EXTRA_FILE, check_export, export_checkpoint
+from hapticguide.models.checkpoint_file import CheckpointError
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.normalize import MinMaxNormalizer, norm_path
@@ -216,3 +218,28 @@ def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modalit
     torch.export.load(out, extra_files=extra)
     meta = json.loads(extra[EXTRA_FILE])
     assert meta["config"]["modality"] == modality and "R" in meta["normalizer"]["groups"]
+
+
+@pytest.mark.parametrize("content", [b"garbage\n", "dict", "mismatch"])
+def test_a_file_that_is_not_a_checkpoint_gives_one_line(rh_model: Path, tmp_path: Path,
+                                                         capsys, content) -> None:
+    """Predictor.load, export and predict name the file and what was expected."""
+    bad = tmp_path / "bad.pt"
+    if content == "dict":
+        torch.save({"weights": [1, 2]}, bad)
+    elif content == "mismatch":  # a real checkpoint whose weights belong to another size
+        ckpt = torch.load(rh_model, weights_only=True)
+        ckpt["config"] = {**ckpt["config"], "hidden": ckpt["config"]["hidden"] * 2}
+        torch.save(ckpt, bad)
+    else:
+        bad.write_bytes(content)
+    with pytest.raises(CheckpointError, match=r"bad\.pt: .*(not a hapticguide GRU checkpoint"
+                                              r"|weights do not match)"):
+        Predictor.load(bad)
+    for argv in (["export", str(bad), "--out", str(tmp_path / "m.pt2")],
+                 ["predict", str(tmp_path / "none.mcap"), "--model", str(bad),
+                  "--out", str(tmp_path / "o.mcap")]):
+        capsys.readouterr()
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(bad) in err, err

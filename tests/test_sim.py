@@ -18,7 +18,7 @@ from mcap_ros2.decoder import DecoderFactory
 from hapticguide.cli import main
 from hapticguide.config import Params
 from hapticguide.geometry import quaternion_to_yaw, relative_pose
-from hapticguide.sim.calibration import PAPER_BASELINE, TARGETS, calibration_markdown
+from hapticguide.sim.calibration import calibration_markdown
 from hapticguide.sim.intent import PersonNoise
 from hapticguide.sim.participants import draw_participant, seed_sequence, session_traits
 from hapticguide.sim.physics import MIN_SEPARATION_M, Truth, physics_steps, simulate_truth
@@ -30,6 +30,8 @@ HAPTIC, FORCE = TOPICS["haptic"][0], TOPICS["force"][0]
 CMD, DEPTH = TOPICS["cmd"][0], TOPICS["depth"][0]
 STAMPED = (*POSE_TOPICS, HAPTIC, FORCE, DEPTH)
 NS = 1_000_000_000
+CALIBRATION_TARGETS = {"best_n": (6, 10), "sway_pp_m": (0.04, 0.08), "speed_m_s": (0.3, 0.6),
+                       "intrinsic_spread_m": (0.02, 0.06)}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -564,7 +566,11 @@ def test_calibration_report(tiny_run) -> None:
     assert js.is_file()
     report = json.loads(js.read_text())
     assert {"overall", "participants", "profile"} <= report.keys()
-    assert report["paper_baseline"] == PAPER_BASELINE
+    # the paper's Table I baseline and the targets of the simulator issue, written out here
+    # so that a changed constant in the code fails this test
+    assert report["paper_baseline"] == {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543,
+                                        "FAE": 8.978}
+    assert report["tolerance"] == 0.35
     assert set(report["participants"]) == set(params.sim.participants)
     files = list(Path(params.sim.out_dir).glob("*/*.mcap"))
     profile = report["profile"]
@@ -588,8 +594,10 @@ def test_calibration_report(tiny_run) -> None:
         assert set(meets) == {"best_n", "sway_pp_m", "speed_m_s", "intrinsic_spread_m",
                               "MDE", "FDE", "MAE", "FAE"}
         for k in ("best_n", "sway_pp_m", "speed_m_s", "intrinsic_spread_m"):
-            lo, hi = TARGETS[k]
+            lo, hi = CALIBRATION_TARGETS[k]
             assert meets[k] == (lo <= g[k] <= hi), (name, k)
+        for k, paper in report["paper_baseline"].items():
+            assert meets[k] == (abs(g["baseline"][k] - paper) <= 0.35 * paper), (name, k)
     sessions = Counter(r.participant for r in results)
     for p, g in report["participants"].items():
         assert g["sessions"] == sessions[p] == params.sim.sessions_per_participant

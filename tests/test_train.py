@@ -229,9 +229,11 @@ def test_usable_and_fold_inputs_normalized_to_unit_range(dataset: Params) -> Non
 
 def test_haptic_normalizer_is_fitted_on_real_haptic_values_only(dataset: Params) -> None:
     _, folds = load(dataset)
+    checked = 0
     for fold in [*folds["protocols"]["seen"], *folds["protocols"]["unseen"]]:
         if not set(GAP) & set(fold["train"]):
             continue
+        checked += 1
         real = np.concatenate([pq.read_table(Path(dataset.windows.synced_dir) / f"{s}.parquet",
                                              columns=["r_x"])["r_x"].drop_null().to_numpy()
                                for s in fold["train"]])
@@ -239,6 +241,7 @@ def test_haptic_normalizer_is_fitted_on_real_haptic_values_only(dataset: Params)
         norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold["protocol"],
                                                fold["fold"]))
         assert norm.min["H"][0] >= real.min() - 1e-12, fold["name"]
+    assert checked >= 1  # some fold trains on the session with the haptic gap
 
 
 # --- the stage end to end --------------------------------------------------------------

@@ -7,8 +7,7 @@ import importlib
 import sys
 from pathlib import Path
 
-from hapticguide.config import Params, ParamsError, load_params, parse_params
-from hapticguide.ingest.streams import IngestError
+from hapticguide.config import Params, load_params, parse_params
 
 
 def _load(path: Path, section: str, **overrides: object) -> Params:
@@ -229,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ParamsError, IngestError, ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError) as err:  # ParamsError, IngestError: ValueErrors
         print(f"error: {err}", file=sys.stderr)
         return 2
 

@@ -84,6 +84,7 @@ import torch
 
 from hapticguide.config import Params
 from hapticguide.folds import PROTOCOLS, get_fold, load_folds
+from hapticguide.models.checkpoint_file import load_weights, read_checkpoint
 from hapticguide.models.vae import (
     DEFAULT_CHANNELS,
     DepthVAE,
@@ -328,12 +329,9 @@ def save_checkpoint(ckpt: Mapping[str, Any], path: Path | str) -> Path:
 
 def load_vae(path: Path | str) -> tuple[DepthVAE, dict[str, Any]]:
     """Model (eval mode) and checkpoint dict of a file written by the ``vae`` stage."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no VAE checkpoint (run the vae stage first)")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = read_checkpoint(path, "hapticguide depth VAE", ("config", "state_dict"))
     model = DepthVAE.from_config(ckpt["config"])
-    model.load_state_dict(ckpt["state_dict"])
+    load_weights(model, ckpt, path, "VAE")
     return model.eval(), ckpt
 
 

@@ -142,17 +142,15 @@ def bootstrap_mean_ci(diff: np.ndarray, groups: np.ndarray | None = None, *,
     return float(lo_q), float(hi_q)
 
 
-def wilcoxon_p(diff: np.ndarray) -> float | None:
-    """Two-sided Wilcoxon signed-rank p-value of paired differences (scipy), else ``None``.
+def wilcoxon_p(diff: np.ndarray) -> float:
+    """Two-sided Wilcoxon signed-rank p-value of paired differences (scipy).
 
     Zero differences are dropped (``zero_method="wilcox"``); all-zero differences give 1.
     Treats every difference as independent, which overlapping windows are not: prefer
     :func:`paired_sign_flip_test` with session groups for inference.
     """
-    try:
-        from scipy.stats import wilcoxon
-    except ImportError:  # pragma: no cover - scipy is optional
-        return None
+    from scipy.stats import wilcoxon  # here, not at the top: scipy.stats takes ~0.8 s to import
+
     diff = np.asarray(diff, dtype=np.float64).reshape(-1)
     nonzero = diff[diff != 0]
     if nonzero.size == 0:

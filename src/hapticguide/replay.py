@@ -104,9 +104,11 @@ def replay(predictor: Predictor, ticks: list[Tick]) -> tuple[list[dict], dict[st
     """
     pred, tick_ns = predictor.pred, predictor.tick_ns
     t = np.array([k.t_ns for k in ticks], np.int64)
-    records, no_future = [], 0
+    records, no_future, filling = [], 0, 0
     for i, tick in enumerate(ticks):
+        rejected_before = sum(predictor.rejected.values())
         if not predictor.push(tick):
+            filling += sum(predictor.rejected.values()) == rejected_before
             continue
         ahead = t[i + 1: i + 1 + pred] - t[i]
         if ahead.size < pred or not np.array_equal(ahead, tick_ns * np.arange(1, pred + 1)):
@@ -118,11 +120,9 @@ def replay(predictor: Predictor, ticks: list[Tick]) -> tuple[list[dict], dict[st
         records.append({"index": i, "prediction": predictor.predict(plan),
                         "true": np.stack([k.human for k in future]),
                         "observed": np.stack([k.human for k in observed])})
-    rejected = sum(predictor.rejected.values())
     accounting = {
         "ticks": len(ticks), "predicted": len(records), "no_recorded_future": no_future,
-        "rejected": dict(predictor.rejected),
-        "filling_history": len(ticks) - len(records) - no_future - rejected,
+        "rejected": dict(predictor.rejected), "filling_history": filling,
         "stream_breaks": dict(predictor.breaks),
     }
     return records, accounting

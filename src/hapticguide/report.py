@@ -372,7 +372,7 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
     (over folds of the per-fold differences on the matched windows), "window_dMDE_m"
     (mean over all matched windows of the per-window MDE difference), "ci95_low",
     "ci95_high" (session-cluster bootstrap of that mean), "p_sign_flip" (session-cluster
-    sign-flip test), "p_wilcoxon" (window-level Wilcoxon, ``None`` without scipy),
+    sign-flip test), "p_wilcoxon" (window-level Wilcoxon),
     "seeds", "seed_sd_dMDE_m", "verdict"}``.
 
     Seeds: per window, each method's errors are averaged over its seeds before the test
@@ -883,8 +883,7 @@ def _flat_metrics(abl: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
         for key, r in rows.items():
             for name in ("window_dMDE_m", "ci95_low", "ci95_high", "p_sign_flip",
                          "p_wilcoxon"):
-                if r[name] is not None:
-                    out[f"{protocol}/{key}/{name}"] = float(r[name])
+                out[f"{protocol}/{key}/{name}"] = float(r[name])
             for m in ("dMDE", "dFDE"):
                 out[f"{protocol}/{key}/{m}_mean"] = r[m]["mean"]
     return out

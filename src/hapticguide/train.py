@@ -40,6 +40,7 @@ from hapticguide.config import Params
 from hapticguide.folds import iter_folds, load_folds
 from hapticguide.geometry import compose
 from hapticguide.metrics import summarize
+from hapticguide.models.checkpoint_file import CheckpointError, load_weights, read_checkpoint
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.normalize import MinMaxNormalizer, norm_path
 from hapticguide.predictions import Predictions, prediction_path, write_predictions
@@ -147,11 +148,17 @@ def save_checkpoint(path: Path, model: ResidualGRU, config: dict, norm: MinMaxNo
 
 
 def load_checkpoint(path: Path | str) -> tuple[ResidualGRU, dict, MinMaxNormalizer]:
-    """Model (eval mode), config and normalizer of a checkpoint, without unpickling code."""
-    ckpt = torch.load(path, weights_only=True, map_location="cpu")
+    """Model (eval mode), config and normalizer of a checkpoint, without unpickling code.
+
+    Raises :class:`~hapticguide.models.checkpoint_file.CheckpointError` (one line naming
+    the file) for a file that is not a GRU checkpoint."""
+    ckpt = read_checkpoint(path, "hapticguide GRU", ("config", "state_dict", "normalizer"))
     cfg = ckpt["config"]
-    model = ResidualGRU(cfg["n_robot"], cfg["n_state"], cfg["hidden"])
-    model.load_state_dict(ckpt["state_dict"])
+    try:
+        model = ResidualGRU(cfg["n_robot"], cfg["n_state"], cfg["hidden"])
+    except (KeyError, TypeError) as err:
+        raise CheckpointError(f"{path}: the GRU checkpoint's config lacks {err}") from None
+    load_weights(model, ckpt, path, "GRU")
     return model.eval(), cfg, MinMaxNormalizer.from_dict(ckpt["normalizer"])
 
 

@@ -1,0 +1,88 @@
+"""``dvc.yaml`` lists, for every stage, exactly the modules its entry point imports.
+
+A stage whose code changes must rerun, and no other: ``dvc status`` is only right when each
+stage's deps hold every ``src/hapticguide`` module the stage can execute (its entry script,
+``hapticguide.cli``'s top-level imports, the module of its subcommand, and everything those
+import, at any depth, including imports inside functions) and no module it cannot.
+"""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hapticguide.cli import PROTOCOL_STAGES
+
+ROOT = Path(__file__).parents[1]
+SRC = ROOT / "src"
+#: subcommand -> module, for the stages that are not in cli.PROTOCOL_STAGES
+STAGE_MODULES = {"simulate": "hapticguide.sim.simulate", "sync": "hapticguide.ingest.sync",
+                 "windows": "hapticguide.windows", "train": "hapticguide.train",
+                 "report": "hapticguide.report"}
+
+
+def module_file(name: str) -> Path | None:
+    base = SRC / Path(*name.split("."))
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+def imported(path: Path, top_level_only: bool = False) -> set[str]:
+    """``hapticguide`` modules that ``path`` imports (submodules of ``from x import y``)."""
+    tree = ast.parse(path.read_text())
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    out: set[str] = set()
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("hapticguide")}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("hapticguide"):
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names
+                    if module_file(f"{node.module}.{a.name}")}
+    return {m for m in out if module_file(m)}
+
+
+def closure(roots: set[str]) -> set[Path]:
+    """Files of ``roots`` and of everything they import, with their packages' __init__."""
+    todo, seen = list(roots), set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        parts = name.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]  # packages run first
+        todo += sorted(imported(module_file(name)))
+    return {module_file(m).relative_to(ROOT) for m in seen}
+
+
+def stage_code(cmd: str) -> set[Path]:
+    script = ROOT / cmd.split()[1]
+    sub = re.search(r'main\(\["(\w+)"', script.read_text()).group(1)
+    module = STAGE_MODULES.get(sub) or PROTOCOL_STAGES[sub][0]
+    cli = SRC / "hapticguide" / "cli.py"  # only its top level runs for every command
+    return {cli.relative_to(ROOT), *closure({"hapticguide", *imported(cli, True), module})}
+
+
+def stages() -> dict[str, dict]:
+    return yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+
+
+@pytest.mark.parametrize("name", sorted(stages()))
+def test_stage_deps_are_exactly_the_code_it_imports(name: str) -> None:
+    stage = stages()[name]
+    code = stage_code(stage["cmd"])
+    deps = [d for d in stage["deps"] if d.startswith("src/")]
+    missing = sorted(str(f) for f in code
+                     if not any(str(f) == d or str(f).startswith(d.rstrip("/") + "/")
+                                for d in deps))
+    assert not missing, f"dvc.yaml stage {name} misses deps {missing}"
+    unused = [d for d in deps
+              if not any(str(f) == d or str(f).startswith(d.rstrip("/") + "/") for f in code)]
+    assert not unused, f"dvc.yaml stage {name} lists code it never imports: {unused}"
