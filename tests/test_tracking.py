@@ -34,3 +34,22 @@ def test_tracking_uri_default_and_override(tmp_path: Path,
     assert tracking.tracking_uri() == f"sqlite:///{tmp_path.resolve() / 'mlflow.db'}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
     assert tracking.tracking_uri() == "http://127.0.0.1:5000"
+
+
+def test_the_experiment_is_marked_as_model_training(tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """MLflow 3's UI shows the runs of an experiment tagged custom_model_development; an
+    experiment created by an older version gets the tag on the next setup."""
+    from mlflow.tracking import MlflowClient
+
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/m.db")
+    exp_id = tracking.setup()
+    client = MlflowClient()
+    assert client.get_experiment(exp_id).tags["mlflow.experimentKind"] == \
+        "custom_model_development"
+    client.set_experiment_tag(exp_id, "mlflow.experimentKind", "genai_development")
+    assert tracking.setup() == exp_id
+    assert client.get_experiment(exp_id).tags["mlflow.experimentKind"] == \
+        "custom_model_development"

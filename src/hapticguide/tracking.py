@@ -5,7 +5,8 @@
   experiments in ``<repo>/.dvc/tmp/exps/...``; the root is taken from above that folder so
   their runs land in the same database.
 * Telemetry is off (``MLFLOW_DISABLE_TELEMETRY``), nothing reaches the network.
-* Experiment ``hapticguide``. Every run is tagged ``protocol``, ``modality`` (or method),
+* Experiment ``hapticguide``, tagged as model training (``mlflow.experimentKind``), so the
+  UI opens on its runs rather than on the GenAI onboarding page. Every run is tagged ``protocol``, ``modality`` (or method),
   ``fold``, ``stage`` (the DVC stage) and ``git_commit``.
 * Each (kind, protocol, modality) has one parent run (found again by its tags, so reruns do
   not pile up parents) holding the fold mean and std of its children's test metrics; a
@@ -30,6 +31,8 @@ import mlflow  # imported after the telemetry switch above
 from mlflow.tracking import MlflowClient
 
 EXPERIMENT = "hapticguide"
+#: MLflow 3's UI opens an experiment on its GenAI pages unless it is marked as model training
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
 
 
 def repo_root(start: Path | None = None) -> Path:
@@ -59,9 +62,14 @@ def setup() -> str:
     client = MlflowClient()
     exp = client.get_experiment_by_name(EXPERIMENT)
     if exp is None:
-        client.create_experiment(EXPERIMENT,
-                                 artifact_location=(repo_root() / "mlruns").as_uri())
-    return mlflow.set_experiment(EXPERIMENT).experiment_id
+        exp_id = client.create_experiment(EXPERIMENT, tags=EXPERIMENT_KIND,
+                                          artifact_location=(repo_root() / "mlruns").as_uri())
+    else:
+        exp_id = exp.experiment_id
+        for key, value in EXPERIMENT_KIND.items():  # an experiment made before the tag
+            if exp.tags.get(key) != value:
+                client.set_experiment_tag(exp_id, key, value)
+    return mlflow.set_experiment(experiment_id=exp_id).experiment_id
 
 
 def git_commit() -> str:
