@@ -5,9 +5,10 @@
   experiments in ``<repo>/.dvc/tmp/exps/...``; the root is taken from above that folder so
   their runs land in the same database.
 * Telemetry is off (``MLFLOW_DISABLE_TELEMETRY``), nothing reaches the network.
-* Experiment ``hapticguide``, tagged as model training (``mlflow.experimentKind``), so the
-  UI opens on its runs rather than on the GenAI onboarding page. Every run is tagged ``protocol``, ``modality`` (or method),
-  ``fold``, ``stage`` (the DVC stage) and ``git_commit``.
+* Experiment ``hapticguide``, tagged as model training (``mlflow.experimentKind``), which the
+  UI reads to show the model-training pages (the README gives the link that opens on the
+  runs). Every run is tagged ``protocol``, ``modality`` (or method), ``fold``, ``stage``
+  (the DVC stage) and ``git_commit``.
 * Each (kind, protocol, modality) has one parent run (found again by its tags, so reruns do
   not pile up parents) holding the fold mean and std of its children's test metrics; a
   fold trained with several seeds (tag ``seed``) counts once, with its seed mean.
