@@ -101,7 +101,7 @@ ingest:
   depth_tolerance_s: 0.3          # newest depth frame at most this old at the tick, else
                                   # null (over one 4 fps frame period: a free-running camera)
   depth_size: [64, 48]            # width, height of the downsampled depth (VAE input): the
-                                  #   feet fill a cell in 98 % of frames (32x24: 78 %), for 4x
+                                  #   feet fill a cell in 97 % of frames (32x24: 80 %), for 4x
                                   #   the VAE cost (bench/results/depth_visibility.json)
   min_ticks: 20                   # a session with fewer valid ticks is skipped (too short)
   on_error: fail                  # fail: stop at the first bad file; skip: report and go on

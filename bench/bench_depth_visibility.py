@@ -25,12 +25,12 @@ from results_file import write_results
 
 from hapticguide.config import load_params
 from hapticguide.depth_latents import fit_vae, torch_settings
-from hapticguide.sim.depth import BodyState, DepthCamera, body_ellipsoids
+from hapticguide.sim.depth import BodyState, DepthCamera
 from hapticguide.sim.intent import PersonNoise
-from hapticguide.sim.participants import seed_sequence
+from hapticguide.sim.participants import draw_participant, seed_sequence
 from hapticguide.sim.physics import physics_steps, simulate_truth
 from hapticguide.sim.recorder import SessionRecorder
-from hapticguide.sim.simulate import _robot_rng, session_person
+from hapticguide.sim.simulate import session_person, session_robot_rng
 
 SIZES = ((16, 12), (32, 24), (64, 48), (128, 96))
 
@@ -38,8 +38,8 @@ SIZES = ((16, 12), (32, 24), (64, 48), (128, 96))
 def foot_masks(params, participant: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Foot masks and rendered frames (mm) of one simulated session, every 0.5 s."""
     sim = params.sim
-    person = session_person(params, participant, 0)
-    rng, duration = _robot_rng(params, participant, 0)
+    person = session_person(params, draw_participant(participant, sim.population, sim.seed), 0)
+    rng, duration = session_robot_rng(params, participant, 0)
     noise = PersonNoise.draw(np.random.default_rng(seed_sequence(sim.seed, participant, 2, 0)),
                              physics_steps(sim, duration))
     tr = simulate_truth(sim, person, duration, rng, noise)
@@ -52,13 +52,8 @@ def foot_masks(params, participant: str) -> tuple[list[np.ndarray], list[np.ndar
                          hand=tuple(tr.hand[k]), feet=(tuple(tr.feet[k, 0]), tuple(tr.feet[k, 1])))
         robot = tuple(tr.robot[k])
         full = cam.render_clean(robot, body, rec.shape)
-        pos, rot = cam.camera_pose(robot)
-        cam._trace_room(pos, rot)
-        room = cam._depth.copy()
-        for ell in body_ellipsoids(body, rec.shape):
-            if ell.name.startswith("foot"):
-                cam._trace_ellipsoid(pos, rot, ell)
-        feet = cam._depth
+        room = cam.render_clean(robot, None, rec.shape)
+        feet = cam.render_clean(robot, body, rec.shape, parts=lambda n: n.startswith("foot"))
         masks.append((feet < room - 0.005) & (np.abs(feet - full) < 0.005))
         frames.append(cam.render(robot, body, rec.shape, np.random.default_rng(k)))
     return masks, frames

@@ -68,7 +68,7 @@ import hashlib
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -328,17 +328,24 @@ def aggregate(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> dict
     return out
 
 
-def seed_sd(folds: Iterable[FoldEval], metric: str) -> float | None:
-    """Mean over folds of the standard deviation (ddof = 1) over seeds of the fold's
-    ``metric``: how much retraining with another seed moves it. ``None`` for a trained
-    method with one seed (not measured); 0 for a deterministic method (no seed)."""
+def seed_spread(folds: Iterable[FoldEval],
+                per_seed: Callable[[FoldEval], np.ndarray]) -> np.ndarray | None:
+    """Mean over folds of the standard deviation (ddof = 1) over seeds of ``per_seed(fold)``
+    (``(seeds, ...)``): how much retraining with another seed moves it. ``None`` for a
+    trained method with one seed (not measured); zeros for a deterministic method."""
     folds = list(folds)
+    values = [np.asarray(per_seed(f), np.float64) for f in folds]
     if not folds[0].seeded:
-        return 0.0
+        return np.zeros(values[0].shape[1:])
     if folds[0].seeds < 2:
         return None
-    return float(np.mean([np.std([sm[metric] for sm in f.seed_metrics], ddof=1)
-                          for f in folds]))
+    return np.mean([v.std(axis=0, ddof=1) for v in values], axis=0)
+
+
+def seed_sd(folds: Iterable[FoldEval], metric: str) -> float | None:
+    """:func:`seed_spread` of the fold's ``metric``."""
+    sd = seed_spread(folds, lambda f: [sm[metric] for sm in f.seed_metrics])
+    return None if sd is None else float(sd)
 
 
 def per_fold_frame(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> pd.DataFrame:
@@ -663,13 +670,9 @@ def horizon_frame(protocol_evals: Mapping[str, Mapping[int, FoldEval]]) -> pd.Da
         folds = [protocol_evals[method][k] for k in sorted(protocol_evals[method])]
         de = np.stack([f.de.mean(axis=0) for f in folds])
         ae = np.stack([f.ae.mean(axis=0) for f in folds])
-        if not folds[0].seeded:
-            seed_sd_de = np.zeros(de.shape[1])
-        elif folds[0].seeds < 2:
+        seed_sd_de = seed_spread(folds, lambda f: f.seed_de.mean(axis=1))
+        if seed_sd_de is None:
             seed_sd_de = np.full(de.shape[1], np.nan)
-        else:
-            seed_sd_de = np.mean([f.seed_de.mean(axis=1).std(axis=0, ddof=1) for f in folds],
-                                 axis=0)
         for s in range(de.shape[1]):
             rows.append({"method": method, "step": s + 1,
                          "DE_m": float(de[:, s].mean()), "AE_deg": float(ae[:, s].mean()),

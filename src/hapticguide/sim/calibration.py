@@ -128,16 +128,15 @@ def _probe_lines(probes: dict[str, dict[str, dict]]) -> list[str]:
         "| protocol | probe | ΔMDE [m] | 95 % CI [m] | p | verdict | sessions |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for protocol in sorted(probes):
-        for v, name in PROBES.items():
-            c = probes[protocol].get(f"ridge_{v}_vs_ridge_R")
-            if c is None:
-                continue
-            lines.append(
-                f"| {protocol} | R + P {name} | {c['window_dMDE_m']:+.4f} | "
-                f"[{c['ci95_low']:+.4f}, {c['ci95_high']:+.4f}] | {c['p_sign_flip']:.4f} | "
-                f"{c['verdict']} | {c['sessions']} |")
-    if len(lines) == 11:
+    rows = [(protocol, name, probes[protocol][f"ridge_{v}_vs_ridge_R"])
+            for protocol in sorted(probes) for v, name in PROBES.items()
+            if f"ridge_{v}_vs_ridge_R" in probes[protocol]]
+    for protocol, name, c in rows:
+        lines.append(
+            f"| {protocol} | R + P {name} | {c['window_dMDE_m']:+.4f} | "
+            f"[{c['ci95_low']:+.4f}, {c['ci95_high']:+.4f}] | {c['p_sign_flip']:.4f} | "
+            f"{c['verdict']} | {c['sessions']} |")
+    if not rows:
         lines.append("| — | no ridge predictions of the variants | | | | | |")
     return lines
 

@@ -33,6 +33,7 @@ left*: a person who steps to the robot's left moves to the right in the image.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -516,13 +517,15 @@ class DepthCamera:
         robot_pose: tuple[float, float, float],
         body: BodyState | None,
         shape: BodyShape,
+        parts: Callable[[str], bool] | None = None,
     ) -> None:
         """Unclipped z-depth (m) and |cos| of the incidence angle into the buffers."""
         pos, rot = self.camera_pose(robot_pose)
         self._trace_room(pos, rot)
         if body is not None:
             for ell in body_ellipsoids(body, shape, legs=self.legs, free_arm=self.free_arm):
-                self._trace_ellipsoid(pos, rot, ell)
+                if parts is None or parts(ell.name):
+                    self._trace_ellipsoid(pos, rot, ell)
 
     def _lit(self, depth: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Pixels the projector illuminates, i.e. not in its shadow (occluded from it).
@@ -549,12 +552,14 @@ class DepthCamera:
         robot_pose: tuple[float, float, float],
         body: BodyState | None,
         shape: BodyShape,
+        parts: Callable[[str], bool] | None = None,
     ) -> np.ndarray:
         """Noise-free z-depth (float32 metres along the optical axis), ``inf`` out of range.
 
-        Ground truth for tests and labels; ``body=None`` renders the empty room.
+        Ground truth for tests and labels; ``body=None`` renders the empty room, ``parts``
+        only the body ellipsoids whose name it accepts (e.g. the feet, to label them).
         """
-        self._trace(robot_pose, body, shape)
+        self._trace(robot_pose, body, shape, parts)
         cam = self.camera
         depth = self._depth.copy()
         depth[(depth < cam.min_range_m) | (depth > cam.max_range_m)] = np.inf

@@ -54,15 +54,15 @@ def session_name(index: int) -> str:
     return f"s{index + 1:03d}"
 
 
-def session_person(params: Params, participant: str, index: int) -> Participant:
-    """The participant as they are on the day of session ``index``."""
+def session_person(params: Params, person: Participant, index: int) -> Participant:
+    """``person`` (as drawn by :func:`draw_participant`) on the day of session ``index``."""
     sim = params.sim
-    person = draw_participant(participant, sim.population, sim.seed)
-    rng = np.random.default_rng(seed_sequence(sim.seed, participant, 3, index))
+    rng = np.random.default_rng(seed_sequence(sim.seed, person.id, 3, index))
     return session_traits(person, sim.population.session_variation, rng)
 
 
-def _robot_rng(params: Params, participant: str, index: int) -> tuple[np.random.Generator, float]:
+def session_robot_rng(params: Params, participant: str,
+                      index: int) -> tuple[np.random.Generator, float]:
     """The robot's generator of one session after drawing the session length from it."""
     rng = np.random.default_rng(seed_sequence(params.sim.seed, participant, 1, index))
     return rng, float(rng.uniform(*params.sim.duration_s))
@@ -87,7 +87,7 @@ def intrinsic_spread(params: Params, participant: str, index: int, person: Parti
         i_end = i_b + round(cal.spread_horizon_s * sim.physics_hz)
         ends = [truth.torso[i_end, :2]]
         for k in range(1, cal.spread_replicas):
-            rng, _ = _robot_rng(params, participant, index)
+            rng, _ = session_robot_rng(params, participant, index)
             fork = noise.branch(i_b, np.random.default_rng(
                 seed_sequence(sim.seed, participant, 4, index, b, k)))
             replica = simulate_truth(sim, person, i_end / sim.physics_hz, rng, fork)
@@ -100,14 +100,14 @@ def intrinsic_spread(params: Params, participant: str, index: int, person: Parti
 def simulate_session(params: Params, participant: str, index: int, order: int) -> SessionResult:
     """Simulate and record session ``index`` of ``participant`` (``order``: global position)."""
     sim = params.sim
-    person = session_person(params, participant, index)
-    rng, duration = _robot_rng(params, participant, index)
+    base = draw_participant(participant, sim.population, sim.seed)
+    person = session_person(params, base, index)
+    rng, duration = session_robot_rng(params, participant, index)
     noise = PersonNoise.draw(np.random.default_rng(seed_sequence(sim.seed, participant, 2, index)),
                              physics_steps(sim, duration))
     truth = simulate_truth(sim, person, duration, rng, noise)
     out = Path(sim.out_dir) / participant / f"{session_name(index)}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
-    base = draw_participant(participant, sim.population, sim.seed)
     meta = {
         "session": {"participant": participant, "session": session_name(index),
                     "source": "sim", "seed": str(sim.seed)},
