@@ -11,6 +11,7 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/folds.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
       - src/hapticguide/metrics.py
       - src/hapticguide/normalize.py
       - src/hapticguide/ros2msgs.py
@@ -59,6 +60,7 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/folds.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
       - src/hapticguide/normalize.py
       - src/hapticguide/windows.py
       - ${windows.synced_dir}
@@ -80,14 +82,12 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/depth_latents.py
       - src/hapticguide/folds.py
-      - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoint_file.py
-      - src/hapticguide/models/gru.py
       - src/hapticguide/models/vae.py
-      - src/hapticguide/normalize.py
+      - src/hapticguide/stage_identity.py
       - src/hapticguide/tracking.py
-      - src/hapticguide/windows.py
       - ${windows.synced_dir}
       - ${folds.out}
     params:
@@ -105,14 +105,12 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/depth_latents.py
       - src/hapticguide/folds.py
-      - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoint_file.py
-      - src/hapticguide/models/gru.py
       - src/hapticguide/models/vae.py
-      - src/hapticguide/normalize.py
+      - src/hapticguide/stage_identity.py
       - src/hapticguide/tracking.py
-      - src/hapticguide/windows.py
       - ${windows.synced_dir}
       - ${folds.out}
       - ${vae.models_dir}/${item.protocol}
@@ -133,6 +131,8 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/folds.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/gru_pyfunc.py
+      - src/hapticguide/io.py
       - src/hapticguide/metrics.py
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoint_file.py
@@ -142,6 +142,7 @@ stages:
       - src/hapticguide/predictions.py
       - src/hapticguide/schema.py
       - src/hapticguide/stacked_training.py
+      - src/hapticguide/stage_identity.py
       - src/hapticguide/tracking.py
       - src/hapticguide/train.py
       - src/hapticguide/windows.py
@@ -168,6 +169,8 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/folds.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/gru_pyfunc.py
+      - src/hapticguide/io.py
       - src/hapticguide/metrics.py
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoint_file.py
@@ -178,6 +181,7 @@ stages:
       - src/hapticguide/ridge.py
       - src/hapticguide/schema.py
       - src/hapticguide/stacked_training.py
+      - src/hapticguide/stage_identity.py
       - src/hapticguide/tracking.py
       - src/hapticguide/train.py
       - src/hapticguide/windows.py
@@ -206,12 +210,12 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/folds.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
       - src/hapticguide/metrics.py
-      - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/gru.py
       - src/hapticguide/normalize.py
       - src/hapticguide/predictions.py
       - src/hapticguide/schema.py
+      - src/hapticguide/stage_identity.py
       - src/hapticguide/tracking.py
       - src/hapticguide/windows.py
       - ${windows.out_dir}
@@ -232,9 +236,8 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/folds.py
       - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
       - src/hapticguide/metrics.py
-      - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/gru.py
       - src/hapticguide/normalize.py
       - src/hapticguide/paper_ratios.py
       - src/hapticguide/predictions.py
@@ -242,6 +245,7 @@ stages:
       - src/hapticguide/schema.py
       - src/hapticguide/sim/__init__.py
       - src/hapticguide/sim/calibration.py
+      - src/hapticguide/stage_identity.py
       - src/hapticguide/tracking.py
       - src/hapticguide/unseen_participants.py
       - src/hapticguide/windows.py

@@ -520,8 +520,11 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
     tracking.setup()
     client = MlflowClient()
     ours = world["summary"]["metrics"]["seen"]
-    good = tracking.parent_run("gru", "seen", "R", "train@seen-R")  # display name "R"
-    stale = tracking.parent_run("baseline", "seen", "delayed_robot", "baselines@seen")
+    params = world["params"]
+    good = tracking.parent_run("gru", "seen", "R",  # display name "R"
+                               tracking.identity("train@seen-R", params))
+    stale = tracking.parent_run("baseline", "seen", "delayed_robot",
+                                tracking.identity("baselines@seen", params))
     for run_id, method, shift in ((good, "R", 0.0), (stale, "delayed_robot", 0.01)):
         for m in rp.METRICS:
             client.log_metric(run_id, f"test_{m}_mean", ours[method][m]["mean"] + shift)

@@ -383,7 +383,8 @@ def test_scan_delivers_every_message_in_file_order(tiny_run, monkeypatch):
 # --- damaged files -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def damaged(tiny_run, tmp_path_factory):
-    """The first simulated session: full, cut at 60 %, and with one corrupt chunk."""
+    """The first simulated session: full, cut at 60 %, with one corrupt chunk, and with one
+    chunk's opcode flipped (0x06 -> 0x16: an unknown record a reader skips by its length)."""
     params, results = tiny_run
     src = Path(results[0].path)
     data = src.read_bytes()
@@ -392,7 +393,7 @@ def damaged(tiny_run, tmp_path_factory):
     chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
     assert len(chunks) >= 5
     out = {}
-    for kind in ("full", "truncated", "corrupt"):
+    for kind in ("full", "truncated", "corrupt", "lost"):
         root = tmp_path_factory.mktemp(kind)
         f = root / "raw" / "p01" / "s001.mcap"
         f.parent.mkdir(parents=True)
@@ -400,6 +401,12 @@ def damaged(tiny_run, tmp_path_factory):
             f.write_bytes(data)
         elif kind == "truncated":
             f.write_bytes(data[: int(len(data) * 0.6)])
+        elif kind == "lost":
+            b = bytearray(data)
+            assert b[chunks[1].chunk_start_offset] == 0x06
+            b[chunks[1].chunk_start_offset] = 0x16
+            f.write_bytes(bytes(b))
+            out["lost_chunk"] = chunks[1]
         else:
             mid = chunks[len(chunks) // 2]
             b = bytearray(data)
@@ -451,6 +458,25 @@ def test_corrupt_chunk_is_skipped_and_the_rest_used(damaged):
     t = table(e).column("t_ns").to_numpy()
     assert t.min() < bad[0]["start_ns"] and t.max() > bad[0]["end_ns"]  # both sides used
     check_grid(table(e))
+
+
+def test_a_chunk_the_summary_lists_but_the_scan_skipped_is_damage(damaged):
+    _, full = damaged["full"]
+    _, e = damaged["lost"]
+    chunk = damaged["lost_chunk"]
+    assert full["damage"]["messages_listed"] == full["damage"]["messages_read"] > 0
+    assert full["damage"]["count_mismatch"] == {}
+    assert e["status"] == "salvaged"
+    (bad,) = e["damage"]["corrupt_chunks"]
+    assert (bad["start_ns"], bad["end_ns"]) == (chunk.message_start_time,
+                                                chunk.message_end_time)
+    assert "chunk index" in bad["reason"]
+    d = e["damage"]
+    lost = d["messages_listed"] - d["messages_read"]
+    assert lost > 0 and d["messages_listed"] == full["damage"]["messages_listed"]
+    assert sum(c["listed"] - c["read"] for c in d["count_mismatch"].values()) == lost
+    assert f"the summary lists {d['messages_listed']} messages" in e["reason"]
+    assert e["ticks"] <= full["ticks"]
 
 
 # --- bad files ---------------------------------------------------------------------------

@@ -31,9 +31,12 @@ def test_tracking_uri_default_and_override(tmp_path: Path,
     (tmp_path / "dvc.yaml").write_text("stages: {}\n")
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    assert tracking.tracking_uri() == f"sqlite:///{tmp_path.resolve() / 'mlflow.db'}"
+    assert tracking.tracking_uri() == \
+        f"sqlite:///{tmp_path.resolve() / 'mlflow.db'}?timeout={tracking.SQLITE_TIMEOUT_S}"
     monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
     assert tracking.tracking_uri() == "http://127.0.0.1:5000"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:////team/m.db?timeout=5")
+    assert tracking.tracking_uri() == "sqlite:////team/m.db?timeout=5"  # the user's choice
 
 
 def test_the_experiment_is_marked_as_model_training(tmp_path: Path,
@@ -53,3 +56,29 @@ def test_the_experiment_is_marked_as_model_training(tmp_path: Path,
     assert tracking.setup() == exp_id
     assert client.get_experiment(exp_id).tags["mlflow.experimentKind"] == \
         "custom_model_development"
+
+
+def test_two_writers_at_once_lose_no_run(tmp_path: Path) -> None:
+    """``dvc exp run --run-all -j 2`` runs two stages against one SQLite store: both create
+    it, log runs and metrics at once; none fails with "database is locked"."""
+    import os
+    import subprocess
+    import sys
+
+    from mlflow.tracking import MlflowClient
+
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path}/m.db"}
+    script = Path(__file__).with_name("mlflow_writer.py")
+    procs = [subprocess.Popen([sys.executable, str(script), str(tmp_path), name, "6"],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              text=True) for name in ("a", "b")]
+    outputs = [p.communicate(timeout=300)[0] for p in procs]
+    for p, out in zip(procs, outputs, strict=True):
+        assert p.returncode == 0, out[-2000:]
+        assert "database is locked" not in out
+    client = MlflowClient(env["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name(tracking.EXPERIMENT)
+    runs = client.search_runs([exp.experiment_id], "tags.role = 'fold'")
+    assert sorted(r.data.tags["modality"] for r in runs) == ["a"] * 6 + ["b"] * 6
+    assert all(len(client.get_metric_history(r.info.run_id, "loss")) == 200 for r in runs)

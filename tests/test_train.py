@@ -36,6 +36,7 @@ from hapticguide.models.gru import PackedGRU, ResidualGRU
 from hapticguide.normalize import MinMaxNormalizer, norm_path
 from hapticguide.predictions import prediction_path, read_predictions
 from hapticguide.predictor import Predictor
+from hapticguide.stage_identity import dvc_md5
 from hapticguide.windows import (
     load_windows,
     window_arrays,
@@ -87,7 +88,7 @@ def params(dataset: Params, empty_store: Path, tmp_path: Path,
 @pytest.fixture
 def no_model_logging(monkeypatch: pytest.MonkeyPatch) -> None:
     """Skip the MLflow model artifact (slow); one end-to-end test keeps it."""
-    monkeypatch.setattr(tracking, "log_gru_model", lambda model, config, checkpoint: None)
+    monkeypatch.setattr(train, "log_gru_model", lambda model, config, checkpoint: None)
 
 
 def load(params: Params):
@@ -303,6 +304,16 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     assert tags["git_commit"] == tracking.git_commit()
     assert tags["stopped_by"] == out[(0, 1)]["stopped_by"] == "max_epochs"
     assert run.data.params["train_windows"] == str(len(spy_jobs[0].train.target))
+    # the windows it trained, was validated and scored on: DVC md5 as digest, sessions
+    windows = params.windows.out_dir
+    inputs = {d.dataset.name: d for d in run.inputs.dataset_inputs}
+    assert set(inputs) == {f"{windows}:{s}" for s in ("train", "val", "test")}  # no latents
+    for split, context in (("train", "training"), ("val", "validation"), ("test", "testing")):
+        d = inputs[f"{windows}:{split}"]
+        assert d.dataset.digest == dvc_md5(windows) and d.dataset.digest.endswith(".dir")
+        input_tags = {t.key: t.value for t in d.tags}
+        assert input_tags["mlflow.data.context"] == context
+        assert input_tags["sessions"].split(",") == sorted(fold[split])
     assert run.data.params["test_windows"] == str(len(test))
 
     # one train/val loss per epoch; the kept epoch is the best validation epoch
@@ -331,6 +342,17 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     # the logged MLflow model carries the checkpoint: its URI loads a Predictor
     served = Predictor.load(f"runs:/{run.info.run_id}/model")
     assert served.config == cfg and served.norm.to_dict() == norm.to_dict()
+    # and, as a pyfunc, loads without unpickling anything (models from code + weights)
+    import mlflow.pyfunc
+
+    local = Path(mlflow.artifacts.download_artifacts(f"runs:/{run.info.run_id}/model"))
+    assert not list(local.rglob("*.pkl")) and "python_model.pkl" not in \
+        (local / "MLmodel").read_text()
+    x = np.random.default_rng(0).uniform(-1, 1, (3, OBS + PRED, 10)).astype(np.float32)
+    with torch.inference_mode():
+        want = PackedGRU(model, OBS, PRED)(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(mlflow.pyfunc.load_model(
+        f"runs:/{run.info.run_id}/model").predict(x), want, rtol=1e-6, atol=1e-7)
 
 
 def test_every_seed_of_every_fold_is_trained_and_written(

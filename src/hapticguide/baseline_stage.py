@@ -48,6 +48,7 @@ from hapticguide.predictions import (
     read_predictions,
     write_predictions,
 )
+from hapticguide.stage_identity import StageIdentity
 from hapticguide.windows import WindowArrays, load_windows, window_arrays
 
 __all__ = ["KIND", "evaluation_windows", "log_fold", "predictions_of", "remove_stale",
@@ -86,16 +87,18 @@ def remove_stale(root: Path | str, protocol: str, methods: Sequence[str],
     return removed
 
 
-def log_fold(parent: str, method: str, protocol: str, fold: int, stage: str,
-              params: dict[str, Any], metrics: dict[str, float],
-              curves: dict[str, dict[int, float]]) -> None:
-    """One nested MLflow run: params, final metrics (step 0) and curves (step = x)."""
+def log_fold(parent: str, method: str, protocol: str, fold: dict[str, Any],
+             ident: StageIdentity, inputs: Sequence[str], params: dict[str, Any],
+             metrics: dict[str, float], curves: dict[str, dict[int, float]]) -> None:
+    """One nested MLflow run: params, the data ``inputs`` as datasets, final metrics (step
+    0) and curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
     import mlflow
 
-    from hapticguide.tracking import fold_run
+    from hapticguide.tracking import fold_run, log_datasets
 
     now = int(time.time() * 1000)
-    with fold_run(parent, KIND, protocol, method, fold, stage, params) as run:
+    with fold_run(parent, KIND, protocol, method, int(fold["fold"]), ident, params) as run:
+        log_datasets(run.info.run_id, ident, inputs, fold)
         ms = [mlflow.entities.Metric(k, float(v), now, 0) for k, v in metrics.items()]
         ms += [mlflow.entities.Metric(name, float(v), now, int(x))
                for name, curve in curves.items() for x, v in curve.items()]
@@ -127,10 +130,12 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
     stage = stage_name(protocol)
 
     parents: dict[str, str] = {}
+    ident = None
     if track:
-        from hapticguide.tracking import parent_run, update_parent
+        from hapticguide.tracking import identity, parent_run, update_parent
 
-        parents = {m: parent_run(KIND, protocol, m, stage) for m in methods}
+        ident = identity(stage, params)
+        parents = {m: parent_run(KIND, protocol, m, ident) for m in methods}
 
     summary: dict[str, Any] = {"protocol": protocol, "stage": stage, "methods": methods,
                                "folds": {}, "metrics": {m: {} for m in methods},
@@ -155,7 +160,7 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
             metrics = summarize(back.pred, back.true)
             summary["metrics"][method][k] = metrics
             summary["files"].append(str(path))
-            if not track:
+            if ident is None:
                 if method == "delayed_robot":
                     info.update(n=fitted["n"], delay_distance_m=fitted["curve"][fitted["n"]])
                 continue
@@ -175,8 +180,9 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
                 run_params.update(n=fitted["n"],
                                   max_delay_steps=params.baselines.max_delay_steps)
                 curves["train_delay_distance_m"] = fitted["curve"]
-            log_fold(parents[method], method, protocol, k, stage, run_params,
-                      {f"test_{key}": v for key, v in metrics.items()}, curves)
+            log_fold(parents[method], method, protocol, fold, ident,
+                     [params.windows.out_dir], run_params,
+                     {f"test_{key}": v for key, v in metrics.items()}, curves)
         summary["folds"][k] = info
     summary["removed"] = [str(p) for p in remove_stale(root, protocol, methods, fold_ids)]
     summary["mean"] = {m: {key: float(np.mean([f[key] for f in per_fold.values()]))

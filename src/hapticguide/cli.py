@@ -137,6 +137,36 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _learning_curve(args: argparse.Namespace) -> int:
+    from hapticguide.learning_curve import run_learning_curve
+
+    s = run_learning_curve(load_params(args.params), args.sizes, args.work_dir, args.out_dir,
+                           protocol=args.protocol, keep_raw=args.keep_raw)
+    for n, order in s["ranking"].items():
+        print(f"{n} sessions per participant: {' < '.join(order)}")
+    stable = s["stable_from"]
+    print(f"ranking stable from {stable} sessions per participant" if stable is not None
+          else "ranking still changes at the largest sizes")
+    print(f"wrote {args.out_dir}/learning_curve.{{md,csv,png,json}} "
+          f"({s['wall_s_pipelines'] / 60:.1f} min of pipeline runs)")
+    return 0
+
+
+def _ui(args: argparse.Namespace) -> int:
+    import subprocess
+
+    from hapticguide import tracking
+
+    exp_id = tracking.setup()
+    # MLflow 3's UI opens new browsers on its GenAI pages; the workflow type shows the runs
+    print(f"MLflow UI for {tracking.tracking_uri()}: open "
+          f"http://{args.host}:{args.port}/#/experiments/{exp_id}?workflowType=machine_learning",
+          flush=True)
+    return subprocess.call([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri",
+                            tracking.tracking_uri(), "--host", args.host,
+                            "--port", str(args.port)])
+
+
 def _predict(args: argparse.Namespace) -> int:
     from hapticguide.replay import run_predict
 
@@ -200,6 +230,22 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--windows-dir", help="override windows.out_dir (trajectory figures)")
     rep.add_argument("--no-mlflow", action="store_true", help="do not log an MLflow run")
     rep.set_defaults(func=_report)
+    lc = sub.add_parser("learning-curve", help="retrain every variant at several data sizes "
+                                               "(sessions per participant): not part of dvc repro")
+    lc.add_argument("--sizes", type=int, nargs="+", default=[5, 8, 16, 24],
+                    help="sessions per participant (default: 5 8 16 24)")
+    lc.add_argument("--protocol", choices=["seen", "unseen"], default="seen")
+    lc.add_argument("--work-dir", default="data/learning_curve",
+                    help="one pipeline folder per size (default: data/learning_curve)")
+    lc.add_argument("--out-dir", default="reports/learning_curve",
+                    help="table, figure and summary (default: reports/learning_curve)")
+    lc.add_argument("--keep-raw", action="store_true", help="keep the simulated MCAP files")
+    lc.set_defaults(func=_learning_curve)
+    ui = sub.add_parser("ui", help="the MLflow UI on this project's runs (prints the link "
+                                   "that opens on the runs table)")
+    ui.add_argument("--host", default="127.0.0.1", help="bind address (default: localhost)")
+    ui.add_argument("--port", type=int, default=5000)
+    ui.set_defaults(func=_ui)
     ins = sub.add_parser("inspect", help="streams of MCAP files and what the topic map makes "
                                          "of them (params: ingest.topics)")
     ins.add_argument("files", nargs="+", help="MCAP files")

@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
@@ -84,6 +83,7 @@ import torch
 
 from hapticguide.config import Params
 from hapticguide.folds import PROTOCOLS, get_fold, load_folds
+from hapticguide.io import atomic_path
 from hapticguide.models.checkpoint_file import load_weights, read_checkpoint
 from hapticguide.models.vae import (
     DEFAULT_CHANNELS,
@@ -319,12 +319,9 @@ def latents_path(latents_dir: Path | str, protocol: str, fold: int) -> Path:
 
 def save_checkpoint(ckpt: Mapping[str, Any], path: Path | str) -> Path:
     """``torch.save`` to a temporary file, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(dict(ckpt), tmp)
-    os.replace(tmp, path)
-    return path
+    with atomic_path(path) as tmp:
+        torch.save(dict(ckpt), tmp)
+    return Path(path)
 
 
 def load_vae(path: Path | str) -> tuple[DepthVAE, dict[str, Any]]:
@@ -409,15 +406,17 @@ def train_vae_fold(params: Params, protocol: str, fold_id: int,
     path = vae_path(vp.models_dir, protocol, fold_id)
     path.unlink(missing_ok=True)  # a failed rerun must not leave an outdated model behind
     stage = f"vae@{protocol}"
-    parent = tracking.parent_run(KIND, protocol, MODALITY, stage)
+    ident = tracking.identity(stage, params)
+    parent = tracking.parent_run(KIND, protocol, MODALITY, ident)
     run_params = {**vp.model_dump(exclude={"models_dir", "latents_dir"}),
                   "channels": list(DEFAULT_CHANNELS), "threads": params.vae.threads,
                   "synced_dir": params.windows.synced_dir}
     with torch_settings(params.vae.threads), tracking.fold_run(
-            parent, KIND, protocol, MODALITY, fold_id, stage, run_params) as run:
+            parent, KIND, protocol, MODALITY, fold_id, ident, run_params) as run:
         import mlflow
 
         synced = params.windows.synced_dir
+        tracking.log_datasets(run.info.run_id, ident, [synced], fold)
         train_frames, _ = load_frames(synced, fold["train"])
         if len(train_frames) == 0:
             raise DepthDataError(
@@ -567,10 +566,8 @@ def write_latents_fold(params: Params, protocol: str, fold: int,
     table = table.sort_by([("participant", "ascending"), ("session", "ascending"),
                            ("t_ns", "ascending")])
     out = latents_path(vp.latents_dir, protocol, fold)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
     return out
 
 

@@ -24,13 +24,13 @@ eager model.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from hapticguide.io import atomic_path
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.normalize import MinMaxNormalizer
 
@@ -86,12 +86,10 @@ def export_checkpoint(checkpoint: Path | str, out: Path | str) -> Path:
     program = torch.export.export(deployed, example,
                                   dynamic_shapes=({0: batch}, {0: batch}))
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
     extra = json.dumps({"config": config, "normalizer": norm.to_dict(),
                         "checkpoint": str(checkpoint)})
-    torch.export.save(program, tmp, extra_files={EXTRA_FILE: extra})
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        torch.export.save(program, tmp, extra_files={EXTRA_FILE: extra})
     return out
 
 

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from hapticguide.config import FoldParams, Params
-from hapticguide.windows import atomic_write_json
+from hapticguide.io import atomic_write_json
 
 FORMAT_VERSION = 1
 PROTOCOLS = ("seen", "unseen")

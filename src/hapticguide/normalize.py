@@ -40,7 +40,8 @@ import numpy as np
 import pyarrow as pa
 
 from hapticguide.config import FoldParams, Params
-from hapticguide.windows import FEATURE_GROUPS, atomic_write_json, window_arrays
+from hapticguide.io import atomic_write_json
+from hapticguide.windows import FEATURE_GROUPS, window_arrays
 
 FORMAT_VERSION = 1
 

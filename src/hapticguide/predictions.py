@@ -9,7 +9,6 @@ same :func:`hapticguide.metrics.summarize` on the same arrays).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from hapticguide.io import atomic_path
 from hapticguide.schema import predictions_schema
 
 
@@ -61,10 +61,8 @@ def write_predictions(p: Predictions, root: Path | str) -> Path:
         fixed(p.true.astype(np.float64), steps * 3, pa.float64()),
     ], schema=schema)
     path = prediction_path(root, p.protocol, p.method, p.fold, p.seed)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
     return path
 
 

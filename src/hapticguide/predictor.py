@@ -192,8 +192,8 @@ def _local(source: Path | str) -> Path:
     """A local checkpoint file for ``source``: a path, or an MLflow URI downloaded first.
 
     An MLflow model logged by the train stage (``runs:/<run_id>/model``, ``models:/...``)
-    carries its checkpoint under ``extra_files/``; an artifact URI of a ``.pt`` file works
-    as well.
+    carries its checkpoint under ``artifacts/`` (:mod:`hapticguide.gru_pyfunc`); an
+    artifact URI of a ``.pt`` file works as well.
     """
     text = str(source)
     if "://" in text or text.startswith(("runs:/", "models:/")):
@@ -204,10 +204,10 @@ def _local(source: Path | str) -> Path:
         tracking.setup()
         local = Path(mlflow.artifacts.download_artifacts(artifact_uri=text))
         if local.is_dir():
-            found = sorted(local.glob("extra_files/*.pt"))
+            found = sorted(local.glob("artifacts/*.pt"))
             if len(found) != 1:
                 raise FileNotFoundError(f"MLflow model {text} holds no single hapticguide "
-                                        f"checkpoint under extra_files/ (found {found})")
+                                        f"checkpoint under artifacts/ (found {found})")
             local = found[0]
         return local
     path = Path(source)

@@ -26,7 +26,6 @@ future at the end of a segment.
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -40,6 +39,7 @@ from mcap.writer import CompressionType, Writer
 
 from hapticguide.config import IngestParams
 from hapticguide.geometry import yaw_to_quaternion
+from hapticguide.io import atomic_path
 from hapticguide.metrics import summarize
 from hapticguide.predictor import Prediction, Predictor, RobotPlan, Tick
 from hapticguide.ros2msgs import schema_text, stamp
@@ -218,9 +218,7 @@ def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tic
     """
     from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2's Writer uses
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    with tmp.open("wb") as fh:
+    with atomic_path(out) as tmp, tmp.open("wb") as fh:
         writer = Writer(fh, compression=CompressionType.ZSTD)
         writer.start(profile="ros2", library="hapticguide predict")
         copied = copy_records(src, writer) or "complete"
@@ -240,7 +238,6 @@ def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tic
         writer.add_metadata("hapticguide_predict", {
             k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()})
         writer.finish()
-    os.replace(tmp, out)
     return copied
 
 

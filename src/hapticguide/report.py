@@ -67,7 +67,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,6 +77,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from hapticguide.config import Params
+from hapticguide.io import atomic_write_text
 from hapticguide.metrics import (
     angle_errors_deg,
     bootstrap_mean_ci,
@@ -873,12 +873,6 @@ def _digest(files: Iterable[Path]) -> str:
     return h.hexdigest()
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _flat_metrics(abl: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
     """Headline MLflow metrics: the ablation (the parent runs already hold the aggregates)."""
     out = {}
@@ -899,12 +893,30 @@ def _method_of_parent(kind: str, modality: str) -> str:
     return modality
 
 
-def check_parents(metrics: Mapping[str, Any], rel_tol: float = 1e-6) -> dict[str, Any]:
+def current_content_keys(params: Params, stages: Iterable[str]) -> dict[str, str]:
+    """``{stage: content_key}`` of the stages as their params and inputs are now (stages
+    that ``dvc.yaml`` does not declare are left out)."""
+    from hapticguide.tracking import identity
+
+    keys = {}
+    for stage in set(stages):
+        try:
+            keys[stage] = identity(stage, params).content_key
+        except ValueError:
+            continue
+    return keys
+
+
+def check_parents(metrics: Mapping[str, Any], params: Params,
+                  rel_tol: float = 1e-6) -> dict[str, Any]:
     """Compare the MLflow parent runs' fold means with the files' (needs MLflow set up).
 
-    A parent whose ``test_<M>_mean`` differs from the report's value was updated by a run
-    whose predictions are no longer on disk (or vice versa): the UI and the tables disagree.
-    Returns ``{"<protocol>/<method>": {"run_id", "agrees"}}`` for the methods both have.
+    Only the parents of the executions that made today's files count: those whose
+    ``content_key`` (stage, params, input hashes) equals their stage's now, the newest
+    when several commits ran the same content. A checked parent whose ``test_<M>_mean``
+    differs from the report's value was updated by a run whose predictions are no longer
+    on disk (or vice versa): the UI and the tables disagree. Returns
+    ``{"<protocol>/<method>": {"run_id", "agrees"}}`` for the methods both have.
     """
     from mlflow.tracking import MlflowClient
 
@@ -914,20 +926,26 @@ def check_parents(metrics: Mapping[str, Any], rel_tol: float = 1e-6) -> dict[str
     exp = client.get_experiment_by_name(EXPERIMENT)
     if exp is None:
         return {}
-    out = {}
-    for run in client.search_runs([exp.experiment_id], "tags.role = 'parent'"):
+    runs = client.search_runs([exp.experiment_id], "tags.role = 'parent'",
+                              order_by=["attributes.start_time DESC"])
+    current = current_content_keys(params, (r.data.tags.get("stage", "") for r in runs))
+    out: dict[str, Any] = {}
+    for run in runs:
         t = run.data.tags
+        if current.get(t.get("stage", "")) != t.get("content_key"):
+            continue
         protocol = t.get("protocol", "")
         method = _method_of_parent(t.get("kind", ""), t.get("modality", ""))
         ours = metrics.get(protocol, {}).get(method)
-        if ours is None or protocol in SUMMARY_KEYS:
+        key = f"{protocol}/{method}"
+        if ours is None or protocol in SUMMARY_KEYS or key in out:
             continue
         theirs = {m: run.data.metrics.get(f"test_{m}_mean") for m in METRICS}
         if any(v is None for v in theirs.values()):
             continue
         agrees = all(math.isclose(theirs[m], ours[m]["mean"], rel_tol=rel_tol, abs_tol=1e-12)
                      for m in METRICS)
-        out[f"{protocol}/{method}"] = {"run_id": run.info.run_id, "agrees": agrees}
+        out[key] = {"run_id": run.info.run_id, "agrees": agrees}
     return out
 
 
@@ -957,16 +975,16 @@ def annotate_parents(parents: Mapping[str, Mapping[str, Any]], metrics: Mapping[
 
 
 def _log_mlflow(files: Sequence[Path], out_dir: Path, abl: Mapping[str, Any],
-                summary: dict[str, Any], pred_files: Sequence[Path]) -> str:
+                summary: dict[str, Any], pred_files: Sequence[Path], params: Params) -> str:
     import mlflow
 
     from hapticguide import tracking
 
     tracking.setup()
-    parents = check_parents(summary["metrics"])
+    parents = check_parents(summary["metrics"], params)
     annotate_parents(parents, summary["metrics"], abl)
     summary["parents"] = parents
-    tags = {"role": "report", "stage": "report", "git_commit": tracking.git_commit(),
+    tags = {"role": "report", **tracking.identity("report", params).tags(),
             "predictions_sha256": _digest(pred_files)}
     with mlflow.start_run(run_name="report", tags=tags) as run:
         mlflow.log_params({"predictions_dir": summary["predictions_dir"],
@@ -1017,7 +1035,7 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
     files: list[Path] = []
 
     def write(path: Path, text: str) -> None:
-        _atomic_write(path, text)
+        atomic_write_text(path, text)
         files.append(path)
 
     write(out / "metrics_per_fold.csv", per_fold_frame(evals).to_csv(index=False))
@@ -1068,5 +1086,5 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
                                "trajectories": traj, "skipped": skipped, "run_id": None,
                                "parents": {}}
     if track:
-        summary["run_id"] = _log_mlflow(files, out, abl, summary, pred_files)
+        summary["run_id"] = _log_mlflow(files, out, abl, summary, pred_files, params)
     return summary

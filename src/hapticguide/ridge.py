@@ -30,7 +30,7 @@ from hapticguide.config import Params
 from hapticguide.folds import iter_folds, load_folds
 from hapticguide.geometry import compose
 from hapticguide.metrics import summarize
-from hapticguide.train import DISPLAY, FoldData, prepare_fold
+from hapticguide.train import DISPLAY, FoldData, data_inputs, prepare_fold
 from hapticguide.windows import load_windows, window_arrays
 
 
@@ -100,14 +100,15 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
     wa = window_arrays(load_windows(params.windows.out_dir))
     root = params.train.predictions_dir
     stage = f"ridge@{protocol}"
+    ident = None
+    if track:
+        from hapticguide.tracking import identity, parent_run
+
+        ident = identity(stage, params)
     out: dict[str, Any] = {}
     for modality in params.train.modalities:
         method = method_name(modality)
-        parent = None
-        if track:
-            from hapticguide.tracking import parent_run
-
-            parent = parent_run(KIND, protocol, method, stage)
+        parent = None if ident is None else parent_run(KIND, protocol, method, ident)
         out[modality] = {}
         for fold in fold_list:
             setup = prepare_fold(params, protocol, modality, fold, wa)
@@ -120,14 +121,15 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
             back = read_predictions(path)
             metrics = summarize(back.pred, back.true)
             out[modality][setup.fold] = {"penalty": model.penalty, **metrics}
-            if parent is not None:
+            if parent is not None and ident is not None:
                 run_params = {"method": method, "protocol": protocol, "fold": setup.fold,
                               "inputs": DISPLAY[modality], "penalty": model.penalty,
                               "train_windows": len(setup.train.target),
                               "val_windows": len(setup.val.target),
                               "test_windows": len(test.target), "predictions": str(path)}
                 curve = {i: v for i, v in enumerate(model.val_loss.values())}
-                log_fold(parent, method, protocol, setup.fold, stage, run_params,
+                log_fold(parent, method, protocol, fold, ident,
+                         data_inputs(params, protocol, modality), run_params,
                          {f"test_{k}": v for k, v in metrics.items()},
                          {"val_loss_by_penalty_index": curve})
         remove_stale(root, protocol, [method], [int(f["fold"]) for f in fold_list])

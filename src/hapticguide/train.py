@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,16 +40,27 @@ from hapticguide.baselines import evaluation_windows
 from hapticguide.config import Params
 from hapticguide.folds import iter_folds, load_folds
 from hapticguide.geometry import compose
+from hapticguide.io import atomic_path
 from hapticguide.metrics import summarize
 from hapticguide.models.checkpoint_file import CheckpointError, load_weights, read_checkpoint
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru import PackedGRU, ResidualGRU
 from hapticguide.normalize import MinMaxNormalizer, norm_path
 from hapticguide.predictions import Predictions, prediction_path, write_predictions
 from hapticguide.stacked_training import Job, ModelData, Trained, settings_of, train_stack
+from hapticguide.stage_identity import StageIdentity
 from hapticguide.windows import WindowArrays, load_windows, window_arrays
 
 GROUPS = {"R": ("P",), "RH": ("P", "H"), "RD": ("P", "D"), "RHD": ("P", "H", "D")}
 DISPLAY = {"R": "R", "RH": "R+H", "RD": "R+D", "RHD": "R+H+D"}
+
+
+def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
+    """The data folders a variant's models read, as ``dvc.yaml`` names them (MLflow
+    dataset inputs): the window shards, and the protocol's latents for depth variants."""
+    inputs = [params.windows.out_dir]
+    if "D" in GROUPS[modality]:
+        inputs.append(f"{params.vae.latents_dir}/{protocol}")
+    return inputs
 
 
 def device_for(choice: str) -> torch.device:
@@ -140,11 +152,9 @@ def checkpoint_path(params: Params, protocol: str, modality: str, fold: int,
 def save_checkpoint(path: Path, model: ResidualGRU, config: dict, norm: MinMaxNormalizer,
                     info: dict) -> None:
     """Plain-typed dict (``weights_only=True`` loadable), written atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
-                "config": config, "normalizer": norm.to_dict(), "info": info}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
+                    "config": config, "normalizer": norm.to_dict(), "info": info}, tmp)
 
 
 def load_checkpoint(path: Path | str) -> tuple[ResidualGRU, dict, MinMaxNormalizer]:
@@ -190,6 +200,7 @@ class FoldSetup:
     val: FoldData
     test: FoldData
     excluded: int  # test-session windows outside the evaluation set
+    entry: dict  # the fold's folds.json entry (its session lists)
 
 
 def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
@@ -211,7 +222,7 @@ def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
                          f"lack a modality {DISPLAY[modality]} needs")
     setup = FoldSetup(k, norm, subset(wa.in_sessions(fold["train"]) & ok),
                       subset(wa.in_sessions(fold["val"]) & ok), subset(test_mask),
-                      int((wa.in_sessions(fold["test"]) & ~test_mask).sum()))
+                      int((wa.in_sessions(fold["test"]) & ~test_mask).sum()), fold)
     if len(setup.train.target) == 0 or len(setup.val.target) == 0:
         raise ValueError(f"{protocol}-{k}: no training or validation windows with "
                          f"{DISPLAY[modality]}'s modalities")
@@ -231,8 +242,39 @@ def _log_history(run_id: str, trained: Trained) -> None:
         client.log_batch(run_id, metrics=ms[i:i + 1000])
 
 
+def log_gru_model(model, config: dict, checkpoint: Path) -> None:
+    """Log a trained GRU as an MLflow model that loads without pickle.
+
+    The model is :mod:`hapticguide.gru_pyfunc` (its code) plus the checkpoint (artifact
+    ``checkpoint``), with a signature; ``runs:/<run_id>/model`` is all
+    :meth:`hapticguide.predictor.Predictor.load` needs. Requirements are given explicitly so
+    MLflow does not scan the environment.
+    """
+    import mlflow.pyfunc
+    from mlflow.models import infer_signature
+
+    from hapticguide import gru_pyfunc
+
+    obs, pred = config["obs_steps"], config["pred_steps"]
+    packed = PackedGRU(model.cpu().eval(), obs, pred)
+    example = np.zeros((1, obs + pred, config["n_robot"] + config["n_state"]), np.float32)
+    with torch.inference_mode():
+        out = packed(torch.from_numpy(example)).numpy()
+    # the signature is given, so MLflow's advice to add an input example (which costs a
+    # model load per fold) or type hints to ``predict`` does not apply
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*input example was not provided")
+        warnings.filterwarnings("ignore", message="Failed to infer signature")
+        mlflow.pyfunc.log_model(
+            name="model", python_model=gru_pyfunc.__file__,
+            artifacts={gru_pyfunc.ARTIFACT: str(checkpoint)},
+            signature=infer_signature(example, out),
+            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", "hapticguide"])
+
+
 def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup, seed: int,
-                 trained: Trained, parent_id: str, stage: str, dev: torch.device) -> dict:
+                 trained: Trained, parent_id: str, ident: StageIdentity,
+                 dev: torch.device) -> dict:
     """Log, predict and save one trained (fold, seed) model; returns its test metrics."""
     import mlflow
 
@@ -246,9 +288,11 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                   "train_windows": len(d_train.target), "val_windows": len(setup.val.target),
                   "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
                   "device": str(dev)}
-    with tracking.fold_run(parent_id, "gru", protocol, DISPLAY[modality], k, stage, run_params,
+    with tracking.fold_run(parent_id, "gru", protocol, DISPLAY[modality], k, ident, run_params,
                            seed=seed) as run:
         _log_history(run.info.run_id, trained)
+        tracking.log_datasets(run.info.run_id, ident, data_inputs(params, protocol, modality),
+                              setup.entry)
         model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden)
         model.load_state_dict(trained.state_dict)
         obs = d_test.windows.obs_steps
@@ -271,7 +315,7 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
         save_checkpoint(ckpt, model, config, setup.norm,
                         {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
                          "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
-        tracking.log_gru_model(model, config, ckpt)
+        log_gru_model(model, config, ckpt)
     return {**metrics, **info, "stopped_by": trained.stopped_by}
 
 
@@ -323,13 +367,14 @@ def run_train_stage(params: Params, protocol: str, modality: str,
     trained = train_stack(jobs, settings_of(tp), dev, on_epoch=on_epoch,
                           notify=bar.write)
     bar.close()
-    parent = tracking.parent_run("gru", protocol, DISPLAY[modality], stage)
+    ident = tracking.identity(stage, params)
+    parent = tracking.parent_run("gru", protocol, DISPLAY[modality], ident)
     keep = {p for setup, seed in models for p in (
         prediction_path(tp.predictions_dir, protocol, modality, setup.fold, seed),
         checkpoint_path(params, protocol, modality, setup.fold, seed))}
     _remove_stale(params, protocol, modality, keep)
     results = {(setup.fold, seed): finish_model(params, protocol, modality, setup, seed, t,
-                                                parent, stage, dev)
+                                                parent, ident, dev)
                for (setup, seed), t in zip(models, trained, strict=True)}
     tracking.update_parent(parent, folds=[s.fold for s in setups])
     return results

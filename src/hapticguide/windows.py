@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -57,6 +56,7 @@ import pyarrow.parquet as pq
 
 from hapticguide.config import Params, WindowParams
 from hapticguide.geometry import relative_pose
+from hapticguide.io import atomic_path, atomic_write_json
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -481,20 +481,6 @@ def windows_table(parts: Sequence[SessionWindows], obs_steps: int, pred_steps: i
 # --------------------------------------------------------------------------------------
 
 
-def _atomic_write_table(table: pa.Table, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, path)
-
-
-def atomic_write_json(obj: Any, path: Path) -> None:
-    """Write JSON to a temporary file and rename it over ``path`` (never a half file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
-
-
 def synced_files(synced_dir: Path | str) -> list[Path]:
     """The synced sessions ``<participant>/<session>.parquet``, sorted."""
     synced_dir = Path(synced_dir)
@@ -565,7 +551,8 @@ def build_windows(params: Params | WindowParams) -> dict[str, Any]:
             if name in written:
                 raise ValueError(f"shard name {name} collides between participants; "
                                  "rename a participant")
-            _atomic_write_table(table.slice(lo, hi - lo), out_dir / name)
+            with atomic_path(out_dir / name) as tmp:
+                pq.write_table(table.slice(lo, hi - lo), tmp, compression="zstd")
             written.add(name)
             shards.append({"file": name, "participant": participant, "rows": hi - lo})
     for f in [*out_dir.glob("*.parquet"), *out_dir.glob("*.tmp")]:

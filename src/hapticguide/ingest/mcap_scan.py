@@ -8,6 +8,11 @@ itself, and keeps going past a corrupt chunk. What was lost is returned as a
 * **truncated file**: every complete chunk is used; the partial record at the end is not.
 * **corrupt chunk** (CRC mismatch or undecodable compression): skipped, its time range
   reported.
+* **lost records**: when the file has a summary, what the scan read is reconciled with it.
+  A chunk the summary's chunk index lists that the scan did not read as a chunk (a damaged
+  opcode makes it an unknown record, skipped by its length) is reported like a corrupt
+  chunk, and any difference between the summary's message counts (statistics record) and
+  the messages read is reported per topic.
 
 Messages are handed to per-topic callbacks as they are read, so large payloads (depth
 frames) can be reduced on the fly and memory stays bounded whatever the session length.
@@ -18,9 +23,9 @@ stream, which cost more than decompressing). A message is handed over as a ``mem
 into its decompressed chunk, without a copy. The file is memory-mapped, so chunks are
 decompressed straight from the page cache (no read into a buffer first), into one buffer
 reused from chunk to chunk (:class:`_Chunks`). Messages of topics nobody asked for are
-only counted. Records the pipeline never uses (indexes, statistics, attachments) are skipped
-by their length, unread. The rare schema, channel and metadata records are still parsed
-by ``mcap``'s own readers.
+only counted. Records the pipeline never uses (message indexes, attachments) are skipped
+by their length, unread. The rare schema, channel, metadata, statistics and chunk-index
+records are still parsed by ``mcap``'s own readers.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Metadata, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, Metadata, Schema, Statistics
 from mcap.stream_reader import CRCValidationError
 
 try:  # optional, as in ``mcap`` itself: only needed for lz4-compressed chunks
@@ -58,8 +63,10 @@ _U64 = struct.Struct("<Q")
 _TIMES = struct.Struct("<QQ")  # a chunk's message start and end time
 _MESSAGE, _CHANNEL, _SCHEMA = int(Opcode.MESSAGE), int(Opcode.CHANNEL), int(Opcode.SCHEMA)
 _CHUNK_OP, _METADATA, _FOOTER = int(Opcode.CHUNK), int(Opcode.METADATA), int(Opcode.FOOTER)
+_STATISTICS, _CHUNK_INDEX = int(Opcode.STATISTICS), int(Opcode.CHUNK_INDEX)
 # top-level records the scan reads; all others are skipped by their length
-_READ = frozenset({_CHUNK_OP, _MESSAGE, _SCHEMA, _CHANNEL, _METADATA, _FOOTER})
+_READ = frozenset({_CHUNK_OP, _MESSAGE, _SCHEMA, _CHANNEL, _METADATA, _FOOTER, _STATISTICS,
+                   _CHUNK_INDEX})
 # file pages read are given back to the OS (they stay in the page cache) every so often
 _RELEASE_BYTES = 16 * 2**20
 
@@ -72,10 +79,13 @@ class Damage:
     truncated_at_byte: int | None = None
     corrupt_chunks: list[dict] = field(default_factory=list)
     file_bytes: int = 0
+    messages_listed: int | None = None  # the summary's statistics record, when there is one
+    messages_read: int = 0
+    count_mismatch: dict[str, dict[str, int]] = field(default_factory=dict)  # topic -> counts
 
     @property
     def damaged(self) -> bool:
-        return self.truncated or bool(self.corrupt_chunks)
+        return self.truncated or bool(self.corrupt_chunks) or bool(self.count_mismatch)
 
     def describe(self) -> str:
         parts = []
@@ -84,7 +94,18 @@ class Damage:
                          "(recorder stopped before the summary); complete chunks salvaged")
         if self.corrupt_chunks:
             parts.append(f"{len(self.corrupt_chunks)} corrupt chunk(s) skipped")
+        if self.count_mismatch:
+            topics = ", ".join(f"{t} {c['read']} of {c['listed']}"
+                               for t, c in sorted(self.count_mismatch.items()))
+            parts.append(f"the summary lists {self.messages_listed} messages, the scan read "
+                         f"{self.messages_read} ({topics})")
         return "; ".join(parts)
+
+    def to_dict(self) -> dict:
+        """The sync report's ``damage`` entry (data/README.md)."""
+        return {"truncated": self.truncated, "truncated_at_byte": self.truncated_at_byte,
+                "corrupt_chunks": self.corrupt_chunks, "messages_listed": self.messages_listed,
+                "messages_read": self.messages_read, "count_mismatch": self.count_mismatch}
 
 
 @dataclass
@@ -237,9 +258,11 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
     # messages seen before their channel record: (log time, a copy of the data)
     pending: dict[int, list[tuple[int, bytes]]] = {}
     seq = 0  # position of each message in the file, across topics
-    # channel id -> [callback of its topic or None, messages delivered, topic]: one lookup
-    # per message
+    # channel id -> [callback of its topic or None, messages delivered, topic, messages
+    # read, channel id]: one lookup per message
     route: dict[int, list] = {}
+    chunk_offsets: set[int] = set()  # where the chunks the scan met start
+    listed: dict[str, Statistics | list[ChunkIndex]] = {"index": []}  # the summary's view
     targets: list[list] = []  # every such list, for the counts per topic
 
     def register(rec: Schema | Channel) -> None:
@@ -250,12 +273,13 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
         channels[rec.id] = rec
         target = route.get(rec.id)
         if target is None or target[2] != rec.topic:  # not a repeat (as in the summary)
-            target = route[rec.id] = [on_message.get(rec.topic), 0, rec.topic]
+            target = route[rec.id] = [on_message.get(rec.topic), 0, rec.topic, 0, rec.id]
             targets.append(target)
         for log_time, data in pending.pop(rec.id, []):
             if target[0] is not None:
                 target[0](seq, log_time, data)
                 target[1] += 1
+            target[3] += 1
             seq += 1
 
     def deliver(records: _Parsed, data: memoryview) -> None:
@@ -272,6 +296,7 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
             if target[0] is not None:
                 target[0](seq, log_time, data[start:stop])
                 target[1] += 1
+            target[3] += 1
             seq += 1
 
     with path.open("rb") as fh:
@@ -300,6 +325,7 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
             body = mem[start:pos]
             if op == _CHUNK_OP:
                 chunk_no += 1
+                chunk_offsets.add(start - 9)
                 try:
                     data, records = chunks.records(body)
                 except Exception as err:  # CRC mismatch, zstd/lz4 corruption, bad records
@@ -322,6 +348,10 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
             elif op == _METADATA:
                 rec = Metadata.read(_stream(body))
                 metadata[rec.name] = dict(rec.metadata)
+            elif op == _STATISTICS:
+                listed["statistics"] = Statistics.read(_stream(body))
+            elif op == _CHUNK_INDEX:
+                listed["index"].append(ChunkIndex.read(_stream(body)))
             elif op == _FOOTER:
                 pos = min(pos + len(MAGIC), size)
                 if mem[pos - len(MAGIC):pos] != MAGIC:
@@ -334,8 +364,43 @@ def scan(path: Path, on_message: dict[str, OnMessage]) -> ScanResult:
         raise failed.__cause__ from None
     except (McapError, EOFError, struct.error, ValueError):
         damage.truncated, damage.truncated_at_byte = True, pos
+    _reconcile(damage, listed, chunk_offsets, targets, channels)
     counts: dict[str, int] = {}
-    for _, delivered, topic in targets:
+    for _, delivered, topic, _, _ in targets:
         if delivered:
             counts[topic] = counts.get(topic, 0) + delivered
     return ScanResult(schemas, channels, metadata, damage, counts)
+
+
+def _reconcile(damage: Damage, listed: dict, chunk_offsets: set[int], targets: list[list],
+               channels: dict[int, Channel]) -> None:
+    """What the summary lists against what the scan read (see the module docstring)."""
+    reported = {(c["start_ns"], c["end_ns"]) for c in damage.corrupt_chunks}
+    for i, entry in enumerate(sorted(listed["index"], key=lambda c: c.chunk_start_offset)):
+        if entry.chunk_start_offset in chunk_offsets:
+            continue
+        if (entry.message_start_time, entry.message_end_time) not in reported:
+            damage.corrupt_chunks.append({
+                "chunk": i + 1, "start_ns": entry.message_start_time,
+                "end_ns": entry.message_end_time,
+                "reason": f"the summary's chunk index lists a chunk at byte "
+                          f"{entry.chunk_start_offset} that is not a readable chunk record"})
+    read: dict[int, int] = {}
+    for target in targets:
+        read[target[4]] = read.get(target[4], 0) + target[3]
+    damage.messages_read = sum(read.values())
+    stats = listed.get("statistics")
+    if stats is None:
+        return
+    damage.messages_listed = stats.message_count
+    if not stats.channel_message_counts:  # a writer may leave the per-channel counts out
+        if stats.message_count != damage.messages_read:
+            damage.count_mismatch["all topics"] = {"listed": stats.message_count,
+                                                   "read": damage.messages_read}
+        return
+    for channel_id in sorted(set(stats.channel_message_counts) | set(read)):
+        want, got = stats.channel_message_counts.get(channel_id, 0), read.get(channel_id, 0)
+        if want != got:
+            topic = channels[channel_id].topic if channel_id in channels else \
+                f"channel {channel_id}"
+            damage.count_mismatch[topic] = {"listed": want, "read": got}

@@ -237,9 +237,7 @@ def _sync_file(path: Path, raw_dir: Path, p: IngestParams, finalize: bool) -> di
     ident = session_identity(path, raw_dir, ss.metadata)
     entry.update(participant=ident[0], session=ident[1], source=ident[2],
                  streams={k: s.summary() for k, s in ss.streams.items()},
-                 damage={"truncated": ss.damage.truncated,
-                         "truncated_at_byte": ss.damage.truncated_at_byte,
-                         "corrupt_chunks": ss.damage.corrupt_chunks})
+                 damage=ss.damage.to_dict())
     empty = [k for k in REQUIRED if ss.streams[k].t_ns.size < 2]
     if empty:
         return {**entry, "status": "skipped",

@@ -29,7 +29,6 @@ record ``participant_traits``: the drawn traits (ground truth, for analysis only
 from __future__ import annotations
 
 import heapq
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +39,7 @@ from mcap_ros2.writer import Writer
 
 from hapticguide.config import SimParams
 from hapticguide.geometry import wrap_angle
+from hapticguide.io import atomic_path
 from hapticguide.ros2msgs import schema_text, stamp
 from hapticguide.sim.depth import BodyShape, BodyState, CameraModel, DepthCamera
 from hapticguide.sim.participants import Participant
@@ -213,7 +213,6 @@ class SessionRecorder:
 
     def write(self, path: Path, metadata: dict[str, dict[str, str]]) -> dict[str, int]:
         """Write the MCAP atomically (temp file, then rename); returns messages per topic."""
-        tmp = path.with_name(path.name + ".tmp")
         counts: dict[str, int] = {}
         sources = {
             "robot_pose": self._pose_msgs("robot_pose"),
@@ -225,7 +224,7 @@ class SessionRecorder:
         }
         merged = heapq.merge(*(_tagged(key, gen) for key, gen in sources.items()),
                              key=lambda e: e[0])
-        with tmp.open("wb") as fh:
+        with atomic_path(path) as tmp, tmp.open("wb") as fh:
             writer = Writer(fh)
             schemas = {k: writer.register_msgdef(ty, schema_text(ty)) for k, (_, ty) in
                        TOPICS.items()}
@@ -237,7 +236,6 @@ class SessionRecorder:
                                      publish_time=log_ns, sequence=counts.get(key, 0))
                 counts[key] = counts.get(key, 0) + 1
             writer.finish()
-        os.replace(tmp, path)
         return counts
 
 

@@ -6,8 +6,6 @@ processes in any order and still give identical files.
 
 from __future__ import annotations
 
-import json
-import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hapticguide.config import Params
+from hapticguide.io import atomic_write_json
 from hapticguide.sim.calibration import (
     PAPER_BASELINE,
     TARGETS,
@@ -202,9 +201,5 @@ def calibration_report(params: Params, results: list[SessionResult]) -> dict:
 def write_calibration(params: Params, results: list[SessionResult]) -> dict:
     """Write the calibration figures (JSON); the report stage renders them with the probes."""
     report = calibration_report(params, results)
-    js = Path(params.calibration.report_json)
-    js.parent.mkdir(parents=True, exist_ok=True)
-    tmp = js.with_name(js.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(tmp, js)
+    atomic_write_json(report, params.calibration.report_json)
     return report
