@@ -226,6 +226,60 @@ stages:
       - ${train.predictions_dir}/${item.protocol}/delayed_robot
       - ${train.predictions_dir}/${item.protocol}/const_velocity
       - ${train.predictions_dir}/${item.protocol}/const_relative
+  adapt:
+    matrix:
+      modality: ${adapt.modalities}
+    cmd: python stages/adapt.py ${item.modality}
+    deps:
+      - stages/adapt.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/adapt_report.py
+      - src/hapticguide/adapt_stage.py
+      - src/hapticguide/adaptation.py
+      - src/hapticguide/baselines.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/folds.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/gru_pyfunc.py
+      - src/hapticguide/io.py
+      - src/hapticguide/metrics.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/models/stacked_gru.py
+      - src/hapticguide/normalize.py
+      - src/hapticguide/paper_ratios.py
+      - src/hapticguide/predictions.py
+      - src/hapticguide/report.py
+      - src/hapticguide/schema.py
+      - src/hapticguide/sim/__init__.py
+      - src/hapticguide/sim/calibration.py
+      - src/hapticguide/stacked_training.py
+      - src/hapticguide/stage_identity.py
+      - src/hapticguide/tracking.py
+      - src/hapticguide/train.py
+      - src/hapticguide/unseen_participants.py
+      - src/hapticguide/windows.py
+      - ${windows.out_dir}
+      - ${folds.out}
+      - ${folds.norm_dir}
+      - ${vae.latents_dir}/unseen
+      - ${train.models_dir}/unseen-${item.modality}
+      - ${train.predictions_dir}/seen/${item.modality}
+    params:
+      - adapt
+      - train.seeds
+      - train.threads
+    outs:
+      - ${adapt.out_dir}/${item.modality}
+      - ${adapt.report_dir}/${item.modality}.md:
+          cache: false
+      - ${adapt.report_dir}/${item.modality}.png:
+          cache: false
+    metrics:
+      - ${adapt.report_dir}/${item.modality}.json:
+          cache: false
   report:
     cmd: python stages/report.py
     deps:

@@ -161,6 +161,24 @@ baselines:
 ridge:                            # ours: linear reference on each GRU variant's inputs
   penalties: [0.001, 0.01, 0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0]  # chosen on val sessions
 
+adapt:                            # ours: few-shot adaptation to a held-out participant (unseen)
+  modalities: [R]                 # variants adapted (each must be in train.modalities)
+  shots: [1, 2, 4]                # k: the participant's first k sessions in recording order
+                                  #   adapt; its sessions after the largest k are evaluated
+  methods: [finetune_head, finetune_last, finetune_all, reptile]
+  max_steps: 40                   # Adam steps at most; the best validation loss is kept,
+  eval_every: 5                   #   step 0 (unadapted) included, so never worse on it
+  lr: 0.001
+  batch_size: 32
+  val_fraction: 0.25              # last quarter of each adaptation session's windows
+  reptile:                        # meta-learned start (Reptile) from the unseen model, on
+    iterations: 60                #   the fold's training participants only
+    inner_steps: 8
+    task_sessions: 2
+    meta_lr: 0.5
+  out_dir: data/adapt              # prediction files: <out_dir>/<variant>/unseen/<method>/
+  report_dir: reports/adaptation  # <variant>.md, <variant>.json (DVC metric), <variant>.png
+
 calibration:
   max_delay_steps: 16             # search range of the delayed-robot baseline's n
   spread_points: 2                # intrinsic spread: branch instants per session,

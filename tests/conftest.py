@@ -31,6 +31,17 @@ def tiny_profile(params: Params, root: Path) -> Params:
     return params.model_copy(update={"sim": sim, "calibration": calibration})
 
 
+@pytest.fixture(autouse=True)
+def _restore_torch_globals():
+    """Stages set torch's thread count and deterministic mode process-wide."""
+    import torch
+
+    threads, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    yield
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(det)
+
+
 @pytest.fixture(scope="session")
 def real_params() -> Params:
     """The project's real, validated ``params.yaml``."""

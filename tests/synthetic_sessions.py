@@ -81,14 +81,15 @@ def following(n: int, delay: int, seed: int) -> tuple[np.ndarray, np.ndarray, np
     return robot, human, haptic
 
 
-def build_dataset(real_params: Params, root: Path) -> Params:
-    """Synced sessions -> window shards -> folds -> normalizers; params pointing at them.
+def build_dataset(real_params: Params, root: Path, ticks: int = TICKS) -> Params:
+    """Synced sessions of ``ticks`` ticks -> window shards -> folds -> normalizers; params
+    pointing at them.
 
     Also writes the same sessions without any haptic to ``windows_nohaptic``.
     """
     for i, (p, delay) in enumerate(PARTICIPANTS.items()):
         for j, s in enumerate(SESSIONS):
-            robot, human, haptic = following(TICKS, delay, 10 * i + j)
+            robot, human, haptic = following(ticks, delay, 10 * i + j)
             gap = GAP.get(f"{p}/{s}")
             if gap:
                 haptic[gap[0]:gap[1]] = np.nan

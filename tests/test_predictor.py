@@ -243,3 +243,44 @@ def test_a_file_that_is_not_a_checkpoint_gives_one_line(rh_model: Path, tmp_path
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(bad) in err, err
+
+
+# --- adaptation to a new user --------------------------------------------------------------
+
+
+def test_adaptation_windows_are_the_training_windows(dataset: Params, rh_model: Path) -> None:
+    """The samples Predictor.adapt learns from are the window shards' own inputs."""
+    pred = Predictor.load(rh_model)
+    samples, breaks, rejected = pred.adaptation_windows(session_ticks(dataset, "p02", "s000"))
+    assert not breaks and not rejected
+    wa = window_arrays(load_windows(dataset.windows.out_dir))
+    wa = wa.select(wa.session_id == "p02/s000")
+    _, _, norm = train.load_checkpoint(rh_model)
+    d = train.fold_inputs(wa, "RH", norm, None)
+    row = {t: i for i, t in enumerate(samples.t_ns[:, 0].tolist())}
+    idx = [row[t] for t in wa.t_ns[:, 0].tolist()]  # every shard window is a sample
+    assert len(idx) == len(wa) > 0
+    np.testing.assert_allclose(samples.robot[idx], d.robot, atol=1e-12)
+    np.testing.assert_allclose(samples.state[idx], d.state, atol=1e-12)
+    np.testing.assert_allclose(samples.target[idx], d.target, atol=1e-12)
+
+
+def test_adapt_is_never_worse_on_the_held_back_ticks(dataset: Params, rh_model: Path) -> None:
+    ticks = session_ticks(dataset, "p02", "s000") + [
+        t.__class__(**{**t.__dict__, "t_ns": t.t_ns + 41 * TICK_NS})  # a later run, after a gap
+        for t in session_ticks(dataset, "p02", "s001")]
+    ticks[35] = ticks[35].__class__(**{**ticks[35].__dict__, "human": np.full(3, np.nan)})
+    pred = Predictor.load(rh_model)
+    before = pred.kernel
+    a = pred.adapt(ticks, layers="all", max_steps=20, lr=0.01, seed=1)
+    assert a.rejected == {"non-finite": 1} and a.breaks == {"gap": 1}
+    assert a.val_loss_after <= a.val_loss_before
+    assert a.train_windows > 0 and a.val_windows > 0
+    assert (pred.kernel is not before) == a.adopted == (a.best_step > 0)
+    samples, _, _ = pred.adaptation_windows(ticks)
+    assert a.val_windows == round(0.25 * len(samples.target))
+    assert a.train_windows + a.val_windows < len(samples.target)  # some straddle the cut
+    assert not (samples.t_ns == ticks[35].t_ns).any()  # no window holds the NaN tick
+    assert len(samples.target) == (35 - OBS - PRED) + (40 - OBS - PRED)
+    with pytest.raises(ValueError, match="at least 2 windows"):
+        Predictor.load(rh_model).adapt(ticks[:OBS + PRED + 1])

@@ -22,7 +22,7 @@ SRC = ROOT / "src"
 #: subcommand -> module, for the stages that are not in cli.PROTOCOL_STAGES
 STAGE_MODULES = {"simulate": "hapticguide.sim.simulate", "sync": "hapticguide.ingest.sync",
                  "windows": "hapticguide.windows", "train": "hapticguide.train",
-                 "report": "hapticguide.report"}
+                 "report": "hapticguide.report", "adapt": "hapticguide.adapt_stage"}
 
 
 def module_file(name: str) -> Path | None:

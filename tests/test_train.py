@@ -49,15 +49,6 @@ def dataset(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> Pa
     return build_dataset(real_params, tmp_path_factory.mktemp("train_data"))
 
 
-@pytest.fixture(autouse=True)
-def _restore_torch_globals():
-    """run_train_stage sets torch threads and deterministic mode process-wide."""
-    threads, det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
-    yield
-    torch.set_num_threads(threads)
-    torch.use_deterministic_algorithms(det)
-
-
 @pytest.fixture(scope="module")
 def empty_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An MLflow SQLite store with its schema created once (migrating one costs seconds)."""

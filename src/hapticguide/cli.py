@@ -108,6 +108,22 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _adapt(args: argparse.Namespace) -> int:
+    from hapticguide.adapt_stage import run_adapt_stage
+
+    s = run_adapt_stage(load_params(args.params), args.modality)
+    for row in s["summary"][args.modality]:
+        k = "" if row["k"] is None else f" k={row['k']}"
+        gap = row.get("gap_closure", {}).get("value")
+        extra = "" if gap is None else (f", gap closure {gap:.2f}, vs none: "
+                                        f"{row['vs_none']['verdict']}")
+        print(f"{args.modality} {row['method']}{k}: MDE {row['MDE']:.4f} m, FDE "
+              f"{row['FDE']:.4f} m{extra}")
+    print(f"adapt@{args.modality}: {s['seconds']:.0f} s, {s['seconds_per_adaptation']:.2f} s "
+          f"per adaptation; wrote {', '.join(s['files'])}")
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     from hapticguide.report import SUMMARY_KEYS, label, run_report
 
@@ -223,6 +239,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("protocol", choices=["seen", "unseen"])
     tr.add_argument("modality", choices=["R", "RH", "RD", "RHD"])
     tr.set_defaults(func=_train)
+    ada = sub.add_parser("adapt", help="few-shot adaptation of a variant's unseen models to "
+                                       "each held-out participant (params: adapt)")
+    ada.add_argument("modality", choices=["R", "RH", "RD", "RHD"])
+    ada.set_defaults(func=_adapt)
     rep = sub.add_parser("report", help="tables, modality ablation, horizon curves and "
                                          "trajectory figures from every prediction file")
     rep.add_argument("--out-dir", default="reports", help="output folder (default: reports)")

@@ -287,6 +287,38 @@ class RidgeParams(_Strict):
     penalties: Annotated[list[Pos], Field(min_length=1)]
 
 
+class ReptileParams(_Strict):
+    """Meta-learned initialisation for adaptation (Reptile), on training participants."""
+
+    iterations: Annotated[int, Field(ge=1)]  # meta updates
+    inner_steps: Annotated[int, Field(ge=1)]  # adaptation steps per task (one participant)
+    task_sessions: Annotated[int, Field(ge=1)]  # sessions a task adapts on
+    meta_lr: Annotated[float, Field(gt=0, le=1)]  # step towards the adapted weights
+
+
+class AdaptParams(_Strict):
+    """The ``adapt`` section: few-shot adaptation to a held-out participant (``unseen``)."""
+
+    modalities: Annotated[list[Modality], Field(min_length=1)]
+    shots: Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1)]
+    methods: Annotated[list[Literal["finetune_head", "finetune_last", "finetune_all",
+                                    "reptile"]], Field(min_length=1)]
+    max_steps: Annotated[int, Field(ge=1)]  # gradient steps at most, best validation kept
+    eval_every: Annotated[int, Field(ge=1)]  # steps between validation losses
+    lr: Pos
+    batch_size: Annotated[int, Field(ge=1)]
+    val_fraction: Annotated[float, Field(gt=0, lt=1)]  # held back per adaptation session
+    reptile: ReptileParams
+    out_dir: str
+    report_dir: str
+
+    @model_validator(mode="after")
+    def _check(self) -> AdaptParams:
+        if len(set(self.shots)) != len(self.shots):
+            raise ValueError(f"adapt.shots lists a count twice: {self.shots}")
+        return self
+
+
 class CalibrationParams(_Strict):
     """Settings of the simulator calibration report (delayed-robot baseline, spread)."""
 
@@ -308,6 +340,7 @@ class Params(_Strict):
     train: TrainParams
     baselines: BaselineParams
     ridge: RidgeParams
+    adapt: AdaptParams
     calibration: CalibrationParams
 
     @model_validator(mode="after")
@@ -320,6 +353,10 @@ class Params(_Strict):
                 f"half of sim.sensors.depth_exposure_ms ({sensors.depth_exposure_ms} ms): the "
                 "triggered camera's frames are stamped mid-exposure, before the tick, so no "
                 "tick would get depth")
+        missing = [m for m in self.adapt.modalities if m not in self.train.modalities]
+        if missing:
+            raise ValueError(f"adapt.modalities {missing} are not trained (train.modalities "
+                             f"{self.train.modalities})")
         return self
 
 

@@ -91,8 +91,14 @@ def size_params(base: Params, sessions: int, root: Path) -> Params:
     return parse_params(data, f"params.yaml with {sessions} sessions per participant")
 
 
+#: the sections a size's pipeline reads (a change elsewhere does not invalidate a size)
+PIPELINE_SECTIONS = ("sim", "ingest", "windows", "folds", "vae", "train", "baselines",
+                     "ridge", "calibration")
+
+
 def params_digest(params: Params) -> str:
-    text = json.dumps(params.model_dump(mode="json"), sort_keys=True)
+    text = json.dumps(params.model_dump(mode="json", include=set(PIPELINE_SECTIONS)),
+                      sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -39,16 +39,20 @@ predictor is built, and a robot plan of the wrong length or with NaN raises ``Va
 
 from __future__ import annotations
 
+import time
 from collections import Counter, deque
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hapticguide.geometry import compose
+from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.models.vae import encode_frames
 from hapticguide.normalize import MinMaxNormalizer
+from hapticguide.stacked_training import ModelData
 from hapticguide.windows import person_features, robot_features
 
 #: a tick more than this many periods after the previous one is a gap
@@ -90,9 +94,10 @@ class Prediction:
 class Predictor:
     """A trained residual GRU served on a stream of ticks (module docstring)."""
 
-    def __init__(self, kernel: GRUKernel, config: dict, normalizer: MinMaxNormalizer,
+    def __init__(self, net: ResidualGRU, config: dict, normalizer: MinMaxNormalizer,
                  vae=None):
-        self.kernel, self.config, self.norm = kernel, config, normalizer
+        self.net, self.config, self.norm = net.eval(), config, normalizer
+        self.kernel = GRUKernel.from_model(net)
         self.groups: tuple[str, ...] = tuple(config["groups"])
         self.obs, self.pred = int(config["obs_steps"]), int(config["pred_steps"])
         self.tick_hz = float(config["tick_hz"])
@@ -117,7 +122,7 @@ class Predictor:
         model_path, vae_path = _local(model), (_local(vae) if vae is not None else None)
         net, config, norm = load_checkpoint(model_path)
         vae_model = load_vae(vae_path)[0] if vae_path is not None else None
-        return cls(GRUKernel.from_model(net), config, norm, vae_model)
+        return cls(net, config, norm, vae_model)
 
     @property
     def ready(self) -> bool:
@@ -126,7 +131,7 @@ class Predictor:
 
     def push(self, tick: Tick) -> bool:
         """Add the next tick; returns :attr:`ready`. A tick that breaks the stream resets it."""
-        problem = self._problem(tick)
+        problem = self._problem(tick, self._ticks[-1][0] if self._ticks else None)
         if problem is not None:
             self._ticks.clear()
             if problem not in _RESTARTS:
@@ -139,7 +144,7 @@ class Predictor:
         self._ticks.append((tick, latent))
         return self.ready
 
-    def _problem(self, tick: Tick) -> str | None:
+    def _problem(self, tick: Tick, previous: Tick | None) -> str | None:
         values = [tick.robot, tick.human, tick.wheels]
         if "H" in self.groups:
             if tick.haptic is None:
@@ -149,8 +154,8 @@ class Predictor:
             return "missing depth"
         if not all(np.isfinite(v).all() for v in values):
             return "non-finite"
-        if self._ticks:
-            dt = tick.t_ns - self._ticks[-1][0].t_ns
+        if previous is not None:
+            dt = tick.t_ns - previous.t_ns
             if dt <= 0:
                 return "clock jump"
             if dt > GAP_PERIODS * self.tick_ns:
@@ -174,18 +179,144 @@ class Predictor:
         robot_hist = np.stack([t.robot for t in ticks])
         robot = np.concatenate([robot_hist, robot_plan])
         wheels = np.concatenate([np.stack([t.wheels for t in ticks]), wheels_plan])
-        r_feat = robot_features(robot, wheels)[1:]  # ticks 0 .. obs + pred - 1 of the window
-        parts = {"P": person_features(robot_hist[1:], np.stack([t.human for t in ticks[1:]]))}
-        if "H" in self.groups:
-            parts["H"] = np.stack([t.haptic for t in ticks[1:]])
-        if "D" in self.groups:
-            parts["D"] = np.stack([z for _, z in list(self._ticks)[1:]])
-        state = np.concatenate([self.norm.transform(parts[g], g) for g in self.groups], axis=-1)
-        out = self.kernel(self.norm.transform(r_feat, "R"), state, self.pred)
+        r_norm, state, _ = self._inputs(robot, wheels, ticks, [z for _, z in self._ticks])
+        out = self.kernel(r_norm, state, self.pred)
         rel = self.norm.inverse_transform(out[:, :3].astype(np.float64), "P")
         t_last = ticks[-1].t_ns
         return Prediction(t_last, t_last + self.tick_ns * np.arange(1, self.pred + 1),
                           rel, compose(robot_plan, rel))
+
+
+    def _inputs(self, robot: np.ndarray, wheels: np.ndarray, ticks: Sequence[Tick],
+                latents: Sequence[np.ndarray | None]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Normalized model inputs of one window, the way training builds them.
+
+        ``robot``/``wheels``: ``obs + pred + 1`` ticks (a history tick first, then the
+        window); ``ticks``/``latents``: the first ``obs + 1`` of them as observed, or all
+        when the person's future is recorded (adaptation). Returns R ``(obs + pred, 5)``,
+        the observed state ``(obs, n_state)`` and the person's P on every tick of the
+        window that ``ticks`` cover (unnormalized; the target when it is recorded).
+        """
+        r_feat = robot_features(robot, wheels)[1:]  # ticks 0 .. obs + pred - 1 of the window
+        p_all = person_features(robot[1:len(ticks)], np.stack([t.human for t in ticks[1:]]))
+        parts = {"P": p_all[:self.obs]}
+        if "H" in self.groups:
+            parts["H"] = np.stack([t.haptic for t in ticks[1:self.obs + 1]])
+        if "D" in self.groups:
+            parts["D"] = np.stack(latents[1:self.obs + 1])
+        state = np.concatenate([self.norm.transform(parts[g], g) for g in self.groups], axis=-1)
+        return self.norm.transform(r_feat, "R"), state, p_all
+
+    def _runs(self, ticks: Iterable[Tick]) -> tuple[list[list[Tick]], Counter, Counter]:
+        """``ticks`` cut into contiguous runs by the streaming rules (module docstring):
+        a break starts a new run with its tick, a rejected tick ends the run."""
+        runs: list[list[Tick]] = [[]]
+        breaks, rejected = Counter(), Counter()
+        for tick in ticks:
+            problem = self._problem(tick, runs[-1][-1] if runs[-1] else None)
+            if problem is None:
+                runs[-1].append(tick)
+            elif problem in _RESTARTS:
+                breaks[problem] += 1
+                runs.append([tick])
+            else:
+                rejected[problem] += 1
+                runs.append([])
+        return [r for r in runs if r], breaks, rejected
+
+    def adapt(self, ticks: Iterable[Tick], *, layers: str = "head", max_steps: int = 40,
+              eval_every: int = 5, lr: float = 1e-3, batch_size: int = 32,
+              val_fraction: float = 0.25, seed: int = 0) -> Adaptation:
+        """Adapt the model to a new user from their first ticks on the robot.
+
+        ``ticks``: a recording of the user walking with the robot (the person's recorded
+        path is the target). Every window of ``obs + pred + 1`` contiguous ticks is a
+        sample; gaps, clock jumps, NaN and missing modalities cut the stream as in
+        :meth:`push`. The last ``val_fraction`` of the windows (in time) is held back; the
+        weights :func:`hapticguide.adaptation.finetune` keeps are the best on it, the
+        unadapted ones included, so the predictor never gets worse on those ticks. The
+        normalizer is not refitted. Defaults: ``adapt`` section of ``params.yaml``.
+        """
+        from hapticguide.adaptation import finetune
+
+        start = time.perf_counter()
+        samples, breaks, rejected = self.adaptation_windows(ticks)
+        n = len(samples.target)
+        if n < 2:
+            raise ValueError(f"adaptation needs at least 2 windows of {self.obs + self.pred + 1}"
+                             f" contiguous usable ticks; got {n} (breaks {dict(breaks)}, "
+                             f"rejected {dict(rejected)})")
+        starts, stops = samples.t_ns[:, 0], samples.t_ns[:, -1]
+        order = np.argsort(starts, kind="stable")
+        val = order[-max(1, round(val_fraction * n)):]
+        train = order[stops[order] < starts[val].min()]
+        if train.size == 0:
+            raise ValueError(f"adaptation: {n} windows leave none to train on before the "
+                             f"held-back {val.size} (record longer)")
+        fit = finetune(self.net, samples.subset(train), samples.subset(val), layers=layers,
+                       max_steps=max_steps, eval_every=eval_every, lr=lr,
+                       batch_size=batch_size, seed=seed)
+        before, after = fit.val_loss[0][1], min(v for _, v in fit.val_loss)
+        adopted = fit.best_step > 0
+        if adopted:
+            self.net, self.kernel = fit.model, GRUKernel.from_model(fit.model)
+        return Adaptation(adopted, int(train.size), int(val.size), before, after,
+                          fit.best_step, time.perf_counter() - start, dict(breaks),
+                          dict(rejected))
+
+    def adaptation_windows(self, ticks: Iterable[Tick]
+                           ) -> tuple[AdaptationWindows, Counter, Counter]:
+        """Every window of ``obs + pred + 1`` contiguous usable ticks, as model inputs with
+        the recorded path as target (normalized as in training), and the stream's breaks
+        and rejected ticks."""
+        runs, breaks, rejected = self._runs(ticks)
+        n = self.obs + self.pred + 1
+        robot_in, state_in, target, t_ns = [], [], [], []
+        for run in runs:
+            lat = (list(encode_frames(self.vae, np.stack([t.depth for t in run]))
+                        .astype(np.float64)) if self.vae is not None else [None] * len(run))
+            robot = np.stack([t.robot for t in run])
+            wheels = np.stack([t.wheels for t in run])
+            for i in range(len(run) - n + 1):
+                r, s, p = self._inputs(robot[i:i + n], wheels[i:i + n], run[i:i + n],
+                                       lat[i:i + n])
+                robot_in.append(r)
+                state_in.append(s)
+                target.append(self.norm.transform(p[self.obs:], "P"))
+                t_ns.append([t.t_ns for t in run[i + 1:i + n]])
+        width = sum(len(self.norm.features[g]) for g in self.groups)
+        return (AdaptationWindows(
+            np.asarray(robot_in, np.float64).reshape(-1, n - 1, 5),
+            np.asarray(state_in, np.float64).reshape(-1, self.obs, width),
+            np.asarray(target, np.float64).reshape(-1, self.pred, 3),
+            np.asarray(t_ns, np.int64).reshape(-1, n - 1)), breaks, rejected)
+
+
+@dataclass
+class AdaptationWindows(ModelData):
+    """Model inputs of a stream's windows (:meth:`Predictor.adaptation_windows`)."""
+
+    t_ns: np.ndarray  # (n, obs + pred) the ticks of each window
+
+    def subset(self, idx: np.ndarray) -> AdaptationWindows:
+        return AdaptationWindows(self.robot[idx], self.state[idx], self.target[idx],
+                                 self.t_ns[idx])
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """What :meth:`Predictor.adapt` did."""
+
+    adopted: bool  # the adapted weights are in use (else they did not beat the old ones)
+    train_windows: int
+    val_windows: int  # held back: the last windows in time
+    val_loss_before: float  # normalized MSE of P on the held-back windows, unadapted
+    val_loss_after: float  # ... with the weights now in use (<= before)
+    best_step: int
+    seconds: float
+    breaks: dict[str, int]
+    rejected: dict[str, int]
 
 
 def _local(source: Path | str) -> Path:

@@ -1,0 +1,165 @@
+"""Few-shot adaptation: what each method may change, how the sessions are split, the stage."""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from synthetic_sessions import HIDDEN, build_dataset
+
+from hapticguide import adapt_stage, tracking, train
+from hapticguide.adaptation import finetune, loss, reptile
+from hapticguide.config import Params
+from hapticguide.folds import iter_folds, load_folds
+from hapticguide.models.gru import ResidualGRU
+from hapticguide.predictions import read_predictions
+from hapticguide.stacked_training import ModelData
+from hapticguide.windows import load_windows, window_arrays
+
+TICKS = 80  # 57 windows a session: room for a validation quarter
+
+
+def _data(n: int, seed: int, shift: float = 0.0) -> ModelData:
+    rng = np.random.default_rng(seed)
+    robot = rng.normal(0, 0.3, (n, 20, 5)).astype(np.float32)
+    state = rng.normal(0, 0.3, (n, 8, 3)).astype(np.float32)
+    target = (state[:, -1:, :] + shift + rng.normal(0, 0.01, (n, 12, 3))).astype(np.float32)
+    return ModelData(robot, state, target)
+
+
+def _model() -> ResidualGRU:
+    torch.manual_seed(0)
+    return ResidualGRU(5, 3, HIDDEN).eval()
+
+
+@pytest.mark.parametrize("layers, changed", [("head", {"head"}),
+                                             ("last", {"cell2", "head"}),
+                                             ("all", {"cell1", "cell2", "head"})])
+def test_finetune_changes_only_its_layers_and_never_loses_on_validation(layers, changed):
+    model = _model()
+    before = copy.deepcopy(model.state_dict())
+    train_d, val_d = _data(64, 1, shift=0.2), _data(16, 2, shift=0.2)  # a biased new person
+    fit = finetune(model, train_d, val_d, layers=layers, max_steps=30, eval_every=5, lr=0.01,
+                   batch_size=16, seed=3)
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())  # a copy
+    moved = {k.split(".")[0] for k, v in fit.model.state_dict().items()
+             if not torch.equal(v, before[k])}
+    assert moved == changed
+    assert fit.best_step > 0 and [s for s, _ in fit.val_loss] == [0, 5, 10, 15, 20, 25, 30]
+    assert loss(fit.model, val_d) == pytest.approx(min(v for _, v in fit.val_loss))
+    assert loss(fit.model, val_d) < loss(model, val_d)
+    again = finetune(model, train_d, val_d, layers=layers, max_steps=30, eval_every=5,
+                     lr=0.01, batch_size=16, seed=3)
+    assert all(torch.equal(v, again.model.state_dict()[k])
+               for k, v in fit.model.state_dict().items())  # deterministic
+
+
+def test_finetune_keeps_the_start_when_adapting_only_hurts():
+    model = _model()
+    with torch.no_grad():  # a zero head repeats the last state: right for unshifted targets
+        model.head.weight.zero_()
+        model.head.bias.zero_()
+    fit = finetune(model, _data(64, 1, shift=0.5), _data(16, 2), layers="all",
+                   max_steps=20, eval_every=5, lr=0.05, batch_size=16, seed=3)
+    assert fit.best_step == 0
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in fit.model.state_dict().items())
+
+
+def test_reptile_moves_towards_the_tasks():
+    model = _model()
+    tasks = [_data(32, s, shift=0.3) for s in range(3)]
+    meta = reptile(model, tasks, iterations=10, inner_steps=4, meta_lr=0.5, lr=0.01,
+                   batch_size=16, seed=0)
+    probe = _data(32, 9, shift=0.3)
+    assert loss(meta, probe) < loss(model, probe)
+    with pytest.raises(ValueError, match="at least one training task"):
+        reptile(model, [], iterations=1, inner_steps=1, meta_lr=0.5, lr=0.01, batch_size=4,
+                seed=0)
+
+
+def test_too_many_shots_names_the_participant_and_the_key():
+    with pytest.raises(ValueError, match=r"adapt.shots: participant p07 has 3 sessions.*k = 3"):
+        adapt_stage.split_sessions(["p07/a", "p07/b", "p07/c"], [1, 3], "p07")
+    shots, evaluation = adapt_stage.split_sessions(["p/a", "p/b", "p/c", "p/d"], [1, 2], "p")
+    assert shots == {1: ["p/a"], 2: ["p/a", "p/b"]} and evaluation == ["p/c", "p/d"]
+
+
+# --- the stage on synthetic sessions ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def stage(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Seen and unseen R trained on the synthetic sessions, then the adapt stage."""
+    root = tmp_path_factory.mktemp("adapt")
+    params = build_dataset(real_params, root, ticks=TICKS)
+    params = params.model_copy(update={"train": params.train.model_copy(update={"seeds": 2}),
+                                       "adapt": params.adapt.model_copy(update={
+                                           "shots": [1], "max_steps": 10, "out_dir":
+                                           str(root / "adapt"), "report_dir":
+                                           str(root / "reports"), "reptile":
+                                           params.adapt.reptile.model_copy(
+                                               update={"iterations": 3})})})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/m.db")
+        mp.setattr(train, "log_gru_model", lambda model, config, checkpoint: None)
+        for protocol in ("seen", "unseen"):
+            train.run_train_stage(params, protocol, "R", progress=False)
+        out = adapt_stage.run_adapt_stage(params, "R", progress=False)
+        parents = tracking.MlflowClient().search_runs(
+            [tracking.setup()], "tags.role = 'parent' and tags.kind = 'adapt'")
+    return {"params": params, "out": out, "root": root, "parents": parents}
+
+
+def test_adaptation_and_evaluation_sessions_never_overlap(stage):
+    params = stage["params"]
+    wa = window_arrays(load_windows(params.windows.out_dir))
+    for fold in iter_folds(load_folds(params.folds.out), "unseen"):
+        order = adapt_stage.recording_order(wa, fold["test"])
+        shots, evaluation = adapt_stage.split_sessions(order, [1], fold["participant"])
+        tr, va = adapt_stage.adaptation_split(wa, shots[1], params.adapt.val_fraction)
+        assert tr.any() and va.any() and not (tr & va).any()
+        assert wa.t_ns[tr, -1].max() < wa.start_t_ns[va].min()  # no shared tick
+        assert set(wa.session_id[tr | va]) == set(shots[1])
+        for method in ("none", "seen", "finetune_all-k1", "reptile-k1"):
+            p = read_predictions(Path(params.adapt.out_dir) / "R" / "unseen" / f"R-{method}"
+                                 / f"fold-{fold['fold']}-seed-1.parquet")
+            assert set(p.session) == {s.split("/")[1] for s in evaluation}
+
+
+def test_report_rows_and_mlflow(stage):
+    rows = stage["out"]["summary"]["R"]
+    methods = {(r["method"], r["k"]) for r in rows}
+    assert methods == {("none", None), ("seen", None)} | {
+        (m, 1) for m in stage["params"].adapt.methods}
+    windows = {r["windows"] for r in rows}
+    assert len(windows) == 1  # every row scored the same evaluation windows
+    for r in rows:
+        if r["method"] not in ("none", "seen"):
+            assert {"value", "ci95_low", "ci95_high"} <= set(r["gap_closure"])
+            assert r["vs_none"]["verdict"] in ("better", "worse", "no clear difference")
+    reports = Path(stage["params"].adapt.report_dir)
+    assert json.loads((reports / "R.json").read_text()) == stage["out"]["summary"]
+    assert "| fine-tune head | 1 |" in (reports / "R.md").read_text()
+    assert (reports / "R.png").stat().st_size > 10_000
+    parents = stage["parents"]
+    assert sorted(p.data.tags["modality"] for p in parents) == sorted(
+        f"R-{m}-k1" for m in stage["params"].adapt.methods)
+    assert all(p.data.tags["stage"] == "adapt@R" for p in parents)
+
+
+def test_the_stage_is_deterministic(stage, tmp_path):
+    params = stage["params"]
+    again = params.model_copy(update={"adapt": params.adapt.model_copy(update={
+        "out_dir": str(tmp_path / "adapt"), "report_dir": str(tmp_path / "reports")})})
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/m.db")
+        out = adapt_stage.run_adapt_stage(again, "R", track=False, progress=False)
+    assert out["summary"] == stage["out"]["summary"]
+    first = Path(params.adapt.report_dir)
+    assert (tmp_path / "reports" / "R.md").read_text() == (first / "R.md").read_text()
+    shutil.rmtree(tmp_path / "adapt")
