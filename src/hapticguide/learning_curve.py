@@ -43,6 +43,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import yaml
 
@@ -262,7 +263,8 @@ def curve_markdown(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]],
              f"{summary['wall_s_pipelines'] / 60:.0f} min on this machine "
              f"({per_size}).",
              "", "MDE in mm: mean over folds of the seed-mean fold MDE ± its std over folds "
-             "(seed SD in brackets: how much retraining moves it).", "",
+             "(seed SD in brackets: how much retraining moves it). The wall times are those "
+             "of the run that made this page (other jobs may have shared the machine).", "",
              "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for n, d in frame.groupby("sessions_per_participant", sort=True):
         d = d.set_index("method")
@@ -300,32 +302,45 @@ def curve_markdown(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]],
     return "\n".join(lines)
 
 
-def plot_curve(frame: pd.DataFrame, protocol: str, path: Path) -> None:
-    """MDE and FDE against sessions per participant, band ± seed SD."""
+def plot_curve(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]], protocol: str,
+               path: Path) -> None:
+    """Left: each GRU variant's MDE against data size, band ± seed SD (the baseline, far
+    above, is in the table). Right: each variant minus R on the same windows, paired 95 %
+    CI: where the ranking question is decided."""
     from matplotlib.figure import Figure  # no pyplot: no global backend state
 
-    fig = Figure(figsize=(10, 4), layout="constrained")
-    axes = fig.subplots(1, 2)
-    for method in (BASELINE, *VARIANT_LABELS):
+    fig = Figure(figsize=(11, 4), layout="constrained")
+    ax, dax = fig.subplots(1, 2)
+    sizes = sorted(frame["sessions_per_participant"].unique())
+    for method in VARIANT_LABELS:
         d = frame[frame["method"] == method].sort_values("sessions_per_participant")
         if d.empty:
             continue
         x = d["sessions_per_participant"].to_numpy()
-        for ax, key in zip(axes, ("MDE", "FDE"), strict=True):
-            y = d[key].to_numpy() * 1000
-            (line,) = ax.plot(x, y, marker="o", label=PLOT_NAMES.get(method, method),
-                              color=COLORS.get(method), ls="--" if method == BASELINE else "-")
-            sd = d[f"{key}_seed_sd"].fillna(0).to_numpy() * 1000
-            ax.fill_between(x, y - sd, y + sd, color=line.get_color(), alpha=0.25, lw=0)
-    for ax, key in zip(axes, ("MDE", "FDE"), strict=True):
-        ax.set_xscale("log", base=2)
-        ax.set_xticks(sorted(frame["sessions_per_participant"].unique()))
-        ax.get_xaxis().set_major_formatter("{x:.0f}")
-        ax.set_xlabel("sessions per participant")
-        ax.set_ylabel(f"{key} [mm]")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{protocol}: test error against data size (fold mean; band: ± seed SD)")
+        y = d["MDE"].to_numpy() * 1000
+        sd = d["MDE_seed_sd"].fillna(0).to_numpy() * 1000
+        (line,) = ax.plot(x, y, marker="o", label=PLOT_NAMES.get(method, method),
+                          color=COLORS.get(method))
+        ax.fill_between(x, y - sd, y + sd, color=line.get_color(), alpha=0.25, lw=0)
+        key = f"{method}_vs_R"
+        if method != "R" and all(key in ablations[n] for n in sizes):
+            r = [ablations[n][key] for n in sizes]
+            dy = np.array([c["window_dMDE_m"] for c in r]) * 1000
+            lo = np.array([c["ci95_low"] for c in r]) * 1000
+            hi = np.array([c["ci95_high"] for c in r]) * 1000
+            dax.errorbar(sizes, dy, yerr=[dy - lo, hi - dy], marker="o", capsize=3,
+                         color=line.get_color(), label=f"{PLOT_NAMES.get(method, method)} - R")
+    dax.axhline(0, color=COLORS["R"], ls="--", label="R")
+    for a, what in ((ax, "MDE [mm] (band: ± seed SD)"),
+                    (dax, "MDE difference to R [mm] (paired 95 % CI)")):
+        a.set_xscale("log", base=2)
+        a.set_xticks(sizes)
+        a.get_xaxis().set_major_formatter("{x:.0f}")
+        a.set_xlabel("sessions per participant")
+        a.set_ylabel(what)
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle(f"{protocol}: test error of the GRU variants against data size")
     fig.savefig(path, dpi=120)
 
 
@@ -334,5 +349,5 @@ def write_outputs(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]],
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "learning_curve.csv", frame.to_csv(index=False))
     atomic_write_text(out_dir / "learning_curve.md", curve_markdown(frame, ablations, summary))
-    plot_curve(frame, summary["protocol"], out_dir / "learning_curve.png")
+    plot_curve(frame, ablations, summary["protocol"], out_dir / "learning_curve.png")
     atomic_write_json(summary, out_dir / "learning_curve.json")
