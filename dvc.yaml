@@ -250,6 +250,7 @@ stages:
       - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/normalize.py
       - src/hapticguide/paper_ratios.py
+      - src/hapticguide/plots.py
       - src/hapticguide/predictions.py
       - src/hapticguide/report.py
       - src/hapticguide/schema.py

@@ -25,6 +25,7 @@ import numpy as np
 
 from hapticguide.io import atomic_path, atomic_write_text
 from hapticguide.metrics import bootstrap_mean_ci
+from hapticguide.plots import log2_axis, paired_errorbar
 from hapticguide.report import COLORS, FoldEval, compare_methods, evaluate_predictions
 
 N_BOOT = 2000
@@ -194,20 +195,11 @@ def plot_adaptation(summary: Mapping[str, Any], shots: list[int], path: Path) ->
             lo, hi = (np.array([r["MDE_ci95"][j] for r in mine]) * 1000 for j in (0, 1))
             ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=3,
                         label=METHOD_LABELS[method], color=palette.get(method))
-            d = np.array([r["vs_none"]["window_dMDE_m"] for r in mine]) * 1000
-            dlo = np.array([r["vs_none"]["ci95_low"] for r in mine]) * 1000
-            dhi = np.array([r["vs_none"]["ci95_high"] for r in mine]) * 1000
-            dax.errorbar(x, d, yerr=[d - dlo, dhi - d], marker="o", capsize=3,
-                         label=METHOD_LABELS[method], color=palette.get(method))
+            paired_errorbar(dax, x, [r["vs_none"] for r in mine], label=METHOD_LABELS[method],
+                            color=palette.get(method))
         for a, what in ((ax, "MDE [mm], session-bootstrap 95 % CI"),
                         (dax, "MDE - unadapted [mm], paired 95 % CI")):
-            a.set_xscale("log", base=2)
-            a.set_xticks(shots)
-            a.get_xaxis().set_major_formatter("{x:.0f}")
-            a.set_xlabel("adaptation sessions k")
-            a.set_ylabel(what)
-            a.grid(alpha=0.3)
-            a.legend(fontsize=7)
+            log2_axis(a, shots, "adaptation sessions k", what, legend_size=7)
         ax.set_title(f"{v}: evaluation sessions of the held-out participants")
         dax.set_title(f"{v}: gain over not adapting (below 0: better)")
     fig.savefig(path, dpi=120, format="png")

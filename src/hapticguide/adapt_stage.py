@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hapticguide.adaptation import finetune, reptile
+from hapticguide.adaptation import finetune, holdout_split, reptile
 from hapticguide.baselines import evaluation_windows
 from hapticguide.config import Params
 from hapticguide.predictions import (
@@ -91,21 +91,16 @@ def split_sessions(order: Sequence[str], shots: Sequence[int], participant: str
 
 def adaptation_split(wa: WindowArrays, sessions: Sequence[str],
                      val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    """Masks over ``wa`` of the adaptation (train) and validation windows of ``sessions``.
-
-    Per session, the last ``val_fraction`` of its windows (by start time, at least one)
-    validate; the windows that end before the first of them starts train. Windows in
-    between share ticks with the validation windows and are used for neither.
-    """
+    """Masks over ``wa`` of the adaptation (train) and validation windows of ``sessions``:
+    :func:`hapticguide.adaptation.holdout_split` of each session."""
     train = np.zeros(len(wa), bool)
     val = np.zeros(len(wa), bool)
     ids = wa.session_id
     for s in sessions:
         rows = np.flatnonzero(ids == s)
-        rows = rows[np.argsort(wa.start_t_ns[rows], kind="stable")]
-        first_val = rows[-max(1, round(val_fraction * len(rows))):]
-        val[first_val] = True
-        train[rows] = wa.t_ns[rows, -1] < wa.start_t_ns[first_val].min()
+        tr, va = holdout_split(wa.start_t_ns[rows], wa.t_ns[rows, -1], val_fraction)
+        train[rows[tr]] = True
+        val[rows[va]] = True
     return train, val
 
 

@@ -42,6 +42,20 @@ class Finetuned:
     steps: int  # steps taken
 
 
+def holdout_split(start_ns: np.ndarray, end_ns: np.ndarray,
+                  val_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the adaptation (train) and validation windows of one recording.
+
+    The last ``val_fraction`` of the windows by start time (at least one) validate; the
+    windows that end before the first of them starts train. Windows in between share ticks
+    with the validation windows and are used for neither.
+    """
+    order = np.argsort(start_ns, kind="stable")
+    val = order[-max(1, round(val_fraction * len(order))):]
+    train = order[end_ns[order] < start_ns[val].min()]
+    return train, val
+
+
 def _mse(model: ResidualGRU, d: ModelData, idx: np.ndarray | slice) -> torch.Tensor:
     def t(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a[idx], dtype=torch.float32)

@@ -43,7 +43,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pandas as pd
 import yaml
 
@@ -54,6 +53,7 @@ from hapticguide.depth_latents import run_latents_stage, run_vae_stage
 from hapticguide.folds import iter_folds, load_folds
 from hapticguide.ingest.sync import run_sync
 from hapticguide.io import atomic_write_json, atomic_write_text
+from hapticguide.plots import log2_axis, paired_errorbar
 from hapticguide.report import (
     COLORS,
     PLOT_NAMES,
@@ -324,22 +324,13 @@ def plot_curve(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]], protoc
         ax.fill_between(x, y - sd, y + sd, color=line.get_color(), alpha=0.25, lw=0)
         key = f"{method}_vs_R"
         if method != "R" and all(key in ablations[n] for n in sizes):
-            r = [ablations[n][key] for n in sizes]
-            dy = np.array([c["window_dMDE_m"] for c in r]) * 1000
-            lo = np.array([c["ci95_low"] for c in r]) * 1000
-            hi = np.array([c["ci95_high"] for c in r]) * 1000
-            dax.errorbar(sizes, dy, yerr=[dy - lo, hi - dy], marker="o", capsize=3,
-                         color=line.get_color(), label=f"{PLOT_NAMES.get(method, method)} - R")
+            paired_errorbar(dax, sizes, [ablations[n][key] for n in sizes],
+                            color=line.get_color(),
+                            label=f"{PLOT_NAMES.get(method, method)} - R")
     dax.axhline(0, color=COLORS["R"], ls="--", label="R")
     for a, what in ((ax, "MDE [mm] (band: ± seed SD)"),
                     (dax, "MDE difference to R [mm] (paired 95 % CI)")):
-        a.set_xscale("log", base=2)
-        a.set_xticks(sizes)
-        a.get_xaxis().set_major_formatter("{x:.0f}")
-        a.set_xlabel("sessions per participant")
-        a.set_ylabel(what)
-        a.grid(alpha=0.3)
-        a.legend(fontsize=8)
+        log2_axis(a, sizes, "sessions per participant", what)
     fig.suptitle(f"{protocol}: test error of the GRU variants against data size")
     fig.savefig(path, dpi=120)
 

@@ -238,7 +238,7 @@ class Predictor:
         unadapted ones included, so the predictor never gets worse on those ticks. The
         normalizer is not refitted. Defaults: ``adapt`` section of ``params.yaml``.
         """
-        from hapticguide.adaptation import finetune
+        from hapticguide.adaptation import finetune, holdout_split
 
         start = time.perf_counter()
         samples, breaks, rejected = self.adaptation_windows(ticks)
@@ -247,10 +247,7 @@ class Predictor:
             raise ValueError(f"adaptation needs at least 2 windows of {self.obs + self.pred + 1}"
                              f" contiguous usable ticks; got {n} (breaks {dict(breaks)}, "
                              f"rejected {dict(rejected)})")
-        starts, stops = samples.t_ns[:, 0], samples.t_ns[:, -1]
-        order = np.argsort(starts, kind="stable")
-        val = order[-max(1, round(val_fraction * n)):]
-        train = order[stops[order] < starts[val].min()]
+        train, val = holdout_split(samples.t_ns[:, 0], samples.t_ns[:, -1], val_fraction)
         if train.size == 0:
             raise ValueError(f"adaptation: {n} windows leave none to train on before the "
                              f"held-back {val.size} (record longer)")
