@@ -137,6 +137,7 @@ stages:
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoint_file.py
       - src/hapticguide/models/gru.py
+      - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/normalize.py
       - src/hapticguide/predictions.py
@@ -175,6 +176,7 @@ stages:
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoint_file.py
       - src/hapticguide/models/gru.py
+      - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/normalize.py
       - src/hapticguide/predictions.py
@@ -247,6 +249,7 @@ stages:
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoint_file.py
       - src/hapticguide/models/gru.py
+      - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/normalize.py
       - src/hapticguide/paper_ratios.py

@@ -76,6 +76,31 @@ def test_stacked_forward_equals_the_module() -> None:
                                        rtol=1e-5, atol=1e-6)
 
 
+def test_fused_cpu_gate_kernels_equal_the_torch_operators() -> None:
+    """The compiled CPU gate math (approximate tanh/sigmoid) and the PyTorch operators the
+    CUDA path runs agree, forward and backward, on saturated and ordinary gates."""
+    g = torch.Generator().manual_seed(0)
+    m, hid, steps, b = 3, 8, 4, 5
+    gi, gh = (4 * torch.randn(m, 3 * hid, b, generator=g) for _ in range(2))
+    bi, bh = (torch.randn(m, 3 * hid, generator=g) for _ in range(2))
+    h, dh = (torch.randn(m, hid, b, generator=g) for _ in range(2))
+    outs = []
+    for cell in (stacked_gru._cell, stacked_gru._cell_torch):
+        out, n, ghn = (torch.empty(m, hid, b) for _ in range(3))
+        rz = torch.empty(m, 2 * hid, b)
+        cell(gi, bi, gh, bh, h, out, rz, n, ghn)
+        dgi, dgh = torch.zeros(m, 3 * hid, steps, b), torch.zeros(m, 3 * hid, steps, b)
+        if cell is stacked_gru._cell:
+            carry = stacked_gru._cell_backward(dh, h, rz, n, ghn, dgi, dgh, 2)
+        else:
+            carry = torch.empty_like(dh)
+            stacked_gru._cell_backward_torch(dh, h, rz, n, ghn, dgi[:, :, 2], dgh[:, :, 2],
+                                             carry)
+        outs.append((out, rz, n, ghn, dgi, dgh, carry))
+    for fused, ops in zip(*outs, strict=True):
+        torch.testing.assert_close(fused, ops, rtol=1e-5, atol=1e-6)
+
+
 def settings(**kw) -> st.Settings:
     base = {"hidden": 16, "lr": 3e-3, "batch_size": 32, "grad_clip": 0.5, "max_epochs": 14,
             "patience": 4, "lr_factor": 0.5, "lr_patience": 1}

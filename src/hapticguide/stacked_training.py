@@ -149,6 +149,8 @@ class Stack:
         self.slots = list(range(len(jobs)))  # job index of each row of the stack
         self.train = _Pool([j.train for j in jobs], dev)
         self.val = _Pool([j.val for j in jobs], dev)
+        self.ws = stacked_gru.Workspace()  # training steps
+        self.ws_val = stacked_gru.Workspace()
 
     def keep(self, rows: list[int]) -> None:
         """Shrink the stack to ``rows`` (models that stopped leave it)."""
@@ -164,7 +166,7 @@ class Stack:
 
     def step(self, batch: tuple[torch.Tensor, ...], active: torch.Tensor) -> torch.Tensor:
         """One Adam step per active model, each with its own clip; returns the losses."""
-        loss, grads = stacked_gru.loss_and_grads(self.w, *batch)
+        loss, grads = stacked_gru.loss_and_grads(self.w, *batch, ws=self.ws)
         sq = sum(g.reshape(g.shape[0], -1).pow(2).sum(dim=1) for g in grads.values())
         coef = (self.s.grad_clip / (sq.sqrt() + CLIP_EPS)).clamp(max=1.0)
         b1, b2 = BETAS
@@ -190,7 +192,8 @@ class Stack:
         for lo in range(0, longest, chunk):
             rows = [np.arange(lo, min(lo + chunk, n)) for n in self.val.sizes]
             robot, state, target, mask = self.val.batch(rows, chunk)
-            out, _ = stacked_gru.forward(self.w, robot, state, target.shape[0])
+            out, _ = stacked_gru.forward(self.w, robot, state, target.shape[0], self.ws_val,
+                                         keep_tape=False)
             err = (out[:, :, :3] - target) * mask[:, None, :]
             total += (err * err).sum(dim=(0, 2, 3)).double()
         n = torch.tensor(self.val.sizes, dtype=torch.float64, device=self.dev)

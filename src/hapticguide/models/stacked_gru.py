@@ -3,21 +3,25 @@
 The math is exactly :class:`hapticguide.models.gru.ResidualGRU`'s (two ``nn.GRUCell``, a
 linear head, the residual, the decoder feeding back its own output), for ``M`` independent
 sets of weights at once: every weight tensor carries a leading model axis and every
-product is a batched matmul (``torch.baddbmm``), so one call does the work of ``M`` small
-models with the per-call overhead of one.
+product is a batched matmul, so one call does the work of ``M`` small models with the
+per-call overhead of one.
 
 Why a hand-written backward instead of autograd: per step autograd records about thirty
 small nodes and saves their inputs; here the forward keeps only what the gradient needs
 (gates, candidate, hidden states), the backward walks the 19 steps once, and the weight
-gradients are not accumulated step by step but computed at the end, one batched product
-over all (step, model) pairs per weight. :func:`loss_and_grads` is tested equal to
-autograd on ``ResidualGRU`` model by model (``tests/test_stacked_training.py``).
+gradients are not accumulated step by step but computed at the end, one matmul per model
+and weight over every (step, window) pair. On the CPU the gate math of a cell step is one
+compiled loop (:mod:`hapticguide.models.gru_gates`); on CUDA it is PyTorch operators.
+:func:`loss_and_grads` is tested equal to autograd on ``ResidualGRU`` model by model
+(``tests/test_stacked_training.py``).
 
 Layout: weights are a dict keyed like ``ResidualGRU.state_dict()`` (``cell1.weight_ih`` of
 shape ``(M, 3H, n_robot + n_state)``, ...). Activations are time-major and feature-major,
-``(steps, M, features, B)``: a step's slice is one contiguous block and every gate (r, z,
-n: a range of feature rows) is contiguous within each model, so the elementwise gate math
-runs on long contiguous runs (on strided slices it measured 2-6x slower). Inputs:
+``(steps, M, features, B)``: a step's slice is one contiguous block, which the gate kernels
+stream through (on a model-major layout, where a step is a strided slice, they measured
+2.5x slower). For the weight gradients the sequences are transposed once to
+``(M, features, steps * B)``, so each is one product of inner size ``steps * B`` per model
+(as ``steps`` products of inner size ``B`` it measured 2-3x slower). Inputs:
 ``robot (obs + pred, M, n_robot, B)``, ``state (obs, M, n_state, B)``.
 """
 
@@ -27,6 +31,8 @@ from dataclasses import dataclass
 
 import torch
 
+from hapticguide.models import gru_gates
+
 #: Parameter names, in ``ResidualGRU.state_dict()`` order.
 NAMES = ("cell1.weight_ih", "cell1.weight_hh", "cell1.bias_ih", "cell1.bias_hh",
          "cell2.weight_ih", "cell2.weight_hh", "cell2.bias_ih", "cell2.bias_hh",
@@ -35,34 +41,77 @@ NAMES = ("cell1.weight_ih", "cell1.weight_hh", "cell1.bias_ih", "cell1.bias_hh",
 Weights = dict[str, torch.Tensor]
 
 
-def _cell(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor, out: torch.Tensor,
-          rz: torch.Tensor, n: torch.Tensor) -> None:
-    """One GRU cell (PyTorch's gate order r, z, n) on ``(M, features, B)`` blocks; writes
-    ``h'`` to ``out``, and the gates the backward needs to ``rz`` and ``n``."""
+def _cell(gi: torch.Tensor, bi: torch.Tensor, gh: torch.Tensor, bh: torch.Tensor,
+          h: torch.Tensor, out: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
+          ghn: torch.Tensor) -> None:
+    """One cell step on ``(M, features, B)`` blocks: writes ``h'`` to ``out`` and the tape
+    (the arguments of :func:`hapticguide.models.gru_gates.cell_forward`, which runs it on
+    the CPU)."""
+    if h.device.type == "cpu":
+        gru_gates.cell_forward(*(a.numpy() for a in (gi, bi, gh, bh, h, out, rz, n, ghn)))
+    else:
+        _cell_torch(gi, bi, gh, bh, h, out, rz, n, ghn)
+
+
+def _cell_torch(gi: torch.Tensor, bi: torch.Tensor, gh: torch.Tensor, bh: torch.Tensor,
+                h: torch.Tensor, out: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
+                ghn: torch.Tensor) -> None:
+    """:func:`_cell` as PyTorch operators (CUDA)."""
     hid = h.shape[1]
+    gi = gi + bi.unsqueeze(-1)
+    torch.add(gh[:, 2 * hid:], bh[:, 2 * hid:].unsqueeze(-1), out=ghn)
     torch.add(gi[:, : 2 * hid], gh[:, : 2 * hid], out=rz)
-    rz.sigmoid_()
-    torch.addcmul(gi[:, 2 * hid:], rz[:, :hid], gh[:, 2 * hid:], out=n)
+    rz.add_(bh[:, : 2 * hid].unsqueeze(-1)).sigmoid_()
+    torch.addcmul(gi[:, 2 * hid:], rz[:, :hid], ghn, out=n)
     n.tanh_()
     torch.lerp(n, h, rz[:, hid:], out=out)  # (1 - z) n + z h
 
 
-def _cell_backward(dh: torch.Tensor, h_prev: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
-                   ghn: torch.Tensor, dgi: torch.Tensor, dgh: torch.Tensor) -> torch.Tensor:
-    """Gradients of one cell step: fills ``dgi``/``dgh`` (pre-activation gradients of the
-    input and hidden projections) and returns ``dh * z``, the direct path to ``h_prev``."""
-    hid = h_prev.shape[1]
+def _cell_backward(dh: torch.Tensor, h: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
+                   ghn: torch.Tensor, dgi: torch.Tensor, dgh: torch.Tensor,
+                   t: int) -> torch.Tensor:
+    """Gradients of cell step ``t``: fills ``dgi[:, :, t]``/``dgh[:, :, t]`` (model-major
+    ``(M, 3H, T, B)``) and returns ``dh * z``
+    (:func:`hapticguide.models.gru_gates.cell_backward`)."""
+    carry = torch.empty_like(dh)
+    if dh.device.type == "cpu":
+        gru_gates.cell_backward(dh.numpy(), h.numpy(), rz.numpy(), n.numpy(), ghn.numpy(),
+                                dgi.numpy(), dgh.numpy(), t, carry.numpy())
+    else:
+        _cell_backward_torch(dh, h, rz, n, ghn, dgi[:, :, t], dgh[:, :, t], carry)
+    return carry
+
+
+def _cell_backward_torch(dh: torch.Tensor, h: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
+                         ghn: torch.Tensor, dgi: torch.Tensor, dgh: torch.Tensor,
+                         carry: torch.Tensor) -> None:
+    """:func:`_cell_backward` of one step's ``(M, 3H, B)`` blocks as PyTorch operators."""
+    hid = h.shape[1]
     r, z = rz[:, :hid], rz[:, hid:]
-    dn = torch.addcmul(dh, dh, z, value=-1.0)  # dh (1 - z)
-    torch.mul(dh, h_prev - n, out=dgi[:, hid: 2 * hid])  # dz
-    dnp = dgi[:, 2 * hid:]
-    torch.addcmul(dn, dn * n, n, value=-1.0, out=dnp)  # dn (1 - n^2)
+    dnp = dh * (1 - z) * (1 - n * n)  # through tanh
+    torch.mul(dh * (h - n), z * (1 - z), out=dgi[:, hid: 2 * hid])  # dz
+    dgi[:, 2 * hid:] = dnp
+    torch.mul(dnp * ghn, r * (1 - r), out=dgi[:, :hid])  # dr
+    dgh[:, : 2 * hid] = dgi[:, : 2 * hid]
     torch.mul(dnp, r, out=dgh[:, 2 * hid:])
-    torch.mul(dnp, ghn, out=dgi[:, :hid])  # dr
-    drz = dgi[:, : 2 * hid]
-    drz.mul_(torch.addcmul(rz, rz, rz, value=-1.0))  # sigmoid' = s (1 - s)
-    dgh[:, : 2 * hid].copy_(drz)
-    return dh * z
+    torch.mul(dh, z, out=carry)
+
+
+class Workspace:
+    """Buffers kept from one call to the next: a training step's sequences are tens of MB,
+    and fresh allocations of that size come from the OS, page-faulted on first touch,
+    which measured a third of a step. What :func:`forward` and :func:`backward` return
+    lives in these buffers until the next call with the same workspace."""
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        """An uninitialised ``shape`` buffer of ``like``'s dtype and device."""
+        t = self._buffers.get(name)
+        if t is None or t.shape != shape or t.dtype != like.dtype or t.device != like.device:
+            t = self._buffers[name] = torch.empty(shape, dtype=like.dtype, device=like.device)
+        return t
 
 
 @dataclass
@@ -74,76 +123,84 @@ class Tape:
     h2: torch.Tensor
     rz1: torch.Tensor  # (T, M, 2H, B): reset and update gates
     n1: torch.Tensor  # (T, M, H, B): candidate
-    gh1: torch.Tensor  # (T, M, 3H, B): hidden projection (its candidate part is needed)
+    ghn1: torch.Tensor  # (T, M, H, B): the candidate's hidden term W_hn h + b_hn
     rz2: torch.Tensor
     n2: torch.Tensor
-    gh2: torch.Tensor
+    ghn2: torch.Tensor
     obs: int
 
 
-def _bias(w: torch.Tensor, b: int) -> torch.Tensor:
-    """``(M, out)`` -> contiguous ``(M, out, B)``: ``baddbmm`` copies its first operand,
-    which is fast from a contiguous block and slow from a broadcast view."""
-    return w.unsqueeze(-1).expand(-1, -1, b).contiguous()
-
-
-def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor,
-            pred: int) -> tuple[torch.Tensor, Tape]:
+def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
+            ws: Workspace | None = None, keep_tape: bool = True) -> tuple[torch.Tensor, Tape]:
     """Predicted states ``(pred, M, n_state, B)`` of ticks ``obs .. obs + pred - 1``.
 
     Same semantics as :meth:`ResidualGRU.forward` for each model. Inputs:
     ``robot (steps, M, n_robot, B)`` with at least ``obs + pred - 1`` ticks (the last tick
-    of a window is never an input) and ``state (obs, M, n_state, B)``.
+    of a window is never an input) and ``state (obs, M, n_state, B)``. Without
+    ``keep_tape`` (evaluation) the gates and hidden states of a step overwrite the
+    previous step's, and the returned tape cannot be differentiated.
     """
+    if state.device.type == "cpu":
+        gru_gates.use_torch_threads()
     obs, m, n_state, b = state.shape
     n_robot = robot.shape[2]
     hid = w["cell1.weight_hh"].shape[-1]
     steps = obs + pred - 1
-    opts = {"device": state.device, "dtype": state.dtype}
     w1i = w["cell1.weight_ih"]
     w1i_s = w1i[:, :, n_robot:].contiguous()  # (M, 3H, n_state): the state columns
-    x = torch.empty(steps, m, n_robot + n_state, b, **opts)
+    ws = ws or Workspace()
+    x = ws.get("x", (steps, m, n_robot + n_state, b), state)
     x[:, :, :n_robot] = robot[:steps]
     x[:obs, :, n_robot:] = state
     # input projections of every step's robot data and every observed state, at once
-    gi1 = torch.matmul(w1i[:, :, :n_robot], x[:, :, :n_robot])
-    gi1 += w["cell1.bias_ih"].unsqueeze(-1)
+    gi1 = torch.matmul(w1i[:, :, :n_robot], x[:, :, :n_robot],
+                       out=ws.get("gi1", (steps, m, 3 * hid, b), state))
     gi1[:obs] += torch.matmul(w1i_s, state)
-    b1h, b2i, b2h, bo = (_bias(w[k], b) for k in ("cell1.bias_hh", "cell2.bias_ih",
-                                                  "cell2.bias_hh", "head.bias"))
-    h1 = torch.zeros(steps + 1, m, hid, b, **opts)
-    h2 = torch.zeros_like(h1)
-    tape = {k: torch.empty(steps, m, width * hid, b, **opts)
-            for k, width in (("rz1", 2), ("n1", 1), ("gh1", 3), ("rz2", 2), ("n2", 1),
-                             ("gh2", 3))}
-    out = torch.empty(pred, m, n_state, b, **opts)
+    b1i, b1h, b2i, b2h = (w[k] for k in ("cell1.bias_ih", "cell1.bias_hh", "cell2.bias_ih",
+                                         "cell2.bias_hh"))
+    bo = w["head.bias"].unsqueeze(-1).expand(-1, -1, b).contiguous()
+    kept = steps if keep_tape else 1  # without the tape: one step's gates, two h rows
+    h1, h2 = (ws.get(k, (steps + 1 if keep_tape else 2, m, hid, b), state) for k in ("h1", "h2"))
+    h1[0], h2[0] = 0.0, 0.0
+    tape = {k: ws.get(k, (kept, m, width * hid, b), state)
+            for k, width in (("rz1", 2), ("n1", 1), ("ghn1", 1), ("rz2", 2), ("n2", 1),
+                             ("ghn2", 1))}
+    gi2, gh = ws.get("gi2", (m, 3 * hid, b), state), ws.get("gh", (m, 3 * hid, b), state)
+    out = ws.get("out", (pred, m, n_state, b), state)
     for t in range(steps):
-        if t >= obs:
+        if t >= obs:  # the state input is the previous step's prediction
             gi1[t].baddbmm_(w1i_s, x[t, :, n_robot:])
-        gh = torch.baddbmm(b1h, w["cell1.weight_hh"], h1[t], out=tape["gh1"][t])
-        _cell(gi1[t], gh, h1[t], h1[t + 1], tape["rz1"][t], tape["n1"][t])
-        gi = torch.baddbmm(b2i, w["cell2.weight_ih"], h1[t + 1])
-        gh = torch.baddbmm(b2h, w["cell2.weight_hh"], h2[t], out=tape["gh2"][t])
-        _cell(gi, gh, h2[t], h2[t + 1], tape["rz2"][t], tape["n2"][t])
+        g, h, h_next = (t, t, t + 1) if keep_tape else (0, t % 2, (t + 1) % 2)
+        torch.bmm(w["cell1.weight_hh"], h1[h], out=gh)
+        _cell(gi1[t], b1i, gh, b1h, h1[h], h1[h_next], tape["rz1"][g], tape["n1"][g],
+              tape["ghn1"][g])
+        torch.bmm(w["cell2.weight_ih"], h1[h_next], out=gi2)
+        torch.bmm(w["cell2.weight_hh"], h2[h], out=gh)
+        _cell(gi2, b2i, gh, b2h, h2[h], h2[h_next], tape["rz2"][g], tape["n2"][g],
+              tape["ghn2"][g])
         if t >= obs - 1:  # earlier outputs are never used: observed data replace them
             y = out[t - obs + 1]
-            torch.baddbmm(bo, w["head.weight"], h2[t + 1], out=y)
+            torch.baddbmm(bo, w["head.weight"], h2[h_next], out=y)
             y += x[t, :, n_robot:]
             if t + 1 < steps:
                 x[t + 1, :, n_robot:] = y
     return out, Tape(x, h1, h2, obs=obs, **tape)
 
 
-def backward(w: Weights, tape: Tape, dout: torch.Tensor) -> Weights:
+def backward(w: Weights, tape: Tape, dout: torch.Tensor,
+             ws: Workspace | None = None) -> Weights:
     """Gradients of every weight given ``dout = dL/d(output)``, ``(pred, M, n_state, B)``."""
     steps, m, n_in, b = tape.x.shape
     obs, pred, n_state = tape.obs, dout.shape[0], dout.shape[2]
     n_robot = n_in - n_state
     hid = tape.h1.shape[2]
+    if tape.h1.shape[0] != steps + 1:
+        raise ValueError("backward needs a tape kept by forward(..., keep_tape=True)")
     opts = {"device": dout.device, "dtype": dout.dtype}
-    dgi1 = torch.empty(steps, m, 3 * hid, b, **opts)
-    dgh1, dgi2, dgh2 = (torch.empty_like(dgi1) for _ in range(3))
-    dys = torch.empty(pred, m, n_state, b, **opts)  # total gradient of each output
+    ws = ws or Workspace()
+    dgi1, dgh1, dgi2, dgh2 = (ws.get(k, (m, 3 * hid, steps, b), dout)  # model-major
+                              for k in ("dgi1", "dgh1", "dgi2", "dgh2"))
+    dys = ws.get("dys", (pred, m, n_state, b), dout)  # total gradient of each output
     dh1 = torch.zeros(m, hid, b, **opts)
     dh2 = torch.zeros_like(dh1)
     dy = torch.zeros(m, n_state, b, **opts)
@@ -155,35 +212,36 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor) -> Weights:
         if t >= obs - 1:
             dy = torch.add(dy, dout[t - obs + 1], out=dys[t - obs + 1])
             dh2 = torch.baddbmm(dh2, wt["head.weight"], dy)
-        carry = _cell_backward(dh2, tape.h2[t], tape.rz2[t], tape.n2[t],
-                               tape.gh2[t][:, 2 * hid:], dgi2[t], dgh2[t])
-        dh2 = torch.baddbmm(carry, wt["cell2.weight_hh"], dgh2[t])
-        dh1 = torch.baddbmm(dh1, wt["cell2.weight_ih"], dgi2[t])
-        carry = _cell_backward(dh1, tape.h1[t], tape.rz1[t], tape.n1[t],
-                               tape.gh1[t][:, 2 * hid:], dgi1[t], dgh1[t])
-        dh1 = torch.baddbmm(carry, wt["cell1.weight_hh"], dgh1[t])
+        carry = _cell_backward(dh2, tape.h2[t], tape.rz2[t], tape.n2[t], tape.ghn2[t],
+                               dgi2, dgh2, t)
+        dh2 = torch.baddbmm(carry, wt["cell2.weight_hh"], dgh2[:, :, t])
+        dh1 = torch.baddbmm(dh1, wt["cell2.weight_ih"], dgi2[:, :, t])
+        carry = _cell_backward(dh1, tape.h1[t], tape.rz1[t], tape.n1[t], tape.ghn1[t],
+                               dgi1, dgh1, t)
+        dh1 = torch.baddbmm(carry, wt["cell1.weight_hh"], dgh1[:, :, t])
         if t >= obs:  # s_t was y_{t-1}: through the residual and through cell 1's input
-            dy = torch.baddbmm(dy, w1i_st, dgi1[t])
+            dy = torch.baddbmm(dy, w1i_st, dgi1[:, :, t])
 
-    def wgrad(dg: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """sum over steps of dg_t x_t^T, per model: one batched product over (t, model)."""
-        return torch.matmul(dg, x.transpose(-1, -2)).sum(dim=0)
+    def model_major(name: str, a: torch.Tensor) -> torch.Tensor:
+        """``(T, M, F, B)`` -> ``(M, F, T * B)``: every step and window of a model and
+        feature in one run, the layout of the weight-gradient products."""
+        t, _, f, _ = a.shape
+        out = ws.get(name, (m, f, t, b), a)
+        out.copy_(a.permute(1, 2, 0, 3))
+        return out.view(m, f, t * b)
 
-    def bgrad(dg: torch.Tensor) -> torch.Tensor:
-        return dg.sum(dim=0).sum(dim=-1)  # leading dim first: contiguous reductions
-
-    return {
-        "cell1.weight_ih": wgrad(dgi1, tape.x),
-        "cell1.weight_hh": wgrad(dgh1, tape.h1[:steps]),
-        "cell1.bias_ih": bgrad(dgi1),
-        "cell1.bias_hh": bgrad(dgh1),
-        "cell2.weight_ih": wgrad(dgi2, tape.h1[1:]),
-        "cell2.weight_hh": wgrad(dgh2, tape.h2[:steps]),
-        "cell2.bias_ih": bgrad(dgi2),
-        "cell2.bias_hh": bgrad(dgh2),
-        "head.weight": wgrad(dys, tape.h2[obs:]),
-        "head.bias": bgrad(dys),
-    }
+    h1, h2 = model_major("h1_t", tape.h1), model_major("h2_t", tape.h2)  # (M, H, (T+1) B)
+    grads: Weights = {}
+    for layer, dgi, dgh, inputs, hidden in ((1, dgi1, dgh1, model_major("x_t", tape.x), h1),
+                                            (2, dgi2, dgh2, h1[:, :, b:], h2)):
+        for part, dg, a in (("ih", dgi, inputs), ("hh", dgh, hidden[:, :, : steps * b])):
+            dg = dg.view(m, 3 * hid, steps * b)
+            grads[f"cell{layer}.weight_{part}"] = torch.bmm(dg, a.transpose(1, 2))
+            grads[f"cell{layer}.bias_{part}"] = dg.sum(dim=-1)
+    dys = model_major("dys_t", dys)
+    grads["head.weight"] = torch.bmm(dys, h2[:, :, obs * b:].transpose(1, 2))
+    grads["head.bias"] = dys.sum(dim=-1)
+    return {k: grads[k] for k in NAMES}
 
 
 def mse_grad(out: torch.Tensor, target: torch.Tensor,
@@ -203,8 +261,10 @@ def mse_grad(out: torch.Tensor, target: torch.Tensor,
 
 
 def loss_and_grads(w: Weights, robot: torch.Tensor, state: torch.Tensor, target: torch.Tensor,
-                   mask: torch.Tensor) -> tuple[torch.Tensor, Weights]:
+                   mask: torch.Tensor, ws: Workspace | None = None
+                   ) -> tuple[torch.Tensor, Weights]:
     """Per-model training loss ``(M,)`` and the gradient of each model's own loss."""
-    out, tape = forward(w, robot, state, target.shape[0])
+    ws = ws or Workspace()
+    out, tape = forward(w, robot, state, target.shape[0], ws)
     loss, dout = mse_grad(out, target, mask)
-    return loss, backward(w, tape, dout)
+    return loss, backward(w, tape, dout, ws)
