@@ -6,17 +6,18 @@ stages:
     deps:
       - stages/simulate.py
       - src/hapticguide/__init__.py
-      - src/hapticguide/baselines.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/ros2msgs.py
+      - src/hapticguide/data/windows.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
-      - src/hapticguide/metrics.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/ros2msgs.py
       - src/hapticguide/sim
-      - src/hapticguide/windows.py
     params:
       - sim
       - ingest.tick_hz
@@ -34,15 +35,19 @@ stages:
       - src/hapticguide/__init__.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/ingest/__init__.py
+      - src/hapticguide/data/ingest/cdr.py
+      - src/hapticguide/data/ingest/depth.py
+      - src/hapticguide/data/ingest/mcap_scan.py
+      - src/hapticguide/data/ingest/resample.py
+      - src/hapticguide/data/ingest/streams.py
+      - src/hapticguide/data/ingest/sync.py
+      - src/hapticguide/data/schema.py
       - src/hapticguide/geometry.py
-      - src/hapticguide/ingest/__init__.py
-      - src/hapticguide/ingest/cdr.py
-      - src/hapticguide/ingest/depth.py
-      - src/hapticguide/ingest/mcap_scan.py
-      - src/hapticguide/ingest/resample.py
-      - src/hapticguide/ingest/streams.py
-      - src/hapticguide/ingest/sync.py
-      - src/hapticguide/schema.py
+      - src/hapticguide/io.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/sync.py
       - ${ingest.raw_dir}
     params:
       - ingest
@@ -58,11 +63,15 @@ stages:
       - src/hapticguide/__init__.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/normalize.py
+      - src/hapticguide/data/windows.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/windows.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/windows.py
       - ${windows.synced_dir}
     params:
       - windows
@@ -80,14 +89,20 @@ stages:
       - src/hapticguide/__init__.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/depth_latents.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/normalize.py
+      - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/checkpoints.py
+      - src/hapticguide/models/gru.py
       - src/hapticguide/models/vae.py
-      - src/hapticguide/stage_identity.py
-      - src/hapticguide/tracking.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/depth_latents.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
       - ${windows.synced_dir}
       - ${folds.out}
     params:
@@ -103,14 +118,20 @@ stages:
       - src/hapticguide/__init__.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/depth_latents.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/normalize.py
+      - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/checkpoints.py
+      - src/hapticguide/models/gru.py
       - src/hapticguide/models/vae.py
-      - src/hapticguide/stage_identity.py
-      - src/hapticguide/tracking.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/depth_latents.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
       - ${windows.synced_dir}
       - ${folds.out}
       - ${vae.models_dir}/${item.protocol}
@@ -126,27 +147,32 @@ stages:
     deps:
       - stages/train.py
       - src/hapticguide/__init__.py
-      - src/hapticguide/baselines.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/normalize.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
+      - src/hapticguide/data/windows.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/geometry.py
-      - src/hapticguide/gru_pyfunc.py
       - src/hapticguide/io.py
-      - src/hapticguide/metrics.py
       - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/schema.py
-      - src/hapticguide/stacked_training.py
-      - src/hapticguide/stage_identity.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/train.py
-      - src/hapticguide/windows.py
+      - src/hapticguide/models/stacked_training.py
+      - src/hapticguide/models/vae.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/gru_pyfunc.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/pipeline/train.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
@@ -164,29 +190,34 @@ stages:
     deps:
       - stages/ridge.py
       - src/hapticguide/__init__.py
-      - src/hapticguide/baseline_stage.py
-      - src/hapticguide/baselines.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/normalize.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
+      - src/hapticguide/data/windows.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/geometry.py
-      - src/hapticguide/gru_pyfunc.py
       - src/hapticguide/io.py
-      - src/hapticguide/metrics.py
       - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/ridge.py
-      - src/hapticguide/schema.py
-      - src/hapticguide/stacked_training.py
-      - src/hapticguide/stage_identity.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/train.py
-      - src/hapticguide/windows.py
+      - src/hapticguide/models/stacked_training.py
+      - src/hapticguide/models/vae.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/baselines.py
+      - src/hapticguide/pipeline/gru_pyfunc.py
+      - src/hapticguide/pipeline/ridge.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/pipeline/train.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
@@ -206,20 +237,23 @@ stages:
     deps:
       - stages/baselines.py
       - src/hapticguide/__init__.py
-      - src/hapticguide/baseline_stage.py
-      - src/hapticguide/baselines.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
+      - src/hapticguide/data/windows.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
-      - src/hapticguide/metrics.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/schema.py
-      - src/hapticguide/stage_identity.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/windows.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/baselines.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
       - ${windows.out_dir}
       - ${folds.out}
     params:
@@ -235,36 +269,37 @@ stages:
     deps:
       - stages/adapt.py
       - src/hapticguide/__init__.py
-      - src/hapticguide/adapt_report.py
-      - src/hapticguide/adapt_stage.py
-      - src/hapticguide/adaptation.py
-      - src/hapticguide/baselines.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/normalize.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
+      - src/hapticguide/data/windows.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/adapt_report.py
+      - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/evaluation/plots.py
+      - src/hapticguide/evaluation/report.py
       - src/hapticguide/geometry.py
-      - src/hapticguide/gru_pyfunc.py
       - src/hapticguide/io.py
-      - src/hapticguide/metrics.py
       - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/checkpoint_file.py
+      - src/hapticguide/models/adaptation.py
+      - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/paper_ratios.py
-      - src/hapticguide/plots.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/report.py
-      - src/hapticguide/schema.py
-      - src/hapticguide/sim/__init__.py
-      - src/hapticguide/sim/calibration.py
-      - src/hapticguide/stacked_training.py
-      - src/hapticguide/stage_identity.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/train.py
-      - src/hapticguide/unseen_participants.py
-      - src/hapticguide/windows.py
+      - src/hapticguide/models/stacked_training.py
+      - src/hapticguide/models/vae.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/adapt.py
+      - src/hapticguide/pipeline/gru_pyfunc.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/pipeline/train.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
@@ -289,24 +324,27 @@ stages:
     deps:
       - stages/report.py
       - src/hapticguide/__init__.py
-      - src/hapticguide/baselines.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
-      - src/hapticguide/folds.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
+      - src/hapticguide/data/windows.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/evaluation/paper_ratios.py
+      - src/hapticguide/evaluation/report.py
+      - src/hapticguide/evaluation/unseen_participants.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
-      - src/hapticguide/metrics.py
-      - src/hapticguide/normalize.py
-      - src/hapticguide/paper_ratios.py
-      - src/hapticguide/predictions.py
-      - src/hapticguide/report.py
-      - src/hapticguide/schema.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/report.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
       - src/hapticguide/sim/__init__.py
       - src/hapticguide/sim/calibration.py
-      - src/hapticguide/stage_identity.py
-      - src/hapticguide/tracking.py
-      - src/hapticguide/unseen_participants.py
-      - src/hapticguide/windows.py
       - ${train.predictions_dir}
       - ${windows.out_dir}
       - ${calibration.report_json}

@@ -21,13 +21,13 @@ import pyarrow.parquet as pq
 import torch
 from results_file import write_results
 
-from hapticguide.adapt_stage import recording_order
 from hapticguide.config import load_params
-from hapticguide.folds import iter_folds, load_folds
-from hapticguide.predictor import Predictor
-from hapticguide.replay import ticks_of
-from hapticguide.train import checkpoint_path
-from hapticguide.windows import load_windows, window_arrays
+from hapticguide.data.folds import iter_folds, load_folds
+from hapticguide.data.windows import load_windows, window_arrays
+from hapticguide.pipeline.adapt import recording_order
+from hapticguide.pipeline.train import checkpoint_path
+from hapticguide.serving.predictor import Predictor
+from hapticguide.serving.replay import ticks_of
 
 TARGET_S = 2.0
 

@@ -24,7 +24,7 @@ import numpy as np
 from results_file import write_results
 
 from hapticguide.config import load_params
-from hapticguide.depth_latents import fit_vae, torch_settings
+from hapticguide.pipeline.depth_latents import fit_vae, torch_settings
 from hapticguide.sim.depth import BodyState, DepthCamera
 from hapticguide.sim.intent import PersonNoise
 from hapticguide.sim.participants import draw_participant, seed_sequence

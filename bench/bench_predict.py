@@ -25,9 +25,10 @@ import torch
 from results_file import write_results
 
 from hapticguide.config import load_params
-from hapticguide.predictor import Predictor, RobotPlan, Tick
-from hapticguide.replay import ticks_of
-from hapticguide.train import DISPLAY
+from hapticguide.data.features import DISPLAY
+from hapticguide.serving.predictor import Predictor, RobotPlan
+from hapticguide.serving.replay import ticks_of
+from hapticguide.serving.ticks import Tick
 
 
 def session_ticks(synced_dir: Path, n: int) -> tuple[list[Tick], str]:

@@ -31,7 +31,8 @@ from mcap.reader import make_reader
 from results_file import write_results
 
 from hapticguide.config import Params, load_params
-from hapticguide.ingest.sync import run_sync, sync_file
+from hapticguide.data.ingest.sync import sync_file
+from hapticguide.pipeline.sync import run_sync
 from hapticguide.sim.simulate import simulate_session
 
 LONG_SESSION_S = 600.0
@@ -79,7 +80,8 @@ def peak_rss_mib(path: Path, params_file: str, out_dir: Path) -> float:
     """Max RSS of a fresh process that syncs ``path`` (includes interpreter and imports)."""
     code = (
         "import sys, resource; from pathlib import Path;"
-        "from hapticguide.config import load_params; from hapticguide.ingest.sync import sync_file;"
+        "from hapticguide.config import load_params;"
+        "from hapticguide.data.ingest.sync import sync_file;"
         f"p = load_params({params_file!r}).ingest;"
         f"p = p.model_copy(update={{'out_dir': {str(out_dir)!r}}});"
         f"e = sync_file(Path({str(path)!r}), Path({str(path.parent)!r}), p);"

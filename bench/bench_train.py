@@ -4,7 +4,7 @@ Usage: ``python bench/bench_train.py [--out bench/results/train.json]``
 
 Figures (written to the results file), all measured in the same run:
 * training throughput of the **stacked engine** the train stage uses
-  (:mod:`hapticguide.stacked_training`: ``M`` models as one network, batch
+  (:mod:`hapticguide.models.stacked_training`: ``M`` models as one network, batch
   ``train.batch_size`` each, ``train.threads`` threads) in model-windows/s, for the stack
   sizes of the default profile (folds x seeds of each protocol), next to the **eager
   reference** (one ``ResidualGRU``, ``nn.GRUCell`` stepped in Python, ``torch.optim.Adam``,
@@ -33,9 +33,10 @@ from results_file import write_results
 from torch import nn
 
 from hapticguide.config import load_params
+from hapticguide.data.features import ModelData
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.gru_kernel import GRUKernel
-from hapticguide.stacked_training import Job, ModelData, Settings, Stack
+from hapticguide.models.stacked_training import Job, Settings, Stack
 
 OBS, PRED, N_ROBOT, N_STATE, HIDDEN = 8, 12, 5, 3, 64
 
@@ -120,7 +121,7 @@ def stacked_windows_per_s(m: int, batch: int, steps: int) -> float:
 
 def startup_s() -> float:
     code = ("import time; t = time.perf_counter(); import torch, mlflow;"
-            "from hapticguide import tracking; tracking.setup();"
+            "from hapticguide.pipeline import tracking; tracking.setup();"
             "print(time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)

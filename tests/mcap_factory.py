@@ -21,8 +21,8 @@ from mcap.well_known import SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
+from hapticguide.data.ros2msgs import schema_text
 from hapticguide.geometry import wrap_angle, yaw_to_quaternion
-from hapticguide.ros2msgs import schema_text
 
 T0_NS = 1_700_000_000_000_000_000  # a multiple of the 250 ms tick
 TOPICS = {

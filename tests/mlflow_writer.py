@@ -10,8 +10,8 @@ import os
 import sys
 from pathlib import Path
 
-from hapticguide import tracking
-from hapticguide.stage_identity import StageIdentity
+from hapticguide.pipeline import tracking
+from hapticguide.pipeline.stage_identity import StageIdentity
 
 
 def main(workspace: str, name: str, runs: int) -> None:

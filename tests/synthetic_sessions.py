@@ -14,11 +14,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from hapticguide.config import FoldParams, Params
-from hapticguide.folds import make_folds, write_folds
+from hapticguide.data.folds import make_folds, write_folds
+from hapticguide.data.schema import synced_schema
+from hapticguide.data.windows import build_windows, load_windows, sessions_with_windows
 from hapticguide.geometry import wrap_angle
-from hapticguide.normalize import write_normalizers
-from hapticguide.schema import synced_schema
-from hapticguide.windows import build_windows, load_windows, sessions_with_windows
+from hapticguide.pipeline.windows import write_normalizers
 
 TICK_NS = 250_000_000
 T0 = 1_700_000_000_000_000_000

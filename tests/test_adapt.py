@@ -12,14 +12,15 @@ import pytest
 import torch
 from synthetic_sessions import HIDDEN, build_dataset
 
-from hapticguide import adapt_stage, tracking, train
-from hapticguide.adaptation import finetune, loss, reptile
 from hapticguide.config import Params
-from hapticguide.folds import iter_folds, load_folds
+from hapticguide.data.features import ModelData
+from hapticguide.data.folds import iter_folds, load_folds
+from hapticguide.data.predictions import read_predictions
+from hapticguide.data.windows import load_windows, window_arrays
+from hapticguide.models.adaptation import finetune, loss, reptile
 from hapticguide.models.gru import ResidualGRU
-from hapticguide.predictions import read_predictions
-from hapticguide.stacked_training import ModelData
-from hapticguide.windows import load_windows, window_arrays
+from hapticguide.pipeline import adapt as adapt_stage
+from hapticguide.pipeline import tracking, train
 
 TICKS = 80  # 57 windows a session: room for a validation quarter
 

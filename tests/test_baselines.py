@@ -8,14 +8,10 @@ import numpy as np
 import pytest
 from test_windows import HIST, OBS, PRED, synced_table, write_session
 
-from hapticguide import baselines as bl
-from hapticguide.baseline_stage import run_baselines
 from hapticguide.config import FoldParams, Params
-from hapticguide.folds import get_fold, load_folds, make_folds, write_folds
-from hapticguide.geometry import compose, wrap_angle
-from hapticguide.metrics import summarize
-from hapticguide.predictions import prediction_path, read_predictions
-from hapticguide.windows import (
+from hapticguide.data.folds import get_fold, load_folds, make_folds, write_folds
+from hapticguide.data.predictions import prediction_path, read_predictions
+from hapticguide.data.windows import (
     WindowArrays,
     build_windows,
     load_windows,
@@ -24,6 +20,10 @@ from hapticguide.windows import (
     window_arrays,
     windows_table,
 )
+from hapticguide.evaluation import baselines as bl
+from hapticguide.evaluation.metrics import summarize
+from hapticguide.geometry import compose, wrap_angle
+from hapticguide.pipeline.baselines import run_baselines
 
 MAX_DELAY = OBS - 1 + HIST  # 11
 

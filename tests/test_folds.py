@@ -10,7 +10,7 @@ import pytest
 from test_windows import HIST, OBS, PRED, straight, synced_table
 
 from hapticguide.config import FoldParams
-from hapticguide.folds import (
+from hapticguide.data.folds import (
     get_fold,
     iter_folds,
     load_folds,
@@ -18,8 +18,9 @@ from hapticguide.folds import (
     validate_folds,
     write_folds,
 )
-from hapticguide.normalize import MinMaxNormalizer, write_normalizers
-from hapticguide.windows import session_windows, windows_table
+from hapticguide.data.normalize import MinMaxNormalizer
+from hapticguide.data.windows import session_windows, windows_table
+from hapticguide.pipeline.windows import write_normalizers
 
 PARTICIPANTS = {f"p{i:02d}": [f"s{j:03d}" for j in range(n)]
                 for i, n in enumerate([8, 8, 7, 12, 5, 9], start=1)}

@@ -10,8 +10,8 @@ from real_fixtures import NAV2_MAP, fixture
 
 from hapticguide.cli import main
 from hapticguide.config import TopicMap
-from hapticguide.ingest.inspect import inspect_file
-from hapticguide.ingest.streams import IngestError, pose_xyyaw, read_streams
+from hapticguide.data.ingest.inspect import inspect_file
+from hapticguide.data.ingest.streams import IngestError, pose_xyyaw, read_streams
 
 
 def test_sim_session_streams(tiny_run):

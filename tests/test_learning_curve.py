@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 from conftest import tiny_profile
 
-from hapticguide import learning_curve as lc
 from hapticguide.config import Params, parse_params
+from hapticguide.pipeline import learning_curve as lc
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from hapticguide.config import Params
-from hapticguide.ingest.streams import pose_xyyaw, read_streams
-from hapticguide.live_sync import LiveSync
-from hapticguide.replay import synced_ticks, ticks_of
+from hapticguide.data.ingest.streams import pose_xyyaw, read_streams
+from hapticguide.serving.live_sync import LiveSync
+from hapticguide.serving.replay import synced_ticks, ticks_of
 from hapticguide.sim.simulate import simulate_session
 
 

@@ -17,17 +17,20 @@ import pytest
 import torch
 from synthetic_sessions import OBS, PRED, TICK_NS, build_dataset
 
-from hapticguide import tracking, train
 from hapticguide.cli import main
 from hapticguide.config import Params
-from hapticguide.export import EXTRA_FILE, check_export, export_checkpoint
-from hapticguide.models.checkpoint_file import CheckpointError
+from hapticguide.data.features import GROUPS
+from hapticguide.data.normalize import MinMaxNormalizer, norm_path
+from hapticguide.data.windows import load_windows, window_arrays
+from hapticguide.models import checkpoints
+from hapticguide.models.checkpoints import CheckpointError
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.gru_kernel import GRUKernel
-from hapticguide.normalize import MinMaxNormalizer, norm_path
-from hapticguide.predictor import Predictor, RobotPlan, Tick
-from hapticguide.replay import replay, ticks_of
-from hapticguide.windows import load_windows, window_arrays
+from hapticguide.pipeline import tracking, train
+from hapticguide.serving.export import EXTRA_FILE, check_export, export_checkpoint
+from hapticguide.serving.predictor import Predictor, RobotPlan
+from hapticguide.serving.replay import replay, ticks_of
+from hapticguide.serving.ticks import Tick
 
 TOL = 2e-5  # float32 network vs float32 network with reordered sums, in m / rad
 
@@ -40,17 +43,17 @@ def dataset(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> Pa
 def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path:
     """A randomly initialised model of ``modality`` with fold seen-0's normalizer."""
     norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", 0))
-    if "D" in train.GROUPS[modality]:
+    if "D" in GROUPS[modality]:
         lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(5))})
         lat.fit({"D": np.random.default_rng(0).normal(size=(10, 8, 5))})
         norm = MinMaxNormalizer.from_dict(train._merge(norm.to_dict(), lat.to_dict()))
-    n_state = sum(len(norm.features[g]) for g in train.GROUPS[modality])
+    n_state = sum(len(norm.features[g]) for g in GROUPS[modality])
     torch.manual_seed(seed)
     model = ResidualGRU(5, n_state, 8)
     config = {"modality": modality, "n_robot": 5, "n_state": n_state, "hidden": 8,
               "obs_steps": OBS, "pred_steps": PRED, "tick_hz": 4.0,
-              "groups": list(train.GROUPS[modality])}
-    train.save_checkpoint(path, model, config, norm, {})
+              "groups": list(GROUPS[modality])}
+    checkpoints.save_gru(path, model, config, norm, {})
     return path
 
 
@@ -67,7 +70,7 @@ def session_ticks(params: Params, participant: str = "p01", session: str = "s000
 def reference(params: Params, checkpoint: Path, modality: str) -> tuple[np.ndarray, object]:
     """World predictions of the training code on every window that has the modality."""
     wa = window_arrays(load_windows(params.windows.out_dir))
-    model, _, norm = train.load_checkpoint(checkpoint)
+    model, _, norm = checkpoints.load_gru(checkpoint)
     wa = wa.select(train.usable(wa, modality, None))
     d = train.fold_inputs(wa, modality, norm, None)
     return train.predict_world(model, d, norm, torch.device("cpu")), wa
@@ -212,7 +215,7 @@ def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modalit
     wa = window_arrays(load_windows(dataset.windows.out_dir))
     wa = wa.select(train.usable(wa, modality, None))
     parts = {"P": wa.P[:, :OBS], "H": wa.H[:, :OBS]}
-    state = np.concatenate([parts[g] for g in train.GROUPS[modality]], axis=-1)
+    state = np.concatenate([parts[g] for g in GROUPS[modality]], axis=-1)
     assert check_export(out, ckpt, wa.R, state) < TOL
     extra = {EXTRA_FILE: ""}
     torch.export.load(out, extra_files=extra)
@@ -255,7 +258,7 @@ def test_adaptation_windows_are_the_training_windows(dataset: Params, rh_model: 
     assert not breaks and not rejected
     wa = window_arrays(load_windows(dataset.windows.out_dir))
     wa = wa.select(wa.session_id == "p02/s000")
-    _, _, norm = train.load_checkpoint(rh_model)
+    _, _, norm = checkpoints.load_gru(rh_model)
     d = train.fold_inputs(wa, "RH", norm, None)
     row = {t: i for i, t in enumerate(samples.t_ns[:, 0].tolist())}
     idx = [row[t] for t in wa.t_ns[:, 0].tolist()]  # every shard window is a sample

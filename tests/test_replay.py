@@ -17,12 +17,13 @@ import torch
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from hapticguide import cli, train
+from hapticguide import cli
 from hapticguide.config import Params
+from hapticguide.data.normalize import MinMaxNormalizer
+from hapticguide.data.windows import session_windows
+from hapticguide.models import checkpoints
 from hapticguide.models.gru import ResidualGRU
-from hapticguide.normalize import MinMaxNormalizer
-from hapticguide.replay import TOPICS, ReplayError, run_predict, synced_ticks
-from hapticguide.windows import session_windows
+from hapticguide.serving.replay import TOPICS, ReplayError, run_predict, synced_ticks
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +43,7 @@ def model(recording, tmp_path_factory: pytest.TempPathFactory) -> Path:
     config = {"modality": "RH", "n_robot": 5, "n_state": 5, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "H"]}
     out = tmp_path_factory.mktemp("model") / "rh.pt"
-    train.save_checkpoint(out, ResidualGRU(5, 5, 16), config, norm, {})
+    checkpoints.save_gru(out, ResidualGRU(5, 5, 16), config, norm, {})
     return out
 
 
@@ -137,9 +138,10 @@ def test_cli_predict_and_export(recording, model: Path, tmp_path: Path,
 
 def test_depth_variant_encodes_each_tick_with_the_vae(recording, tmp_path: Path) -> None:
     """R+D: the tick's frame goes through the fold's VAE; refused without one."""
-    from hapticguide.depth_latents import save_checkpoint
+    from hapticguide.data.features import FEATURE_GROUPS
+    from hapticguide.io import list_column
+    from hapticguide.models.checkpoints import save_checkpoint
     from hapticguide.models.vae import DepthVAE, encode_frames
-    from hapticguide.windows import FEATURE_GROUPS, list_column
 
     params, path = recording
     w, h = params.ingest.depth_size
@@ -155,7 +157,7 @@ def test_depth_variant_encodes_each_tick_with_the_vae(recording, tmp_path: Path)
     config = {"modality": "RD", "n_robot": 5, "n_state": 8, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "D"]}
     ckpt = tmp_path / "rd.pt"
-    train.save_checkpoint(ckpt, ResidualGRU(5, 8, 16), config, norm, {})
+    checkpoints.save_gru(ckpt, ResidualGRU(5, 8, 16), config, norm, {})
     with pytest.raises(ValueError, match="VAE checkpoint"):
         run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest)
     s = run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest, vae=vae_path)

@@ -13,9 +13,16 @@ import pandas as pd
 import pytest
 from test_windows import OBS, PRED, synced_table, write_session
 
-from hapticguide import report as rp
 from hapticguide.config import Params
-from hapticguide.metrics import (
+from hapticguide.data.predictions import (
+    Predictions,
+    prediction_path,
+    read_predictions,
+    write_predictions,
+)
+from hapticguide.data.windows import build_windows, load_windows, window_arrays
+from hapticguide.evaluation import report as rp
+from hapticguide.evaluation.metrics import (
     angle_errors_deg,
     bootstrap_mean_ci,
     displacement_errors,
@@ -25,13 +32,9 @@ from hapticguide.metrics import (
     wilcoxon_p,
     window_errors,
 )
-from hapticguide.predictions import (
-    Predictions,
-    prediction_path,
-    read_predictions,
-    write_predictions,
-)
-from hapticguide.windows import build_windows, load_windows, window_arrays
+from hapticguide.evaluation.unseen_participants import participant_rows, participants_markdown
+from hapticguide.pipeline import report as report_stage
+from hapticguide.sim.calibration import calibration_markdown
 
 # --- metric functions on hand-computed cases ------------------------------------------------
 
@@ -199,7 +202,7 @@ def world(real_params: Params, tiny_run, tmp_path_factory: pytest.TempPathFactor
         "windows": wp, "calibration": tiny_run[0].calibration,
         "train": real_params.train.model_copy(update={"predictions_dir": str(pred_dir)})})
     out = root / "reports"
-    summary = rp.run_report(params, out, track=False)
+    summary = report_stage.run_report(params, out, track=False)
     return {"root": root, "params": params, "written": written, "out": out,
             "summary": summary, "wa": wa}
 
@@ -213,7 +216,7 @@ def test_sim_calibration_page_has_the_figures_and_the_probes(world: dict) -> Non
     assert "no ridge predictions of the variants" in text  # this world has no ridge
     probe = {"window_dMDE_m": -0.0021, "ci95_low": -0.003, "ci95_high": -0.001,
              "p_sign_flip": 0.0004, "verdict": "better", "sessions": 8}
-    page = rp.calibration_markdown(cal, {"seen": {"ridge_RH_vs_ridge_R": probe}})
+    page = calibration_markdown(cal, {"seen": {"ridge_RH_vs_ridge_R": probe}})
     assert "| seen | R + P + H | -0.0021 | [-0.0030, -0.0010] | 0.0004 | better | 8 |" in page
     assert "no ridge predictions" not in page
 
@@ -222,7 +225,7 @@ def test_report_without_calibration_figures_says_so(world: dict, tmp_path: Path)
     params = world["params"].model_copy(update={"calibration": world["params"].calibration
                                                 .model_copy(update={"report_json": str(
                                                     tmp_path / "absent.json")})})
-    s = rp.run_report(params, tmp_path / "rep", track=False, trajectories=False)
+    s = report_stage.run_report(params, tmp_path / "rep", track=False, trajectories=False)
     assert any(k.startswith("sim_calibration.md: no calibration figures") for k in s["skipped"])
     assert not (tmp_path / "rep" / "sim_calibration.md").exists()
 
@@ -453,7 +456,7 @@ def test_ratios_beside_the_paper(world: dict) -> None:
 
 def test_per_participant_rows(world: dict) -> None:
     evals = rp.evaluate_predictions(world["params"].train.predictions_dir)["seen"]
-    rows = rp.participant_rows(evals)
+    rows = participant_rows(evals)
     assert [r["fold"] for r in rows] == [0, 1]
     for r in rows:
         ev = evals["R"][r["fold"]]
@@ -461,7 +464,7 @@ def test_per_participant_rows(world: dict) -> None:
         assert r["R_MDE"] == ev.metrics["MDE"]
         assert r["RHD_FDE"] == evals["RHD"][r["fold"]].metrics["FDE"]
         assert r["best_variant"] == "RHD"  # the world's least noisy variant
-    text = rp.participants_markdown(rows, rp.LABELS)
+    text = participants_markdown(rows, rp.LABELS)
     assert "| p01+p02 |" in text and "R+H+D" in text
     assert (world["out"] / "unseen_participants.md").read_text().count("no `unseen`") == 1
 
@@ -502,7 +505,7 @@ def test_bad_prediction_folders_fail_clearly(world: dict, tmp_path: Path) -> Non
 
 
 def test_report_without_shards_skips_trajectories(world: dict, tmp_path: Path) -> None:
-    s = rp.run_report(world["params"], tmp_path / "rep", track=False,
+    s = report_stage.run_report(world["params"], tmp_path / "rep", track=False,
                       windows_dir=tmp_path / "no-windows")
     assert s["trajectories"] == {} and "trajectories_seen.png" in s["skipped"][0]
     assert (tmp_path / "rep" / "plots" / "horizon_seen.png").is_file()
@@ -515,8 +518,7 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
     monkeypatch.chdir(tmp_path)  # artifacts land in tmp_path/mlruns
     from mlflow.tracking import MlflowClient
 
-    from hapticguide import tracking
-
+    from hapticguide.pipeline import tracking
     tracking.setup()
     client = MlflowClient()
     ours = world["summary"]["metrics"]["seen"]
@@ -529,7 +531,7 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
         for m in rp.METRICS:
             client.log_metric(run_id, f"test_{m}_mean", ours[method][m]["mean"] + shift)
 
-    s = rp.run_report(world["params"], tmp_path / "rep", trajectories=False)
+    s = report_stage.run_report(world["params"], tmp_path / "rep", trajectories=False)
     assert s["parents"] == {"seen/R": {"run_id": good, "agrees": True},
                             "seen/delayed_robot": {"run_id": stale, "agrees": False}}
     run = client.get_run(s["run_id"])

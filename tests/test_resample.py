@@ -1,4 +1,5 @@
-"""Resampling rules onto the tick grid (hapticguide.ingest.resample), on hand-computed cases."""
+"""Resampling rules onto the tick grid (hapticguide.data.ingest.resample), on hand-computed
+cases."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from hapticguide.ingest.resample import (
+from hapticguide.data.ingest.resample import (
     hold,
     interp_linear,
     interp_pose,

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from synthetic_sessions import OBS, PRED, STEPS, build_dataset
 
-from hapticguide import ridge
-from hapticguide.baselines import evaluation_windows
 from hapticguide.config import Params
-from hapticguide.folds import load_folds
-from hapticguide.metrics import summarize
-from hapticguide.predictions import prediction_path, read_predictions
-from hapticguide.train import FoldData
-from hapticguide.windows import load_windows, window_arrays
+from hapticguide.data.folds import load_folds
+from hapticguide.data.predictions import prediction_path, read_predictions
+from hapticguide.data.windows import load_windows, window_arrays
+from hapticguide.evaluation.baselines import evaluation_windows
+from hapticguide.evaluation.metrics import summarize
+from hapticguide.pipeline import ridge
+from hapticguide.pipeline.train import FoldData
 
 
 def linear_data(n: int, seed: int, noise: float) -> FoldData:

@@ -1,5 +1,5 @@
 """The stacked GRU engine: gradients equal autograd, and a stack equals its models trained
-one by one (:func:`hapticguide.stacked_training.train_one`), step for step."""
+one by one (:func:`hapticguide.models.stacked_training.train_one`), step for step."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from hapticguide import stacked_training as st
 from hapticguide.config import ParamsError, load_params, parse_params
+from hapticguide.data.features import ModelData
 from hapticguide.models import stacked_gru
+from hapticguide.models import stacked_training as st
 from hapticguide.models.gru import ResidualGRU
 
 OBS, PRED, N_ROBOT = 8, 12, 5
@@ -24,14 +25,14 @@ def _one_thread():
     torch.set_num_threads(threads)
 
 
-def windows(n: int, n_state: int, seed: int, noise: float = 0.0) -> st.ModelData:
+def windows(n: int, n_state: int, seed: int, noise: float = 0.0) -> ModelData:
     """A person state that drifts with the robot's deltas (learnable), plus noise."""
     rng = np.random.default_rng(seed)
     robot = rng.uniform(-1, 1, (n, OBS + PRED, N_ROBOT)).astype(np.float32)
     state = rng.uniform(-1, 1, (n, OBS, n_state)).astype(np.float32)
     drift = 0.05 * np.cumsum(robot[:, OBS - 1:-1, :3], axis=1)
     target = state[:, -1:, :3] + drift + noise * rng.standard_normal((n, PRED, 3))
-    return st.ModelData(robot, state, target.astype(np.float32))
+    return ModelData(robot, state, target.astype(np.float32))
 
 
 def time_major(a: torch.Tensor) -> torch.Tensor:

@@ -20,9 +20,9 @@ from hapticguide.cli import PROTOCOL_STAGES
 ROOT = Path(__file__).parents[1]
 SRC = ROOT / "src"
 #: subcommand -> module, for the stages that are not in cli.PROTOCOL_STAGES
-STAGE_MODULES = {"simulate": "hapticguide.sim.simulate", "sync": "hapticguide.ingest.sync",
-                 "windows": "hapticguide.windows", "train": "hapticguide.train",
-                 "report": "hapticguide.report", "adapt": "hapticguide.adapt_stage"}
+STAGE_MODULES = {"simulate": "hapticguide.sim.simulate", "sync": "hapticguide.pipeline.sync",
+                 "windows": "hapticguide.pipeline.windows", "train": "hapticguide.pipeline.train",
+                 "report": "hapticguide.pipeline.report", "adapt": "hapticguide.pipeline.adapt"}
 
 
 def module_file(name: str) -> Path | None:

@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hapticguide import tracking
 from hapticguide.config import Params
-from hapticguide.stage_identity import declared, dvc_md5, stage_identity
+from hapticguide.pipeline import tracking
+from hapticguide.pipeline.stage_identity import declared, dvc_md5, stage_identity
 
 ROOT = Path(__file__).parents[1]
 DVC = Path(sys.executable).with_name("dvc")
@@ -43,8 +43,8 @@ def test_declaration_comes_from_dvc_yaml(real_params: Params) -> None:
     deps, keys = declared("train@unseen-RD", real_params, ROOT / "dvc.yaml")
     assert keys == ["train", "ingest.tick_hz"]
     assert {"data/windows", "data/folds.json", "data/norm", "data/latents/unseen",
-            "src/hapticguide/train.py", "stages/train.py"} <= set(deps)
-    assert "src/hapticguide/report.py" not in deps
+            "src/hapticguide/pipeline/train.py", "stages/train.py"} <= set(deps)
+    assert "src/hapticguide/evaluation/report.py" not in deps
     with pytest.raises(ValueError, match="no matrix entry 'train@seen-XY'"):
         declared("train@seen-XY", real_params, ROOT / "dvc.yaml")
     with pytest.raises(ValueError, match="no stage 'training'"):
@@ -68,7 +68,7 @@ def test_identity_follows_declared_params_inputs_and_commit(real_params: Params,
     assert stage_identity("baselines@seen", real_params, root, "c1") == base
     assert base.params["baselines.max_delay_steps"] == real_params.baselines.max_delay_steps
     assert base.data["data/windows"] == dvc_md5(root / "data" / "windows")
-    assert "src/hapticguide/baselines.py" not in base.data  # code is hashed apart
+    assert "src/hapticguide/evaluation/baselines.py" not in base.data  # code is hashed apart
     undeclared = real_params.model_copy(update={"train": real_params.train.model_copy(
         update={"lr": 0.5})})  # baselines do not read train
     assert stage_identity("baselines@seen", undeclared, root, "c1").key == base.key

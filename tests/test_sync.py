@@ -1,4 +1,4 @@
-"""The ``sync`` stage (hapticguide.ingest.sync): raw MCAP sessions -> 4 Hz Parquet tables.
+"""The ``sync`` stage (hapticguide.data.ingest.sync): raw MCAP sessions -> 4 Hz Parquet tables.
 
 Checks against the module contract on the tiny simulated profile, on small hand-built
 MCAP files (:mod:`mcap_factory`, analytic trajectories) and on the real fixtures under
@@ -26,10 +26,11 @@ from real_fixtures import NAV2_MAP, fixture
 
 from hapticguide.cli import main
 from hapticguide.config import IngestParams, Params
-from hapticguide.ingest import depth, mcap_scan
-from hapticguide.ingest.depth import Downsampler, downsample
-from hapticguide.ingest.sync import SyncError, run_sync, sync_file
-from hapticguide.schema import synced_schema
+from hapticguide.data.ingest import depth, mcap_scan
+from hapticguide.data.ingest.depth import Downsampler, downsample
+from hapticguide.data.ingest.sync import sync_file
+from hapticguide.data.schema import synced_schema
+from hapticguide.pipeline.sync import SyncError, run_sync
 from hapticguide.sim.recorder import session_start_ns
 
 TICK_NS = 250_000_000

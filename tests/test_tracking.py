@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from hapticguide import tracking
+from hapticguide.pipeline import tracking
 
 
 def test_root_from_a_queued_experiment_workspace(tmp_path: Path) -> None:

@@ -27,20 +27,22 @@ from synthetic_sessions import (
 )
 from torch import nn
 
-from hapticguide import depth_latents, tracking, train
-from hapticguide.baselines import evaluation_windows
 from hapticguide.config import Params
-from hapticguide.folds import get_fold
-from hapticguide.metrics import summarize
-from hapticguide.models.gru import PackedGRU, ResidualGRU
-from hapticguide.normalize import MinMaxNormalizer, norm_path
-from hapticguide.predictions import prediction_path, read_predictions
-from hapticguide.predictor import Predictor
-from hapticguide.stage_identity import dvc_md5
-from hapticguide.windows import (
+from hapticguide.data.folds import get_fold
+from hapticguide.data.normalize import MinMaxNormalizer, norm_path
+from hapticguide.data.predictions import prediction_path, read_predictions
+from hapticguide.data.windows import (
     load_windows,
     window_arrays,
 )
+from hapticguide.evaluation.baselines import evaluation_windows
+from hapticguide.evaluation.metrics import summarize
+from hapticguide.io import latents_path
+from hapticguide.models import checkpoints
+from hapticguide.models.gru import PackedGRU, ResidualGRU
+from hapticguide.pipeline import depth_latents, tracking, train
+from hapticguide.pipeline.stage_identity import dvc_md5
+from hapticguide.serving.predictor import Predictor
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +85,7 @@ def no_model_logging(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def load(params: Params):
-    from hapticguide.folds import load_folds
+    from hapticguide.data.folds import load_folds
 
     return window_arrays(load_windows(params.windows.out_dir)), load_folds(params.folds.out)
 
@@ -322,7 +324,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     raw = torch.load(path, weights_only=True)
     assert set(raw) == {"state_dict", "config", "normalizer", "info"}
     assert raw["info"]["seed"] == 1 and raw["info"]["best_epoch"] == out[(0, 1)]["best_epoch"]
-    model, cfg, norm = train.load_checkpoint(path)
+    model, cfg, norm = checkpoints.load_gru(path)
     assert (cfg["n_robot"], cfg["n_state"], cfg["hidden"]) == (5, 5, HIDDEN)
     assert (cfg["obs_steps"], cfg["pred_steps"], cfg["groups"]) == (OBS, PRED, ["P", "H"])
     assert norm.to_dict() == MinMaxNormalizer.load(
@@ -412,7 +414,7 @@ def write_latents(params: Params, protocol: str, k: int, fold: dict, wa,
         pa.array([x[2] - 30_000_000 for x in ticks], pa.int64()),
         pa.FixedSizeListArray.from_arrays(pa.array(z.reshape(-1), pa.float32()), 5),
     ], schema=depth_latents.latents_schema(5))
-    path = train.latents_path(params, protocol, k)
+    path = latents_path(params.vae.latents_dir, protocol, k)
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
     return path
@@ -441,17 +443,12 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     assert d.state.shape[-1] == 3 + 2 + 5
     assert len(d.target) == int((wa.in_sessions(fold["train"]) & usable & wa.has_haptic).sum())
     assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
-    _, cfg, norm = train.load_checkpoint(train.checkpoint_path(params, "unseen", "RHD", 0, 1))
+    _, cfg, norm = checkpoints.load_gru(train.checkpoint_path(params, "unseen", "RHD", 0, 1))
     assert cfg["groups"] == ["P", "H", "D"] and cfg["n_state"] == 10
     # val/test latents are offset by 100: a D range fitted on them would show it
     assert norm.is_fitted("D") and float(norm.max["D"].max()) < 50
     assert norm.min["D"][0] == pytest.approx(0.01 * tick[wa.in_sessions(fold["train"])][
         :, :OBS].min(), abs=1e-5)
-
-
-def test_train_reads_latents_where_the_latents_stage_writes_them(dataset: Params) -> None:
-    assert train.latents_path(dataset, "seen", 2) == \
-        depth_latents.latents_path(dataset.vae.latents_dir, "seen", 2)
 
 
 # --- the stage ---------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Depth VAE and latents stages on tiny synthetic synced sessions (hapticguide.depth_latents)."""
+"""Depth VAE and latents stages on tiny synthetic synced sessions
+(hapticguide.pipeline.depth_latents)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,12 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from hapticguide import depth_latents as dl
 from hapticguide.config import Params
-from hapticguide.folds import validate_folds
+from hapticguide.data.folds import validate_folds
+from hapticguide.data.schema import POSE_COLUMNS, synced_schema
+from hapticguide.io import latents_path
 from hapticguide.models.vae import DepthVAE, encode_frames, scale_depth
-from hapticguide.schema import POSE_COLUMNS, synced_schema
+from hapticguide.pipeline import depth_latents as dl
 
 H, W = 48, 64
 TICKS = 30
@@ -247,7 +249,7 @@ def test_checkpoint_format_and_bit_exact_latents(world):
         assert 1 <= ckpt["epoch"] <= vp.epochs and np.isfinite(ckpt["val_loss"])
         model = DepthVAE.from_config(ckpt["config"])
         model.load_state_dict(ckpt["state_dict"])
-        z_file, keys = dl.load_latents(dl.latents_path(vp.latents_dir, "unseen", fold))
+        z_file, keys = dl.load_latents(latents_path(vp.latents_dir, "unseen", fold))
         with dl.torch_settings(1):
             z = encode_frames(model, frames)
         assert keys.to_pydict() == frame_keys.to_pydict()  # same rows, same order
@@ -259,7 +261,7 @@ def test_latents_file_one_row_per_frame(world):
     n = sum(len(f) for f in world["truth"].values())
     assert world["latents"]["frames"] == n
     assert set(world["latents"]["files"]) == {"unseen-0", "unseen-1"}
-    path = dl.latents_path(vp.latents_dir, "unseen", 0)
+    path = latents_path(vp.latents_dir, "unseen", 0)
     assert world["latents"]["files"]["unseen-0"] == str(path)
     assert path == Path(vp.latents_dir) / "unseen" / "fold-0.parquet"
     table = pq.read_table(path)
@@ -281,7 +283,7 @@ def test_same_seed_same_latents(world, tmp_path):
     again = with_paths(world["params"], tmp_path, world["synced"])
     dl.train_vae_fold(again, "unseen", 0, world["folds"])
     z2, _ = dl.load_latents(dl.write_latents_fold(again, "unseen", 0, world["folds"]))
-    z1, _ = dl.load_latents(dl.latents_path(world["params"].vae.latents_dir, "unseen", 0))
+    z1, _ = dl.load_latents(latents_path(world["params"].vae.latents_dir, "unseen", 0))
     assert np.array_equal(z1, z2)
     other = with_paths(world["params"], tmp_path / "b", world["synced"], seed=99)
     dl.train_vae_fold(other, "unseen", 0, world["folds"])

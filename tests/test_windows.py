@@ -10,19 +10,19 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from hapticguide.baselines import delayed_robot_predict
 from hapticguide.config import FoldParams, Params, WindowParams
-from hapticguide.schema import synced_schema
-from hapticguide.windows import (
+from hapticguide.data.schema import synced_schema
+from hapticguide.data.windows import (
     MANIFEST,
     WINDOW_SCHEMA,
     build_windows,
     load_windows,
-    run_windows_stage,
     session_windows,
     window_arrays,
     windows_table,
 )
+from hapticguide.evaluation.baselines import delayed_robot_predict
+from hapticguide.pipeline.windows import run_windows_stage
 
 TICK_NS = 250_000_000
 T0 = 1_700_000_000_000_000_000

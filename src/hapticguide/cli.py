@@ -38,7 +38,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    from hapticguide.ingest.inspect import inspect_file
+    from hapticguide.data.ingest.inspect import inspect_file
 
     params = load_params(args.params)
     for f in args.files:
@@ -47,7 +47,7 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _sync(args: argparse.Namespace) -> int:
-    from hapticguide.ingest.sync import SyncError, run_sync
+    from hapticguide.pipeline.sync import SyncError, run_sync
 
     params = _load(args.params, "ingest", raw_dir=args.raw_dir, out_dir=args.out_dir,
                    report=args.report, on_error=args.on_error)
@@ -68,7 +68,7 @@ def _sync(args: argparse.Namespace) -> int:
 
 
 def _windows(args: argparse.Namespace) -> int:
-    from hapticguide.windows import run_windows_stage
+    from hapticguide.pipeline.windows import run_windows_stage
 
     result = run_windows_stage(load_params(args.params))
     print(f"{result['windows']['total_windows']} windows, "
@@ -78,13 +78,13 @@ def _windows(args: argparse.Namespace) -> int:
 
 #: per-protocol stages: command -> (module, function taking (params, protocol), help)
 PROTOCOL_STAGES = {
-    "vae": ("hapticguide.depth_latents", "run_vae_stage",
+    "vae": ("hapticguide.pipeline.depth_latents", "run_vae_stage",
             "train the depth VAE of every fold of a protocol (params: vae)"),
-    "latents": ("hapticguide.depth_latents", "run_latents_stage",
+    "latents": ("hapticguide.pipeline.depth_latents", "run_latents_stage",
                 "encode all depth frames with each fold's VAE"),
-    "baselines": ("hapticguide.baseline_stage", "run_baselines",
+    "baselines": ("hapticguide.pipeline.baselines", "run_baselines",
                   "baseline predictions for every fold (params: baselines)"),
-    "ridge": ("hapticguide.ridge", "run_ridge_stage",
+    "ridge": ("hapticguide.pipeline.ridge", "run_ridge_stage",
               "ridge reference on each GRU variant's inputs, every fold (params: ridge)"),
 }
 
@@ -97,7 +97,8 @@ def _protocol_stage(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from hapticguide.train import DISPLAY, run_train_stage
+    from hapticguide.data.features import DISPLAY
+    from hapticguide.pipeline.train import run_train_stage
 
     results = run_train_stage(load_params(args.params), args.protocol, args.modality)
     for (fold, seed), m in results.items():
@@ -109,7 +110,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _adapt(args: argparse.Namespace) -> int:
-    from hapticguide.adapt_stage import run_adapt_stage
+    from hapticguide.pipeline.adapt import run_adapt_stage
 
     s = run_adapt_stage(load_params(args.params), args.modality)
     for row in s["summary"][args.modality]:
@@ -125,7 +126,8 @@ def _adapt(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from hapticguide.report import SUMMARY_KEYS, label, run_report
+    from hapticguide.evaluation.report import SUMMARY_KEYS, label
+    from hapticguide.pipeline.report import run_report
 
     s = run_report(load_params(args.params), args.out_dir, track=not args.no_mlflow,
                    predictions_dir=args.predictions_dir, windows_dir=args.windows_dir)
@@ -154,7 +156,7 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _learning_curve(args: argparse.Namespace) -> int:
-    from hapticguide.learning_curve import run_learning_curve
+    from hapticguide.pipeline.learning_curve import run_learning_curve
 
     s = run_learning_curve(load_params(args.params), args.sizes, args.work_dir, args.out_dir,
                            protocol=args.protocol, keep_raw=args.keep_raw)
@@ -171,8 +173,7 @@ def _learning_curve(args: argparse.Namespace) -> int:
 def _ui(args: argparse.Namespace) -> int:
     import subprocess
 
-    from hapticguide import tracking
-
+    from hapticguide.pipeline import tracking
     exp_id = tracking.setup()
     # MLflow 3's UI opens new browsers on its GenAI pages; the workflow type shows the runs
     print(f"MLflow UI for {tracking.tracking_uri()}: open "
@@ -184,8 +185,12 @@ def _ui(args: argparse.Namespace) -> int:
 
 
 def _predict(args: argparse.Namespace) -> int:
-    from hapticguide.replay import run_predict
+    from hapticguide.serving.replay import run_predict
 
+    if any(":/" in str(m) for m in (args.model, args.vae) if m):  # an MLflow model URI
+        from hapticguide.pipeline import tracking
+
+        tracking.setup()
     out = Path(args.out)
     png = None if args.no_png else Path(args.png or out.with_suffix(".png"))
     video = None if args.no_video else Path(args.video or out.with_suffix(".mp4"))
@@ -204,7 +209,7 @@ def _predict(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from hapticguide.export import export_checkpoint
+    from hapticguide.serving.export import export_checkpoint
 
     print(f"wrote {export_checkpoint(args.checkpoint, args.out)}")
     return 0

@@ -4,7 +4,7 @@ Why this exists: on one window (batch 1, hidden 64) the model does about 0.8 M m
 over 19 recurrent steps, microseconds of arithmetic, but eager PyTorch spends over 1 ms on
 per-operator dispatch (TorchScript about 0.6 ms, ONNX Runtime about 0.5 ms on this CPU;
 ``bench/results/train.json``). A robot asks for one prediction per 250 ms tick, so the
-serving path (:class:`hapticguide.predictor.Predictor`) runs the same equations as one
+serving path (:class:`hapticguide.serving.predictor.Predictor`) runs the same equations as one
 numba-compiled loop nest: no dispatch, everything in L1 cache.
 
 The kernel is the forward pass of ``ResidualGRU.forward`` for a single window, written out

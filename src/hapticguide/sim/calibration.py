@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hapticguide.baselines import delayed_robot_predict, fit_delay
+from hapticguide.evaluation.baselines import delayed_robot_predict, fit_delay
+from hapticguide.evaluation.metrics import summarize
 from hapticguide.geometry import relative_pose, wrap_angle
-from hapticguide.metrics import summarize
 
 PAPER_BASELINE = {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978}
 TOLERANCE = 0.35

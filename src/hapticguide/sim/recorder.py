@@ -38,9 +38,9 @@ import numpy as np
 from mcap_ros2.writer import Writer
 
 from hapticguide.config import SimParams
+from hapticguide.data.ros2msgs import schema_text, stamp
 from hapticguide.geometry import wrap_angle
 from hapticguide.io import atomic_path
-from hapticguide.ros2msgs import schema_text, stamp
 from hapticguide.sim.depth import BodyShape, BodyState, CameraModel, DepthCamera
 from hapticguide.sim.participants import Participant
 from hapticguide.sim.physics import Truth

@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hapticguide.config import Params
-from hapticguide.io import atomic_write_json
+from hapticguide.io import atomic_write_json, remove_stale
 from hapticguide.sim.calibration import (
     PAPER_BASELINE,
     TARGETS,
@@ -125,8 +125,7 @@ def simulate_session(params: Params, participant: str, index: int, order: int) -
 
 def _clean(out_dir: Path, participants: list[str]) -> None:
     """Remove session files of an earlier run so the folder holds exactly this profile."""
-    for f in sorted(out_dir.glob("*/*.mcap")) + sorted(out_dir.glob("*/*.mcap.tmp")):
-        f.unlink()
+    remove_stale(out_dir, ["*/*.mcap", "*/*.mcap.tmp"])
     for d in out_dir.glob("*"):
         if d.is_dir() and d.name not in participants and not any(d.iterdir()):
             d.rmdir()

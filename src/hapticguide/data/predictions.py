@@ -1,0 +1,81 @@
+"""Write and read prediction files (schema: :func:`hapticguide.data.schema.predictions_schema`).
+
+Every method writes ``data/predictions/<protocol>/<method>/fold-<k>.parquet``, a method
+trained with several seeds (the GRU) one file per seed, ``fold-<k>-seed-<s>.parquet``
+(:func:`prediction_path`); metrics are
+always computed from these files (the training runs log the same numbers, computed by the
+same :func:`hapticguide.evaluation.metrics.summarize` on the same arrays).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from hapticguide.data.schema import predictions_schema
+from hapticguide.io import atomic_path, fixed_list, list_column
+
+
+@dataclass
+class Predictions:
+    """Test-window predictions of one method on one fold."""
+
+    protocol: str
+    fold: int
+    method: str
+    participant: np.ndarray  # (n,) str
+    session: np.ndarray  # (n,) str
+    start_t_ns: np.ndarray  # (n,) int64
+    t_ns: np.ndarray  # (n, pred) int64
+    pred: np.ndarray  # (n, pred, 3) world x, y, yaw
+    true: np.ndarray  # (n, pred, 3)
+    seed: int | None = None  # training seed; None for a deterministic method
+
+
+def prediction_path(root: Path | str, protocol: str, method: str, fold: int,
+                    seed: int | None = None) -> Path:
+    name = f"fold-{fold}.parquet" if seed is None else f"fold-{fold}-seed-{seed}.parquet"
+    return Path(root) / protocol / method / name
+
+
+def write_predictions(p: Predictions, root: Path | str) -> Path:
+    """Write atomically (temp file, then rename)."""
+    steps = p.t_ns.shape[1]
+    meta = {"protocol": p.protocol, "fold": p.fold, "method": p.method, "pred_steps": steps}
+    if p.seed is not None:
+        meta["seed"] = p.seed
+    schema = predictions_schema(steps, meta)
+
+    table = pa.Table.from_arrays([
+        pa.array(p.participant.astype(str)), pa.array(p.session.astype(str)),
+        pa.array(p.start_t_ns.astype(np.int64)),
+        fixed_list(p.t_ns.astype(np.int64), pa.int64()),
+        fixed_list(p.pred.astype(np.float64), pa.float64()),
+        fixed_list(p.true.astype(np.float64), pa.float64()),
+    ], schema=schema)
+    path = prediction_path(root, p.protocol, p.method, p.fold, p.seed)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+    return path
+
+
+def read_predictions(path: Path | str) -> Predictions:
+    table = pq.read_table(path)
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    steps = int(meta["pred_steps"])
+
+    def arr(name: str, shape: tuple[int, ...]) -> np.ndarray:
+        return list_column(table, name, shape)[0]
+
+    return Predictions(
+        protocol=meta["protocol"], fold=int(meta["fold"]), method=meta["method"],
+        participant=np.asarray(table.column("participant").to_pylist()),
+        session=np.asarray(table.column("session").to_pylist()),
+        start_t_ns=table.column("start_t_ns").to_numpy(),
+        t_ns=arr("t_ns", (steps,)), pred=arr("pred", (steps, 3)), true=arr("true", (steps, 3)),
+        seed=int(meta["seed"]) if "seed" in meta else None,
+    )

@@ -1,0 +1,1 @@
+"""Evaluation layer: baselines, metrics, statistics, report tables and figures."""

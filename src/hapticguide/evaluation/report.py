@@ -1,0 +1,835 @@
+"""Report stage: the paper's tables, the modality ablation, horizon curves and Fig. 5 analogues.
+
+Everything here is computed from the prediction files alone
+(``<train.predictions_dir>/<protocol>/<method>/fold-<k>[-seed-<s>].parquet``,
+:func:`hapticguide.data.predictions.read_predictions`) with the same metric functions the
+training and baseline stages log (:func:`hapticguide.evaluation.metrics.summarize`), so
+the report, the
+MLflow runs and ``dvc metrics show`` agree by construction. Only the trajectory figures read
+the window shards, for the observed part of the person's path and the robot's path.
+
+Outputs (``out_dir``, default ``reports/``):
+
+``metrics.json`` (DVC metric)
+    ``{protocol: {method: {"MDE": {"mean", "std"}, "FDE": ..., "MAE": ..., "FAE": ...,
+    "folds": int, "windows": int, "seeds": int}}, "ablation": {protocol: {"<B>_vs_<A>":
+    {...}}}, "ratios": [...]}``; each metric also has ``seed_sd`` (:func:`seed_sd`).
+    Methods are the ids of the prediction folders (``delayed_robot``, ``R``, ``RH``, ``RD``,
+    ``RHD``, ``const_velocity``, ``const_relative``); MDE/FDE in metres, MAE/FAE in degrees;
+    ``mean``/``std`` over folds of the per-fold values (``std`` with ``ddof=0``, as the MLflow
+    parent runs); ``windows`` is the total over folds. A method trained with several seeds
+    counts each fold once with its *seed mean*: per window, the errors are averaged over
+    the seeds (so a fold's MDE is the mean of its seeds' MDEs); ``seeds`` is the number of
+    seeds per fold. Ablation entries: see :func:`compare_methods`.
+``metrics_per_fold.csv``
+    One row per prediction file: ``protocol, method, fold, windows, MDE, FDE, MAE, FAE``.
+``table1.md`` / ``table2.md``
+    Our Table I (``seen``) / Table II (``unseen``) in the paper's layout (rows Baseline, R,
+    R+H, R+D, R+H+D, then our extra baselines; ``mean ± std`` over folds, best per column in
+    bold, "—" for a method that has no prediction files), followed by the paper's own numbers.
+``ablation.md``
+    Each variant vs R (and R vs the paper's baseline): per-fold paired differences, a
+    session-clustered sign-flip permutation test and bootstrap 95 % CI on per-window mean
+    displacement error, and a window-level Wilcoxon signed-rank test.
+``ratios.md``
+    The quantities that transfer across data sets (R / baseline, R+H / R, FDE / MDE,
+    unseen / seen, ...) beside the paper's (:mod:`hapticguide.evaluation.paper_ratios`); also under
+    ``"ratios"`` in ``metrics.json``.
+``unseen_participants.md``
+    Each held-out participant's MDE / FDE per method
+    (:mod:`hapticguide.evaluation.unseen_participants`).
+``sim_calibration.md``
+    The simulator's model-free calibration figures (``calibration.report_json``, written by
+    the simulate stage) with the linear probes: the ridge of each variant against the ridge
+    of R (:func:`hapticguide.sim.calibration.calibration_markdown`). Skipped, with a note,
+    when the figures file is absent.
+``plots/horizon_<protocol>.csv``
+    Long format, one row per (method, step): ``method, step, DE_m, AE_deg, DE_m_std,
+    AE_deg_std, DE_m_seed_sd, label`` (mean and std over folds of each fold's per-step mean
+    error; the mean of a method's ``DE_m`` over steps is its MDE in the table, the last step
+    its FDE; ``DE_m_seed_sd``: see :func:`horizon_frame`).
+``plots/horizon_<protocol>_DE_m.csv`` / ``plots/horizon_<protocol>_AE_deg.csv``
+    The same curves wide (``step`` plus one column per method, named by :data:`PLOT_NAMES`),
+    which DVC's stock ``linear`` template draws as one line per method. Every method of
+    :data:`METHOD_ORDER` has a column; one that was not run is empty.
+``plots/horizon_<protocol>.png``, ``plots/trajectories_<protocol>.png``
+    Per-horizon error curves; Fig. 5 analogue (a few seeded test windows, world frame; a
+    method with several seeds is drawn with its first seed's predictions).
+
+**Statistics (our addition; the paper reports fold means only).** Windows are cut with
+stride 1, so neighbouring windows of a session share 19 of 20 ticks and are far from
+independent; a test that treats windows as independent (the Wilcoxon column) overstates
+significance. The verdict therefore uses the sign-flip test and bootstrap that flip or
+resample whole *sessions* (all windows of a session together), matched window by window
+(``participant, session, start_t_ns``) within each fold.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from hapticguide.data.predictions import prediction_path, read_predictions
+from hapticguide.evaluation.metrics import (
+    angle_errors_deg,
+    bootstrap_mean_ci,
+    displacement_errors,
+    paired_sign_flip_test,
+    summarize,
+    wilcoxon_p,
+)
+
+__all__ = [
+    "METHOD_ORDER",
+    "PAPER_TABLES",
+    "FoldEval",
+    "ablation",
+    "aggregate",
+    "choose_windows",
+    "compare_methods",
+    "evaluate_predictions",
+    "format_table",
+    "horizon_frame",
+    "label",
+    "seed_sd",
+]
+
+METRICS = ("MDE", "FDE", "MAE", "FAE")
+UNITS = {"MDE": "m", "FDE": "m", "MAE": "deg", "FAE": "deg"}
+VARIANTS = ("R", "RH", "RD", "RHD")
+VARIANT_LABELS = {"R": "R", "RH": "R+H", "RD": "R+D", "RHD": "R+H+D"}
+#: Rows of the tables, in the paper's order, then our references: the ridge of each
+#: variant's inputs and the extra baselines.
+METHOD_ORDER = ("delayed_robot", *VARIANTS, *(f"ridge_{v}" for v in VARIANTS),
+                "const_velocity", "const_relative")
+LABELS = {"delayed_robot": "Baseline (delayed robot)", **VARIANT_LABELS,
+          **{f"ridge_{v}": f"Ridge ({VARIANT_LABELS[v]} inputs)" for v in VARIANTS},
+          "const_velocity": "Constant velocity",
+          "const_relative": "Constant robot-relative pose"}
+#: Column names of the wide horizon CSVs (short, no spaces: they are DVC plot fields).
+PLOT_NAMES = {"delayed_robot": "Baseline", **VARIANT_LABELS,
+              **{f"ridge_{v}": f"ridge_{VARIANT_LABELS[v]}" for v in VARIANTS},
+              "const_velocity": "const_velocity", "const_relative": "const_relative"}
+#: One colour per method in every figure (a ridge: its variant's colour, drawn dashed).
+COLORS = {"delayed_robot": "tab:red", "R": "tab:blue", "RH": "tab:orange", "RD": "tab:purple",
+          "RHD": "tab:green", "const_velocity": "tab:brown", "const_relative": "tab:gray"}
+COLORS.update({f"ridge_{v}": COLORS[v] for v in VARIANTS})
+#: The paper's Fig. 5 shows its baseline, R and R+H+D.
+TRAJECTORY_METHODS = ("delayed_robot", "R", "RHD")
+#: (B, A) pairs of the ablation: each variant against R, R against the paper's baseline,
+#: and each GRU variant against the ridge of the same inputs.
+COMPARISONS = (("RH", "R"), ("RD", "R"), ("RHD", "R"), ("R", "delayed_robot"),
+               *((v, f"ridge_{v}") for v in VARIANTS),
+               # linear probes of the data: does a modality help a linear model?
+               *((f"ridge_{v}", "ridge_R") for v in VARIANTS[1:]))
+TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by session"),
+          "unseen": ("table2.md", "Table II",
+                     "unseen participants: leave one participant out")}
+
+#: The paper's Tables I and II (Moon & Seo), measured on its private recordings.
+PAPER_TABLES: dict[str, dict[str, dict[str, float]]] = {
+    "seen": {
+        "delayed_robot": {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978},
+        "R": {"MDE": 0.0434, "FDE": 0.0599, "MAE": 4.282, "FAE": 5.977},
+        "RH": {"MDE": 0.0423, "FDE": 0.0584, "MAE": 4.123, "FAE": 5.719},
+        "RD": {"MDE": 0.0420, "FDE": 0.0574, "MAE": 4.112, "FAE": 5.685},
+        "RHD": {"MDE": 0.0418, "FDE": 0.0578, "MAE": 4.099, "FAE": 5.714},
+    },
+    "unseen": {
+        "delayed_robot": {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978},
+        "R": {"MDE": 0.0498, "FDE": 0.0698, "MAE": 4.908, "FAE": 6.855},
+        "RH": {"MDE": 0.0493, "FDE": 0.0700, "MAE": 4.936, "FAE": 7.054},
+        "RD": {"MDE": 0.0508, "FDE": 0.0720, "MAE": 4.989, "FAE": 6.999},
+        "RHD": {"MDE": 0.0506, "FDE": 0.0721, "MAE": 4.907, "FAE": 6.999},
+    },
+}
+
+#: Fixed settings of the statistics and figures (seeded: the report is reproducible).
+SEED = 0
+N_PERM = 10_000
+N_BOOT = 2_000
+N_TRAJECTORIES = 4
+ALPHA = 0.05
+KEY = ["participant", "session", "start_t_ns"]
+#: Keys of ``metrics.json`` beside the protocols.
+SUMMARY_KEYS = ("ablation", "ratios")
+
+
+# --------------------------------------------------------------------------------------
+# reading and scoring the prediction files
+# --------------------------------------------------------------------------------------
+
+
+class NothingToPlotError(ValueError):
+    """The trajectory figure has no window to show (the report goes on without it)."""
+
+
+@dataclass
+class FoldEval:
+    """Errors of one method on one fold, from one prediction file."""
+
+    protocol: str
+    method: str
+    fold: int
+    path: Path
+    keys: pd.DataFrame  # participant, session, start_t_ns per window (file order)
+    de: np.ndarray  # (n, steps) displacement error, m
+    ae: np.ndarray  # (n, steps) angle error, deg
+    metrics: dict[str, float]  # summarize() of the file (the seed mean: see seed_mean)
+    tick_s: float  # time step of the predicted ticks, s
+    seeded: bool = False  # a trained model's file (metadata ``seed``): seed-to-seed noise
+    seeds: int = 1  # training seeds averaged (path: the first seed's file)
+    seed_de: np.ndarray | None = None  # (seeds, n, steps) per-seed displacement errors
+    seed_metrics: tuple[dict[str, float], ...] = ()  # summarize() of each seed's file
+
+    def __post_init__(self) -> None:
+        if self.seed_de is None:
+            self.seed_de = self.de[None]
+        if not self.seed_metrics:
+            self.seed_metrics = (self.metrics,)
+
+    @property
+    def windows(self) -> int:
+        return int(self.de.shape[0])
+
+
+def method_rank(method: str) -> tuple[int, str]:
+    """Sort key: the paper's order, then any other method alphabetically."""
+    return (METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER),
+            method)
+
+
+def label(method: str) -> str:
+    return LABELS.get(method, method)
+
+
+def prediction_files(root: Path | str) -> list[Path]:
+    """Every ``<protocol>/<method>/fold-<k>[-seed-<s>].parquet`` under ``root`` (temp files
+    excluded)."""
+    return sorted(Path(root).glob("*/*/fold-*.parquet"))
+
+
+def evaluate_file(path: Path) -> FoldEval:
+    """Read one prediction file and score it; the path must agree with its metadata."""
+    p = read_predictions(path)
+    where = (path.parent.parent.name, path.parent.name, path.name)
+    expected = prediction_path(".", p.protocol, p.method, p.fold, p.seed)
+    if where != (p.protocol, p.method, expected.name):
+        raise ValueError(f"{path}: metadata says protocol {p.protocol!r}, method "
+                         f"{p.method!r}, fold {p.fold}, seed {p.seed}, which disagrees with "
+                         "its path")
+    if len(p.start_t_ns) == 0:
+        raise ValueError(f"{path}: no windows")
+    if not (np.isfinite(p.pred).all() and np.isfinite(p.true).all()):
+        raise ValueError(f"{path}: non-finite predicted or true poses")
+    keys = pd.DataFrame({"participant": p.participant.astype(str),
+                         "session": p.session.astype(str),
+                         "start_t_ns": p.start_t_ns.astype(np.int64)})
+    if keys.duplicated().any():
+        raise ValueError(f"{path}: a window (participant, session, start_t_ns) appears twice")
+    dt = np.diff(p.t_ns, axis=1)
+    tick_s = float(np.median(dt)) / 1e9 if dt.size else math.nan
+    return FoldEval(protocol=p.protocol, method=p.method, fold=p.fold, path=path, keys=keys,
+                    de=displacement_errors(p.pred, p.true), ae=angle_errors_deg(p.pred, p.true),
+                    metrics=summarize(p.pred, p.true), tick_s=tick_s,
+                    seeded=p.seed is not None)
+
+
+def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
+    """One method's fold over its seeds: per-window errors and metrics averaged.
+
+    The seeds must have scored exactly the same windows, else the mean would mix sets.
+    """
+    first = evs[0]
+    for ev in evs[1:]:
+        if not ev.keys.equals(first.keys) or ev.de.shape != first.de.shape:
+            raise ValueError(f"{first.protocol} {first.method} fold {first.fold}: "
+                             f"{ev.path.name} and {first.path.name} score different windows "
+                             "(rerun the train stage)")
+    if len(evs) == 1:
+        return first
+    return FoldEval(protocol=first.protocol, method=first.method, fold=first.fold,
+                    path=first.path, keys=first.keys,
+                    de=np.mean([ev.de for ev in evs], axis=0),
+                    ae=np.mean([ev.ae for ev in evs], axis=0),
+                    metrics={m: float(np.mean([ev.metrics[m] for ev in evs]))
+                             for m in first.metrics},
+                    tick_s=first.tick_s, seeded=first.seeded, seeds=len(evs),
+                    seed_de=np.stack([ev.de for ev in evs]),
+                    seed_metrics=tuple(ev.metrics for ev in evs))
+
+
+def evaluate_predictions(root: Path | str) -> dict[str, dict[str, dict[int, FoldEval]]]:
+    """``{protocol: {method: {fold: FoldEval}}}`` of every prediction file under ``root``;
+    a fold with several seed files is their :func:`seed_mean`. Every fold of a method must
+    have the same number of seeds."""
+    files = prediction_files(root)
+    if not files:
+        raise ValueError(f"no prediction files (<protocol>/<method>/fold-<k>.parquet) "
+                         f"under {root}: run the train and baselines stages first")
+    per_seed: dict[str, dict[str, dict[int, list[FoldEval]]]] = {}
+    steps: dict[str, tuple[int, Path]] = {}
+    for f in files:
+        ev = evaluate_file(f)
+        n_steps = ev.de.shape[1]
+        first = steps.setdefault(ev.protocol, (n_steps, f))
+        if first[0] != n_steps:
+            raise ValueError(f"{f} predicts {n_steps} steps but {first[1]} predicts "
+                             f"{first[0]}: prediction files of one protocol must share the "
+                             "window settings (rerun the stale stage)")
+        per_seed.setdefault(ev.protocol, {}).setdefault(ev.method, {}).setdefault(
+            ev.fold, []).append(ev)
+    out: dict[str, dict[str, dict[int, FoldEval]]] = {}
+    for protocol, methods in per_seed.items():
+        for method, folds in methods.items():
+            counts = {k: len(evs) for k, evs in folds.items()}
+            if len(set(counts.values())) > 1:
+                raise ValueError(f"{protocol} {method}: folds have different numbers of "
+                                 f"seed files {counts} (a seed missing for some folds; "
+                                 "rerun the train stage)")
+            out.setdefault(protocol, {})[method] = {k: seed_mean(evs)
+                                                    for k, evs in sorted(folds.items())}
+    return out
+
+
+def aggregate(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> dict[str, Any]:
+    """Fold mean and std (ddof=0) of each metric, folds and windows per (protocol, method)."""
+    out: dict[str, Any] = {}
+    for protocol in sorted(evals):
+        out[protocol] = {}
+        for method in sorted(evals[protocol], key=method_rank):
+            folds = evals[protocol][method]
+            entry: dict[str, Any] = {}
+            for m in METRICS:
+                vals = np.array([folds[k].metrics[m] for k in sorted(folds)])
+                entry[m] = {"mean": float(vals.mean()), "std": float(vals.std()),
+                            "seed_sd": seed_sd(folds.values(), m)}
+            entry["folds"] = len(folds)
+            entry["seeds"] = next(iter(folds.values())).seeds
+            entry["windows"] = int(sum(ev.windows for ev in folds.values()))
+            out[protocol][method] = entry
+    return out
+
+
+def seed_spread(folds: Iterable[FoldEval],
+                per_seed: Callable[[FoldEval], np.ndarray]) -> np.ndarray | None:
+    """Mean over folds of the standard deviation (ddof = 1) over seeds of ``per_seed(fold)``
+    (``(seeds, ...)``): how much retraining with another seed moves it. ``None`` for a
+    trained method with one seed (not measured); zeros for a deterministic method."""
+    folds = list(folds)
+    values = [np.asarray(per_seed(f), np.float64) for f in folds]
+    if not folds[0].seeded:
+        return np.zeros(values[0].shape[1:])
+    if folds[0].seeds < 2:
+        return None
+    return np.mean([v.std(axis=0, ddof=1) for v in values], axis=0)
+
+
+def seed_sd(folds: Iterable[FoldEval], metric: str) -> float | None:
+    """:func:`seed_spread` of the fold's ``metric``."""
+    sd = seed_spread(folds, lambda f: [sm[metric] for sm in f.seed_metrics])
+    return None if sd is None else float(sd)
+
+
+def per_fold_frame(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> pd.DataFrame:
+    rows = [{"protocol": p, "method": m, "fold": k, "windows": ev.windows, **ev.metrics}
+            for p in sorted(evals) for m in sorted(evals[p], key=method_rank)
+            for k, ev in sorted(evals[p][m].items())]
+    return pd.DataFrame(rows, columns=["protocol", "method", "fold", "windows", *METRICS])
+
+
+# --------------------------------------------------------------------------------------
+# paired comparison (ablation)
+# --------------------------------------------------------------------------------------
+
+
+def match_windows(a: FoldEval, b: FoldEval) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices into ``a`` and ``b`` of the windows both evaluated, in ``a``'s order."""
+    left = a.keys.assign(_ia=np.arange(a.windows))
+    right = b.keys.assign(_ib=np.arange(b.windows))
+    both = left.merge(right, on=KEY, how="inner", sort=False)
+    return both["_ia"].to_numpy(), both["_ib"].to_numpy()
+
+
+def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldEval], *,
+                    seed: int = SEED, n_perm: int = N_PERM, n_boot: int = N_BOOT,
+                    alpha: float = ALPHA) -> dict[str, Any]:
+    """Paired comparison of method B against method A (differences are B - A).
+
+    Over the folds both methods have, windows are matched by (participant, session,
+    start_t_ns). Returns ``{"folds", "windows" (matched), "unmatched" (windows only one
+    method has), "sessions" (clusters), "dMDE"/"dFDE"/"dMAE"/"dFAE": {"mean", "std"}
+    (over folds of the per-fold differences on the matched windows), "window_dMDE_m"
+    (mean over all matched windows of the per-window MDE difference), "ci95_low",
+    "ci95_high" (session-cluster bootstrap of that mean), "p_sign_flip" (session-cluster
+    sign-flip test), "p_wilcoxon" (window-level Wilcoxon),
+    "seeds", "seed_sd_dMDE_m", "verdict"}``.
+
+    Seeds: per window, each method's errors are averaged over its seeds before the test
+    (:func:`seed_mean`). ``seed_sd_dMDE_m`` is the standard deviation (ddof = 1) over seeds
+    of the per-window mean difference, seed ``s`` of B against seed ``s`` of A (or A's only
+    file when A is deterministic): how far the difference moves when the models are
+    retrained. It is 0 when neither method has seeds (deterministic), and ``None`` when a
+    trained method has a single seed (not measured).
+
+    ``verdict`` is ``"better"``/``"worse"`` (B's error lower/higher) when the sign-flip p is
+    below ``alpha``, the CI excludes 0 **and** ``|window_dMDE_m|`` exceeds twice the seed
+    SD; ``"undecided (1 seed)"`` when the test alone would decide but the seed SD was not
+    measured; else ``"no clear difference"``.
+    """
+    common = sorted(set(folds_b) & set(folds_a))
+    if not common:
+        raise ValueError("the two methods share no fold")
+    per_fold: dict[str, list[float]] = {m: [] for m in METRICS}
+    diffs, clusters, seed_diffs = [], [], []
+    matched = unmatched = 0
+    n_seeds = _paired_seeds(folds_b[common[0]], folds_a[common[0]])
+    for k in common:
+        a, b = folds_a[k], folds_b[k]
+        ia, ib = match_windows(a, b)
+        if ia.size == 0:
+            raise ValueError(f"fold {k}: {a.path} and {b.path} share no window")
+        matched += ia.size
+        unmatched += a.windows + b.windows - 2 * ia.size
+        de_a, de_b, ae_a, ae_b = a.de[ia], b.de[ib], a.ae[ia], b.ae[ib]
+        per_fold["MDE"].append(float(de_b.mean() - de_a.mean()))
+        per_fold["FDE"].append(float(de_b[:, -1].mean() - de_a[:, -1].mean()))
+        per_fold["MAE"].append(float(ae_b.mean() - ae_a.mean()))
+        per_fold["FAE"].append(float(ae_b[:, -1].mean() - ae_a[:, -1].mean()))
+        diffs.append(de_b.mean(axis=1) - de_a.mean(axis=1))
+        seed_diffs.append([b.seed_de[min(s, b.seeds - 1)][ib].mean(axis=1)
+                           - a.seed_de[min(s, a.seeds - 1)][ia].mean(axis=1)
+                           for s in range(n_seeds)])
+        keys = a.keys.iloc[ia]
+        clusters.append((f"{k}/" + keys["participant"] + "/" + keys["session"]).to_numpy())
+    diff = np.concatenate(diffs)
+    groups = np.concatenate(clusters).astype(str)
+    lo, hi = bootstrap_mean_ci(diff, groups, n_boot=n_boot, seed=seed)
+    p = paired_sign_flip_test(diff, groups, n_perm=n_perm, seed=seed)
+    a0, b0 = folds_a[common[0]], folds_b[common[0]]
+    if not (a0.seeded or b0.seeded):
+        sd: float | None = 0.0
+    elif n_seeds < 2:
+        sd = None
+    else:
+        per_seed = [float(np.concatenate([f[s] for f in seed_diffs]).mean())
+                    for s in range(n_seeds)]
+        sd = float(np.std(per_seed, ddof=1))
+    test = "better" if p < alpha and hi < 0 else "worse" if p < alpha and lo > 0 else None
+    if test is None:
+        verdict = "no clear difference"
+    elif sd is None:
+        verdict = "undecided (1 seed)"
+    elif abs(float(diff.mean())) > 2 * sd:
+        verdict = test
+    else:
+        verdict = "no clear difference"
+    out: dict[str, Any] = {"folds": len(common), "windows": int(matched),
+                           "unmatched": int(unmatched),
+                           "sessions": int(np.unique(groups).size)}
+    for m in METRICS:
+        vals = np.array(per_fold[m])
+        out[f"d{m}"] = {"mean": float(vals.mean()), "std": float(vals.std())}
+    out.update(window_dMDE_m=float(diff.mean()), ci95_low=lo, ci95_high=hi, p_sign_flip=p,
+               p_wilcoxon=wilcoxon_p(diff), seeds=n_seeds, seed_sd_dMDE_m=sd,
+               verdict=verdict)
+    return out
+
+
+def _paired_seeds(b: FoldEval, a: FoldEval) -> int:
+    """Seeds paired in a comparison: the common count, or the count of the one that has
+    several when the other has one file (a deterministic method, or a single seed)."""
+    if a.seeds > 1 and b.seeds > 1 and a.seeds != b.seeds:
+        raise ValueError(f"{b.protocol}: {b.method} has {b.seeds} seeds and {a.method} "
+                         f"{a.seeds}: retrain them with the same train.seeds to compare")
+    return max(a.seeds, b.seeds)
+
+
+def ablation(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]],
+             **kwargs: Any) -> dict[str, dict[str, Any]]:
+    """``{protocol: {"<B>_vs_<A>": compare_methods(B, A)}}`` for the pairs both run."""
+    out: dict[str, dict[str, Any]] = {}
+    for protocol in sorted(evals):
+        have = evals[protocol]
+        out[protocol] = {f"{b}_vs_{a}": compare_methods(have[b], have[a], **kwargs)
+                         for b, a in COMPARISONS
+                         if b in have and a in have and set(have[b]) & set(have[a])}
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# markdown
+# --------------------------------------------------------------------------------------
+
+DASH = "—"
+
+
+def _decimals(metric: str) -> int:
+    return 4 if UNITS[metric] == "m" else 3
+
+
+def _best(values: Mapping[str, float | None]) -> set[str]:
+    """Rows holding the column minimum (ties all bold)."""
+    have = {k: v for k, v in values.items() if v is not None and math.isfinite(v)}
+    if not have:
+        return set()
+    low = min(have.values())
+    return {k for k, v in have.items() if math.isclose(v, low, rel_tol=1e-12, abs_tol=0.0)}
+
+
+def _bold(text: str, on: bool) -> str:
+    return f"**{text}**" if on else text
+
+
+def format_table(protocol_metrics: Mapping[str, Mapping[str, Any]],
+                 methods: Sequence[str] = METHOD_ORDER) -> str:
+    """Markdown table of ``mean ± std`` per method (rows) and metric; best mean in bold.
+
+    ``protocol_metrics`` is one protocol of :func:`aggregate`; methods it lacks show "—".
+    Methods not in ``methods`` but present are appended. A method with fewer folds than the
+    others is marked with † (its mean is over fewer folds).
+    """
+    rows = [*methods, *sorted((m for m in protocol_metrics if m not in methods),
+                              key=method_rank)]
+    most = max((e["folds"] for e in protocol_metrics.values()), default=0)
+    best = {m: _best({r: protocol_metrics[r][m]["mean"] if r in protocol_metrics else None
+                      for r in rows}) for m in METRICS}
+    lines = ["| Method | MDE [m] | FDE [m] | MAE [deg] | FAE [deg] | Folds (windows) "
+             "| Seeds (seed SD of MDE [m]) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        e = protocol_metrics.get(r)
+        if e is None:
+            lines.append(f"| {label(r)} | " + " | ".join([DASH] * 6) + " |")
+            continue
+        cells = []
+        for m in METRICS:
+            d = _decimals(m)
+            cells.append(_bold(f"{e[m]['mean']:.{d}f} ± {e[m]['std']:.{d}f}", r in best[m]))
+        partial = " †" if e["folds"] < most else ""
+        cells.append(f"{e['folds']}{partial} ({e['windows']})")
+        sd = e["MDE"].get("seed_sd")
+        cells.append("deterministic" if sd == 0.0 else f"{e['seeds']} ({_sd(sd)})")
+        lines.append(f"| {label(r)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def format_paper_table(protocol: str) -> str:
+    paper = PAPER_TABLES[protocol]
+    rows = [m for m in METHOD_ORDER if m in paper]
+    best = {m: _best({r: paper[r][m] for r in rows}) for m in METRICS}
+    lines = ["| Method | MDE [m] | FDE [m] | MAE [deg] | FAE [deg] |",
+             "| --- | --- | --- | --- | --- |"]
+    for r in rows:
+        cells = [_bold(f"{paper[r][m]:.{_decimals(m)}f}", r in best[m]) for m in METRICS]
+        lines.append(f"| {'Baseline' if r == 'delayed_robot' else label(r)} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def source_note(sources: set[str]) -> str:
+    if sources == {"sim"}:
+        return ("simulated sessions (the `simulate` stage's recorder, `src/hapticguide/sim/`), "
+                "not the paper's recordings")
+    if sources == {"real"}:
+        return "real recordings (synced sessions with `source = real`)"
+    if sources:
+        return f"a mix of data sources ({', '.join(sorted(sources))})"
+    return ("data whose source is not recorded (the default profile simulates its sessions, "
+            "`src/hapticguide/sim/`)")
+
+
+def table_markdown(protocol: str, metrics: Mapping[str, Any], root: Path | str,
+                   sources: set[str]) -> str:
+    _, name, what = TABLES[protocol]
+    ours = metrics.get(protocol, {})
+    parts = [
+        f"# {name} analogue: prediction errors, {what} (`{protocol}`)",
+        "",
+        f"Ours: test windows of every fold, **mean ± std over folds** (std with ddof = 0, as "
+        f"the MLflow parent runs), best per column in bold; {DASH}: not run (no prediction "
+        f"files); †: fewer folds than the other methods. A GRU trained with several seeds "
+        f"counts each fold once, with its seed mean; its seed SD is the mean over folds of "
+        f"the standard deviation over seeds of the fold's MDE ({DASH}: one seed, not "
+        f"measured). Computed from "
+        f"`{Path(root) / protocol}/<method>/fold-<k>[-seed-<s>].parquet` only. Data: "
+        f"{source_note(sources)}.",
+        "",
+        format_table(ours),
+        "",
+        "Baseline (delayed robot) is the paper's baseline (delay n fitted on each fold's "
+        "training sessions); the ridge rows (ours) are closed-form linear maps of exactly "
+        "the inputs of each GRU variant, fitted on the training sessions with the penalty "
+        "chosen on the validation sessions; constant velocity and constant robot-relative "
+        "pose are our extra baselines.",
+        "",
+        f"## The paper's {name} (for reference)",
+        "",
+        f"Moon & Seo's own numbers, **measured on the paper's private recordings** (6 "
+        f"participants, about 150 sessions each, 55,599 windows); fold means as printed in "
+        f"the paper, best in bold. Ours above are measured on {source_note(sources)}, so the "
+        "two tables share the method and the metrics, not the data: compare the ordering "
+        "and the gaps between methods, not the absolute values.",
+        "",
+        format_paper_table(protocol),
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def _p(v: float | None) -> str:
+    if v is None:
+        return DASH
+    if math.isclose(v, 1 / (1 + N_PERM)):  # no random sign pattern reached the observed mean
+        return f"≤ {v:.1e}"
+    if v < 1e-15:
+        return "< 1e-15"
+    return f"{v:.2g}" if v >= 1e-3 else f"{v:.1e}"
+
+
+def _sd(v: float | None) -> str:
+    return DASH if v is None else f"{v:.4f}"
+
+
+def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
+    parts = [
+        "# Does a modality help? Paired comparisons",
+        "",
+        "Each row compares method B with method A on the same test windows (matched by "
+        "participant, session and start time within each fold); differences are **B - A**, "
+        "so negative means B predicts better. Per-fold columns: mean ± std over folds of the "
+        "fold's MDE/FDE difference. Per-window column: mean over all matched windows of the "
+        "per-window mean displacement error difference, with a 95 % bootstrap CI that "
+        "resamples whole sessions. p (sign-flip): paired sign-flip permutation test of that "
+        "mean, flipping whole sessions (exact when a protocol has at most 16 sessions, else "
+        f"{N_PERM} seeded draws). Windows overlap (stride 1), so windows of one session are "
+        "not independent: the session-level test and CI carry the verdict; the window-level "
+        "Wilcoxon signed-rank p is shown for reference and is optimistic. A method trained "
+        "with several seeds enters with its seed mean per window; seed SD: the standard "
+        "deviation over seeds of the per-window ΔMDE (seed s of B against seed s of A), how "
+        "far the difference moves when the models are retrained (0: both deterministic; "
+        f"{DASH}: one seed, not measured). Verdict: better/worse when p (sign-flip) < "
+        f"{ALPHA}, the CI excludes 0 and |ΔMDE| exceeds twice the seed SD; undecided (1 "
+        "seed) when the test would decide but the seed SD is not measured (train more "
+        "seeds: `dvc exp run -S train.seeds=3`).",
+        "",
+    ]
+    for protocol, rows in abl.items():
+        parts += [f"## {protocol}", ""]
+        if not rows:
+            parts += ["No pair of methods to compare (R or the variants were not run).", ""]
+            continue
+        parts += ["| B vs A | Folds | Windows (sessions) | ΔMDE [m] per fold | "
+                  "ΔFDE [m] per fold | ΔMDE [m] per window (95 % CI) | p (sign-flip, "
+                  "sessions) | p (Wilcoxon, windows) | Seeds (seed SD of ΔMDE [m]) | Verdict |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for key, r in rows.items():
+            b, a = key.split("_vs_")
+            parts.append(
+                f"| {label(b)} vs {label(a)} | {r['folds']} | {r['windows']} "
+                f"({r['sessions']}) | {r['dMDE']['mean']:+.4f} ± {r['dMDE']['std']:.4f} | "
+                f"{r['dFDE']['mean']:+.4f} ± {r['dFDE']['std']:.4f} | "
+                f"{r['window_dMDE_m']:+.4f} [{r['ci95_low']:+.4f}, {r['ci95_high']:+.4f}] | "
+                f"{_p(r['p_sign_flip'])} | {_p(r['p_wilcoxon'])} | "
+                f"{r['seeds']} ({_sd(r['seed_sd_dMDE_m'])}) | {r['verdict']} |")
+            if r["unmatched"]:
+                parts.append(f"|  | ({r['unmatched']} windows evaluated by only one of the "
+                             "two were left out) | | | | | | | | |")
+        parts.append("")
+    return "\n".join(parts)
+
+
+# --------------------------------------------------------------------------------------
+# horizon curves
+# --------------------------------------------------------------------------------------
+
+
+def horizon_frame(protocol_evals: Mapping[str, Mapping[int, FoldEval]]) -> pd.DataFrame:
+    """Long per-step errors of one protocol (mean and std over folds of fold means, and the
+    seed SD of the displacement error: mean over folds of the std over seeds of the fold's
+    per-step mean, NaN for a trained method with one seed, 0 for a deterministic one)."""
+    rows = []
+    for method in sorted(protocol_evals, key=method_rank):
+        folds = [protocol_evals[method][k] for k in sorted(protocol_evals[method])]
+        de = np.stack([f.de.mean(axis=0) for f in folds])
+        ae = np.stack([f.ae.mean(axis=0) for f in folds])
+        seed_sd_de = seed_spread(folds, lambda f: f.seed_de.mean(axis=1))
+        if seed_sd_de is None:
+            seed_sd_de = np.full(de.shape[1], np.nan)
+        for s in range(de.shape[1]):
+            rows.append({"method": method, "step": s + 1,
+                         "DE_m": float(de[:, s].mean()), "AE_deg": float(ae[:, s].mean()),
+                         "DE_m_std": float(de[:, s].std()), "AE_deg_std": float(ae[:, s].std()),
+                         "DE_m_seed_sd": float(seed_sd_de[s]), "label": label(method)})
+    return pd.DataFrame(rows, columns=["method", "step", "DE_m", "AE_deg", "DE_m_std",
+                                       "AE_deg_std", "DE_m_seed_sd", "label"])
+
+
+def horizon_wide(long: pd.DataFrame, value: str) -> pd.DataFrame:
+    """``step`` + one column per method (every :data:`METHOD_ORDER` method, empty if not run)."""
+    steps = sorted(long["step"].unique())
+    out = pd.DataFrame({"step": steps})
+    methods = [*METHOD_ORDER, *sorted(set(long["method"]) - set(METHOD_ORDER))]
+    for m in methods:
+        sel = long[long["method"] == m].set_index("step")[value]
+        out[PLOT_NAMES.get(m, m)] = [sel.get(s, np.nan) for s in steps]
+    return out
+
+
+def _figure(**kwargs: Any):
+    from matplotlib.figure import Figure  # no pyplot: no global backend state (Agg canvas)
+
+    return Figure(**kwargs)
+
+
+def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -> None:
+    fig = _figure(figsize=(10, 4), layout="constrained")
+    axes = fig.subplots(1, 2)
+    for method in sorted(long["method"].unique(), key=method_rank):
+        d = long[long["method"] == method]
+        for ax, col in ((axes[0], "DE_m"), (axes[1], "AE_deg")):
+            (line,) = ax.plot(d["step"], d[col], marker="o", ms=3, label=label(method),
+                              color=COLORS.get(method),
+                              ls="--" if method.startswith("ridge_") else "-")
+            ax.fill_between(d["step"], d[col] - d[f"{col}_std"], d[col] + d[f"{col}_std"],
+                            color=line.get_color(), alpha=0.15, lw=0)
+            if col == "DE_m" and (d["DE_m_seed_sd"] > 0).any():  # seed band: retraining
+                ax.fill_between(d["step"], d[col] - d["DE_m_seed_sd"],
+                                d[col] + d["DE_m_seed_sd"], color=line.get_color(), alpha=0.4,
+                                lw=0)
+    dt = f" (Δt = {tick_s * 1000:.0f} ms)" if math.isfinite(tick_s) else ""
+    for ax, what in ((axes[0], "displacement error [m]"), (axes[1], "angle error [deg]")):
+        ax.set_xlabel(f"prediction step{dt}")
+        ax.set_ylabel(what)
+        ax.grid(alpha=0.3)
+        ax.set_xticks(sorted(long["step"].unique()))
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{protocol}: error per prediction step, mean ± std over folds (dark band: "
+                 "± seed SD, where several seeds were trained)")
+    fig.savefig(path, dpi=120)
+
+
+# --------------------------------------------------------------------------------------
+# trajectory figures (paper Fig. 5)
+# --------------------------------------------------------------------------------------
+
+
+def choose_windows(protocol_evals: Mapping[str, Mapping[int, FoldEval]], n: int,
+                   seed: int = SEED) -> tuple[int, list[str], pd.DataFrame]:
+    """(fold, methods, keys) of ``n`` seeded test windows every plotted method predicted.
+
+    Methods: :data:`TRAJECTORY_METHODS` that were run (else the first three run); fold: the
+    lowest fold they all have; keys: every window present in all their files, in a seeded
+    random order that takes one window per session first (:func:`plot_trajectories` then
+    prefers, in this order, windows in which the person walks).
+    """
+    methods = [m for m in TRAJECTORY_METHODS if m in protocol_evals]
+    if not methods:
+        methods = sorted(protocol_evals, key=method_rank)[:3]
+    folds = sorted(set.intersection(*(set(protocol_evals[m]) for m in methods)))
+    if not folds:
+        raise ValueError("the plotted methods share no fold")
+    fold = folds[0]
+    keys = protocol_evals[methods[0]][fold].keys
+    for m in methods[1:]:
+        keys = keys.merge(protocol_evals[m][fold].keys, on=KEY, how="inner")
+    keys = keys.sort_values(KEY).reset_index(drop=True)
+    if keys.empty:
+        raise NothingToPlotError(f"fold {fold}: no window is in every file of {methods}")
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(keys))
+    picked: list[int] = []
+    seen_sessions: set[tuple[str, str]] = set()
+    for idx in order:  # one window per session first
+        s = (keys.at[idx, "participant"], keys.at[idx, "session"])
+        if s not in seen_sessions:
+            picked.append(int(idx))
+            seen_sessions.add(s)
+    first = set(picked)
+    picked += [int(i) for i in order if int(i) not in first]
+    return fold, methods, keys.iloc[picked].reset_index(drop=True)
+
+
+def plot_trajectories(protocol: str, protocol_evals: Mapping[str, Mapping[int, FoldEval]],
+                      windows_dir: Path, path: Path, n: int = N_TRAJECTORIES,
+                      seed: int = SEED) -> dict[str, Any]:
+    """Fig. 5 analogue; returns what was plotted (fold, methods, window keys)."""
+    from hapticguide.data.windows import load_windows, window_arrays
+
+    fold, methods, candidates = choose_windows(protocol_evals, n, seed)
+    candidates = candidates.iloc[:max(50, 10 * n)]  # a pool: load few sessions' windows
+    sessions = sorted({f"{p}/{s}" for p, s in zip(candidates["participant"],
+                                                  candidates["session"], strict=True)})
+    wa = window_arrays(load_windows(windows_dir, sessions=sessions, strict=False))
+    index = {(p, s, int(t)): i for i, (p, s, t) in
+             enumerate(zip(wa.participant, wa.session, wa.start_t_ns, strict=True))}
+    preds = {m: read_predictions(protocol_evals[m][fold].path) for m in methods}
+    rows = {m: {(p, s, int(t)): i for i, (p, s, t) in
+                enumerate(zip(pr.participant, pr.session, pr.start_t_ns, strict=True))}
+            for m, pr in preds.items()}
+    # prefer windows in which the person walks (the paper's examples do)
+    chosen, still = [], []
+    for key in candidates.itertuples(index=False, name=None):
+        key = (str(key[0]), str(key[1]), int(key[2]))
+        if key not in index:
+            raise ValueError(f"window {key} of {protocol_evals[methods[0]][fold].path} is not "
+                             f"in the window shards under {windows_dir}: shards and "
+                             "predictions come from different runs (rerun the pipeline)")
+        hw = wa.human_world[index[key]]
+        moving = np.hypot(*(hw[-1, :2] - hw[wa.obs_steps - 1, :2])) >= 0.5
+        (chosen if moving else still).append(key)
+    keys = (chosen + still)[:n]
+
+    cols = 2 if len(keys) > 1 else 1
+    nrows = math.ceil(len(keys) / cols)
+    fig = _figure(figsize=(5.5 * cols, 5 * nrows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrows, cols)).reshape(-1)
+    obs = wa.obs_steps
+    for ax, key in zip(axes, keys, strict=False):
+        i = index[key]
+        robot, human = wa.robot_world[i], wa.human_world[i]
+        for m in methods:
+            true = preds[m].true[rows[m][key]]
+            if not np.allclose(true, human[obs:], atol=1e-6):
+                raise ValueError(f"{protocol_evals[m][fold].path}: true poses of window {key} "
+                                 f"differ from the window shards under {windows_dir}")
+        ax.plot(robot[:, 0], robot[:, 1], ":", color="0.45", lw=1.5, label="robot")
+        ax.plot(robot[wa.history + obs - 1, 0], robot[wa.history + obs - 1, 1], "s",
+                color="0.45", ms=5, label="robot at the last observed tick")
+        ax.plot(human[:, 0], human[:, 1], ":", color="k", lw=1.5, label="person (true)")
+        ax.plot(human[:obs, 0], human[:obs, 1], "o", color="k", ms=3,
+                label="person (observed)")
+        for m in methods:
+            pred = preds[m].pred[rows[m][key]]
+            xy = np.vstack([human[obs - 1, :2], pred[:, :2]])
+            ax.plot(xy[:, 0], xy[:, 1], "-", lw=2.5, color=COLORS.get(m), label=label(m))
+        session_start = wa.start_t_ns[(wa.participant == key[0]) & (wa.session == key[1])].min()
+        ax.set_title(f"{key[0]}/{key[1]}, t = {(key[2] - session_start) / 1e9:.2f} s "
+                     f"(fold {fold})", fontsize=10)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+    for ax in axes[len(keys):]:
+        ax.set_visible(False)
+    if keys:
+        axes[0].legend(fontsize=8, loc="best")
+    tick_s = protocol_evals[methods[0]][fold].tick_s
+    fig.suptitle(f"{protocol}: {wa.obs_steps * tick_s:g} s observed, "
+                 f"{wa.pred_steps * tick_s:g} s predicted (world frame; dotted: true paths, "
+                 "bold: predictions)")
+    fig.savefig(path, dpi=120)
+    return {"fold": fold, "methods": methods,
+            "windows": [{"participant": p, "session": s, "start_t_ns": t}
+                        for p, s, t in keys]}
+
+
+# --------------------------------------------------------------------------------------
+# the stage
+# --------------------------------------------------------------------------------------

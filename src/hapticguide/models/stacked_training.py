@@ -1,0 +1,362 @@
+"""Train many residual GRUs at once: every fold and seed of a variant as one stacked network.
+
+Each model of the stack keeps the semantics of training it alone
+(:func:`train_one`, the one-model reference: eager ``ResidualGRU``, ``torch.optim.Adam``,
+``clip_grad_norm_``):
+
+* its own initial weights (``torch.manual_seed(seed)`` then ``ResidualGRU(...)``), its own
+  data order (``numpy.random.default_rng(seed).permutation`` every epoch) and batches of
+  ``batch_size`` windows, the last batch of an epoch smaller;
+* its own Adam state and step count, its own gradient-norm clip (the norm over *its*
+  weights, not over the stack);
+* its own validation loss after every epoch, its own learning rate, multiplied by
+  ``lr_factor`` when that loss has not improved for more than ``lr_patience`` epochs (the
+  rule of ``torch.optim.lr_scheduler.ReduceLROnPlateau`` with ``threshold=0``, which the
+  reference uses), its own best epoch, and its own early stop (``patience`` epochs
+  without improvement, at most ``max_epochs``).
+
+Models whose training sets differ in size take different numbers of steps per epoch: a
+model that has finished its epoch sits out the remaining steps (its rows are padding, its
+Adam state untouched). A model that stops leaves the stack at the end of that epoch, so
+the remaining ones run on a smaller, cheaper stack. ``tests/test_stacked_training.py``
+checks that a stack equals its models trained one by one, step for step.
+
+Memory: a stack needs about :func:`bytes_per_model` per model for one training step; when
+``M`` of them would take more than half of the free memory (host RAM, or the CUDA device's),
+the models are trained in consecutive smaller stacks and a message says so. No model is
+dropped.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from hapticguide.data.features import ModelData
+from hapticguide.models import stacked_gru
+from hapticguide.models.gru import ResidualGRU
+
+BETAS = (0.9, 0.999)  # torch.optim.Adam defaults, as the reference uses
+EPS = 1e-8
+CLIP_EPS = 1e-6  # torch.nn.utils.clip_grad_norm_'s
+VAL_CHUNK = 1024  # validation windows per model and forward pass
+
+
+@dataclass
+class Job:
+    """One model to train: its seed and its training and validation windows."""
+
+    seed: int
+    train: ModelData
+    val: ModelData
+
+
+@dataclass
+class Settings:
+    """The optimisation settings every model of a stack shares."""
+
+    hidden: int
+    lr: float
+    batch_size: int
+    grad_clip: float
+    max_epochs: int
+    patience: int
+    lr_factor: float = 1.0  # 1: constant learning rate
+    lr_patience: int = 0
+
+
+def settings_of(tp) -> Settings:
+    """The :class:`Settings` of a ``train`` params section."""
+    return Settings(hidden=tp.hidden, lr=tp.lr, batch_size=tp.batch_size,
+                    grad_clip=tp.grad_clip, max_epochs=tp.max_epochs, patience=tp.patience,
+                    lr_factor=tp.lr_factor, lr_patience=tp.lr_patience)
+
+
+@dataclass
+class Trained:
+    """One trained model: its best epoch's weights and its history."""
+
+    state_dict: dict[str, torch.Tensor]
+    best_epoch: int
+    best_val_loss: float
+    stop_epoch: int  # last epoch trained (0-based)
+    stopped_by: str  # "patience" or "max_epochs"
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+
+
+def initial_weights(n_robot: int, n_state: int, hidden: int, seed: int) -> ResidualGRU:
+    """The reference's initialisation: ``torch.manual_seed(seed)``, then the module."""
+    torch.manual_seed(seed)
+    return ResidualGRU(n_robot, n_state, hidden)
+
+
+def bytes_per_model(job: Job, batch_size: int, hidden: int) -> int:
+    """Approximate float32 bytes one model of a stack occupies: its windows (kept on the
+    device) and the activations of its largest pass (a training batch, or a validation
+    chunk, whose forward keeps the same tape)."""
+    steps, n_robot = job.train.robot.shape[1:]
+    n_state = job.train.state.shape[-1]
+    window = steps * n_robot + job.train.state[0].size + job.train.target[0].size
+    # tape: inputs, two hidden sequences, 6H of gates; backward: 4 x 3H gate gradients
+    per_row = steps * (n_robot + 2 * n_state + 2 * hidden + 4 * hidden + 12 * hidden)
+    rows = max(batch_size, min(VAL_CHUNK, len(job.val)))
+    return 4 * (window * (len(job.train) + len(job.val)) + 2 * rows * per_row)
+
+
+def free_bytes(dev: torch.device) -> int:
+    if dev.type == "cuda":
+        return int(torch.cuda.mem_get_info(dev)[0])
+    return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+
+
+def stack_size(jobs: Sequence[Job], s: Settings, dev: torch.device) -> int:
+    """How many models one stack holds within half of the free memory (at least one)."""
+    need = max(bytes_per_model(j, s.batch_size, s.hidden) for j in jobs)
+    return max(1, min(len(jobs), free_bytes(dev) // 2 // need))
+
+
+class Stack:
+    """Weights, Adam state and data of the models still training, on one device."""
+
+    def __init__(self, jobs: Sequence[Job], s: Settings, dev: torch.device):
+        self.s, self.dev = s, dev
+        first = jobs[0].train
+        n_robot, n_state = first.robot.shape[-1], first.state.shape[-1]
+        models = [initial_weights(n_robot, n_state, s.hidden, j.seed) for j in jobs]
+        self.w = {k: torch.stack([m.state_dict()[k] for m in models]).to(dev)
+                  for k in stacked_gru.NAMES}
+        self.m = {k: torch.zeros_like(v) for k, v in self.w.items()}
+        self.v = {k: torch.zeros_like(v) for k, v in self.w.items()}
+        self.steps = torch.zeros(len(jobs), dtype=torch.float64, device=dev)
+        self.lr = torch.full((len(jobs),), s.lr, dtype=torch.float64, device=dev)
+        self.slots = list(range(len(jobs)))  # job index of each row of the stack
+        self.train = _Pool([j.train for j in jobs], dev)
+        self.val = _Pool([j.val for j in jobs], dev)
+        self.ws = stacked_gru.Workspace()  # training steps
+        self.ws_val = stacked_gru.Workspace()
+
+    def keep(self, rows: list[int]) -> None:
+        """Shrink the stack to ``rows`` (models that stopped leave it)."""
+        idx = torch.tensor(rows, device=self.dev)
+        for d in (self.w, self.m, self.v):
+            for k in d:
+                d[k] = d[k].index_select(0, idx)
+        self.steps = self.steps.index_select(0, idx)
+        self.lr = self.lr.index_select(0, idx)
+        self.slots = [self.slots[r] for r in rows]
+        self.train.keep(rows)
+        self.val.keep(rows)
+
+    def step(self, batch: tuple[torch.Tensor, ...], active: torch.Tensor) -> torch.Tensor:
+        """One Adam step per active model, each with its own clip; returns the losses."""
+        loss, grads = stacked_gru.loss_and_grads(self.w, *batch, ws=self.ws)
+        sq = sum(g.reshape(g.shape[0], -1).pow(2).sum(dim=1) for g in grads.values())
+        coef = (self.s.grad_clip / (sq.sqrt() + CLIP_EPS)).clamp(max=1.0)
+        b1, b2 = BETAS
+        a = active.to(self.steps.dtype)
+        self.steps += a
+        t = self.steps.clamp(min=1)
+        step_size = (self.lr / (1 - b1 ** t)) * a  # 0 for a model sitting out
+        bc2_sqrt = torch.sqrt(1 - b2 ** t)
+        af = active.to(loss.dtype)
+        for k, g in grads.items():
+            shape = (-1,) + (1,) * (g.dim() - 1)
+            g.mul_(coef.view(shape))
+            self.m[k].lerp_(g, ((1 - b1) * af).view(shape))
+            self.v[k].mul_((1 - (1 - b2) * af).view(shape)).addcmul_(g, g, value=1 - b2)
+            denom = (self.v[k].sqrt() / bc2_sqrt.to(g.dtype).view(shape)).add_(EPS)
+            self.w[k].sub_(self.m[k] / denom * step_size.to(g.dtype).view(shape))
+        return loss
+
+    def val_loss(self, chunk: int = VAL_CHUNK) -> torch.Tensor:
+        """Each model's mean validation loss (MSE of P over its validation windows)."""
+        total = torch.zeros(len(self.slots), dtype=torch.float64, device=self.dev)
+        longest = max(self.val.sizes)
+        for lo in range(0, longest, chunk):
+            rows = [np.arange(lo, min(lo + chunk, n)) for n in self.val.sizes]
+            robot, state, target, mask = self.val.batch(rows, chunk)
+            out, _ = stacked_gru.forward(self.w, robot, state, target.shape[0], self.ws_val,
+                                         keep_tape=False)
+            err = (out[:, :, :3] - target) * mask[:, None, :]
+            total += (err * err).sum(dim=(0, 2, 3)).double()
+        n = torch.tensor(self.val.sizes, dtype=torch.float64, device=self.dev)
+        return total / (n * target.shape[0] * target.shape[2])
+
+
+class _Pool:
+    """The windows of every model of a stack, concatenated, gathered into padded batches."""
+
+    def __init__(self, parts: Sequence[ModelData], dev: torch.device):
+        self.sizes = [len(p) for p in parts]
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
+
+        def cat(name: str) -> torch.Tensor:
+            a = np.concatenate([getattr(p, name) for p in parts]).astype(np.float32)
+            return torch.from_numpy(a).to(dev)
+
+        self.robot, self.state, self.target = cat("robot"), cat("state"), cat("target")
+        self.dev = dev
+
+    def keep(self, rows: list[int]) -> None:
+        self.sizes = [self.sizes[r] for r in rows]
+        self.offsets = self.offsets[rows]
+
+    def batch(self, rows: Sequence[np.ndarray], size: int) -> tuple[torch.Tensor, ...]:
+        """``robot, state, target`` of ``rows`` (one index array per model, each at most
+        ``size`` long) in the engine's layout ``(steps, M, features, size)``, padded to
+        ``size``, and the ``(M, size)`` mask of real rows."""
+        m = len(rows)
+        idx = np.zeros((m, size), np.int64)
+        mask = np.zeros((m, size), np.float32)
+        for i, r in enumerate(rows):
+            idx[i] = self.offsets[i]
+            idx[i, : r.size] = self.offsets[i] + r
+            mask[i, : r.size] = 1.0
+        flat = torch.from_numpy(idx.reshape(-1)).to(self.dev)
+
+        def take(a: torch.Tensor) -> torch.Tensor:  # (steps, M, features, size)
+            return a.index_select(0, flat).view(m, size, *a.shape[1:]).permute(
+                2, 0, 3, 1).contiguous()
+
+        return (take(self.robot), take(self.state), take(self.target),
+                torch.from_numpy(mask).to(self.dev))
+
+
+def train_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
+                on_epoch: Callable[[int, int], None] | None = None,
+                notify: Callable[[str], None] = print) -> list[Trained]:
+    """Train every job; returns one :class:`Trained` per job, in order.
+
+    ``on_epoch(epoch, live)`` is called after every epoch with the number of models still
+    training (for a progress bar); ``notify`` receives the message of a memory split.
+    """
+    size = stack_size(jobs, s, dev)
+    if size < len(jobs):
+        notify(f"{len(jobs)} models do not fit one stack in the free memory of {dev} "
+               f"({free_bytes(dev) / 2**30:.1f} GiB): training them as "
+               f"{math.ceil(len(jobs) / size)} consecutive stacks of at most {size}")
+    out: list[Trained] = []
+    for lo in range(0, len(jobs), size):
+        out += _train_one_stack(jobs[lo:lo + size], s, dev, on_epoch)
+    return out
+
+
+def _train_one_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
+                     on_epoch: Callable[[int, int], None] | None) -> list[Trained]:
+    stack = Stack(jobs, s, dev)
+    rngs = [np.random.default_rng(j.seed) for j in jobs]
+    stops = [_Stopping(s) for _ in jobs]
+    done: dict[int, Trained] = {}
+    b = s.batch_size
+    for epoch in range(s.max_epochs):
+        orders = [rngs[j].permutation(len(jobs[j].train)) for j in stack.slots]
+        total = torch.zeros(len(orders), dtype=torch.float64, device=dev)
+        for i in range(max(math.ceil(o.size / b) for o in orders)):
+            rows = [o[i * b:(i + 1) * b] for o in orders]
+            counts = torch.tensor([r.size for r in rows], dtype=torch.float64, device=dev)
+            total += stack.step(stack.train.batch(rows, b), counts > 0).double() * counts
+        sizes = torch.tensor([o.size for o in orders], dtype=torch.float64, device=dev)
+        train_loss = (total / sizes).tolist()
+        val_loss = stack.val_loss().tolist()
+        stay = []
+        for row, j in enumerate(stack.slots):
+            finished = stops[j].update(epoch, train_loss[row], val_loss[row], lambda row=row: {
+                k: v[row].detach().cpu().clone() for k, v in stack.w.items()})
+            if finished:
+                done[j] = finished
+            else:
+                stay.append(row)
+                stack.lr[row] = stops[j].lr
+        if on_epoch:
+            on_epoch(epoch, len(stay))
+        if not stay:
+            break
+        if len(stay) < len(stack.slots):
+            stack.keep(stay)
+    return [done[j] for j in range(len(jobs))]
+
+
+class _Stopping:
+    """Best-epoch bookkeeping and the patience rule, shared by the stack and the reference."""
+
+    def __init__(self, s: Settings):
+        self.s = s
+        self.best_loss, self.best_epoch, self.state = math.inf, -1, None
+        self.train_loss: list[float] = []
+        self.val_loss: list[float] = []
+        self.lr = s.lr
+        self.plateau_best, self.bad_epochs = math.inf, 0
+
+    def update(self, epoch: int, train_loss: float, val_loss: float,
+               state: Callable[[], dict[str, torch.Tensor]]) -> Trained | None:
+        """Record an epoch (and adapt ``lr``); returns the finished model when training
+        stops here."""
+        self.train_loss.append(train_loss)
+        self.val_loss.append(val_loss)
+        if val_loss < self.plateau_best:  # ReduceLROnPlateau(threshold=0, cooldown=0)
+            self.plateau_best, self.bad_epochs = val_loss, 0
+        else:
+            self.bad_epochs += 1
+        if self.bad_epochs > self.s.lr_patience and self.s.lr_factor != 1.0:
+            self.lr *= self.s.lr_factor
+            self.bad_epochs = 0
+        if val_loss < self.best_loss:
+            self.best_loss, self.best_epoch, self.state = val_loss, epoch, state()
+        by_patience = epoch - self.best_epoch >= self.s.patience
+        if not by_patience and epoch + 1 < self.s.max_epochs:
+            return None
+        return Trained(self.state, self.best_epoch, self.best_loss, epoch,
+                       "patience" if by_patience else "max_epochs", self.train_loss,
+                       self.val_loss)
+
+
+def _mse(model: ResidualGRU, d: ModelData, idx: np.ndarray, dev: torch.device) -> torch.Tensor:
+    def tensor(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a[idx], dtype=torch.float32, device=dev)
+
+    out = model(tensor(d.robot), tensor(d.state), d.target.shape[1])
+    return torch.mean((out[..., :3] - tensor(d.target)) ** 2)
+
+
+def train_one(job: Job, s: Settings, dev: torch.device) -> Trained:
+    """The one-model reference: what every model of a stack must equal, step for step."""
+    first = job.train
+    model = initial_weights(first.robot.shape[-1], first.state.shape[-1], s.hidden,
+                            job.seed).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=s.lr, betas=BETAS, eps=EPS)
+    plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(
+        opt, factor=s.lr_factor, patience=s.lr_patience, threshold=0.0)
+        if s.lr_factor != 1.0 else None)
+    rng = np.random.default_rng(job.seed)
+    stop = _Stopping(s)
+    n = len(job.train)
+    for epoch in range(s.max_epochs):
+        model.train()
+        order = rng.permutation(n)
+        total = 0.0
+        for i in range(0, n, s.batch_size):
+            idx = order[i:i + s.batch_size]
+            opt.zero_grad()
+            loss = _mse(model, job.train, idx, dev)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
+            opt.step()
+            total += loss.item() * idx.size
+        model.eval()
+        with torch.inference_mode():
+            val = sum(float(_mse(model, job.val, np.arange(i, min(i + VAL_CHUNK, len(job.val))),
+                                 dev)) * min(VAL_CHUNK, len(job.val) - i)
+                      for i in range(0, len(job.val), VAL_CHUNK)) / len(job.val)
+        done = stop.update(epoch, total / n, val, lambda: {
+            k: v.detach().cpu().clone() for k, v in model.state_dict().items()})
+        if done:
+            return done
+        if plateau is not None:  # torch's own scheduler: the stack's rule is tested on it
+            plateau.step(val)
+    raise AssertionError("unreachable: the last epoch always finishes")

@@ -1,0 +1,1 @@
+"""Pipeline layer: the stage functions DVC runs, and their MLflow tracking."""

@@ -1,0 +1,241 @@
+"""MLflow conventions (README, "Experiment tracking"): where runs go, how they are tagged.
+
+* Tracking URI: ``MLFLOW_TRACKING_URI`` if set (a team server), else the embedded SQLite
+  database ``mlflow.db`` at the repository root, as an absolute URI. DVC runs queued
+  experiments in ``<repo>/.dvc/tmp/exps/...``; the root is taken from above that folder so
+  their runs land in the same database. SQLite gets a busy timeout and a new store is
+  created under a file lock, so two stages can write at once.
+* Telemetry is off (``MLFLOW_DISABLE_TELEMETRY``), nothing reaches the network.
+* Experiment ``hapticguide``, tagged as model training (``mlflow.experimentKind``), which the
+  UI reads to show the model-training pages (the README gives the link that opens on the
+  runs). Every run is tagged ``protocol``, ``modality`` (or method), ``fold`` and the tags
+  of its stage's identity (:meth:`StageIdentity.tags`: ``stage``, ``git_commit``,
+  ``identity``, ``params_hash``, the data inputs' md5s, ``dvc_exp_name``).
+* One parent run per (kind, protocol, modality) and stage identity
+  (:mod:`hapticguide.pipeline.stage_identity`): an identical rerun adds to it, any change of the
+  stage's params, inputs or commit makes a new one. It logs the stage's params and holds
+  the fold mean and std of its children's test metrics; a fold trained with several seeds
+  (tag ``seed``) counts once, with its seed mean.
+* Fold runs list their data as dataset inputs (:func:`log_datasets`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager, nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from filelock import FileLock
+
+from hapticguide.config import Params
+from hapticguide.pipeline.stage_identity import StageIdentity, dvc_md5, stage_identity
+
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
+
+import mlflow  # imported after the telemetry switch above
+from mlflow.entities import Dataset, DatasetInput, InputTag, Param
+from mlflow.tracking import MlflowClient
+
+EXPERIMENT = "hapticguide"
+#: MLflow 3's UI opens an experiment on its GenAI pages unless it is marked as model training
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
+#: seconds a SQLite writer waits for another's lock (Python's default, 5 s, is too short
+#: for a stage logging a model while another logs its epochs)
+SQLITE_TIMEOUT_S = 60
+MAX_PARAM_CHARS = 6000  # MLflow's limit on a param value
+MAX_INPUT_TAG_CHARS = 500  # MLflow's limit on a dataset input's tag value
+SPLIT_CONTEXTS = {"train": "training", "val": "validation", "test": "testing"}
+
+
+def workspace(start: Path | None = None) -> Path:
+    """The folder holding the ``dvc.yaml`` this stage runs from (a DVC queued experiment
+    runs in its own copy under ``.dvc/tmp/exps/``)."""
+    here = (start or Path.cwd()).resolve()
+    for p in (here, *here.parents):
+        if (p / "dvc.yaml").is_file():
+            return p
+    return here
+
+
+def repo_root(start: Path | None = None) -> Path:
+    """The project root, also from inside a DVC queued-experiment workspace (where the
+    tracking store is shared)."""
+    here = (start or Path.cwd()).resolve()
+    parts = here.parts
+    for i in range(len(parts) - 3):
+        if parts[i:i + 3] == (".dvc", "tmp", "exps"):
+            return Path(*parts[:i])
+    return workspace(here)
+
+
+def tracking_uri() -> str:
+    """``MLFLOW_TRACKING_URI``, else the project's SQLite store. SQLite gets a busy timeout
+    (``SQLITE_TIMEOUT_S``) so that two stages writing at once (``dvc exp run -j 2``) wait
+    for each other instead of failing with "database is locked"."""
+    uri = os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{repo_root() / 'mlflow.db'}"
+    if uri.startswith("sqlite:") and "timeout=" not in uri:
+        uri += ("&" if "?" in uri else "?") + f"timeout={SQLITE_TIMEOUT_S}"
+    return uri
+
+
+def _sqlite_path(uri: str) -> Path | None:
+    if not uri.startswith("sqlite:///"):
+        return None
+    return Path(uri.removeprefix("sqlite:///").split("?", 1)[0])
+
+
+def setup() -> str:
+    """Point MLflow at the project's store and experiment; returns the experiment id.
+
+    The experiment is created with an absolute artifact location (``<root>/mlruns``) so
+    models and plots from any working directory land next to the database. A new SQLite
+    store is created under a file lock: two processes creating its tables at once would
+    collide in MLflow's schema migrations.
+    """
+    uri = tracking_uri()
+    db = _sqlite_path(uri)
+    lock = FileLock(f"{db}.lock") if db is not None else nullcontext()
+    with lock:
+        mlflow.set_tracking_uri(uri)
+        client = MlflowClient()
+        exp = client.get_experiment_by_name(EXPERIMENT)
+        if exp is None:
+            exp_id = client.create_experiment(
+                EXPERIMENT, tags=EXPERIMENT_KIND,
+                artifact_location=(repo_root() / "mlruns").as_uri())
+        else:
+            exp_id = exp.experiment_id
+            for key, value in EXPERIMENT_KIND.items():  # an experiment made before the tag
+                if exp.tags.get(key) != value:
+                    client.set_experiment_tag(exp_id, key, value)
+    return mlflow.set_experiment(experiment_id=exp_id).experiment_id
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=workspace(), check=True)
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def identity(stage: str, params: Params) -> StageIdentity:
+    """The identity of running DVC stage ``stage`` now
+    (:mod:`hapticguide.pipeline.stage_identity`)."""
+    return stage_identity(stage, params, workspace(), git_commit())
+
+
+def parent_run(kind: str, protocol: str, modality: str, ident: StageIdentity) -> str:
+    """Id of the parent run of (kind, protocol, modality) for this execution's identity.
+
+    Found again by the tags ``identity`` (an identical rerun adds to it) or created with the
+    stage's params and the identity's tags (any change of params, inputs or commit).
+    """
+    exp = setup()
+    client = MlflowClient()
+    found = client.search_runs(
+        [exp], filter_string=(f"tags.role = 'parent' and tags.kind = '{kind}' and "
+                              f"tags.protocol = '{protocol}' and tags.modality = '{modality}' "
+                              f"and tags.identity = '{ident.key}'"),
+        max_results=1)
+    if found:
+        return found[0].info.run_id
+    run = client.create_run(exp, run_name=f"{kind}-{protocol}-{modality} ({ident.label})",
+                            tags={"role": "parent", "kind": kind, "protocol": protocol,
+                                  "modality": modality, **ident.tags()})
+    client.log_batch(run.info.run_id, params=[
+        Param(k, str(v)[:MAX_PARAM_CHARS]) for k, v in sorted(ident.params.items())])
+    client.set_terminated(run.info.run_id)
+    return run.info.run_id
+
+
+@contextmanager
+def fold_run(parent_id: str, kind: str, protocol: str, modality: str, fold: int,
+             ident: StageIdentity, params: dict,
+             seed: int | None = None) -> Iterator[mlflow.ActiveRun]:
+    """A nested run for one fold (and seed); an exception marks it FAILED and propagates."""
+    setup()
+    tags = {"role": "fold", "kind": kind, "protocol": protocol, "modality": modality,
+            "fold": str(fold), "mlflow.parentRunId": parent_id, **ident.tags()}
+    name = f"{kind}-{protocol}-{modality}-fold{fold}"
+    if seed is not None:
+        tags["seed"] = str(seed)
+        name += f"-seed{seed}"
+    with mlflow.start_run(run_name=name, tags=tags) as run:
+        mlflow.log_params(params)
+        yield run
+
+
+def log_datasets(run_id: str, ident: StageIdentity, inputs: Sequence[str],
+                 fold: Mapping[str, Any]) -> None:
+    """The data a fold run was trained, validated and scored on, as MLflow dataset inputs.
+
+    Each input (a data dependency of the stage as ``dvc.yaml`` names it, e.g.
+    ``data/windows``) is logged once per split of ``fold`` (its ``folds.json`` entry), named
+    ``<input>:<split>``, with the input's DVC md5 as digest (the one in ``dvc.lock``), the
+    split as context (training / validation / testing) and the split's sessions as tags
+    (``sessions`` lists them when they fit MLflow's 500 characters, else names the fold in
+    ``folds.json``).
+    """
+    items = []
+    for path in inputs:
+        digest = ident.deps.get(path) or dvc_md5(path)
+        source = json.dumps({"uri": str(Path(path).resolve())})
+        for split, context in SPLIT_CONTEXTS.items():
+            sessions = sorted(fold[split])
+            listed = ",".join(sessions)
+            if len(listed) > MAX_INPUT_TAG_CHARS:
+                listed = f"{len(sessions)} sessions: folds.json, fold {fold['name']}, {split}"
+            items.append(DatasetInput(
+                Dataset(name=f"{path}:{split}", digest=digest, source_type="local",
+                        source=source),
+                tags=[InputTag("mlflow.data.context", context),
+                      InputTag("fold", str(fold["name"])),
+                      InputTag("sessions_count", str(len(sessions))),
+                      InputTag("sessions", listed)]))
+    MlflowClient().log_inputs(run_id, datasets=items)
+
+
+def update_parent(parent_id: str, keys: tuple[str, ...] = ("MDE", "FDE", "MAE", "FAE"),
+                  folds: Iterable[int] | None = None) -> dict:
+    """Fold mean/std of the newest finished child runs, logged on the parent.
+
+    A fold's value is the mean over its seeds of the newest finished run per (fold, seed).
+    Only ``folds`` count when given (a fold of an older ``folds.json`` does not), and the
+    aggregate is logged with the current time so the UI shows the newest values.
+    """
+    client = MlflowClient()
+    parent = client.get_run(parent_id)
+    children = client.search_runs(
+        [parent.info.experiment_id],
+        filter_string=f"tags.mlflow.parentRunId = '{parent_id}' and attributes.status = "
+                      "'FINISHED'", order_by=["attributes.start_time DESC"])
+    wanted = None if folds is None else {str(k) for k in folds}
+    latest: dict[tuple[str, str], dict] = {}
+    for c in children:
+        fold = c.data.tags.get("fold", "?")
+        if wanted is None or fold in wanted:
+            latest.setdefault((fold, c.data.tags.get("seed", "")), c.data.metrics)
+    per_fold: dict[str, list[dict]] = {}
+    for (fold, _), metrics in latest.items():
+        per_fold.setdefault(fold, []).append(metrics)
+    agg = {}
+    for k in keys:
+        vals = [np.mean([m[f"test_{k}"] for m in runs]) for runs in per_fold.values()
+                if all(f"test_{k}" in m for m in runs)]
+        if vals:
+            agg[f"test_{k}_mean"] = float(np.mean(vals))
+            agg[f"test_{k}_std"] = float(np.std(vals))
+    agg["folds"] = float(len(per_fold))
+    now = int(time.time() * 1000)
+    client.log_batch(parent_id, metrics=[mlflow.entities.Metric(k, v, now, 0)
+                                         for k, v in agg.items()])
+    return agg

@@ -1,0 +1,345 @@
+"""The ``train`` stage: the residual GRU for one (protocol, modality), every fold and seed.
+
+Per fold: build inputs from the window shards, normalize with the fold's normalizer
+(``data/norm``; R, P, H fitted on training sessions) and, for depth variants, a latent
+normalizer fitted here on the training windows' latents (from the fold's own VAE). Every
+(fold, seed) model is then trained at once as one stacked network
+(:mod:`hapticguide.models.stacked_training`): each on its fold's training sessions, with the loss
+on the fold's *validation* sessions after every epoch, stopped when that loss has not
+improved for ``train.patience`` epochs (at most ``train.max_epochs``), and its best epoch
+kept (**our addition**: the paper trains a fixed 500 epochs and states no selection).
+Each model predicts its fold's test windows
+(:func:`hapticguide.evaluation.baselines.evaluation_windows`,
+shared with the baselines so every method is scored on the same windows), written in
+physical units to ``data/predictions/<protocol>/<modality>/fold-<k>-seed-<s>.parquet``.
+
+Why all folds and seeds run inside one stage: they share one stacked network (the models
+are small; one batched product for all of them costs far less than one per model), and
+importing torch and mlflow costs seconds per process (``bench/results/train.json``).
+
+Checkpoints (``models/gru/<protocol>-<modality>/fold-<k>-seed-<s>.pt``) hold the state
+dict, the model config and both normalizers as plain types, so
+``torch.load(weights_only=True)`` opens them and a checkpoint is usable on new data alone
+(:func:`hapticguide.models.checkpoints.load_gru`).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import torch
+from tqdm import tqdm
+
+from hapticguide.config import Params
+from hapticguide.data.features import DISPLAY, GROUPS, ModelData, model_state
+from hapticguide.data.folds import iter_folds, load_folds
+from hapticguide.data.normalize import MinMaxNormalizer, norm_path
+from hapticguide.data.predictions import Predictions, prediction_path, write_predictions
+from hapticguide.data.windows import WindowArrays, load_windows, window_arrays
+from hapticguide.evaluation.baselines import evaluation_windows
+from hapticguide.evaluation.metrics import summarize
+from hapticguide.geometry import compose
+from hapticguide.io import latents_path, list_column, remove_stale
+from hapticguide.models.checkpoints import save_gru
+from hapticguide.models.gru import PackedGRU, ResidualGRU
+from hapticguide.models.stacked_training import Job, Trained, settings_of, train_stack
+from hapticguide.pipeline.stage_identity import StageIdentity
+
+
+def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
+    """The data folders a variant's models read, as ``dvc.yaml`` names them (MLflow
+    dataset inputs): the window shards, and the protocol's latents for depth variants."""
+    inputs = [params.windows.out_dir]
+    if "D" in GROUPS[modality]:
+        inputs.append(f"{params.vae.latents_dir}/{protocol}")
+    return inputs
+
+
+def device_for(choice: str) -> torch.device:
+    if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()):
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+def window_latents(wa: WindowArrays, path: Path) -> np.ndarray:
+    """``(n, steps, latent)`` latent means of each window tick; NaN where a tick has none."""
+    table = pq.read_table(path, columns=["participant", "session", "t_ns", "z"])
+    z = list_column(table, "z", (table.schema.field("z").type.list_size,))[0].astype(np.float64)
+    lat = pd.DataFrame({"participant": table.column("participant").to_numpy(zero_copy_only=False),
+                        "session": table.column("session").to_numpy(zero_copy_only=False),
+                        "t_ns": table.column("t_ns").to_numpy(), "row": np.arange(len(z))})
+    n, steps = wa.t_ns.shape
+    ticks = pd.DataFrame({"participant": np.repeat(wa.participant, steps),
+                          "session": np.repeat(wa.session, steps),
+                          "t_ns": wa.t_ns.reshape(-1)})
+    rows = ticks.merge(lat, on=["participant", "session", "t_ns"], how="left")["row"]
+    out = np.full((n * steps, z.shape[1]), np.nan)
+    ok = rows.notna().to_numpy()
+    out[ok] = z[rows[ok].astype(int).to_numpy()]
+    return out.reshape(n, steps, z.shape[1])
+
+
+@dataclass
+class FoldData(ModelData):
+    """Normalized model inputs of one set of windows, and the windows themselves.
+
+    ``robot (n, steps, 5)``: normalized R on every tick (known robot data); ``state
+    (n, obs, k)``: normalized P ⊕ H ⊕ D on the observed ticks; ``target (n, pred, 3)``:
+    normalized P on the predicted ticks.
+    """
+
+    windows: WindowArrays
+
+
+def usable(wa: WindowArrays, modality: str, latents: np.ndarray | None) -> np.ndarray:
+    """Windows that have every modality the variant reads (on the observed ticks)."""
+    ok = np.ones(len(wa), bool)
+    if "H" in GROUPS[modality]:
+        ok &= wa.has_haptic
+    if "D" in GROUPS[modality]:
+        ok &= np.isfinite(latents[:, : wa.obs_steps]).all(axis=(1, 2))
+    return ok
+
+
+def fold_inputs(wa: WindowArrays, modality: str, norm: MinMaxNormalizer,
+                latents: np.ndarray | None) -> FoldData:
+    """Normalized inputs and targets of windows ``wa`` (which must all be usable)."""
+    obs = wa.obs_steps
+    groups = GROUPS[modality]
+    parts = {g: {"P": wa.P, "H": wa.H, "D": latents}[g][:, :obs] for g in groups}
+    return FoldData(robot=norm.transform(wa.R, "R"), state=model_state(parts, groups, norm),
+                    target=norm.transform(wa.P[:, obs:], "P"), windows=wa)
+
+
+def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=torch.float32, device=dev)
+
+
+def predict_world(model: ResidualGRU, d: FoldData, norm: MinMaxNormalizer,
+                  dev: torch.device) -> np.ndarray:
+    """World poses ``(n, pred, 3)`` of the person on the predicted ticks."""
+    model.eval()
+    with torch.inference_mode():
+        out = model(_tensor(d.robot, dev), _tensor(d.state, dev), d.target.shape[1])
+    rel = norm.inverse_transform(out[..., :3].double().cpu().numpy(), "P")
+    return compose(d.windows.robot_window[:, d.windows.obs_steps:], rel)
+
+
+def model_seed(seed: int, fold: int) -> int:
+    """The torch/numpy seed of one (seed, fold) model."""
+    return seed * 1000 + fold
+
+
+def checkpoint_path(params: Params, protocol: str, modality: str, fold: int,
+                    seed: int) -> Path:
+    return Path(params.train.models_dir) / f"{protocol}-{modality}" / \
+        f"fold-{fold}-seed-{seed}.pt"
+
+
+def _merge(a: dict, b: dict) -> dict:
+    """One normalizer dict holding the groups of both (R, P, H and the latent D)."""
+    return {**a, "groups": {**a["groups"], **b["groups"]}}
+
+
+def fold_normalizer(params: Params, protocol: str, k: int, fold: dict, wa: WindowArrays,
+                    latents: np.ndarray | None) -> MinMaxNormalizer:
+    """The fold's R/P/H normalizer plus, for depth variants, D fitted on training latents."""
+    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, protocol, k))
+    if latents is None:
+        return norm
+    train = wa.in_sessions(fold["train"])
+    lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(latents.shape[-1]))})
+    lat.fit({"D": latents[train][:, : wa.obs_steps]}, sessions=fold["train"],
+            protocol=protocol, fold=k)
+    return MinMaxNormalizer.from_dict(_merge(norm.to_dict(), lat.to_dict()))
+
+
+@dataclass
+class FoldSetup:
+    """One fold's normalizer and normalized train / validation / test inputs."""
+
+    fold: int
+    norm: MinMaxNormalizer
+    train: FoldData
+    val: FoldData
+    test: FoldData
+    excluded: int  # test-session windows outside the evaluation set
+    entry: dict  # the fold's folds.json entry (its session lists)
+
+
+def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
+                 wa: WindowArrays) -> FoldSetup:
+    """Inputs of one fold; only its training sessions reach its normalizers."""
+    k = int(fold["fold"])
+    latents = (window_latents(wa, latents_path(params.vae.latents_dir, protocol, k))
+               if "D" in GROUPS[modality] else None)
+    norm = fold_normalizer(params, protocol, k, fold, wa, latents)
+    ok = usable(wa, modality, latents)
+
+    def subset(mask: np.ndarray) -> FoldData:
+        return fold_inputs(wa.select(mask), modality, norm,
+                           latents[mask] if latents is not None else None)
+
+    test_mask = evaluation_windows(wa, fold)
+    if not ok[test_mask].all():
+        raise ValueError(f"{protocol}-{k}: {int((~ok[test_mask]).sum())} evaluation windows "
+                         f"lack a modality {DISPLAY[modality]} needs")
+    setup = FoldSetup(k, norm, subset(wa.in_sessions(fold["train"]) & ok),
+                      subset(wa.in_sessions(fold["val"]) & ok), subset(test_mask),
+                      int((wa.in_sessions(fold["test"]) & ~test_mask).sum()), fold)
+    if len(setup.train.target) == 0 or len(setup.val.target) == 0:
+        raise ValueError(f"{protocol}-{k}: no training or validation windows with "
+                         f"{DISPLAY[modality]}'s modalities")
+    return setup
+
+
+def _log_history(run_id: str, trained: Trained) -> None:
+    """Per-epoch train/val loss of one model, in batches MLflow accepts."""
+    import mlflow
+
+    now = int(time.time() * 1000)
+    ms = [mlflow.entities.Metric(name, float(v), now, epoch)
+          for name, hist in (("train_loss", trained.train_loss), ("val_loss", trained.val_loss))
+          for epoch, v in enumerate(hist)]
+    client = mlflow.tracking.MlflowClient()
+    for i in range(0, len(ms), 1000):
+        client.log_batch(run_id, metrics=ms[i:i + 1000])
+
+
+def log_gru_model(model, config: dict, checkpoint: Path) -> None:
+    """Log a trained GRU as an MLflow model that loads without pickle.
+
+    The model is :mod:`hapticguide.pipeline.gru_pyfunc` (its code) plus the checkpoint (artifact
+    ``checkpoint``), with a signature; ``runs:/<run_id>/model`` is all
+    :meth:`hapticguide.serving.predictor.Predictor.load` needs. Requirements are given explicitly so
+    MLflow does not scan the environment.
+    """
+    import mlflow.pyfunc
+    from mlflow.models import infer_signature
+
+    from hapticguide.pipeline import gru_pyfunc
+    obs, pred = config["obs_steps"], config["pred_steps"]
+    packed = PackedGRU(model.cpu().eval(), obs, pred)
+    example = np.zeros((1, obs + pred, config["n_robot"] + config["n_state"]), np.float32)
+    with torch.inference_mode():
+        out = packed(torch.from_numpy(example)).numpy()
+    # the signature is given, so MLflow's advice to add an input example (which costs a
+    # model load per fold) or type hints to ``predict`` does not apply
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*input example was not provided")
+        warnings.filterwarnings("ignore", message="Failed to infer signature")
+        mlflow.pyfunc.log_model(
+            name="model", python_model=gru_pyfunc.__file__,
+            artifacts={gru_pyfunc.ARTIFACT: str(checkpoint)},
+            signature=infer_signature(example, out),
+            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", "hapticguide"])
+
+
+def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup, seed: int,
+                 trained: Trained, parent_id: str, ident: StageIdentity,
+                 dev: torch.device) -> dict:
+    """Log, predict and save one trained (fold, seed) model; returns its test metrics."""
+    import mlflow
+
+    from hapticguide.pipeline import tracking
+    k, tp = setup.fold, params.train
+    d_train, d_test = setup.train, setup.test
+    run_params = {**tp.model_dump(exclude={"modalities", "seeds"}), "seed": seed,
+                  "model_seed": model_seed(seed, k), "protocol": protocol,
+                  "modality": DISPLAY[modality], "fold": k,
+                  "train_windows": len(d_train.target), "val_windows": len(setup.val.target),
+                  "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
+                  "device": str(dev)}
+    with tracking.fold_run(parent_id, "gru", protocol, DISPLAY[modality], k, ident, run_params,
+                           seed=seed) as run:
+        _log_history(run.info.run_id, trained)
+        tracking.log_datasets(run.info.run_id, ident, data_inputs(params, protocol, modality),
+                              setup.entry)
+        model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden)
+        model.load_state_dict(trained.state_dict)
+        obs = d_test.windows.obs_steps
+        preds = Predictions(protocol, k, modality, d_test.windows.participant,
+                            d_test.windows.session, d_test.windows.start_t_ns,
+                            d_test.windows.t_ns[:, obs:],
+                            predict_world(model, d_test, setup.norm, torch.device("cpu")),
+                            d_test.windows.human_world[:, obs:], seed=seed)
+        write_predictions(preds, tp.predictions_dir)
+        metrics = summarize(preds.pred, preds.true)
+        info = {"best_epoch": trained.best_epoch, "stop_epoch": trained.stop_epoch,
+                "best_val_loss": trained.best_val_loss}
+        mlflow.log_metrics({**{f"test_{m}": v for m, v in metrics.items()}, **info})
+        mlflow.set_tag("stopped_by", trained.stopped_by)
+        config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
+                  "n_state": d_train.state.shape[-1], "hidden": tp.hidden,
+                  "obs_steps": obs, "pred_steps": d_test.windows.pred_steps,
+                  "tick_hz": params.ingest.tick_hz, "groups": list(GROUPS[modality])}
+        ckpt = checkpoint_path(params, protocol, modality, k, seed)
+        save_gru(ckpt, model, config, setup.norm,
+                        {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
+                         "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
+        log_gru_model(model, config, ckpt)
+    return {**metrics, **info, "stopped_by": trained.stopped_by}
+
+
+def _remove_stale(params: Params, protocol: str, modality: str, keep: set[Path]) -> None:
+    """Prediction files and checkpoints of folds or seeds this run does not write."""
+    remove_stale(Path(params.train.predictions_dir, protocol, modality), ["fold-*.parquet"], keep)
+    remove_stale(Path(params.train.models_dir, f"{protocol}-{modality}"), ["fold-*.pt"], keep)
+
+
+def run_train_stage(params: Params, protocol: str, modality: str,
+                    progress: bool = True) -> dict[tuple[int, int], dict]:
+    """Train every (fold, seed) of ``protocol`` for variant ``modality`` as one stack.
+
+    Returns the test metrics, best and stop epoch of each model, keyed ``(fold, seed)``.
+    """
+    from hapticguide.pipeline import tracking
+    tp = params.train
+    if modality not in tp.modalities:
+        raise ValueError(f"modality {modality!r} is not in train.modalities "
+                         f"{tp.modalities}")
+    torch.set_num_threads(tp.threads)
+    # deterministic cuBLAS needs a fixed workspace (PyTorch's reproducibility notes)
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True)
+    folds = load_folds(params.folds.out)
+    fold_list = list(iter_folds(folds, protocol))
+    if not fold_list:
+        raise ValueError(f"protocol {protocol!r} has no folds in {params.folds.out}")
+    wa = window_arrays(load_windows(params.windows.out_dir))
+    for group, have, what in (("H", wa.has_haptic, "haptic"), ("D", wa.has_depth, "depth")):
+        if group in GROUPS[modality] and not have.any():
+            raise ValueError(f"variant {DISPLAY[modality]} needs {what} data, but no window "
+                             "has it (sessions without that modality serve R only)")
+    stage = f"train@{protocol}-{modality}"
+    setups = [prepare_fold(params, protocol, modality, f, wa) for f in fold_list]
+    models = [(setup, seed) for setup in setups for seed in tp.seed_list]
+    jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val) for setup, seed in models]
+    dev = device_for(tp.device)
+    bar = tqdm(total=tp.max_epochs, desc=stage, unit="epoch", disable=not progress)
+
+    def on_epoch(epoch: int, live: int) -> None:
+        bar.update(1)
+        bar.set_postfix_str(f"{live}/{len(jobs)} models training")
+
+    trained = train_stack(jobs, settings_of(tp), dev, on_epoch=on_epoch,
+                          notify=bar.write)
+    bar.close()
+    ident = tracking.identity(stage, params)
+    parent = tracking.parent_run("gru", protocol, DISPLAY[modality], ident)
+    keep = {p for setup, seed in models for p in (
+        prediction_path(tp.predictions_dir, protocol, modality, setup.fold, seed),
+        checkpoint_path(params, protocol, modality, setup.fold, seed))}
+    _remove_stale(params, protocol, modality, keep)
+    results = {(setup.fold, seed): finish_model(params, protocol, modality, setup, seed, t,
+                                                parent, ident, dev)
+               for (setup, seed), t in zip(models, trained, strict=True)}
+    tracking.update_parent(parent, folds=[s.fold for s in setups])
+    return results

@@ -1,0 +1,114 @@
+"""Export a trained GRU checkpoint as one self-contained ``torch.export`` program (``.pt2``).
+
+A robot stack loads it with ``torch.export.load(path).module()`` (Python, without this
+package) or compiles it ahead of time for C++ with AOTInductor, and needs nothing else: the
+fold's min/max normalizer is folded into the module as buffers, so it takes and returns
+physical units. ``torch.export`` rather than TorchScript (deprecated in torch 2.13) or ONNX
+(a further dependency); the batch size is dynamic, the 8 + 12 ticks are fixed.
+
+Interface of the exported module (``forward(robot, state)``):
+
+* ``robot``: float32 ``(B, obs + pred, 5)``, R per tick (v_l, v_r [m/s], dx_R, dy_R [m],
+  dth_R [rad]; :func:`hapticguide.data.features.robot_features`), the last tick unused;
+* ``state``: float32 ``(B, obs, k)``, the observed P (x, y, yaw of the person in the robot
+  frame [m, rad]) followed by H (r_x, r_y [m]) and/or the depth latent D, as the variant
+  reads them (``groups`` in the embedded JSON);
+* returns float32 ``(B, pred, 3)``: the person's pose in the robot frame of each future tick
+  (compose with the robot's planned world pose to get world coordinates).
+
+The file embeds ``hapticguide.json`` (``extra_files``): the checkpoint's model config and
+normalizer, for provenance. :func:`check_export` is the test that the export reproduces the
+eager model.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from hapticguide.data.features import model_state
+from hapticguide.data.normalize import MinMaxNormalizer
+from hapticguide.io import atomic_path
+from hapticguide.models.checkpoints import load_gru
+from hapticguide.models.gru import ResidualGRU
+
+EXTRA_FILE = "hapticguide.json"
+
+
+def _affine(norm: MinMaxNormalizer, groups: tuple[str, ...],
+            inverse: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """``scale, shift`` with ``f(x) == x * scale + shift`` for the groups concatenated.
+
+    ``f`` is the normalizer's transform (or inverse transform), which is affine per feature.
+    """
+    scale, shift = [], []
+    for g in groups:
+        f = norm.inverse_transform if inverse else norm.transform
+        zero = f(np.zeros(len(norm.features[g])), g)
+        scale.append(f(np.ones(len(norm.features[g])), g) - zero)
+        shift.append(zero)
+    return (torch.tensor(np.concatenate(scale), dtype=torch.float32),
+            torch.tensor(np.concatenate(shift), dtype=torch.float32))
+
+
+class DeployedGRU(nn.Module):
+    """:class:`ResidualGRU` with normalization and the inverse of P built in."""
+
+    def __init__(self, model: ResidualGRU, norm: MinMaxNormalizer, groups: tuple[str, ...],
+                 pred: int):
+        super().__init__()
+        self.model, self.pred = model, pred
+        r_scale, r_shift = _affine(norm, ("R",))
+        s_scale, s_shift = _affine(norm, groups)
+        p_scale, p_shift = _affine(norm, ("P",), inverse=True)
+        for name, t in (("r_scale", r_scale), ("r_shift", r_shift), ("s_scale", s_scale),
+                        ("s_shift", s_shift), ("p_scale", p_scale), ("p_shift", p_shift)):
+            self.register_buffer(name, t)
+
+    def forward(self, robot: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        out = self.model(robot * self.r_scale + self.r_shift, state * self.s_scale + self.s_shift,
+                         self.pred)
+        return out[..., :3] * self.p_scale + self.p_shift
+
+
+def export_checkpoint(checkpoint: Path | str, out: Path | str) -> Path:
+    """Write the ``torch.export`` program of ``checkpoint`` to ``out`` (atomically)."""
+    model, config, norm = load_gru(checkpoint)
+    obs, pred = int(config["obs_steps"]), int(config["pred_steps"])
+    deployed = DeployedGRU(model, norm, tuple(config["groups"]), pred).eval()
+    batch = torch.export.Dim("batch")
+    example = (torch.zeros(2, obs + pred, config["n_robot"]),
+               torch.zeros(2, obs, config["n_state"]))
+    program = torch.export.export(deployed, example,
+                                  dynamic_shapes=({0: batch}, {0: batch}))
+    out = Path(out)
+    extra = json.dumps({"config": config, "normalizer": norm.to_dict(),
+                        "checkpoint": str(checkpoint)})
+    with atomic_path(out) as tmp:
+        torch.export.save(program, tmp, extra_files={EXTRA_FILE: extra})
+    return out
+
+
+def check_export(exported: Path | str, checkpoint: Path | str, robot: np.ndarray,
+                 state: np.ndarray) -> float:
+    """Largest difference (m / rad) between the export and the eager model on given inputs.
+
+    ``robot`` / ``state`` in physical units as the exported module takes them; the eager
+    side is the training code's path (normalizer, :class:`ResidualGRU`, inverse).
+    """
+    model, config, norm = load_gru(checkpoint)
+    groups = config["groups"]
+    sizes = np.cumsum([0, *(len(norm.features[g]) for g in groups)])
+    parts = {g: state[..., a:b] for g, a, b in zip(groups, sizes[:-1], sizes[1:], strict=True)}
+    state_n = model_state(parts, tuple(groups), norm)
+    with torch.inference_mode():
+        eager = model(torch.as_tensor(norm.transform(robot, "R"), dtype=torch.float32),
+                      torch.as_tensor(state_n, dtype=torch.float32), int(config["pred_steps"]))
+        ref = norm.inverse_transform(eager[..., :3].double().numpy(), "P")
+        got = torch.export.load(exported).module()(torch.as_tensor(robot, dtype=torch.float32),
+                                                   torch.as_tensor(state, dtype=torch.float32))
+    return float(np.abs(got.double().numpy() - ref).max())

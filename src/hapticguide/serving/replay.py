@@ -1,0 +1,278 @@
+"""``hapticguide predict``: replay a recording through the :class:`Predictor`.
+
+The recording is synchronized by the sync stage's own :func:`hapticguide.data.ingest.sync.sync_file`
+(same topic map, resampling and bad-input handling as training data; a file that sync would
+skip is refused with its reason), then its ticks are pushed one by one into the predictor. At
+every tick with a full history and ``pred_steps`` recorded ticks ahead, the predictor is
+asked for the next 3 s, with the recorded robot motion standing in for the robot's plan.
+
+Outputs (formats in ``data/README.md``):
+
+* an MCAP with every record of the input copied unchanged, plus, per prediction,
+  ``nav_msgs/Path`` messages that Foxglove's 3D panel draws without plugins:
+  ``/hapticguide/prediction`` (world frame), ``/hapticguide/prediction_robot`` (robot
+  frame), ``/hapticguide/actual`` (the recorded future), ``/hapticguide/observed`` (the
+  observed ticks), and ``/hapticguide/tf`` (``tf2_msgs/TFMessage``, world -> robot at every
+  tick, so the robot-frame path lines up), and a metadata record ``hapticguide_predict``
+  with the replay summary;
+* a PNG (whole session, every few predictions, error per horizon) and an MP4 (one frame per
+  tick) for people without Foxglove.
+
+The summary accounts for every tick: predicted, waiting for history, stream breaks by
+reason (:attr:`Predictor.breaks`, :attr:`Predictor.rejected`), and no recorded
+future at the end of a segment.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from hapticguide.config import IngestParams
+from hapticguide.data.ros2msgs import schema_text, stamp
+from hapticguide.evaluation.metrics import summarize
+from hapticguide.geometry import yaw_to_quaternion
+from hapticguide.io import atomic_path, list_column
+from hapticguide.serving.predictor import Prediction, Predictor, RobotPlan
+from hapticguide.serving.ticks import Tick
+
+WORLD_FRAME = "world"
+ROBOT_FRAME = "hapticguide_robot"
+TOPICS = {  # topic -> ROS 2 type
+    "/hapticguide/prediction": "nav_msgs/msg/Path",
+    "/hapticguide/prediction_robot": "nav_msgs/msg/Path",
+    "/hapticguide/actual": "nav_msgs/msg/Path",
+    "/hapticguide/observed": "nav_msgs/msg/Path",
+    "/hapticguide/tf": "tf2_msgs/msg/TFMessage",
+}
+
+
+class ReplayError(ValueError):
+    """A recording that cannot be replayed through this model; names the file."""
+
+
+def synced_ticks(path: Path, ingest: IngestParams) -> tuple[dict, Any]:
+    """Sync ``path`` with the sync stage's code; returns its report entry and table."""
+    from hapticguide.data.ingest.sync import sync_file
+
+    with tempfile.TemporaryDirectory(prefix="hapticguide-predict-") as tmp:
+        p = ingest.model_copy(update={"out_dir": tmp})
+        entry = sync_file(path, path.parent, p)
+        if entry["status"] == "skipped":
+            raise ReplayError(f"{path}: cannot be synchronized: {entry['reason']}")
+        return entry, pq.read_table(entry["output"])
+
+
+def ticks_of(table: Any) -> list[Tick]:
+    """One :class:`Tick` per row of a synced table (null haptic / depth -> ``None``)."""
+    meta = table.schema.metadata
+    depth_shape = (int(meta[b"depth_height"]), int(meta[b"depth_width"]))
+    col = {c: table[c].to_numpy() for c in ("t_ns", "robot_x", "robot_y", "robot_yaw",
+                                             "human_x", "human_y", "human_yaw", "v_l", "v_r")}
+    haptic, hap_ok = list_column_2d(table, ("r_x", "r_y"))
+    frames, d_ok = list_column(table, "depth", depth_shape, fill=0)
+    robot = np.stack([col["robot_x"], col["robot_y"], col["robot_yaw"]], -1)
+    human = np.stack([col["human_x"], col["human_y"], col["human_yaw"]], -1)
+    wheels = np.stack([col["v_l"], col["v_r"]], -1)
+    return [Tick(int(col["t_ns"][i]), robot[i], human[i], wheels[i],
+                 haptic[i] if hap_ok[i] else None, frames[i] if d_ok[i] else None)
+            for i in range(table.num_rows)]
+
+
+def list_column_2d(table: Any, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Nullable float columns ``names`` as ``(n, len(names))`` and the rows where all exist."""
+    ok = np.ones(table.num_rows, bool)
+    for c in names:
+        ok &= table[c].is_valid().to_numpy(zero_copy_only=False)
+    return np.stack([table[c].fill_null(np.nan).to_numpy() for c in names], -1), ok
+
+
+def replay(predictor: Predictor, ticks: list[Tick]) -> tuple[list[dict], dict[str, Any]]:
+    """Push ``ticks`` in order; returns one record per prediction and the tick accounting.
+
+    A prediction at tick ``i`` needs the ``pred`` recorded ticks after it, one period apart
+    (the robot's plan and the truth); at the end of a segment there are none.
+    """
+    pred, tick_ns = predictor.pred, predictor.tick_ns
+    t = np.array([k.t_ns for k in ticks], np.int64)
+    records, no_future, filling = [], 0, 0
+    for i, tick in enumerate(ticks):
+        rejected_before = sum(predictor.rejected.values())
+        if not predictor.push(tick):
+            filling += sum(predictor.rejected.values()) == rejected_before
+            continue
+        ahead = t[i + 1: i + 1 + pred] - t[i]
+        if ahead.size < pred or not np.array_equal(ahead, tick_ns * np.arange(1, pred + 1)):
+            no_future += 1
+            continue
+        future = ticks[i + 1: i + 1 + pred]
+        plan = RobotPlan(np.stack([k.robot for k in future]), np.stack([k.wheels for k in future]))
+        observed = ticks[i - predictor.obs + 1: i + 1]
+        records.append({"index": i, "prediction": predictor.predict(plan),
+                        "true": np.stack([k.human for k in future]),
+                        "observed": np.stack([k.human for k in observed])})
+    accounting = {
+        "ticks": len(ticks), "predicted": len(records), "no_recorded_future": no_future,
+        "rejected": dict(predictor.rejected), "filling_history": filling,
+        "stream_breaks": dict(predictor.breaks),
+    }
+    return records, accounting
+
+
+# --- output MCAP ---------------------------------------------------------------------------
+
+
+def _quaternion(yaw: float) -> dict:
+    return dict(zip("xyzw", yaw_to_quaternion(yaw).tolist(), strict=True))
+
+
+def _pose_msg(t_ns: int, frame: str, pose: np.ndarray) -> dict:
+    return {"header": {"stamp": stamp(t_ns), "frame_id": frame},
+            "pose": {"position": {"x": float(pose[0]), "y": float(pose[1]), "z": 0.0},
+                     "orientation": _quaternion(pose[2])}}
+
+
+def path_msg(t_ns: int, frame: str, stamps: np.ndarray, poses: np.ndarray) -> dict:
+    """``nav_msgs/Path`` as a dict: poses ``(n, 3)`` x, y, yaw with their own stamps."""
+    return {"header": {"stamp": stamp(t_ns), "frame_id": frame},
+            "poses": [_pose_msg(int(s), frame, p) for s, p in zip(stamps, poses, strict=True)]}
+
+
+def tf_msg(t_ns: int, robot: np.ndarray) -> dict:
+    """``tf2_msgs/TFMessage`` with the robot's pose as world -> :data:`ROBOT_FRAME`."""
+    return {"transforms": [{
+        "header": {"stamp": stamp(t_ns), "frame_id": WORLD_FRAME},
+        "child_frame_id": ROBOT_FRAME,
+        "transform": {"translation": {"x": float(robot[0]), "y": float(robot[1]), "z": 0.0},
+                      "rotation": _quaternion(robot[2])}}]}
+
+
+def _replay_messages(ticks: list[Tick], records: list[dict],
+                     tick_ns: int) -> Iterator[tuple[str, int, dict]]:
+    """``(topic, log time, message)`` of everything the replay adds, in time order."""
+    by_index = {r["index"]: r for r in records}
+    for i, tick in enumerate(ticks):
+        yield "/hapticguide/tf", tick.t_ns, tf_msg(tick.t_ns, tick.robot)
+        rec = by_index.get(i)
+        if rec is None:
+            continue
+        p: Prediction = rec["prediction"]
+        obs_t = tick.t_ns - tick_ns * np.arange(len(rec["observed"]) - 1, -1, -1)
+        yield "/hapticguide/prediction", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, p.future_t_ns,
+                                                           p.world)
+        yield "/hapticguide/prediction_robot", p.t_ns, path_msg(
+            p.t_ns, ROBOT_FRAME, p.future_t_ns, p.robot_frame)
+        yield "/hapticguide/actual", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, p.future_t_ns,
+                                                       rec["true"])
+        yield "/hapticguide/observed", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, obs_t,
+                                                         rec["observed"])
+
+
+def copy_records(src: Path, writer: Writer) -> str | None:
+    """Copy every schema, channel, message, attachment and metadata record of ``src``.
+
+    Returns ``None``, or what stopped the copy early on a damaged file (the messages
+    before that point are kept; the summary reports it).
+    """
+    schema_ids: dict[int, int] = {0: 0}
+    channel_ids: dict[int, int] = {}
+    with src.open("rb") as fh:
+        try:
+            for rec in StreamReader(fh, validate_crcs=True).records:
+                if isinstance(rec, Schema | Channel) and rec.id in (
+                        schema_ids if isinstance(rec, Schema) else channel_ids):
+                    continue  # repeated in the summary section
+                if isinstance(rec, Schema):
+                    schema_ids[rec.id] = writer.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel):
+                    channel_ids[rec.id] = writer.register_channel(
+                        rec.topic, rec.message_encoding, schema_ids[rec.schema_id],
+                        dict(rec.metadata))
+                elif isinstance(rec, Message):
+                    writer.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data,
+                                       rec.publish_time, rec.sequence)
+                elif isinstance(rec, Metadata):
+                    writer.add_metadata(rec.name, dict(rec.metadata))
+                elif isinstance(rec, Attachment):
+                    writer.add_attachment(rec.create_time, rec.log_time, rec.name,
+                                          rec.media_type, rec.data)
+        except Exception as err:  # truncated or corrupt input: keep what was complete
+            return f"input copied up to byte {fh.tell()}: {type(err).__name__}: {err}"
+    return None
+
+
+def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tick_ns: int,
+               summary: dict[str, Any]) -> str:
+    """The output MCAP (module docstring), written atomically.
+
+    Returns ``"complete"`` or what stopped the copy of the input (:func:`copy_records`).
+    """
+    from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2's Writer uses
+
+    with atomic_path(out) as tmp, tmp.open("wb") as fh:
+        writer = Writer(fh, compression=CompressionType.ZSTD)
+        writer.start(profile="ros2", library="hapticguide predict")
+        copied = copy_records(src, writer) or "complete"
+        schemas, channels, encoders = {}, {}, {}
+        for topic, ros_type in TOPICS.items():
+            text = schema_text(ros_type)
+            if ros_type not in schemas:
+                schemas[ros_type] = writer.register_schema(ros_type, "ros2msg", text.encode())
+            channels[topic] = writer.register_channel(topic, "cdr", schemas[ros_type])
+            encoders[topic] = serialize_dynamic(ros_type, text)[ros_type]
+        counts: dict[str, int] = {}
+        for topic, t_ns, msg in _replay_messages(ticks, records, tick_ns):
+            writer.add_message(channels[topic], t_ns, encoders[topic](msg), t_ns,
+                               counts.get(topic, 0))
+            counts[topic] = counts.get(topic, 0) + 1
+        meta = {**summary, "input_copy": copied}
+        writer.add_metadata("hapticguide_predict", {
+            k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()})
+        writer.finish()
+    return copied
+
+
+def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestParams, *,
+                vae: Path | str | None = None, png: Path | None = None,
+                video: Path | None = None) -> dict[str, Any]:
+    """Replay ``recording`` through the model; write ``out`` (MCAP), ``png``, ``video``.
+
+    Returns the summary (also stored in the MCAP's ``hapticguide_predict`` metadata).
+    Refused with :class:`ReplayError` before anything is written when the recording cannot
+    be synchronized, lacks a modality the model reads, or uses another tick rate.
+    """
+    from hapticguide.serving.replay_plots import plot_replay, write_video
+
+    predictor = Predictor.load(model, vae)
+    if abs(predictor.tick_hz - ingest.tick_hz) > 1e-9:
+        raise ReplayError(f"model {model} was trained on {predictor.tick_hz} Hz ticks; "
+                          f"ingest.tick_hz is {ingest.tick_hz}")
+    entry, table = synced_ticks(recording, ingest)
+    for group, name in (("H", "haptic"), ("D", "depth")):
+        if group in predictor.groups and not entry["modalities"][name]:
+            raise ReplayError(f"{recording}: model {predictor.config['modality']} reads "
+                              f"{name}, but the recording has no {name} stream (topic map: "
+                              f"{getattr(ingest.topics, name)})")
+    ticks = ticks_of(table)
+    records, accounting = replay(predictor, ticks)
+    metrics = (summarize(np.stack([r["prediction"].world for r in records]),
+                         np.stack([r["true"] for r in records])) if records else {})
+    summary = {"recording": str(recording), "model": str(model), "sync_status": entry["status"],
+               "sync_reason": entry.get("reason", ""), **accounting, "metrics": metrics}
+    summary["input_copy"] = write_mcap(recording, out, ticks, records, predictor.tick_ns,
+                                       summary)
+    title = f"{entry.get('participant', '?')}/{entry.get('session', '?')}"
+    if png is not None:
+        plot_replay(ticks, records, 1 / ingest.tick_hz, png, title)
+    if video is not None:
+        write_video(ticks, records, ingest.tick_hz, video)
+    return summary
