@@ -141,6 +141,7 @@ train:                            # the paper's residual two-layer GRU
   batch_size: 32                  # not in the paper. Measured on seen R (5 folds): 32 reaches
                                   #   the lowest val loss in the least time (89 s; 64: 95 s,
                                   #   128: 124 s, each with its best lr): more, smaller steps
+                                  #   (measured before the fused gate kernels, not since)
   lr: 0.003                       # paper: Adam 1e-3 (ours 3e-3: converges in fewer epochs)
   lr_factor: 0.5                  # ours: lr x factor after more than lr_patience epochs
   lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)
