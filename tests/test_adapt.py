@@ -17,7 +17,7 @@ from hapticguide.data.features import ModelData
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.predictions import read_predictions
 from hapticguide.data.windows import load_windows, window_arrays
-from hapticguide.models.adaptation import finetune, loss, reptile
+from hapticguide.models.adaptation import finetune, finetune_stack, loss, reptile, reptile_stack
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.pipeline import adapt as adapt_stage
 from hapticguide.pipeline import tracking, train
@@ -81,6 +81,47 @@ def test_reptile_moves_towards_the_tasks():
     with pytest.raises(ValueError, match="at least one training task"):
         reptile(model, [], iterations=1, inner_steps=1, meta_lr=0.5, lr=0.01, batch_size=4,
                 seed=0)
+
+
+def _models(n: int) -> list[ResidualGRU]:
+    out = []
+    for i in range(n):
+        torch.manual_seed(i)
+        out.append(ResidualGRU(5, 3, HIDDEN).eval())
+    return out
+
+
+def _same_model(a: ResidualGRU, b: ResidualGRU) -> None:
+    for k, v in a.state_dict().items():
+        torch.testing.assert_close(v, b.state_dict()[k], rtol=1e-4, atol=1e-5)
+
+
+def test_stacked_finetune_equals_finetune_model_by_model():
+    """Different starts, data sizes (a set smaller than a batch, one not a multiple of it),
+    layers and seeds in one stack: each model as if adapted alone."""
+    models = _models(4)
+    trains = [_data(n, 10 + i, shift=0.2) for i, n in enumerate((40, 9, 33, 64))]
+    vals = [_data(n, 20 + i, shift=0.2) for i, n in enumerate((12, 5, 8, 16))]
+    layers, seeds = ["head", "last", "all", "all"], [3, 4, 5, 6]
+    kw = {"max_steps": 12, "eval_every": 4, "lr": 0.01, "batch_size": 16}
+    stacked = finetune_stack(models, trains, vals, layers, seeds, **kw)
+    for i, got in enumerate(stacked):
+        ref = finetune(models[i], trains[i], vals[i], layers=layers[i], seed=seeds[i], **kw)
+        assert got.best_step == ref.best_step and got.steps == ref.steps
+        assert [s for s, _ in got.val_loss] == [s for s, _ in ref.val_loss]
+        np.testing.assert_allclose([v for _, v in got.val_loss],
+                                   [v for _, v in ref.val_loss], rtol=1e-4)
+        _same_model(got.model, ref.model)
+
+
+def test_stacked_reptile_equals_reptile_model_by_model():
+    models = _models(3)
+    tasks = [[_data(n, 30 + 3 * i + j) for j, n in enumerate((20, 35, 12)[: i + 1])]
+             for i in range(3)]
+    kw = {"iterations": 4, "inner_steps": 3, "meta_lr": 0.5, "lr": 0.01, "batch_size": 16}
+    stacked = reptile_stack(models, tasks, [7, 8, 9], **kw)
+    for i, got in enumerate(stacked):
+        _same_model(got, reptile(models[i], tasks[i], seed=7 + i, **kw))
 
 
 def test_too_many_shots_names_the_participant_and_the_key():

@@ -13,6 +13,13 @@ fast user adaptation motivates them):
   training participant, then move the weights part of the way towards the adapted ones) on
   the training participants only, from which :func:`finetune` then adapts all weights.
 
+:func:`finetune` and :func:`reptile` adapt one model with ``torch.optim.Adam`` (what a
+robot does for its user, :meth:`hapticguide.serving.predictor.Predictor.adapt`);
+:func:`finetune_stack` and :func:`reptile_stack` do the same for many models at once on the
+stacked engine (:mod:`hapticguide.models.stacked_training`), each model with its own data,
+layers, seed and Adam state: the adapt stage's hundreds of adaptations in one network.
+``tests/test_adapt.py`` checks that the two give the same models.
+
 The normalizer is the model's own (fitted on its training participants): adaptation never
 refits it on the new person's data.
 """
@@ -20,14 +27,24 @@ refits it on the new person's data.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from hapticguide.data.features import ModelData
+from hapticguide.models import stacked_gru
 from hapticguide.models.gru import ResidualGRU
-from hapticguide.models.stacked_training import BETAS, EPS
+from hapticguide.models.stacked_training import (
+    BETAS,
+    EPS,
+    Job,
+    Pool,
+    Settings,
+    Stack,
+    stack_size,
+)
 
 #: parameters each fine-tuning method updates (prefixes of the state-dict names)
 LAYERS = {"head": ("head.",), "last": ("cell2.", "head."), "all": ("",)}
@@ -85,6 +102,23 @@ def _trainable(model: ResidualGRU, layers: str) -> list[torch.nn.Parameter]:
 
 #: gradient-norm clip of every adaptation step (the paper's training clip)
 GRAD_CLIP = 5.0
+CPU = torch.device("cpu")
+
+
+class _Batches:
+    """One model's batches as :func:`_steps` draws them: without replacement from
+    ``rng.permutation``, a new permutation once the last one is used up."""
+
+    def __init__(self, n: int, batch_size: int, rng: np.random.Generator):
+        self.n, self.b, self.rng = n, batch_size, rng
+        self.order, self.pos = rng.permutation(n), 0
+
+    def next(self) -> np.ndarray:
+        if self.pos >= self.n:
+            self.order, self.pos = self.rng.permutation(self.n), 0
+        idx = self.order[self.pos:self.pos + self.b]
+        self.pos += self.b
+        return idx
 
 
 def _steps(model: ResidualGRU, params: list[torch.nn.Parameter], data: ModelData, steps: int,
@@ -92,14 +126,9 @@ def _steps(model: ResidualGRU, params: list[torch.nn.Parameter], data: ModelData
            on_step=None) -> None:
     """``steps`` Adam steps on batches drawn without replacement, epoch after epoch."""
     opt = torch.optim.Adam(params, lr=lr, betas=BETAS, eps=EPS)
-    n = len(data.target)
-    order = rng.permutation(n)
-    pos = 0
+    batches = _Batches(len(data.target), batch_size, rng)
     for step in range(1, steps + 1):
-        if pos >= n:
-            order, pos = rng.permutation(n), 0
-        idx = order[pos:pos + batch_size]
-        pos += batch_size
+        idx = batches.next()
         model.train()
         opt.zero_grad()
         _mse(model, data, idx).backward()
@@ -158,3 +187,95 @@ def reptile(model: ResidualGRU, tasks: list[ModelData], *, iterations: int, inne
             for pm, pi in zip(meta.parameters(), inner.parameters(), strict=True):
                 pm.add_(meta_lr * (pi - pm))
     return meta.eval()
+
+
+def _stack(models: Sequence[ResidualGRU], trains: Sequence[ModelData],
+           vals: Sequence[ModelData], lr: float, batch_size: int,
+           dev: torch.device) -> Stack:
+    hidden = models[0].cell1.hidden_size
+    s = Settings(hidden=hidden, lr=lr, batch_size=batch_size, grad_clip=GRAD_CLIP,
+                 max_epochs=1, patience=1)
+    jobs = [Job(0, tr, va) for tr, va in zip(trains, vals, strict=True)]
+    return Stack(jobs, s, dev, start=[m.state_dict() for m in models])
+
+
+def _model(like: ResidualGRU, state: dict[str, torch.Tensor]) -> ResidualGRU:
+    out = copy.deepcopy(like)
+    out.load_state_dict(state)
+    return out.eval()
+
+
+def finetune_stack(models: Sequence[ResidualGRU], trains: Sequence[ModelData],
+                   vals: Sequence[ModelData], layers: Sequence[str], seeds: Sequence[int], *,
+                   max_steps: int, eval_every: int, lr: float, batch_size: int,
+                   dev: torch.device = CPU,
+                   on_step: Callable[[], None] | None = None) -> list[Finetuned]:
+    """``finetune(models[i], trains[i], vals[i], layers=layers[i], seed=seeds[i], ...)`` for
+    every ``i``, as one stacked network (consecutive smaller stacks when the models do not
+    fit half of the free memory, :func:`~hapticguide.models.stacked_training.stack_size`).
+    ``on_step`` is called after every step of a stack (a progress bar)."""
+    for tr, va in zip(trains, vals, strict=True):
+        if len(tr.target) == 0 or len(va.target) == 0:
+            raise ValueError(f"adaptation needs training and validation windows (got "
+                             f"{len(tr.target)} and {len(va.target)})")
+    for name in layers:
+        if name not in LAYERS:
+            raise ValueError(f"unknown layers {name!r}; have {list(LAYERS)}")
+    stack = _stack(models, trains, vals, lr, batch_size, dev)
+    size = stack_size(stack.jobs, stack.s, dev)
+    if size < len(models):
+        return [fit for lo in range(0, len(models), size) for fit in finetune_stack(
+            models[lo:lo + size], trains[lo:lo + size], vals[lo:lo + size],
+            layers[lo:lo + size], seeds[lo:lo + size], max_steps=max_steps,
+            eval_every=eval_every, lr=lr, batch_size=batch_size, dev=dev, on_step=on_step)]
+    trainable = {k: torch.tensor([k.startswith(LAYERS[name]) for name in layers], device=dev)
+                 for k in stacked_gru.NAMES}
+    batches = [_Batches(len(tr.target), batch_size, np.random.default_rng(seed))
+               for tr, seed in zip(trains, seeds, strict=True)]
+    active = torch.ones(len(models), dtype=torch.bool, device=dev)
+    history = [[(0, v)] for v in stack.val_loss().tolist()]
+    best = [(0, h[0][1], stack.state_dict(i)) for i, h in enumerate(history)]
+    for step in range(1, max_steps + 1):
+        stack.step(stack.train.batch([b.next() for b in batches], batch_size), active,
+                   trainable)
+        if on_step is not None:
+            on_step()
+        if step % eval_every and step != max_steps:
+            continue
+        for i, v in enumerate(stack.val_loss().tolist()):
+            history[i].append((step, v))
+            if v < best[i][1]:
+                best[i] = (step, v, stack.state_dict(i))
+    return [Finetuned(_model(m, state), step, history[i], max_steps)
+            for i, (m, (step, _, state)) in enumerate(zip(models, best, strict=True))]
+
+
+def reptile_stack(models: Sequence[ResidualGRU], tasks: Sequence[Sequence[ModelData]],
+                  seeds: Sequence[int], *, iterations: int, inner_steps: int, meta_lr: float,
+                  lr: float, batch_size: int, dev: torch.device = CPU,
+                  on_step: Callable[[], None] | None = None) -> list[ResidualGRU]:
+    """``reptile(models[i], tasks[i], seed=seeds[i], ...)`` for every ``i``, as one stacked
+    network (each model draws its own tasks and batches from its own generator).
+    ``on_step`` is called after every inner step."""
+    if any(not t for t in tasks):
+        raise ValueError("reptile needs at least one training task")
+    rngs = [np.random.default_rng(seed) for seed in seeds]
+    firsts = [t[0] for t in tasks]
+    stack = _stack(models, firsts, firsts, lr, batch_size, dev)
+    meta = {k: v.clone() for k, v in stack.w.items()}
+    active = torch.ones(len(models), dtype=torch.bool, device=dev)
+    for _ in range(iterations):
+        chosen = [t[int(rng.integers(len(t)))] for t, rng in zip(tasks, rngs, strict=True)]
+        stack.train = Pool(chosen, dev)
+        stack.w = {k: v.clone() for k, v in meta.items()}
+        stack.reset_adam()
+        batches = [_Batches(len(c.target), batch_size, rng)
+                   for c, rng in zip(chosen, rngs, strict=True)]
+        for _ in range(inner_steps):
+            stack.step(stack.train.batch([b.next() for b in batches], batch_size), active)
+            if on_step is not None:
+                on_step()
+        for k in meta:
+            meta[k].add_(meta_lr * (stack.w[k] - meta[k]))
+    stack.w = meta
+    return [_model(m, stack.state_dict(i)) for i, m in enumerate(models)]

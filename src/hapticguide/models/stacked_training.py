@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -124,22 +124,35 @@ def stack_size(jobs: Sequence[Job], s: Settings, dev: torch.device) -> int:
 class Stack:
     """Weights, Adam state and data of the models still training, on one device."""
 
-    def __init__(self, jobs: Sequence[Job], s: Settings, dev: torch.device):
-        self.s, self.dev = s, dev
+    def __init__(self, jobs: Sequence[Job], s: Settings, dev: torch.device,
+                 start: Sequence[Mapping[str, torch.Tensor]] | None = None):
+        """``start``: each model's initial ``state_dict`` (adaptation); by default the
+        reference's initialisation from the job's seed."""
+        self.s, self.dev, self.jobs = s, dev, list(jobs)
         first = jobs[0].train
         n_robot, n_state = first.robot.shape[-1], first.state.shape[-1]
-        models = [initial_weights(n_robot, n_state, s.hidden, j.seed) for j in jobs]
-        self.w = {k: torch.stack([m.state_dict()[k] for m in models]).to(dev)
+        if start is None:
+            start = [initial_weights(n_robot, n_state, s.hidden, j.seed).state_dict()
+                     for j in jobs]
+        self.w = {k: torch.stack([m[k].detach().float() for m in start]).to(dev)
                   for k in stacked_gru.NAMES}
-        self.m = {k: torch.zeros_like(v) for k, v in self.w.items()}
-        self.v = {k: torch.zeros_like(v) for k, v in self.w.items()}
-        self.steps = torch.zeros(len(jobs), dtype=torch.float64, device=dev)
         self.lr = torch.full((len(jobs),), s.lr, dtype=torch.float64, device=dev)
+        self.reset_adam()
         self.slots = list(range(len(jobs)))  # job index of each row of the stack
-        self.train = _Pool([j.train for j in jobs], dev)
-        self.val = _Pool([j.val for j in jobs], dev)
+        self.train = Pool([j.train for j in jobs], dev)
+        self.val = Pool([j.val for j in jobs], dev)
         self.ws = stacked_gru.Workspace()  # training steps
         self.ws_val = stacked_gru.Workspace()
+
+    def reset_adam(self) -> None:
+        """A fresh Adam state for every model (as a new ``torch.optim.Adam``)."""
+        self.m = {k: torch.zeros_like(v) for k, v in self.w.items()}
+        self.v = {k: torch.zeros_like(v) for k, v in self.w.items()}
+        self.steps = torch.zeros(len(self.lr), dtype=torch.float64, device=self.dev)
+
+    def state_dict(self, row: int) -> dict[str, torch.Tensor]:
+        """Model ``row``'s weights, as ``ResidualGRU.state_dict()`` (CPU copies)."""
+        return {k: v[row].detach().cpu().clone() for k, v in self.w.items()}
 
     def keep(self, rows: list[int]) -> None:
         """Shrink the stack to ``rows`` (models that stopped leave it)."""
@@ -153,9 +166,16 @@ class Stack:
         self.train.keep(rows)
         self.val.keep(rows)
 
-    def step(self, batch: tuple[torch.Tensor, ...], active: torch.Tensor) -> torch.Tensor:
-        """One Adam step per active model, each with its own clip; returns the losses."""
+    def step(self, batch: tuple[torch.Tensor, ...], active: torch.Tensor,
+             trainable: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """One Adam step per active model, each with its own clip; returns the losses.
+
+        ``trainable``: per weight, a ``(M,)`` 0/1 mask of the models that update it (the
+        others' gradient is zero, so it neither counts in their clip nor moves them)."""
         loss, grads = stacked_gru.loss_and_grads(self.w, *batch, ws=self.ws)
+        if trainable is not None:
+            for k, g in grads.items():
+                g.mul_(trainable[k].to(g.dtype).view((-1,) + (1,) * (g.dim() - 1)))
         sq = sum(g.reshape(g.shape[0], -1).pow(2).sum(dim=1) for g in grads.values())
         coef = (self.s.grad_clip / (sq.sqrt() + CLIP_EPS)).clamp(max=1.0)
         b1, b2 = BETAS
@@ -175,12 +195,13 @@ class Stack:
         return loss
 
     def val_loss(self, chunk: int = VAL_CHUNK) -> torch.Tensor:
-        """Each model's mean validation loss (MSE of P over its validation windows)."""
+        """Each model's mean validation loss (MSE of P over its validation windows), in
+        passes of at most ``chunk`` windows per model, padded only to the longest set."""
         total = torch.zeros(len(self.slots), dtype=torch.float64, device=self.dev)
         longest = max(self.val.sizes)
         for lo in range(0, longest, chunk):
             rows = [np.arange(lo, min(lo + chunk, n)) for n in self.val.sizes]
-            robot, state, target, mask = self.val.batch(rows, chunk)
+            robot, state, target, mask = self.val.batch(rows, min(chunk, longest - lo))
             out, _ = stacked_gru.forward(self.w, robot, state, target.shape[0], self.ws_val,
                                          keep_tape=False)
             err = (out[:, :, :3] - target) * mask[:, None, :]
@@ -189,7 +210,7 @@ class Stack:
         return total / (n * target.shape[0] * target.shape[2])
 
 
-class _Pool:
+class Pool:
     """The windows of every model of a stack, concatenated, gathered into padded batches."""
 
     def __init__(self, parts: Sequence[ModelData], dev: torch.device):
@@ -202,6 +223,16 @@ class _Pool:
 
         self.robot, self.state, self.target = cat("robot"), cat("state"), cat("target")
         self.dev = dev
+
+    def reset_adam(self) -> None:
+        """A fresh Adam state for every model (as a new ``torch.optim.Adam``)."""
+        self.m = {k: torch.zeros_like(v) for k, v in self.w.items()}
+        self.v = {k: torch.zeros_like(v) for k, v in self.w.items()}
+        self.steps = torch.zeros(len(self.lr), dtype=torch.float64, device=self.dev)
+
+    def state_dict(self, row: int) -> dict[str, torch.Tensor]:
+        """Model ``row``'s weights, as ``ResidualGRU.state_dict()`` (CPU copies)."""
+        return {k: v[row].detach().cpu().clone() for k, v in self.w.items()}
 
     def keep(self, rows: list[int]) -> None:
         self.sizes = [self.sizes[r] for r in rows]
@@ -266,8 +297,8 @@ def _train_one_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
         val_loss = stack.val_loss().tolist()
         stay = []
         for row, j in enumerate(stack.slots):
-            finished = stops[j].update(epoch, train_loss[row], val_loss[row], lambda row=row: {
-                k: v[row].detach().cpu().clone() for k, v in stack.w.items()})
+            finished = stops[j].update(epoch, train_loss[row], val_loss[row],
+                                       lambda row=row: stack.state_dict(row))
             if finished:
                 done[j] = finished
             else:

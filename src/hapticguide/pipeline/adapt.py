@@ -16,6 +16,11 @@ For every unseen fold (one held-out participant) and every trained seed of each 
   the same windows: each evaluation session is a test session of one seen fold, whose
   models trained on other sessions of this participant.
 * The fold's normalizer (fitted on the training participants) is never refitted.
+* Every adaptation of the stage runs in two stacked networks: the Reptile starts of every
+  (participant, seed), then every fine-tuning (participant, seed, k, method) at once
+  (:func:`~hapticguide.models.adaptation.reptile_stack`,
+  :func:`~hapticguide.models.adaptation.finetune_stack`, tested equal to adapting each
+  model alone).
 
 One stage per variant (``adapt@R``). Outputs: prediction files
 ``<adapt.out_dir>/<variant>/unseen/<variant>-<method>[-k<k>]/fold-<f>-seed-<s>.parquet``
@@ -28,7 +33,8 @@ per held-out participant.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +53,9 @@ from hapticguide.data.predictions import (
 from hapticguide.data.windows import WindowArrays
 from hapticguide.evaluation.baselines import evaluation_windows
 from hapticguide.io import latents_path, remove_stale
-from hapticguide.models.adaptation import finetune, holdout_split, reptile
+from hapticguide.models.adaptation import finetune_stack, holdout_split, reptile_stack
 from hapticguide.models.checkpoints import load_gru
+from hapticguide.models.gru import ResidualGRU
 from hapticguide.pipeline.train import (
     FoldData,
     FoldSetup,
@@ -56,10 +63,10 @@ from hapticguide.pipeline.train import (
     fold_inputs,
     model_seed,
     predict_world,
-    prepare_fold,
     usable,
     window_latents,
 )
+from hapticguide.pipeline.train import prepare_fold as prepare_train_fold
 
 PROTOCOL = "unseen"
 LAYERS = {"finetune_head": "head", "finetune_last": "last", "finetune_all": "all",
@@ -167,13 +174,25 @@ def seen_reference(params: Params, variant: str, fold: int, evaluation: FoldData
     return out
 
 
-def adapt_fold(params: Params, variant: str, fold: dict, wa: WindowArrays,
-               bar: tqdm | None = None) -> list[dict[str, Any]]:
-    """Every method, k and seed of one held-out participant; writes the prediction files
-    and returns one record per adapted model (method, k, seed, best step, losses)."""
+@dataclass
+class FoldAdaptation:
+    """One held-out participant's data and trained models, ready to adapt."""
+
+    fold: int
+    participant: str
+    setup: FoldSetup
+    test: FoldData  # evaluation windows (sessions after the largest k)
+    splits: dict[int, tuple[FoldData, FoldData]]  # k -> (adaptation, validation) windows
+    tasks: list[FoldData]  # Reptile tasks from the training participants
+    models: dict[int, ResidualGRU]  # seed -> the unseen model
+
+
+def prepare_fold(params: Params, variant: str, fold: dict, wa: WindowArrays) -> FoldAdaptation:
+    """Split one held-out participant's windows and load its models; writes the ``seen`` and
+    ``none`` reference predictions of the evaluation windows."""
     ap, k_fold = params.adapt, int(fold["fold"])
     participant = fold["participant"]
-    setup = prepare_fold(params, PROTOCOL, variant, fold, wa)
+    setup = prepare_train_fold(params, PROTOCOL, variant, fold, wa)
     latents = (window_latents(wa, latents_path(params.vae.latents_dir, PROTOCOL, k_fold))
                if "D" in GROUPS[variant] else None)
     ok = usable(wa, variant, latents)
@@ -192,38 +211,51 @@ def adapt_fold(params: Params, variant: str, fold: dict, wa: WindowArrays,
         tr, va = adaptation_split(wa, sessions, ap.val_fraction)
         splits[k] = (_subset(wa, tr & ok, variant, setup, latents),
                      _subset(wa, va & ok, variant, setup, latents))
-    records = []
+    models = {}
     for seed in seeds:
-        model, _, _ = load_gru(checkpoint_path(params, PROTOCOL, variant, k_fold, seed))
-        write_predictions(_predictions(test, model, setup, k_fold, method_id(variant, "none"),
-                                       seed), root)
-        start = None
-        if tasks:
-            r = ap.reptile
-            start = reptile(model, tasks, iterations=r.iterations, inner_steps=r.inner_steps,
-                            meta_lr=r.meta_lr, lr=ap.lr, batch_size=ap.batch_size,
-                            seed=model_seed(seed, k_fold))
-        for k, (train, val) in splits.items():
-            for method in ap.methods:
-                init = start if method == "reptile" else model
-                t0 = time.perf_counter()
-                fit = finetune(init, train, val, layers=LAYERS[method], max_steps=ap.max_steps,
-                               eval_every=ap.eval_every, lr=ap.lr, batch_size=ap.batch_size,
-                               seed=model_seed(seed, k_fold) + k)
-                write_predictions(_predictions(test, fit.model, setup, k_fold,
-                                               method_id(variant, method, k), seed), root)
-                records.append({"variant": variant, "fold": k_fold, "participant": participant,
-                                "seed": seed, "method": method, "k": k,
-                                "best_step": fit.best_step, "steps": fit.steps,
-                                "val_loss_start": fit.val_loss[0][1],
-                                "val_loss_best": min(v for _, v in fit.val_loss),
-                                "train_windows": len(train.target),
-                                "val_windows": len(val.target),
-                                "seconds": time.perf_counter() - t0})
-                if bar is not None:
-                    bar.update(1)
-    return records
+        models[seed] = load_gru(checkpoint_path(params, PROTOCOL, variant, k_fold, seed))[0]
+        write_predictions(_predictions(test, models[seed], setup, k_fold,
+                                       method_id(variant, "none"), seed), root)
+    return FoldAdaptation(k_fold, participant, setup, test, splits, tasks, models)
 
+
+def adapt_all(params: Params, variant: str, folds: Sequence[FoldAdaptation],
+              on_step: Callable[[], None] | None = None) -> list[dict[str, Any]]:
+    """Every method, k and seed of every held-out participant, as two stacked networks
+    (the Reptile starts, then every fine-tuning); writes the prediction files and returns
+    one record per adapted model (method, k, seed, best step, losses)."""
+    ap = params.adapt
+    pairs = [(f, seed) for f in folds for seed in f.models]
+    starts: dict[tuple[int, int], ResidualGRU] = {}
+    if "reptile" in ap.methods:
+        r = ap.reptile
+        metas = reptile_stack([f.models[seed] for f, seed in pairs], [f.tasks for f, _ in pairs],
+                              [model_seed(seed, f.fold) for f, seed in pairs],
+                              iterations=r.iterations, inner_steps=r.inner_steps,
+                              meta_lr=r.meta_lr, lr=ap.lr, batch_size=ap.batch_size,
+                              on_step=on_step)
+        starts = {(f.fold, seed): m for (f, seed), m in zip(pairs, metas, strict=True)}
+    runs = [(f, seed, k, method) for f, seed in pairs for k in f.splits for method in ap.methods]
+    fits = finetune_stack(
+        [starts[(f.fold, seed)] if method == "reptile" else f.models[seed]
+         for f, seed, _, method in runs],
+        [f.splits[k][0] for f, _, k, _ in runs], [f.splits[k][1] for f, _, k, _ in runs],
+        [LAYERS[method] for *_, method in runs],
+        [model_seed(seed, f.fold) + k for f, seed, k, _ in runs],
+        max_steps=ap.max_steps, eval_every=ap.eval_every, lr=ap.lr, batch_size=ap.batch_size,
+        on_step=on_step)
+    root = Path(ap.out_dir) / variant
+    records = []
+    for (f, seed, k, method), fit in zip(runs, fits, strict=True):
+        write_predictions(_predictions(f.test, fit.model, f.setup, f.fold,
+                                       method_id(variant, method, k), seed), root)
+        train, val = f.splits[k]
+        records.append({"variant": variant, "fold": f.fold, "participant": f.participant,
+                        "seed": seed, "method": method, "k": k, "best_step": fit.best_step,
+                        "steps": fit.steps, "val_loss_start": fit.val_loss[0][1],
+                        "val_loss_best": min(v for _, v in fit.val_loss),
+                        "train_windows": len(train.target), "val_windows": len(val.target)})
+    return records
 
 
 def _remove_stale(root: Path, keep: set[Path]) -> list[str]:
@@ -259,8 +291,7 @@ def _log_mlflow(params: Params, variant: str, records: list[dict], summary: dict
                     mlflow.set_tags({"method": row["method"], "shots": str(row["k"])})
                     mlflow.log_metrics({
                         "test_MDE": mde,
-                        "best_step": float(np.mean([r["best_step"] for r in mine])),
-                        "adapt_seconds": float(np.mean([r["seconds"] for r in mine]))})
+                        "best_step": float(np.mean([r["best_step"] for r in mine]))})
             tracking.update_parent(parent, keys=("MDE",))
             client = tracking.MlflowClient()
             client.log_metric(parent, "pooled_MDE", row["MDE"])
@@ -289,12 +320,13 @@ def run_adapt_stage(params: Params, variant: str, *, track: bool = True,
         raise ValueError(f"{params.folds.out} has no {PROTOCOL} folds to adapt to")
     wa = window_arrays(load_windows(params.windows.out_dir))
     seeds = params.train.seed_list
-    total = len(folds) * len(seeds) * len(ap.shots) * len(ap.methods)
-    records: list[dict[str, Any]] = []
-    with tqdm(total=total, desc=f"adapt@{variant}", unit="model", disable=not progress) as bar:
-        for fold in folds:
-            bar.set_postfix_str(str(fold["participant"]))
-            records += adapt_fold(params, variant, fold, wa, bar)
+    prepared = [prepare_fold(params, variant, f, wa)
+                for f in tqdm(folds, desc=f"adapt@{variant} data", unit="fold",
+                              disable=not progress)]
+    steps = ap.max_steps + (ap.reptile.iterations * ap.reptile.inner_steps
+                            if "reptile" in ap.methods else 0)
+    with tqdm(total=steps, desc=f"adapt@{variant}", unit="step", disable=not progress) as bar:
+        records = adapt_all(params, variant, prepared, on_step=lambda: bar.update(1))
     root = Path(ap.out_dir) / variant
     keep = {prediction_path(root, PROTOCOL, method_id(variant, m, k), int(f["fold"]), s)
             for f in folds for s in seeds
@@ -308,4 +340,4 @@ def run_adapt_stage(params: Params, variant: str, *, track: bool = True,
         _log_mlflow(params, variant, records, summary, seconds)
     return {"summary": summary, "records": records, "files": [str(f) for f in files],
             "removed": removed, "seconds": seconds,
-            "seconds_per_adaptation": float(np.mean([r["seconds"] for r in records]))}
+            "seconds_per_adaptation": seconds / max(len(records), 1)}
