@@ -114,6 +114,27 @@ def test_stacked_finetune_equals_finetune_model_by_model():
         _same_model(got.model, ref.model)
 
 
+def test_stacked_finetune_splits_a_stack_that_does_not_fit(monkeypatch):
+    """Models that do not fit half of the free memory run as consecutive smaller stacks,
+    with the same results; none is dropped."""
+    from hapticguide.models import adaptation
+
+    models = _models(3)
+    trains = [_data(30, 40 + i) for i in range(3)]
+    vals = [_data(8, 50 + i) for i in range(3)]
+    kw = {"max_steps": 6, "eval_every": 3, "lr": 0.01, "batch_size": 16}
+    whole = finetune_stack(models, trains, vals, ["all"] * 3, [1, 2, 3], **kw)
+    sizes = []
+    real = adaptation.stack_size
+    monkeypatch.setattr(adaptation, "stack_size",
+                        lambda jobs, s, dev: sizes.append(len(jobs)) or min(2, real(jobs, s, dev)))
+    split = finetune_stack(models, trains, vals, ["all"] * 3, [1, 2, 3], **kw)
+    assert sizes[0] == 3 and len(split) == 3
+    for a, b in zip(whole, split, strict=True):
+        assert a.best_step == b.best_step
+        _same_model(a.model, b.model)
+
+
 def test_stacked_reptile_equals_reptile_model_by_model():
     models = _models(3)
     tasks = [[_data(n, 30 + 3 * i + j) for j, n in enumerate((20, 35, 12)[: i + 1])]
