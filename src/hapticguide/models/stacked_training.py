@@ -224,16 +224,6 @@ class Pool:
         self.robot, self.state, self.target = cat("robot"), cat("state"), cat("target")
         self.dev = dev
 
-    def reset_adam(self) -> None:
-        """A fresh Adam state for every model (as a new ``torch.optim.Adam``)."""
-        self.m = {k: torch.zeros_like(v) for k, v in self.w.items()}
-        self.v = {k: torch.zeros_like(v) for k, v in self.w.items()}
-        self.steps = torch.zeros(len(self.lr), dtype=torch.float64, device=self.dev)
-
-    def state_dict(self, row: int) -> dict[str, torch.Tensor]:
-        """Model ``row``'s weights, as ``ResidualGRU.state_dict()`` (CPU copies)."""
-        return {k: v[row].detach().cpu().clone() for k, v in self.w.items()}
-
     def keep(self, rows: list[int]) -> None:
         self.sizes = [self.sizes[r] for r in rows]
         self.offsets = self.offsets[rows]
