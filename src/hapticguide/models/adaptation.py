@@ -189,14 +189,14 @@ def reptile(model: ResidualGRU, tasks: list[ModelData], *, iterations: int, inne
     return meta.eval()
 
 
-def _stack(models: Sequence[ResidualGRU], trains: Sequence[ModelData],
-           vals: Sequence[ModelData], lr: float, batch_size: int,
-           dev: torch.device) -> Stack:
-    hidden = models[0].cell1.hidden_size
-    s = Settings(hidden=hidden, lr=lr, batch_size=batch_size, grad_clip=GRAD_CLIP,
-                 max_epochs=1, patience=1)
-    jobs = [Job(0, tr, va) for tr, va in zip(trains, vals, strict=True)]
-    return Stack(jobs, s, dev, start=[m.state_dict() for m in models])
+def _settings(models: Sequence[ResidualGRU], lr: float, batch_size: int) -> Settings:
+    """The stack settings of an adaptation (no epochs: the callers count steps)."""
+    return Settings(hidden=models[0].cell1.hidden_size, lr=lr, batch_size=batch_size,
+                    grad_clip=GRAD_CLIP, max_epochs=1, patience=1)
+
+
+def _jobs(trains: Sequence[ModelData], vals: Sequence[ModelData]) -> list[Job]:
+    return [Job(0, tr, va) for tr, va in zip(trains, vals, strict=True)]
 
 
 def _model(like: ResidualGRU, state: dict[str, torch.Tensor]) -> ResidualGRU:
@@ -221,13 +221,14 @@ def finetune_stack(models: Sequence[ResidualGRU], trains: Sequence[ModelData],
     for name in layers:
         if name not in LAYERS:
             raise ValueError(f"unknown layers {name!r}; have {list(LAYERS)}")
-    stack = _stack(models, trains, vals, lr, batch_size, dev)
-    size = stack_size(stack.jobs, stack.s, dev)
+    s, jobs = _settings(models, lr, batch_size), _jobs(trains, vals)
+    size = stack_size(jobs, s, dev)
     if size < len(models):
         return [fit for lo in range(0, len(models), size) for fit in finetune_stack(
             models[lo:lo + size], trains[lo:lo + size], vals[lo:lo + size],
             layers[lo:lo + size], seeds[lo:lo + size], max_steps=max_steps,
             eval_every=eval_every, lr=lr, batch_size=batch_size, dev=dev, on_step=on_step)]
+    stack = Stack(jobs, s, dev, start=[m.state_dict() for m in models])
     trainable = {k: torch.tensor([k.startswith(LAYERS[name]) for name in layers], device=dev)
                  for k in stacked_gru.NAMES}
     batches = [_Batches(len(tr.target), batch_size, np.random.default_rng(seed))
@@ -261,7 +262,8 @@ def reptile_stack(models: Sequence[ResidualGRU], tasks: Sequence[Sequence[ModelD
         raise ValueError("reptile needs at least one training task")
     rngs = [np.random.default_rng(seed) for seed in seeds]
     firsts = [t[0] for t in tasks]
-    stack = _stack(models, firsts, firsts, lr, batch_size, dev)
+    stack = Stack(_jobs(firsts, firsts), _settings(models, lr, batch_size), dev,
+                  start=[m.state_dict() for m in models])
     meta = {k: v.clone() for k, v in stack.w.items()}
     active = torch.ones(len(models), dtype=torch.bool, device=dev)
     for _ in range(iterations):

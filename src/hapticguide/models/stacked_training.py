@@ -128,7 +128,7 @@ class Stack:
                  start: Sequence[Mapping[str, torch.Tensor]] | None = None):
         """``start``: each model's initial ``state_dict`` (adaptation); by default the
         reference's initialisation from the job's seed."""
-        self.s, self.dev, self.jobs = s, dev, list(jobs)
+        self.s, self.dev = s, dev
         first = jobs[0].train
         n_robot, n_state = first.robot.shape[-1], first.state.shape[-1]
         if start is None:
