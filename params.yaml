@@ -147,9 +147,11 @@ train:                            # the paper's residual two-layer GRU
   lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)
   hidden: 64                      # paper: 64 for both GRU cells
   grad_clip: 5.0                  # paper: gradient-norm clip 5, per model
-  seeds: 3                        # a count (seeds 1..N) or a list; one model per fold and seed
-                                  #   (ours: 3, so the report can measure the seed SD that a
-                                  #   verdict must exceed)
+  seeds: 1                        # a count (seeds 1..N) or a list; one model per fold and seed.
+                                  #   Ours: 1, so `dvc repro` fits its time budget; a verdict
+                                  #   needs the seed SD, so with 1 seed the report says
+                                  #   "undecided (1 seed)": `dvc exp run -n seeds3 -S
+                                  #   train.seeds=3` decides them (README, "Seeds")
   device: auto                    # auto: CUDA when present, else CPU
   threads: 2                      # CPU threads: the stacked GRU's batched products use both
   models_dir: models/gru

@@ -26,6 +26,12 @@ ARTIFACT = "checkpoint"
 class GRUCheckpointModel(mlflow.pyfunc.PythonModel):
     """A hapticguide GRU checkpoint served through MLflow's pyfunc interface."""
 
+    # MLflow reads type hints of ``predict`` as the input schema (only list[...] types) and
+    # warns when they are missing; the signature logged with the model is the schema here.
+    # MLflow's own flag (set by its ChatModel) turns that inspection off; were it dropped,
+    # the warning would return, nothing else.
+    _skip_type_hint_validation = True
+
     def load_context(self, context: Any) -> None:
         from hapticguide.models.checkpoints import load_gru
         from hapticguide.models.gru import PackedGRU
@@ -33,7 +39,7 @@ class GRUCheckpointModel(mlflow.pyfunc.PythonModel):
         net, config, _ = load_gru(context.artifacts[ARTIFACT])
         self.packed = PackedGRU(net, config["obs_steps"], config["pred_steps"]).eval()
 
-    def predict(self, context: Any, model_input: Any, params: dict | None = None) -> np.ndarray:
+    def predict(self, context, model_input, params=None):
         import torch
 
         with torch.inference_mode():

@@ -231,10 +231,9 @@ def log_gru_model(model, config: dict, checkpoint: Path) -> None:
     with torch.inference_mode():
         out = packed(torch.from_numpy(example)).numpy()
     # the signature is given, so MLflow's advice to add an input example (which costs a
-    # model load per fold) or type hints to ``predict`` does not apply
+    # model load per fold) does not apply
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*input example was not provided")
-        warnings.filterwarnings("ignore", message="Failed to infer signature")
         mlflow.pyfunc.log_model(
             name="model", python_model=gru_pyfunc.__file__,
             artifacts={gru_pyfunc.ARTIFACT: str(checkpoint)},

@@ -1,0 +1,96 @@
+"""Benchmark one training step of the depth VAE in both memory layouts.
+
+Usage: ``python bench/bench_vae.py [--out bench/results/vae.json]``
+
+The ``vae`` stage's model and settings (64x48 frames, ``vae.batch_size``, Adam,
+``vae.threads`` threads) on random frames: milliseconds per step (forward, masked loss,
+backward, Adam) with NCHW weights and batches and with channels-last (NHWC), which
+``fit_vae`` uses; frames per second and GFLOP/s of each (analytic FLOPs of the
+convolutions, training ~3x forward) next to a 1024^3 sgemm on the same threads. The two
+layouts alternate, twice each, so a drift of the machine's speed hits both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import torch
+from results_file import write_results
+
+from hapticguide.config import load_params
+from hapticguide.models.vae import DEFAULT_CHANNELS, DepthVAE
+
+STEPS, WARMUP = 60, 10
+
+
+def conv_flops_per_frame(height: int, width: int) -> float:
+    """Multiply-adds x 2 of the encoder convolutions and their mirrored decoder, x 3."""
+    macs, h, w, prev = 0, height, width, 1
+    for c in DEFAULT_CHANNELS:
+        h, w = (h + 2 - 4) // 2 + 1, (w + 2 - 4) // 2 + 1
+        macs += h * w * c * prev * 16
+        prev = c
+    return 3 * 2 * 2 * macs
+
+
+def step_ms(nhwc: bool, batch: int, height: int, width: int) -> float:
+    torch.manual_seed(0)
+    layout = torch.channels_last if nhwc else torch.contiguous_format
+    model = DepthVAE(height, width).to(memory_format=layout)
+    x = torch.rand(batch, 1, height, width).contiguous(memory_format=layout)
+    mask = x > 0.1
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for i in range(WARMUP + STEPS):
+        if i == WARMUP:
+            t = time.perf_counter()
+        loss = DepthVAE.loss(x, mask, model(x)).loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return (time.perf_counter() - t) / STEPS * 1e3
+
+
+def sgemm_gflops() -> float:
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    for _ in range(5):
+        a @ b
+    t = time.perf_counter()
+    for _ in range(40):
+        a @ b
+    return 2 * 1024 ** 3 * 40 / (time.perf_counter() - t) / 1e9
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--params", default="params.yaml")
+    ap.add_argument("--out", default="bench/results/vae.json")
+    args = ap.parse_args()
+    params = load_params(args.params)
+    width, height = params.ingest.depth_size
+    batch = params.vae.batch_size
+    torch.set_num_threads(params.vae.threads)
+    torch.use_deterministic_algorithms(True)
+    runs: dict[str, list[float]] = {"nchw": [], "nhwc": []}
+    for _ in range(2):
+        for name in runs:
+            runs[name].append(step_ms(name == "nhwc", batch, height, width))
+    flops = conv_flops_per_frame(height, width) * batch
+    sgemm = sgemm_gflops()
+    figures = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
+                           "threads": params.vae.threads},
+               "frame": [height, width], "batch_size": batch,
+               "sgemm_1024_gflops_same_threads": round(sgemm, 1)}
+    for name, ms in runs.items():
+        best = min(ms)
+        figures[name] = {"ms_per_step": [round(v, 1) for v in ms],
+                         "frames_per_s": round(batch / best * 1e3, 1),
+                         "gflops": round(flops / best / 1e6, 1),
+                         "share_of_sgemm": round(flops / best / 1e6 / sgemm, 3)}
+    figures["nhwc_speedup"] = round(min(runs["nchw"]) / min(runs["nhwc"]), 2)
+    write_results(figures, args.out)
+
+
+if __name__ == "__main__":
+    main()
