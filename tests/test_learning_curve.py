@@ -84,3 +84,23 @@ def test_stable_size() -> None:
     assert lc.stable_size([(5, "ab"), (8, "ba"), (16, "ab"), (24, "ab")]) == 16
     assert lc.stable_size([(5, "ab"), (8, "ab")]) == 5
     assert lc.stable_size([(5, "ab"), (8, "ba")]) is None
+
+
+def test_cli_trains_three_seeds_unless_told(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The curve's verdicts need a seed SD: the command trains 3 seeds, not the default
+    profile's ``train.seeds``, unless ``--seeds`` says otherwise; 0 is refused."""
+    from hapticguide.cli import main
+
+    asked: list[list[int]] = []
+
+    def record(params: Params, sizes, work, out, **kw) -> dict:
+        asked.append(params.train.seed_list)
+        return {"ranking": {}, "stable_from": None, "wall_s_pipelines": 0.0}
+
+    monkeypatch.setattr(lc, "run_learning_curve", record)
+    repo_params = str(Path(__file__).resolve().parents[1] / "params.yaml")
+    assert main(["--params", repo_params, "learning-curve"]) == 0
+    assert main(["--params", repo_params, "learning-curve", "--seeds", "2"]) == 0
+    assert asked == [[1, 2, 3], [1, 2]]
+    with pytest.raises(SystemExit):
+        main(["--params", repo_params, "learning-curve", "--seeds", "0"])

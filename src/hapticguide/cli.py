@@ -155,10 +155,21 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _at_least_one(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
 def _learning_curve(args: argparse.Namespace) -> int:
     from hapticguide.pipeline.learning_curve import run_learning_curve
 
-    s = run_learning_curve(load_params(args.params), args.sizes, args.work_dir, args.out_dir,
+    params = load_params(args.params)
+    # the curve's verdicts need a seed SD, whatever the default profile trains
+    params = params.model_copy(update={"train": params.train.model_copy(
+        update={"seeds": args.seeds})})
+    s = run_learning_curve(params, args.sizes, args.work_dir, args.out_dir,
                            protocol=args.protocol, keep_raw=args.keep_raw)
     for n, order in s["ranking"].items():
         print(f"{n} sessions per participant: {' < '.join(order)}")
@@ -260,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     lc.add_argument("--sizes", type=int, nargs="+", default=[5, 8, 16, 24],
                     help="sessions per participant (default: 5 8 16 24)")
     lc.add_argument("--protocol", choices=["seen", "unseen"], default="seen")
+    lc.add_argument("--seeds", type=_at_least_one, default=3,
+                    help="training seeds per fold, 1..N (default: 3, so verdicts can be "
+                         "decided; train.seeds is not used here)")
     lc.add_argument("--work-dir", default="data/learning_curve",
                     help="one pipeline folder per size (default: data/learning_curve)")
     lc.add_argument("--out-dir", default="reports/learning_curve",
