@@ -17,6 +17,7 @@ import platform
 import time
 
 import torch
+from bench_train import matmul_gflops
 from results_file import write_results
 
 from hapticguide.config import load_params
@@ -52,16 +53,6 @@ def step_ms(nhwc: bool, batch: int, height: int, width: int) -> float:
     return (time.perf_counter() - t) / STEPS * 1e3
 
 
-def sgemm_gflops() -> float:
-    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
-    for _ in range(5):
-        a @ b
-    t = time.perf_counter()
-    for _ in range(40):
-        a @ b
-    return 2 * 1024 ** 3 * 40 / (time.perf_counter() - t) / 1e9
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--params", default="params.yaml")
@@ -77,7 +68,7 @@ def main() -> None:
         for name in runs:
             runs[name].append(step_ms(name == "nhwc", batch, height, width))
     flops = conv_flops_per_frame(height, width) * batch
-    sgemm = sgemm_gflops()
+    sgemm = matmul_gflops(reps=40)
     figures = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
                            "threads": params.vae.threads},
                "frame": [height, width], "batch_size": batch,

@@ -97,7 +97,6 @@ from hapticguide.models.vae import (
 FORMAT_VERSION = 1
 KIND, MODALITY = "vae", "D"
 INFERENCE_BATCH = 512
-NHWC = torch.channels_last
 FIGURE_FRAMES = 6
 PARENT_KEYS = ("loss", "recon_loss", "kl", "rmse_mm")  # aggregated as test_<key>_mean/std
 _SYNCED_COLUMNS = ["t_ns", "depth_t_ns", "depth"]
@@ -271,9 +270,10 @@ def fit_vae(train_frames: np.ndarray, val_frames: np.ndarray, *, epochs: int,
     _, h, w = train_frames.shape
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    # channels-last (NHWC) weights and batches: oneDNN's convolutions run about 17 %
-    # faster per training step on this CPU (bench/results/vae.json) than in NCHW
-    model = DepthVAE(h, w, latent_dim, channels, max_depth_mm).to(memory_format=NHWC)
+    # channels-last (NHWC) weights and batches: a training step of oneDNN's convolutions
+    # runs 1.22x faster on this CPU than in NCHW (bench/results/vae.json)
+    model = DepthVAE(h, w, latent_dim, channels, max_depth_mm).to(
+        memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     n = len(train_frames)
     best: tuple[float, int, dict[str, torch.Tensor]] | None = None
@@ -285,7 +285,7 @@ def fit_vae(train_frames: np.ndarray, val_frames: np.ndarray, *, epochs: int,
         for i in range(0, n, batch_size):
             idx = perm[i:i + batch_size]
             x, mask = scale_depth(train_frames[idx], max_depth_mm)
-            x = x.contiguous(memory_format=NHWC)
+            x = x.contiguous(memory_format=torch.channels_last)
             terms = model.loss(x, mask, model(x), beta)
             opt.zero_grad(set_to_none=True)
             terms.loss.backward()
@@ -301,13 +301,15 @@ def fit_vae(train_frames: np.ndarray, val_frames: np.ndarray, *, epochs: int,
         history.append(metrics)
         if on_epoch is not None:
             on_epoch(epoch, metrics)
-    if best is not None:
-        model.load_state_dict(best[2])
+    if best is None:  # no validation frame: keep the last epoch
+        epoch, val_loss, selection = epochs, math.nan, "last_epoch"
+    else:
+        val_loss, epoch, state = best
+        model.load_state_dict(state)
+        selection = "val_loss"
     # back to the default layout: checkpoints, latents and serving all see plain NCHW
     model = model.to(memory_format=torch.contiguous_format).eval()
-    if best is None:  # no validation frame: keep the last epoch
-        return FitResult(model, epochs, math.nan, "last_epoch", history)
-    return FitResult(model, best[1], best[0], "val_loss", history)
+    return FitResult(model, epoch, val_loss, selection, history)
 
 
 # --------------------------------------------------------------------------------------
