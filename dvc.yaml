@@ -162,6 +162,7 @@ stages:
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/adam_kernel.py
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
@@ -205,6 +206,7 @@ stages:
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/adam_kernel.py
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
@@ -287,6 +289,7 @@ stages:
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/adam_kernel.py
       - src/hapticguide/models/adaptation.py
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py

@@ -9,7 +9,7 @@ import torch
 
 from hapticguide.config import ParamsError, load_params, parse_params
 from hapticguide.data.features import ModelData
-from hapticguide.models import stacked_gru
+from hapticguide.models import adam_kernel, stacked_gru
 from hapticguide.models import stacked_training as st
 from hapticguide.models.gru import ResidualGRU
 
@@ -86,20 +86,43 @@ def test_fused_cpu_gate_kernels_equal_the_torch_operators() -> None:
     bi, bh = (torch.randn(m, 3 * hid, generator=g) for _ in range(2))
     h, dh = (torch.randn(m, hid, b, generator=g) for _ in range(2))
     outs = []
-    for cell in (stacked_gru._cell, stacked_gru._cell_torch):
-        out, n, ghn = (torch.empty(m, hid, b) for _ in range(3))
+    for dev in ("cpu", "cuda"):  # on this CPU: the compiled loops, then the CUDA operators
+        view, cell, cell_backward = (stacked_gru.gate_kernels(CPU) if dev == "cpu" else
+                                     ((lambda a: a), stacked_gru._cell_torch,
+                                      stacked_gru._cell_backward_torch))
+        out, n, ghn, carry = (torch.empty(m, hid, b) for _ in range(4))
         rz = torch.empty(m, 2 * hid, b)
-        cell(gi, bi, gh, bh, h, out, rz, n, ghn)
         dgi, dgh = torch.zeros(m, 3 * hid, steps, b), torch.zeros(m, 3 * hid, steps, b)
-        if cell is stacked_gru._cell:
-            carry = stacked_gru._cell_backward(dh, h, rz, n, ghn, dgi, dgh, 2)
-        else:
-            carry = torch.empty_like(dh)
-            stacked_gru._cell_backward_torch(dh, h, rz, n, ghn, dgi[:, :, 2], dgh[:, :, 2],
-                                             carry)
+        cell(*(view(a) for a in (gi, bi, gh, bh, h, out, rz, n, ghn)))
+        cell_backward(*(view(a) for a in (dh, h, rz, n, ghn, dgi, dgh)), 2, view(carry))
         outs.append((out, rz, n, ghn, dgi, dgh, carry))
     for fused, ops in zip(*outs, strict=True):
         torch.testing.assert_close(fused, ops, rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_adam_step_equals_the_torch_operators() -> None:
+    """The CPU's fused clip + Adam loop and the operators CUDA runs agree; a model whose
+    norm is under the clip is not scaled, and a model sitting out does not move."""
+    g = torch.Generator().manual_seed(3)
+    grad = torch.randn(3, 50, generator=g)
+    grad[1] *= 1e-3  # under the clip
+    grad[2] = 0.0  # sitting out: no rows, so no gradient
+    m0, v0 = torch.randn(3, 50, generator=g), torch.rand(3, 50, generator=g)
+    active = torch.tensor([1.0, 1.0, 0.0])
+    args = {"clip": 0.5, "clip_eps": 1e-6, "b1_weight": 0.1 * active, "b2": 0.999,
+            "b2_keep": 1 - 0.001 * active, "bc2_sqrt": torch.tensor([0.05, 0.1, 0.2]),
+            "step_size": torch.tensor([1e-2, 3e-3, 0.0]) * active, "eps": 1e-8}
+    outs = []
+    for step in (adam_kernel.clip_adam_step, adam_kernel.clip_adam_torch):
+        m, v, update = m0.clone(), v0.clone(), torch.empty(3, 50)
+        step(grad.clone(), m, v, update=update, **args)
+        outs.append((m, v, update))
+    for fused, ops in zip(*outs, strict=True):
+        torch.testing.assert_close(fused, ops, rtol=1e-5, atol=1e-7)
+    m, v, update = outs[0]
+    torch.testing.assert_close(m[1], m0[1] + 0.1 * (grad[1] - m0[1]))  # unclipped
+    assert torch.equal(m[2], m0[2]) and torch.equal(v[2], v0[2])
+    assert not update[2].any()
 
 
 def settings(**kw) -> st.Settings:

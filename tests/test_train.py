@@ -370,8 +370,12 @@ def test_every_seed_of_every_fold_is_trained_and_written(
 def test_same_seed_same_metrics(params: Params, no_model_logging: None,
                                 tmp_path: Path) -> None:
     first = train.run_train_stage(params, "seen", "R", progress=False)
+    ckpt = train.checkpoint_path(params, "seen", "R", 1, 1)
+    weights = checkpoints.load_gru(ckpt)[0].state_dict()
     again = train.run_train_stage(params, "seen", "R", progress=False)
     assert again == first
+    rerun = checkpoints.load_gru(ckpt)[0].state_dict()
+    assert all(torch.equal(weights[k], rerun[k]) for k in weights)  # bit-identical
     other = params.model_copy(update={"train": params.train.model_copy(update={
         "seeds": [2], "predictions_dir": str(tmp_path / "other"),
         "models_dir": str(tmp_path / "other_models")})})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import sys
 from pathlib import Path
@@ -316,6 +317,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:  # ParamsError, IngestError: ValueErrors
         print(f"error: {err}", file=sys.stderr)
         return 2
+    finally:
+        # What is still alive is mostly the imported modules (torch's and mlflow's are
+        # hundreds of thousands of objects): frozen, the full collection the interpreter
+        # runs on its way out skips them (0.6 s at every stage's exit, measured: 0.15 s)
+        gc.freeze()
 
 
 if __name__ == "__main__":

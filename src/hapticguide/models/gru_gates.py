@@ -26,7 +26,7 @@ import torch
 
 F32 = np.float32
 # error_model "numpy": no zero-division check, which would stop the loops vectorizing
-_JIT = {"fastmath": True, "error_model": "numpy", "cache": True}
+JIT = {"fastmath": True, "error_model": "numpy", "cache": True}
 
 
 def use_torch_threads() -> None:
@@ -34,7 +34,7 @@ def use_torch_threads() -> None:
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
 
 
-@numba.njit(inline="always", **_JIT)
+@numba.njit(inline="always", **JIT)
 def tanh(x: float) -> float:  # pragma: no cover - compiled
     c = F32(7.90531110763549805)  # beyond it the approximation rounds to +-1
     x = min(max(x, -c), c)
@@ -53,12 +53,12 @@ def tanh(x: float) -> float:  # pragma: no cover - compiled
     return p * x / q
 
 
-@numba.njit(inline="always", **_JIT)
+@numba.njit(inline="always", **JIT)
 def sigmoid(x: float) -> float:  # pragma: no cover - compiled
     return F32(0.5) * tanh(F32(0.5) * x) + F32(0.5)
 
 
-@numba.njit(parallel=True, **_JIT)
+@numba.njit(parallel=True, **JIT)
 def cell_forward(gi: np.ndarray, bi: np.ndarray, gh: np.ndarray, bh: np.ndarray,
                  h: np.ndarray, out: np.ndarray, rz: np.ndarray, n: np.ndarray,
                  ghn: np.ndarray) -> None:  # pragma: no cover - compiled
@@ -87,7 +87,7 @@ def cell_forward(gi: np.ndarray, bi: np.ndarray, gh: np.ndarray, bh: np.ndarray,
                 out[i, j, k] = c + z * (h[i, j, k] - c)
 
 
-@numba.njit(parallel=True, **_JIT)
+@numba.njit(parallel=True, **JIT)
 def cell_backward(dh: np.ndarray, h: np.ndarray, rz: np.ndarray, n: np.ndarray,
                   ghn: np.ndarray, dgi: np.ndarray, dgh: np.ndarray, t: int,
                   carry: np.ndarray) -> None:  # pragma: no cover - compiled

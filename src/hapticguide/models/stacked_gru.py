@@ -27,6 +27,7 @@ stream through (on a model-major layout, where a step is a strided slice, they m
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -41,22 +42,24 @@ NAMES = ("cell1.weight_ih", "cell1.weight_hh", "cell1.bias_ih", "cell1.bias_hh",
 Weights = dict[str, torch.Tensor]
 
 
-def _cell(gi: torch.Tensor, bi: torch.Tensor, gh: torch.Tensor, bh: torch.Tensor,
-          h: torch.Tensor, out: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
-          ghn: torch.Tensor) -> None:
-    """One cell step on ``(M, features, B)`` blocks: writes ``h'`` to ``out`` and the tape
-    (the arguments of :func:`hapticguide.models.gru_gates.cell_forward`, which runs it on
-    the CPU)."""
-    if h.device.type == "cpu":
-        gru_gates.cell_forward(*(a.numpy() for a in (gi, bi, gh, bh, h, out, rz, n, ghn)))
-    else:
-        _cell_torch(gi, bi, gh, bh, h, out, rz, n, ghn)
+def gate_kernels(dev: torch.device) -> tuple[Callable, Callable, Callable]:
+    """``(view, cell_forward, cell_backward)`` of a device.
+
+    On the CPU: the compiled loops of :mod:`hapticguide.models.gru_gates`, which take numpy
+    views (``view``) of the buffers; made once per pass, since a ``Tensor.numpy()`` per
+    argument and call measured 1.7 of a 20 ms training step. On CUDA: the same math as
+    PyTorch operators (:func:`_cell_torch`, :func:`_cell_backward_torch`) on the tensors."""
+    if dev.type == "cpu":
+        gru_gates.use_torch_threads()
+        return torch.Tensor.numpy, gru_gates.cell_forward, gru_gates.cell_backward
+    return (lambda a: a), _cell_torch, _cell_backward_torch
 
 
 def _cell_torch(gi: torch.Tensor, bi: torch.Tensor, gh: torch.Tensor, bh: torch.Tensor,
                 h: torch.Tensor, out: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
                 ghn: torch.Tensor) -> None:
-    """:func:`_cell` as PyTorch operators (CUDA)."""
+    """One cell step on ``(M, features, B)`` blocks: writes ``h'`` to ``out`` and the tape,
+    as :func:`hapticguide.models.gru_gates.cell_forward` does on the CPU (CUDA)."""
     hid = h.shape[1]
     gi = gi + bi.unsqueeze(-1)
     torch.add(gh[:, 2 * hid:], bh[:, 2 * hid:].unsqueeze(-1), out=ghn)
@@ -67,25 +70,13 @@ def _cell_torch(gi: torch.Tensor, bi: torch.Tensor, gh: torch.Tensor, bh: torch.
     torch.lerp(n, h, rz[:, hid:], out=out)  # (1 - z) n + z h
 
 
-def _cell_backward(dh: torch.Tensor, h: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
-                   ghn: torch.Tensor, dgi: torch.Tensor, dgh: torch.Tensor,
-                   t: int) -> torch.Tensor:
-    """Gradients of cell step ``t``: fills ``dgi[:, :, t]``/``dgh[:, :, t]`` (model-major
-    ``(M, 3H, T, B)``) and returns ``dh * z``
-    (:func:`hapticguide.models.gru_gates.cell_backward`)."""
-    carry = torch.empty_like(dh)
-    if dh.device.type == "cpu":
-        gru_gates.cell_backward(dh.numpy(), h.numpy(), rz.numpy(), n.numpy(), ghn.numpy(),
-                                dgi.numpy(), dgh.numpy(), t, carry.numpy())
-    else:
-        _cell_backward_torch(dh, h, rz, n, ghn, dgi[:, :, t], dgh[:, :, t], carry)
-    return carry
-
-
 def _cell_backward_torch(dh: torch.Tensor, h: torch.Tensor, rz: torch.Tensor, n: torch.Tensor,
-                         ghn: torch.Tensor, dgi: torch.Tensor, dgh: torch.Tensor,
+                         ghn: torch.Tensor, dgi: torch.Tensor, dgh: torch.Tensor, t: int,
                          carry: torch.Tensor) -> None:
-    """:func:`_cell_backward` of one step's ``(M, 3H, B)`` blocks as PyTorch operators."""
+    """Gradients of cell step ``t``, as :func:`hapticguide.models.gru_gates.cell_backward`
+    computes them on the CPU (CUDA): fills ``dgi[:, :, t]``/``dgh[:, :, t]`` (model-major
+    ``(M, 3H, T, B)``) and writes ``dh * z`` to ``carry``."""
+    dgi, dgh = dgi[:, :, t], dgh[:, :, t]
     hid = h.shape[1]
     r, z = rz[:, :hid], rz[:, hid:]
     dnp = dh * (1 - z) * (1 - n * n)  # through tanh
@@ -140,8 +131,7 @@ def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
     ``keep_tape`` (evaluation) the gates and hidden states of a step overwrite the
     previous step's, and the returned tape cannot be differentiated.
     """
-    if state.device.type == "cpu":
-        gru_gates.use_torch_threads()
+    view, cell, _ = gate_kernels(state.device)
     obs, m, n_state, b = state.shape
     n_robot = robot.shape[2]
     hid = w["cell1.weight_hh"].shape[-1]
@@ -167,17 +157,20 @@ def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
                              ("ghn2", 1))}
     gi2, gh = ws.get("gi2", (m, 3 * hid, b), state), ws.get("gh", (m, 3 * hid, b), state)
     out = ws.get("out", (pred, m, n_state, b), state)
+    # the gate kernels' views of the buffers (numpy on the CPU), step-indexed in the loop
+    gi1_k, gi2_k, gh_k, h1_k, h2_k, b1i_k, b1h_k, b2i_k, b2h_k = (
+        view(a) for a in (gi1, gi2, gh, h1, h2, b1i, b1h, b2i, b2h))
+    rz1, n1, ghn1, rz2, n2, ghn2 = (view(tape[k]) for k in ("rz1", "n1", "ghn1", "rz2",
+                                                              "n2", "ghn2"))
     for t in range(steps):
         if t >= obs:  # the state input is the previous step's prediction
             gi1[t].baddbmm_(w1i_s, x[t, :, n_robot:])
         g, h, h_next = (t, t, t + 1) if keep_tape else (0, t % 2, (t + 1) % 2)
         torch.bmm(w["cell1.weight_hh"], h1[h], out=gh)
-        _cell(gi1[t], b1i, gh, b1h, h1[h], h1[h_next], tape["rz1"][g], tape["n1"][g],
-              tape["ghn1"][g])
+        cell(gi1_k[t], b1i_k, gh_k, b1h_k, h1_k[h], h1_k[h_next], rz1[g], n1[g], ghn1[g])
         torch.bmm(w["cell2.weight_ih"], h1[h_next], out=gi2)
         torch.bmm(w["cell2.weight_hh"], h2[h], out=gh)
-        _cell(gi2, b2i, gh, b2h, h2[h], h2[h_next], tape["rz2"][g], tape["n2"][g],
-              tape["ghn2"][g])
+        cell(gi2_k, b2i_k, gh_k, b2h_k, h2_k[h], h2_k[h_next], rz2[g], n2[g], ghn2[g])
         if t >= obs - 1:  # earlier outputs are never used: observed data replace them
             y = out[t - obs + 1]
             torch.baddbmm(bo, w["head.weight"], h2[h_next], out=y)
@@ -196,29 +189,35 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor,
     hid = tape.h1.shape[2]
     if tape.h1.shape[0] != steps + 1:
         raise ValueError("backward needs a tape kept by forward(..., keep_tape=True)")
-    opts = {"device": dout.device, "dtype": dout.dtype}
+    view, _, cell_backward = gate_kernels(dout.device)
     ws = ws or Workspace()
     dgi1, dgh1, dgi2, dgh2 = (ws.get(k, (m, 3 * hid, steps, b), dout)  # model-major
                               for k in ("dgi1", "dgh1", "dgi2", "dgh2"))
     dys = ws.get("dys", (pred, m, n_state, b), dout)  # total gradient of each output
-    dh1 = torch.zeros(m, hid, b, **opts)
-    dh2 = torch.zeros_like(dh1)
-    dy = torch.zeros(m, n_state, b, **opts)
+    dh1, dh2, carry = (ws.get(k, (m, hid, b), dout) for k in ("dh1", "dh2", "carry"))
+    dh1.zero_()
+    dh2.zero_()
+    dy = torch.zeros(m, n_state, b, device=dout.device, dtype=dout.dtype)
     # transposed weights, contiguous: the backward products are W^T @ gradient
     wt = {k: w[k].transpose(1, 2).contiguous() for k in (
         "cell1.weight_hh", "cell2.weight_ih", "cell2.weight_hh", "head.weight")}
     w1i_st = w["cell1.weight_ih"][:, :, n_robot:].transpose(1, 2).contiguous()
+    # the gate kernels' views (numpy on the CPU)
+    dh1_k, dh2_k, carry_k, dgi1_k, dgh1_k, dgi2_k, dgh2_k = (
+        view(a) for a in (dh1, dh2, carry, dgi1, dgh1, dgi2, dgh2))
+    tape_k = {k: view(getattr(tape, k)) for k in (
+        "h1", "rz1", "n1", "ghn1", "h2", "rz2", "n2", "ghn2")}
     for t in range(steps - 1, -1, -1):
         if t >= obs - 1:
             dy = torch.add(dy, dout[t - obs + 1], out=dys[t - obs + 1])
-            dh2 = torch.baddbmm(dh2, wt["head.weight"], dy)
-        carry = _cell_backward(dh2, tape.h2[t], tape.rz2[t], tape.n2[t], tape.ghn2[t],
-                               dgi2, dgh2, t)
-        dh2 = torch.baddbmm(carry, wt["cell2.weight_hh"], dgh2[:, :, t])
-        dh1 = torch.baddbmm(dh1, wt["cell2.weight_ih"], dgi2[:, :, t])
-        carry = _cell_backward(dh1, tape.h1[t], tape.rz1[t], tape.n1[t], tape.ghn1[t],
-                               dgi1, dgh1, t)
-        dh1 = torch.baddbmm(carry, wt["cell1.weight_hh"], dgh1[:, :, t])
+            dh2.baddbmm_(wt["head.weight"], dy)
+        cell_backward(dh2_k, *(tape_k[k][t] for k in ("h2", "rz2", "n2", "ghn2")), dgi2_k,
+                      dgh2_k, t, carry_k)
+        torch.baddbmm(carry, wt["cell2.weight_hh"], dgh2[:, :, t], out=dh2)
+        dh1.baddbmm_(wt["cell2.weight_ih"], dgi2[:, :, t])
+        cell_backward(dh1_k, *(tape_k[k][t] for k in ("h1", "rz1", "n1", "ghn1")), dgi1_k,
+                      dgh1_k, t, carry_k)
+        torch.baddbmm(carry, wt["cell1.weight_hh"], dgh1[:, :, t], out=dh1)
         if t >= obs:  # s_t was y_{t-1}: through the residual and through cell 1's input
             dy = torch.baddbmm(dy, w1i_st, dgi1[:, :, t])
 

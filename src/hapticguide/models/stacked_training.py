@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from hapticguide.data.features import ModelData
-from hapticguide.models import stacked_gru
+from hapticguide.models import adam_kernel, stacked_gru
 from hapticguide.models.gru import ResidualGRU
 
 BETAS = (0.9, 0.999)  # torch.optim.Adam defaults, as the reference uses
@@ -88,6 +88,20 @@ class Trained:
     stopped_by: str  # "patience" or "max_epochs"
     train_loss: list[float] = field(default_factory=list)
     val_loss: list[float] = field(default_factory=list)
+
+
+def deterministic_kernels(dev: torch.device) -> None:
+    """Deterministic kernels for training on ``dev``, process-wide.
+
+    On CUDA: ``torch.use_deterministic_algorithms`` and the fixed cuBLAS workspace it
+    needs (PyTorch's reproducibility notes). On the CPU every operator the stacked engine
+    runs (batched products, the compiled gate and Adam loops, elementwise operators) is
+    deterministic for a fixed thread count already, and the switch would cost 1.7 s of
+    start-up per stage (it imports ``torch._inductor`` to set a compiler flag we never
+    use); ``tests/test_train.py`` checks that a rerun is bit-identical."""
+    if dev.type == "cuda":
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True)
 
 
 def initial_weights(n_robot: int, n_state: int, hidden: int, seed: int) -> ResidualGRU:
@@ -145,9 +159,14 @@ class Stack:
         self.ws_val = stacked_gru.Workspace()
 
     def reset_adam(self) -> None:
-        """A fresh Adam state for every model (as a new ``torch.optim.Adam``)."""
-        self.m = {k: torch.zeros_like(v) for k, v in self.w.items()}
-        self.v = {k: torch.zeros_like(v) for k, v in self.w.items()}
+        """A fresh Adam state for every model (as a new ``torch.optim.Adam``).
+
+        The moments are flat, ``(M, parameters)`` in :data:`stacked_gru.NAMES` order: the
+        update is then a dozen operators over one block instead of a dozen per weight
+        tensor (130 small operators, which measured 3.5 of a 20 ms step at M = 5)."""
+        width = sum(v[0].numel() for v in self.w.values())
+        self.m = torch.zeros(len(self.lr), width, device=self.dev)
+        self.v = torch.zeros_like(self.m)
         self.steps = torch.zeros(len(self.lr), dtype=torch.float64, device=self.dev)
 
     def state_dict(self, row: int) -> dict[str, torch.Tensor]:
@@ -157,9 +176,8 @@ class Stack:
     def keep(self, rows: list[int]) -> None:
         """Shrink the stack to ``rows`` (models that stopped leave it)."""
         idx = torch.tensor(rows, device=self.dev)
-        for d in (self.w, self.m, self.v):
-            for k in d:
-                d[k] = d[k].index_select(0, idx)
+        self.w = {k: v.index_select(0, idx) for k, v in self.w.items()}
+        self.m, self.v = self.m.index_select(0, idx), self.v.index_select(0, idx)
         self.steps = self.steps.index_select(0, idx)
         self.lr = self.lr.index_select(0, idx)
         self.slots = [self.slots[r] for r in rows]
@@ -176,22 +194,25 @@ class Stack:
         if trainable is not None:
             for k, g in grads.items():
                 g.mul_(trainable[k].to(g.dtype).view((-1,) + (1,) * (g.dim() - 1)))
-        sq = sum(g.reshape(g.shape[0], -1).pow(2).sum(dim=1) for g in grads.values())
-        coef = (self.s.grad_clip / (sq.sqrt() + CLIP_EPS)).clamp(max=1.0)
+        m = len(self.slots)
+        g = torch.cat([grads[k].reshape(m, -1) for k in stacked_gru.NAMES], dim=1,
+                      out=self.ws.get("flat_grad", tuple(self.m.shape), self.m))
         b1, b2 = BETAS
         a = active.to(self.steps.dtype)
         self.steps += a
         t = self.steps.clamp(min=1)
-        step_size = (self.lr / (1 - b1 ** t)) * a  # 0 for a model sitting out
-        bc2_sqrt = torch.sqrt(1 - b2 ** t)
-        af = active.to(loss.dtype)
-        for k, g in grads.items():
-            shape = (-1,) + (1,) * (g.dim() - 1)
-            g.mul_(coef.view(shape))
-            self.m[k].lerp_(g, ((1 - b1) * af).view(shape))
-            self.v[k].mul_((1 - (1 - b2) * af).view(shape)).addcmul_(g, g, value=1 - b2)
-            denom = (self.v[k].sqrt() / bc2_sqrt.to(g.dtype).view(shape)).add_(EPS)
-            self.w[k].sub_(self.m[k] / denom * step_size.to(g.dtype).view(shape))
+        af = active.to(g.dtype)
+        update = self.ws.get("update", tuple(g.shape), g)
+        adam_kernel.clip_adam_step(
+            g, self.m, self.v, self.s.grad_clip, CLIP_EPS, b1_weight=(1 - b1) * af, b2=b2,
+            b2_keep=1 - (1 - b2) * af, bc2_sqrt=torch.sqrt(1 - b2 ** t).to(g.dtype),
+            step_size=((self.lr / (1 - b1 ** t)) * a).to(g.dtype),  # 0: a model sitting out
+            eps=EPS, update=update)
+        lo = 0
+        for k in stacked_gru.NAMES:
+            w = self.w[k].view(m, -1)
+            w.sub_(update[:, lo:lo + w.shape[1]])
+            lo += w.shape[1]
         return loss
 
     def val_loss(self, chunk: int = VAL_CHUNK) -> torch.Tensor:

@@ -314,7 +314,8 @@ def run_adapt_stage(params: Params, variant: str, *, track: bool = True,
     if variant not in ap.modalities:
         raise ValueError(f"variant {variant!r} is not in adapt.modalities {ap.modalities}")
     torch.set_num_threads(params.train.threads)
-    torch.use_deterministic_algorithms(True)
+    # on the CPU, where adaptation runs, the engine's kernels are deterministic already
+    # (hapticguide.models.stacked_training.deterministic_kernels)
     folds = list(iter_folds(load_folds(params.folds.out), PROTOCOL))
     if not folds:
         raise ValueError(f"{params.folds.out} has no {PROTOCOL} folds to adapt to")

@@ -25,7 +25,6 @@ dict, the model config and both normalizers as plain types, so
 
 from __future__ import annotations
 
-import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -49,7 +48,13 @@ from hapticguide.geometry import compose
 from hapticguide.io import latents_path, list_column, remove_stale
 from hapticguide.models.checkpoints import save_gru
 from hapticguide.models.gru import PackedGRU, ResidualGRU
-from hapticguide.models.stacked_training import Job, Trained, settings_of, train_stack
+from hapticguide.models.stacked_training import (
+    Job,
+    Trained,
+    deterministic_kernels,
+    settings_of,
+    train_stack,
+)
 from hapticguide.pipeline.stage_identity import StageIdentity
 
 
@@ -305,9 +310,8 @@ def run_train_stage(params: Params, protocol: str, modality: str,
         raise ValueError(f"modality {modality!r} is not in train.modalities "
                          f"{tp.modalities}")
     torch.set_num_threads(tp.threads)
-    # deterministic cuBLAS needs a fixed workspace (PyTorch's reproducibility notes)
-    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    torch.use_deterministic_algorithms(True)
+    dev = device_for(tp.device)
+    deterministic_kernels(dev)
     folds = load_folds(params.folds.out)
     fold_list = list(iter_folds(folds, protocol))
     if not fold_list:
@@ -321,7 +325,6 @@ def run_train_stage(params: Params, protocol: str, modality: str,
     setups = [prepare_fold(params, protocol, modality, f, wa) for f in fold_list]
     models = [(setup, seed) for setup in setups for seed in tp.seed_list]
     jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val) for setup, seed in models]
-    dev = device_for(tp.device)
     bar = tqdm(total=tp.max_epochs, desc=stage, unit="epoch", disable=not progress)
 
     def on_epoch(epoch: int, live: int) -> None:
