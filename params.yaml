@@ -138,10 +138,11 @@ train:                            # the paper's residual two-layer GRU
   modalities: [R, RH, RD, RHD]    # variants: R, R+H, R+D, R+H+D
   max_epochs: 500                 # paper: 500 (ours: the checkpoint is the best validation epoch)
   patience: 8                     # ours: stop after this many epochs without a better val loss
-  batch_size: 32                  # not in the paper. Measured on seen R (5 folds): 32 reaches
-                                  #   the lowest val loss in the least time (89 s; 64: 95 s,
-                                  #   128: 124 s, each with its best lr): more, smaller steps
-                                  #   (measured before the fused gate kernels, not since)
+  batch_size: 32                  # not in the paper. Whole train stages, seen R and unseen
+                                  #   R+H (bench/results/batch.json): 128 is slower and worse
+                                  #   on val loss; 64 at lr 5e-3 ties (val loss -0.1 / +0.7 %)
+                                  #   and is 3 / 19 % faster: a candidate, not yet checked on
+                                  #   every variant and seed, so 32 stays
   lr: 0.003                       # paper: Adam 1e-3 (ours 3e-3: converges in fewer epochs)
   lr_factor: 0.5                  # ours: lr x factor after more than lr_patience epochs
   lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)
