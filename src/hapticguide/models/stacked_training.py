@@ -161,9 +161,9 @@ class Stack:
     def reset_adam(self) -> None:
         """A fresh Adam state for every model (as a new ``torch.optim.Adam``).
 
-        The moments are flat, ``(M, parameters)`` in :data:`stacked_gru.NAMES` order: the
-        update is then a dozen operators over one block instead of a dozen per weight
-        tensor (130 small operators, which measured 3.5 of a 20 ms step at M = 5)."""
+        The moments are flat, ``(M, parameters)`` in :data:`stacked_gru.NAMES` order, so
+        the clip and update are one pass over one block (:mod:`adam_kernel`); per weight
+        tensor they were 130 small operators, 3.5 ms of a 20 ms step at M = 5."""
         width = sum(v[0].numel() for v in self.w.values())
         self.m = torch.zeros(len(self.lr), width, device=self.dev)
         self.v = torch.zeros_like(self.m)
