@@ -166,10 +166,8 @@ def _at_least_one(text: str) -> int:
 def _learning_curve(args: argparse.Namespace) -> int:
     from hapticguide.pipeline.learning_curve import run_learning_curve
 
-    params = load_params(args.params)
     # the curve's verdicts need a seed SD, whatever the default profile trains
-    params = params.model_copy(update={"train": params.train.model_copy(
-        update={"seeds": args.seeds})})
+    params = _load(args.params, "train", seeds=args.seeds)
     s = run_learning_curve(params, args.sizes, args.work_dir, args.out_dir,
                            protocol=args.protocol, keep_raw=args.keep_raw)
     for n, order in s["ranking"].items():
