@@ -201,6 +201,21 @@ def test_training_decreases_loss():
     assert fit.epoch == 1 + int(np.argmin(val))
 
 
+def test_training_is_bit_identical_for_a_seed():
+    """Without torch's deterministic switch: the CPU operators are deterministic already."""
+    rng = np.random.default_rng(4)
+    frames = np.stack([render(t % 2, t % 3, t, rng) for t in range(40)])
+    fits = []
+    with dl.torch_settings(2):
+        assert not torch.are_deterministic_algorithms_enabled()
+        for _ in range(2):
+            fits.append(dl.fit_vae(frames[:32], frames[32:], epochs=2, batch_size=8, lr=1e-3,
+                                   beta=1.0, latent_dim=5, max_depth_mm=4500, seed=5))
+    one, two = (f.model.state_dict() for f in fits)
+    assert all(torch.equal(one[k], two[k]) for k in one)
+    assert fits[0].history == fits[1].history
+
+
 # --------------------------------------------------------------------------------------
 # the stages
 # --------------------------------------------------------------------------------------

@@ -16,11 +16,11 @@ because start-up dominates a fold's cost):
 - after selection, the model is evaluated once on the fold's *test* frames: ``test_loss``,
   ``test_recon_loss``, ``test_kl`` and ``test_rmse_mm`` (root mean squared error of the
   valid pixels, back in millimetres) are the held-out figures the parent run aggregates;
-- everything is seeded (``vae.seed``: weights, shuffling, sampling) and run with
-  ``torch.use_deterministic_algorithms`` on ``vae.threads`` CPU threads, so a rerun (same
-  torch build, machine and thread count) gives the same checkpoint and the same latents bit
-  for bit. The VAE is small and trains on CPU (about 3 s an epoch for 3000 frames of
-  48x64 on two cores), which also keeps it off the GPU the GRU runs may hold.
+- everything is seeded (``vae.seed``: weights, shuffling, sampling) and run on
+  ``vae.threads`` CPU threads, so a rerun (same torch build, machine and thread count)
+  gives the same checkpoint and the same latents bit for bit. The VAE is small and trains
+  on CPU (about 3 s an epoch for 3000 frames of 48x64 on two cores), which also keeps it
+  off the GPU the GRU runs may hold.
 
 Checkpoint ``<vae.models_dir>/<protocol>/fold-<fold>.pt`` (``torch.save`` of a plain dict,
 loadable with ``torch.load(path, weights_only=True)``; see
@@ -207,16 +207,17 @@ def load_frames(synced_dir: Path | str,
 
 @contextmanager
 def torch_settings(threads: int) -> Iterator[None]:
-    """CPU thread count and deterministic algorithms for a block; restored afterwards."""
+    """The CPU thread count for a block; restored afterwards.
+
+    Not ``torch.use_deterministic_algorithms``: the VAE's CPU operators are deterministic
+    for a fixed thread count without it (a rerun reproduces ``dvc.lock``'s checkpoints and
+    latents), and the switch costs 1.7-3.5 s per stage: it imports ``torch._inductor``."""
     old_threads = torch.get_num_threads()
-    old_det = torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(threads)
-    torch.use_deterministic_algorithms(True)
     try:
         yield
     finally:
         torch.set_num_threads(old_threads)
-        torch.use_deterministic_algorithms(old_det)
 
 
 @torch.inference_mode()
