@@ -140,9 +140,9 @@ train:                            # the paper's residual two-layer GRU
   patience: 8                     # ours: stop after this many epochs without a better val loss
   batch_size: 32                  # not in the paper. Whole train stages, seen R and unseen
                                   #   R+H (bench/results/batch.json): 128 is slower and worse
-                                  #   on val loss; 64 at lr 5e-3 ties (val loss -0.1 / +0.7 %)
-                                  #   and is 3 / 19 % faster: a candidate, not yet checked on
-                                  #   every variant and seed, so 32 stays
+                                  #   on val loss. 64 at lr 5e-3 on all 8 variants
+                                  #   (batch_variants.json): 4 % less stage time in all, but
+                                  #   a higher val loss for 6 of 8 (up to +2.4 %), so 32
   lr: 0.003                       # paper: Adam 1e-3 (ours 3e-3: converges in fewer epochs)
   lr_factor: 0.5                  # ours: lr x factor after more than lr_patience epochs
   lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)

@@ -15,7 +15,8 @@ Figures (written to the results file), all measured in the same run:
   median and p99, eager, TorchScript, and the compiled kernel the Predictor serves with;
 * per-stage start-up cost (import torch + mlflow, open the store);
 * projected GRU training time of the paper-scale profile (44 k training windows per fold,
-  11 folds x 4 variants, the 500-epoch cap) with the stacked engine.
+  11 folds x 4 variants, the 500-epoch cap, batch 128 as the README's command sets it) with
+  the stacked engine.
 Targets: stacked >= 3x the reference's model-windows/s and >= 40 % of the sgemm GFLOP/s;
 paper projection <= 12 h; median inference <= 200 us.
 """
@@ -39,6 +40,7 @@ from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.models.stacked_training import Job, Settings, Stack
 
 OBS, PRED, N_ROBOT, N_STATE, HIDDEN = 8, 12, 5, 3, 64
+PAPER_BATCH = 128  # the README's paper-scale command: -S train.batch_size=128
 
 
 def flops_per_window() -> float:
@@ -160,7 +162,7 @@ def main() -> None:
                     params.folds.seen_folds, len(params.sim.participants),
                     len(params.sim.participants) * 3})
     stacked = {(m, b): stacked_windows_per_s(m, b, max(5, args.batches * 32 // (m * b)))
-               for b in sorted({tp.batch_size, ref_batch}) for m in sizes}
+               for b in sorted({tp.batch_size, ref_batch, PAPER_BATCH}) for m in sizes}
     mm = matmul_gflops()
     fpw = flops_per_window()
     stage_m = params.folds.seen_folds * seeds
@@ -185,7 +187,7 @@ def main() -> None:
     start = startup_s()
     # paper scale: per variant one stack of 5 (seen) and one of 6 (unseen) folds x seeds
     paper_windows = 44_000
-    per_variant_s = sum(m * paper_windows * 500 / stacked[(m, ref_batch)]
+    per_variant_s = sum(m * paper_windows * 500 / stacked[(m, PAPER_BATCH)]
                         for m in (params.folds.seen_folds, len(params.sim.participants)))
     figures = {
         "threads": tp.threads, "batch_size": tp.batch_size, "reference_batch_size": ref_batch,
@@ -195,7 +197,8 @@ def main() -> None:
         "inference_batch1_one_thread": latency, "target_median_us": 200,
         "stage_startup_s": round(start, 2),
         "paper_profile_projection": {
-            "stacks": "per variant: seen (5 folds) and unseen (6 folds), one seed, batch 128",
+            "stacks": "per variant: seen (5 folds) and unseen (6 folds), one seed, "
+                      f"batch {PAPER_BATCH} (the README's paper-scale command)",
             "train_windows_per_fold": paper_windows, "epochs_cap": 500, "variants": 4,
             "gru_training_hours": round(4 * per_variant_s / 3600, 1),
             "note": "at the 500-epoch cap; early stopping ends most models sooner"},

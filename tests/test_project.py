@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import configparser
+import re
 from pathlib import Path
+
+import yaml
+
+from hapticguide.config import parse_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,3 +41,22 @@ def test_dvc_analytics_and_update_checks_are_off():
     cfg.read(ROOT / ".dvc" / "config")
     assert cfg["core"]["analytics"] == "false"
     assert cfg["core"]["check_update"] == "false"
+
+
+def test_readme_experiment_overrides_are_valid_params():
+    """Every ``dvc exp run -S key=value`` the README shows names an existing parameter
+    and gives a valid params file (a renamed key would otherwise fail only for a user)."""
+    text = (ROOT / "README.md").read_text().replace("\\\n", " ")
+    commands = [ln for ln in text.splitlines() if ln.strip().startswith("dvc exp run")]
+    overrides = [o for c in commands for o in re.findall(r"-S\s+(\S+)", c)]
+    assert "train.batch_size=128" in overrides  # the paper-scale command is among them
+    for override in overrides:
+        key, value = override.split("=", 1)
+        data = yaml.safe_load((ROOT / "params.yaml").read_text())
+        *path, last = key.split(".")
+        node = data
+        for part in path:
+            node = node[part]
+        assert last in node, f"README override {override}: no such parameter"
+        node[last] = yaml.safe_load(value)
+        parse_params(data, f"params.yaml with -S {override}")
