@@ -44,19 +44,21 @@ def test_dvc_analytics_and_update_checks_are_off():
 
 
 def test_readme_experiment_overrides_are_valid_params():
-    """Every ``dvc exp run -S key=value`` the README shows names an existing parameter
-    and gives a valid params file (a renamed key would otherwise fail only for a user)."""
+    """Every ``dvc exp run -S key=value`` command the README shows names existing
+    parameters and, all its overrides applied together, gives a valid params file (a
+    renamed key would otherwise fail only for a user)."""
     text = (ROOT / "README.md").read_text().replace("\\\n", " ")
-    commands = [ln for ln in text.splitlines() if ln.strip().startswith("dvc exp run")]
-    overrides = [o for c in commands for o in re.findall(r"-S\s+(\S+)", c)]
-    assert "train.batch_size=128" in overrides  # the paper-scale command is among them
-    for override in overrides:
-        key, value = override.split("=", 1)
+    commands = [re.findall(r"-S\s+(\S+)", ln) for ln in text.splitlines()
+                if ln.strip().startswith("dvc exp run")]
+    assert ["train.batch_size=128" in c for c in commands].count(True) == 1  # paper scale
+    for overrides in filter(None, commands):
         data = yaml.safe_load((ROOT / "params.yaml").read_text())
-        *path, last = key.split(".")
-        node = data
-        for part in path:
-            node = node[part]
-        assert last in node, f"README override {override}: no such parameter"
-        node[last] = yaml.safe_load(value)
-        parse_params(data, f"params.yaml with -S {override}")
+        for override in overrides:
+            key, value = override.split("=", 1)
+            *path, last = key.split(".")
+            node = data
+            for part in path:
+                node = node[part]
+            assert last in node, f"README override {override}: no such parameter"
+            node[last] = yaml.safe_load(value)
+        parse_params(data, f"params.yaml with -S {' -S '.join(overrides)}")
