@@ -208,11 +208,9 @@ class Stack:
             b2_keep=1 - (1 - b2) * af, bc2_sqrt=torch.sqrt(1 - b2 ** t).to(g.dtype),
             step_size=((self.lr / (1 - b1 ** t)) * a).to(g.dtype),  # 0: a model sitting out
             eps=EPS, update=update)
-        lo = 0
-        for k in stacked_gru.NAMES:
-            w = self.w[k].view(m, -1)
-            w.sub_(update[:, lo:lo + w.shape[1]])
-            lo += w.shape[1]
+        widths = [self.w[k][0].numel() for k in stacked_gru.NAMES]
+        for k, u in zip(stacked_gru.NAMES, update.split(widths, dim=1), strict=True):
+            self.w[k].view(m, -1).sub_(u)
         return loss
 
     def val_loss(self, chunk: int = VAL_CHUNK) -> torch.Tensor:

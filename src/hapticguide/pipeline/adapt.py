@@ -53,9 +53,10 @@ from hapticguide.data.predictions import (
 from hapticguide.data.windows import WindowArrays
 from hapticguide.evaluation.baselines import evaluation_windows
 from hapticguide.io import latents_path, remove_stale
-from hapticguide.models.adaptation import finetune_stack, holdout_split, reptile_stack
+from hapticguide.models.adaptation import CPU, finetune_stack, holdout_split, reptile_stack
 from hapticguide.models.checkpoints import load_gru
 from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.stacked_training import deterministic_kernels
 from hapticguide.pipeline.train import (
     FoldData,
     FoldSetup,
@@ -314,8 +315,7 @@ def run_adapt_stage(params: Params, variant: str, *, track: bool = True,
     if variant not in ap.modalities:
         raise ValueError(f"variant {variant!r} is not in adapt.modalities {ap.modalities}")
     torch.set_num_threads(params.train.threads)
-    # on the CPU, where adaptation runs, the engine's kernels are deterministic already
-    # (hapticguide.models.stacked_training.deterministic_kernels)
+    deterministic_kernels(CPU)  # adaptation runs on the CPU
     folds = list(iter_folds(load_folds(params.folds.out), PROTOCOL))
     if not folds:
         raise ValueError(f"{params.folds.out} has no {PROTOCOL} folds to adapt to")
