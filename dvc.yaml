@@ -99,6 +99,7 @@ stages:
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/vae.py
+      - src/hapticguide/models/vae_training.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/depth_latents.py
       - src/hapticguide/pipeline/stage_identity.py
@@ -128,6 +129,7 @@ stages:
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/vae.py
+      - src/hapticguide/models/vae_training.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/depth_latents.py
       - src/hapticguide/pipeline/stage_identity.py
@@ -142,8 +144,7 @@ stages:
   train:
     matrix:
       protocol: [seen, unseen]
-      modality: ${train.modalities}
-    cmd: python stages/train.py ${item.protocol} ${item.modality}
+    cmd: python stages/train.py ${item.protocol}
     deps:
       - stages/train.py
       - src/hapticguide/__init__.py
@@ -159,6 +160,7 @@ stages:
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
       - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/evaluation/training_curves.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
@@ -166,6 +168,7 @@ stages:
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
+      - src/hapticguide/models/regularization.py
       - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/models/stacked_training.py
       - src/hapticguide/models/vae.py
@@ -182,8 +185,17 @@ stages:
       - train
       - ingest.tick_hz
     outs:
-      - ${train.models_dir}/${item.protocol}-${item.modality}
-      - ${train.predictions_dir}/${item.protocol}/${item.modality}
+      - ${train.models_dir}/${item.protocol}-R
+      - ${train.models_dir}/${item.protocol}-RH
+      - ${train.models_dir}/${item.protocol}-RD
+      - ${train.models_dir}/${item.protocol}-RHD
+      - ${train.predictions_dir}/${item.protocol}/R
+      - ${train.predictions_dir}/${item.protocol}/RH
+      - ${train.predictions_dir}/${item.protocol}/RD
+      - ${train.predictions_dir}/${item.protocol}/RHD
+    metrics:
+      - ${train.report_dir}/${item.protocol}.json:
+          cache: false
   ridge:
     matrix:
       protocol: [seen, unseen]
@@ -203,6 +215,7 @@ stages:
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
       - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/evaluation/training_curves.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
@@ -210,6 +223,7 @@ stages:
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
+      - src/hapticguide/models/regularization.py
       - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/models/stacked_training.py
       - src/hapticguide/models/vae.py
@@ -286,6 +300,7 @@ stages:
       - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/evaluation/plots.py
       - src/hapticguide/evaluation/report.py
+      - src/hapticguide/evaluation/training_curves.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
@@ -294,6 +309,7 @@ stages:
       - src/hapticguide/models/checkpoints.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
+      - src/hapticguide/models/regularization.py
       - src/hapticguide/models/stacked_gru.py
       - src/hapticguide/models/stacked_training.py
       - src/hapticguide/models/vae.py

@@ -148,15 +148,19 @@ train:                            # the paper's residual two-layer GRU
   lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)
   hidden: 64                      # paper: 64 for both GRU cells
   grad_clip: 5.0                  # paper: gradient-norm clip 5, per model
-  seeds: 1                        # a count (seeds 1..N) or a list; one model per fold and seed.
-                                  #   Ours: 1, so `dvc repro` fits its time budget; a verdict
-                                  #   needs the seed SD, so with 1 seed the report says
-                                  #   "undecided (1 seed)": `dvc exp run -n seeds3 -S
-                                  #   train.seeds=3` decides them (README, "Seeds")
+  weight_decay: 0.0               # ours: decoupled weight decay (AdamW); 0: the paper's Adam
+  dropout: 0.0                    # ours: dropout between the two GRU cells (training only)
+  input_dropout: {P: 0.0, H: 0.0, D: 0.0}  # ours: dropout of each observed state group
+  input_noise: {P: 0.0, H: 0.0, D: 0.0}    # ours: Gaussian noise std (normalized units)
+  seeds: 3                        # a count (seeds 1..N) or a list; one model per fold and seed.
+                                  #   Ours: 3, so every verdict has a seed SD and is decided;
+                                  #   -S train.seeds=1 is the fast check (verdicts between
+                                  #   trained models then read "undecided (1 seed)")
   device: auto                    # auto: CUDA when present, else CPU
   threads: 2                      # CPU threads: the stacked GRU's batched products use both
   models_dir: models/gru
   predictions_dir: data/predictions
+  report_dir: reports/training     # <protocol>.json: validation loss and epochs per variant
 
 baselines:
   methods: [delayed_robot, const_velocity, const_relative]

@@ -1,6 +1,7 @@
 """Benchmark: are the feet visible at the VAE's input size, and what does a larger size cost?
 
-Usage: ``python bench/bench_depth_visibility.py [--out bench/results/depth_visibility.json]``
+Usage: ``python bench/bench_depth_visibility.py [--out bench/results/depth_visibility.json]``;
+``--smoke``: one participant's 6 s session, the VAE epoch on 64 frames on one thread.
 
 On simulated walks of the default profile (one session per participant, a frame every
 0.5 s once walking), the camera's frames are rendered twice: the whole scene, and the
@@ -14,17 +15,20 @@ fills at least one cell, and the cost of one VAE epoch on 2,000 frames at that s
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
+import tempfile
 import time
+from collections.abc import Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
-from results_file import write_results
+import scratch
+from results_file import bench_parser, parse, write_results
 
-from hapticguide.config import load_params
-from hapticguide.pipeline.depth_latents import fit_vae, torch_settings
+from hapticguide.config import Params, load_params
+from hapticguide.models.vae_training import fit_vae, torch_settings
 from hapticguide.sim.depth import BodyState, DepthCamera
 from hapticguide.sim.intent import PersonNoise
 from hapticguide.sim.participants import draw_participant, seed_sequence
@@ -33,9 +37,10 @@ from hapticguide.sim.recorder import SessionRecorder
 from hapticguide.sim.simulate import session_person, session_robot_rng
 
 SIZES = ((16, 12), (32, 24), (64, 48), (128, 96))
+VAE_FRAMES, SMOKE_VAE_FRAMES = 2000, 64
 
 
-def foot_masks(params, participant: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def foot_masks(params: Params, participant: str) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Foot masks and rendered frames (mm) of one simulated session, every 0.5 s."""
     sim = params.sim
     person = session_person(params, draw_participant(participant, sim.population, sim.seed), 0)
@@ -59,23 +64,21 @@ def foot_masks(params, participant: str) -> tuple[list[np.ndarray], list[np.ndar
     return masks, frames
 
 
-def vae_epoch_s(frames: np.ndarray, size: tuple[int, int], params) -> float:
+def vae_epoch_s(frames: np.ndarray, size: tuple[int, int], params: Params, n: int) -> float:
+    """Seconds of one VAE epoch on ``n`` frames (``frames`` repeated) downsampled to ``size``,
+    validated on a tenth of them."""
     small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
-    reps = np.resize(small, (2000, *small.shape[1:]))
+    reps = np.resize(small, (n, *small.shape[1:]))
     vp = params.vae
     with torch_settings(vp.threads):
         t = time.perf_counter()
-        fit_vae(reps, reps[:200], epochs=1, batch_size=vp.batch_size, lr=vp.lr, beta=vp.beta,
-                latent_dim=vp.latent_dim, max_depth_mm=vp.max_depth_mm, seed=0)
+        fit_vae(reps, reps[:n // 10], epochs=1, batch_size=vp.batch_size, lr=vp.lr,
+                beta=vp.beta, latent_dim=vp.latent_dim, max_depth_mm=vp.max_depth_mm, seed=0)
         return time.perf_counter() - t
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--params", default="params.yaml")
-    ap.add_argument("--out", default="bench/results/depth_visibility.json")
-    args = ap.parse_args()
-    params = load_params(args.params)
+def visibility(params: Params, vae_frames: int) -> dict:
+    """The figures (module docstring) of one session per participant of ``params``."""
     masks, frames = [], []
     for p in params.sim.participants:
         m, f = foot_masks(params, p)
@@ -89,9 +92,10 @@ def main() -> None:
         sizes[f"{w}x{h}"] = {
             "foot_cells_per_frame": round(float(cells.mean()), 2),
             "frames_with_a_foot_cell": round(float((cells > 0).mean()), 3),
-            "vae_epoch_s_2000_frames": round(vae_epoch_s(np.stack(frames), (w, h), params), 2),
+            f"vae_epoch_s_{vae_frames}_frames": round(
+                vae_epoch_s(np.stack(frames), (w, h), params, vae_frames), 2),
         }
-    figures = {
+    return {
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                     "python": platform.python_version()},
         "frames": len(masks),
@@ -99,7 +103,24 @@ def main() -> None:
         "chosen_depth_size": list(params.ingest.depth_size),
         "sizes": sizes,
     }
-    write_results(figures, args.out)
+
+
+def smoke_profile(params: Params, root: Path) -> Params:
+    """One participant, a 6 s session, the VAE on one thread."""
+    params = scratch.sim_profile(params, root, participants=params.sim.participants[:1],
+                                 duration_s=scratch.SMOKE_SESSION_S)
+    return params.model_copy(update={"vae": params.vae.model_copy(update={"threads": 1})})
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse(bench_parser(__doc__), argv, "depth_visibility")
+    params = load_params(args.params)
+    if not args.smoke:
+        figures = visibility(params, VAE_FRAMES)
+    else:
+        with tempfile.TemporaryDirectory(prefix="bench_depth_visibility-") as tmp:
+            figures = visibility(smoke_profile(params, Path(tmp)), SMOKE_VAE_FRAMES)
+    write_results(figures, args.out, args.smoke)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Benchmark the simulated recorder: depth render rate, sessions per minute, projections.
 
-Usage: ``python bench/bench_simulate.py [--sessions N] [--out bench/results/simulate.json]``
+Usage: ``python bench/bench_simulate.py [--sessions N] [--out bench/results/simulate.json]``;
+``--smoke``: 5 rendered frames, one 6 s session of each of two participants on one worker.
 
 Measures on this machine (figures written to the results file):
 * depth frames rendered per second on one core (the renderer alone, with noise);
@@ -12,23 +13,27 @@ Target (issue 2): the default profile generates in under 2 minutes on 2 cores.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import tempfile
 import time
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
-from results_file import write_results
+import scratch
+from results_file import bench_parser, parse, positive_int, write_results
 
 from hapticguide.config import load_params
 from hapticguide.sim.depth import BodyShape, BodyState, CameraModel, DepthCamera
 from hapticguide.sim.simulate import run_simulation
 
 PAPER_SESSIONS_PER_PARTICIPANT = 150
+DEPTH_FRAMES, SMOKE_DEPTH_FRAMES = 100, 5
 
 
-def depth_fps(frames: int = 100) -> float:
+def depth_fps(frames: int = DEPTH_FRAMES) -> float:
+    """Depth frames rendered per second (with noise), one core, after one warm-up frame."""
     cam = DepthCamera(CameraModel(), 6.0)
     rng = np.random.default_rng(0)
     body = BodyState(x=2.2, y=3.1, yaw=0.0, lean_m=0.01, shoulder=(2.2, 2.95, 1.42),
@@ -40,20 +45,20 @@ def depth_fps(frames: int = 100) -> float:
     return frames / (time.perf_counter() - t)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--params", default="params.yaml")
-    ap.add_argument("--sessions", type=int, default=2, help="sessions per participant to time")
-    ap.add_argument("--out", default="bench/results/simulate.json")
-    args = ap.parse_args()
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = bench_parser(__doc__)
+    ap.add_argument("--sessions", type=positive_int, default=2,
+                    help="sessions per participant to time")
+    args = parse(ap, argv, "simulate")
 
     params = load_params(args.params)
-    fps = depth_fps()
-    with tempfile.TemporaryDirectory() as tmp:
-        sim = params.sim.model_copy(update={"out_dir": f"{tmp}/raw",
-                                            "sessions_per_participant": args.sessions})
-        cal = params.calibration.model_copy(update={"report_json": f"{tmp}/c.json"})
-        timed = params.model_copy(update={"sim": sim, "calibration": cal})
+    fps = depth_fps(SMOKE_DEPTH_FRAMES if args.smoke else DEPTH_FRAMES)
+    sim = {"sessions_per_participant": args.sessions}
+    if args.smoke:  # one short session of each of two participants, no process pool
+        sim = {"participants": params.sim.participants[:2], "sessions_per_participant": 1,
+               "duration_s": scratch.SMOKE_SESSION_S, "workers": 1}
+    with tempfile.TemporaryDirectory(prefix="bench_simulate-") as tmp:
+        timed = scratch.sim_profile(params, Path(tmp), **sim)
         t = time.perf_counter()
         results = run_simulation(timed, progress=False)
         wall = time.perf_counter() - t
@@ -67,7 +72,7 @@ def main() -> None:
     figures = {
         "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                     "python": platform.python_version()},
-        "workers": params.sim.workers,
+        "workers": timed.sim.workers,
         "depth_frames_per_s_one_core": round(fps, 1),
         "timed_sessions": n,
         "timed_wall_s": round(wall, 2),
@@ -82,7 +87,7 @@ def main() -> None:
                           "projected_wall_s": round(paper_n * per_session_s, 1),
                           "projected_disk_gib": round(paper_n * mean_bytes / 2**30, 2)},
     }
-    write_results(figures, args.out)
+    write_results(figures, args.out, args.smoke)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Benchmark the sync stage against a plain ``mcap`` read of the same files.
 
-Usage: ``python bench/bench_sync.py [--files N] [--out bench/results/sync.json]``
+Usage: ``python bench/bench_sync.py [--files N] [--out bench/results/sync.json]``;
+``--smoke``: two simulated 6 s sessions, one repeat, the memory figure on an 8 s session.
 
 Figures (written to the results file), all on this machine in one run:
 * raw read: the plain ``mcap`` reader iterating every message of N simulated sessions
@@ -17,25 +18,25 @@ processes on the machine hits both alike rather than only the one whose turn it 
 
 from __future__ import annotations
 
-import argparse
 import os
 import resource
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import scratch
 from mcap.reader import make_reader
-from results_file import write_results
+from results_file import bench_parser, parse, positive_int, write_results
 
 from hapticguide.config import Params, load_params
 from hapticguide.data.ingest.sync import sync_file
 from hapticguide.pipeline.sync import run_sync
 from hapticguide.sim.simulate import simulate_session
 
-LONG_SESSION_S = 600.0
+LONG_SESSION_S, SMOKE_LONG_SESSION_S = 600.0, 8.0
 
 
 def _best(fns: list[Callable[[], object]], repeats: int) -> list[float]:
@@ -50,6 +51,7 @@ def _best(fns: list[Callable[[], object]], repeats: int) -> list[float]:
 
 
 def raw_read(files: list[Path]) -> int:
+    """Messages in ``files``, read with the plain ``mcap`` reader (not decoded)."""
     n = 0
     for f in files:
         with f.open("rb") as fh:
@@ -70,9 +72,10 @@ def sample_files(params: Params, n: int, tmp: Path) -> list[Path]:
             for i in range(n)]
 
 
-def long_session(params: Params, tmp: Path) -> Path:
+def long_session(params: Params, tmp: Path, seconds: float) -> Path:
+    """One simulated session of ``seconds``."""
     sim = params.sim.model_copy(update={"out_dir": str(tmp / "long"),
-                                        "duration_s": (LONG_SESSION_S, LONG_SESSION_S)})
+                                        "duration_s": (seconds, seconds)})
     return Path(simulate_session(params.model_copy(update={"sim": sim}), "p01", 0, 0).path)
 
 
@@ -93,17 +96,19 @@ def peak_rss_mib(path: Path, params_file: str, out_dir: Path) -> float:
     return int(out.stdout.strip().splitlines()[-1]) / 1024
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--params", default="params.yaml")
-    ap.add_argument("--files", type=int, default=12)
-    ap.add_argument("--repeats", type=int, default=3)
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = bench_parser(__doc__)
+    ap.add_argument("--files", type=positive_int, default=12)
+    ap.add_argument("--repeats", type=positive_int, default=3)
     ap.add_argument("--skip-memory", action="store_true", help="skip the 10-minute session")
-    ap.add_argument("--out", default="bench/results/sync.json")
-    args = ap.parse_args()
+    args = parse(ap, argv, "sync")
     params = load_params(args.params)
-    with tempfile.TemporaryDirectory() as tmp_s:
+    long_s = LONG_SESSION_S
+    with tempfile.TemporaryDirectory(prefix="bench_sync-") as tmp_s:
         tmp = Path(tmp_s)
+        if args.smoke:  # simulated here, never the workspace's data/raw/sim
+            params = scratch.sim_profile(params, tmp, duration_s=scratch.SMOKE_SESSION_S)
+            args.files, args.repeats, long_s = 2, 1, SMOKE_LONG_SESSION_S
         files = sample_files(params, args.files, tmp)
         mb = sum(f.stat().st_size for f in files) / 1e6
         messages = raw_read(files)
@@ -125,8 +130,8 @@ def main() -> None:
         (t_two,) = _best([lambda: run_sync(two, progress=False)], args.repeats)
         memory = None
         if not args.skip_memory:
-            long = long_session(params, tmp)
-            memory = {"session_s": LONG_SESSION_S,
+            long = long_session(params, tmp, long_s)
+            memory = {"session_s": long_s,
                       "file_mib": round(long.stat().st_size / 2**20, 1),
                       "peak_rss_mib": round(peak_rss_mib(long, args.params, tmp / "m"), 1),
                       "target_mib": 1024}
@@ -144,7 +149,7 @@ def main() -> None:
         "memory_10min_session": memory,
         "parent_peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
     }
-    write_results(figures, args.out)
+    write_results(figures, args.out, args.smoke)
 
 
 if __name__ == "__main__":

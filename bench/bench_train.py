@@ -1,6 +1,9 @@
 """Benchmark GRU training and inference on this machine.
 
-Usage: ``python bench/bench_train.py [--out bench/results/train.json]``
+Usage: ``python bench/bench_train.py [--out bench/results/train.json]``; ``--smoke``:
+stacks of 1 and 3 models on one thread, a few steps and calls of each, and the start-up
+without opening a store (the project's is not a smoke run's to touch, and creating a
+scratch one would time 8 s of MLflow schema migrations).
 
 Figures (written to the results file), all measured in the same run:
 * training throughput of the **stacked engine** the train stage uses
@@ -23,17 +26,17 @@ paper projection <= 12 h; median inference <= 200 us.
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
-from results_file import write_results
+from results_file import bench_parser, parse, write_results
 from torch import nn
 
-from hapticguide.config import load_params
+from hapticguide.config import Params, load_params
 from hapticguide.data.features import ModelData
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.gru_kernel import GRUKernel
@@ -41,6 +44,9 @@ from hapticguide.models.stacked_training import Job, Settings, Stack
 
 OBS, PRED, N_ROBOT, N_STATE, HIDDEN = 8, 12, 5, 3, 64
 PAPER_BATCH = 128  # the README's paper-scale command: -S train.batch_size=128
+MIN_STEPS, LATENCY_REPS, LATENCY_WARMUP = 5, 2000, 100
+#: smoke run: batches of the reference, stacked steps at least, latency calls and warm-up
+SMOKE_BATCHES, SMOKE_MIN_STEPS, SMOKE_REPS, SMOKE_WARMUP = 2, 2, 20, 5
 
 
 def flops_per_window() -> float:
@@ -73,9 +79,10 @@ def matmul_gflops(n: int = 1024, reps: int = 10) -> float:
     return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
-def latency_us(call, reps: int = 2000) -> dict:
-    """Median and p99 of ``call()`` in microseconds, after 100 warm-up calls."""
-    for _ in range(100):  # warm-up (the kernel's first call compiles or loads its cache)
+def latency_us(call: Callable[[], object], reps: int = LATENCY_REPS,
+               warmup: int = LATENCY_WARMUP) -> dict:
+    """Median and p99 of ``call()`` in microseconds, after ``warmup`` calls."""
+    for _ in range(warmup):  # warm-up (the kernel's first call compiles or loads its cache)
         call()
     ts = []
     for _ in range(reps):
@@ -87,17 +94,18 @@ def latency_us(call, reps: int = 2000) -> dict:
             "p99_us": round(float(np.percentile(ts, 99)), 1)}
 
 
-def inference_latency(model: ResidualGRU) -> dict:
+def inference_latency(model: ResidualGRU, reps: int = LATENCY_REPS,
+                      warmup: int = LATENCY_WARMUP) -> dict:
     """One window, batch 1: eager, TorchScript, and the Predictor's compiled kernel."""
     robot, state = torch.randn(1, OBS + PRED, N_ROBOT), torch.randn(1, OBS, N_STATE)
     scripted = torch.jit.script(model)
     kernel = GRUKernel.from_model(model)
     robot_np, state_np = robot[0].numpy(), state[0].numpy()
     with torch.inference_mode():
-        return {"eager": latency_us(lambda: model(robot, state, PRED)),
-                "torchscript": latency_us(lambda: scripted(robot, state, PRED)),
-                "numba_kernel_serving_path": latency_us(
-                    lambda: kernel(robot_np, state_np, PRED))}
+        calls = {"eager": lambda: model(robot, state, PRED),
+                 "torchscript": lambda: scripted(robot, state, PRED),
+                 "numba_kernel_serving_path": lambda: kernel(robot_np, state_np, PRED)}
+        return {name: latency_us(call, reps, warmup) for name, call in calls.items()}
 
 
 def stacked_windows_per_s(m: int, batch: int, steps: int) -> float:
@@ -121,22 +129,37 @@ def stacked_windows_per_s(m: int, batch: int, steps: int) -> float:
     return m * batch * steps / (time.perf_counter() - t)
 
 
-def startup_s() -> float:
+def startup_s(open_store: bool = True) -> float:
+    """Seconds a fresh process takes to import torch and MLflow and (``open_store``) open
+    the project's store."""
     code = ("import time; t = time.perf_counter(); import torch, mlflow;"
-            "from hapticguide.pipeline import tracking; tracking.setup();"
+            "from hapticguide.pipeline import tracking;"
+            f"{'tracking.setup();' if open_store else ''}"
             "print(time.perf_counter() - t)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--params", default="params.yaml")
+def smoke_profile(params: Params) -> Params:
+    """``params`` with the stack sizes of one fold, one participant and one seed (stacks of
+    1 and 3 models), on one thread: on a machine busy with other work, the threads of a
+    second one wait for each other for whole seconds."""
+    return params.model_copy(update={
+        "folds": params.folds.model_copy(update={"seen_folds": 1}),
+        "sim": params.sim.model_copy(update={"participants": params.sim.participants[:1]}),
+        "train": params.train.model_copy(update={"seeds": 1, "threads": 1})})
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = bench_parser(__doc__)
     ap.add_argument("--batches", type=int, default=60)
-    ap.add_argument("--out", default="bench/results/train.json")
-    args = ap.parse_args()
+    args = parse(ap, argv, "train")
     params = load_params(args.params)
+    min_steps, reps, warmup = MIN_STEPS, LATENCY_REPS, LATENCY_WARMUP
+    if args.smoke:
+        params, args.batches = smoke_profile(params), SMOKE_BATCHES
+        min_steps, reps, warmup = SMOKE_MIN_STEPS, SMOKE_REPS, SMOKE_WARMUP
     tp = params.train
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
@@ -161,7 +184,7 @@ def main() -> None:
     sizes = sorted({params.folds.seen_folds * seeds, len(params.sim.participants) * seeds,
                     params.folds.seen_folds, len(params.sim.participants),
                     len(params.sim.participants) * 3})
-    stacked = {(m, b): stacked_windows_per_s(m, b, max(5, args.batches * 32 // (m * b)))
+    stacked = {(m, b): stacked_windows_per_s(m, b, max(min_steps, args.batches * 32 // (m * b)))
                for b in sorted({tp.batch_size, ref_batch, PAPER_BATCH}) for m in sizes}
     mm = matmul_gflops()
     fpw = flops_per_window()
@@ -182,9 +205,9 @@ def main() -> None:
     }
     torch.set_num_threads(1)
     eager = ResidualGRU(N_ROBOT, N_STATE, HIDDEN).eval()
-    latency = inference_latency(eager)
+    latency = inference_latency(eager, reps, warmup)
     torch.set_num_threads(tp.threads)
-    start = startup_s()
+    start = startup_s(open_store=not args.smoke)
     # paper scale: per variant one stack of 5 (seen) and one of 6 (unseen) folds x seeds
     paper_windows = 44_000
     per_variant_s = sum(m * paper_windows * 500 / stacked[(m, PAPER_BATCH)]
@@ -203,7 +226,7 @@ def main() -> None:
             "gru_training_hours": round(4 * per_variant_s / 3600, 1),
             "note": "at the 500-epoch cap; early stopping ends most models sooner"},
     }
-    write_results(figures, args.out)
+    write_results(figures, args.out, args.smoke)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Benchmark one training step of the depth VAE in both memory layouts.
 
-Usage: ``python bench/bench_vae.py [--out bench/results/vae.json]``
+Usage: ``python bench/bench_vae.py [--out bench/results/vae.json]``; ``--smoke``: 2 timed
+steps of batch 8 on one thread.
 
 The ``vae`` stage's model and settings (64x48 frames, ``vae.batch_size``, Adam,
 ``vae.threads`` threads) on random frames: milliseconds per step (forward, masked loss,
@@ -12,18 +13,20 @@ layouts alternate, twice each, so a drift of the machine's speed hits both.
 
 from __future__ import annotations
 
-import argparse
 import platform
 import time
+from collections.abc import Sequence
 
 import torch
 from bench_train import matmul_gflops
-from results_file import write_results
+from results_file import bench_parser, parse, write_results
 
 from hapticguide.config import load_params
 from hapticguide.models.vae import DEFAULT_CHANNELS, DepthVAE
 
-STEPS, WARMUP = 60, 10
+STEPS, WARMUP, SGEMM_REPS = 60, 10, 40
+#: smoke run: timed and warm-up steps, batch, sgemm repetitions
+SMOKE_STEPS, SMOKE_WARMUP, SMOKE_BATCH, SMOKE_SGEMM_REPS = 2, 1, 8, 2
 
 
 def conv_flops_per_frame(height: int, width: int) -> float:
@@ -36,41 +39,44 @@ def conv_flops_per_frame(height: int, width: int) -> float:
     return 3 * 2 * 2 * macs
 
 
-def step_ms(nhwc: bool, batch: int, height: int, width: int) -> float:
+def step_ms(nhwc: bool, batch: int, height: int, width: int, steps: int = STEPS,
+            warmup: int = WARMUP) -> float:
+    """Milliseconds per training step after ``warmup`` steps, in one memory layout."""
     torch.manual_seed(0)
     layout = torch.channels_last if nhwc else torch.contiguous_format
     model = DepthVAE(height, width).to(memory_format=layout)
     x = torch.rand(batch, 1, height, width).contiguous(memory_format=layout)
     mask = x > 0.1
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    for i in range(WARMUP + STEPS):
-        if i == WARMUP:
+    for i in range(warmup + steps):
+        if i == warmup:
             t = time.perf_counter()
         loss = DepthVAE.loss(x, mask, model(x)).loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    return (time.perf_counter() - t) / STEPS * 1e3
+    return (time.perf_counter() - t) / steps * 1e3
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--params", default="params.yaml")
-    ap.add_argument("--out", default="bench/results/vae.json")
-    args = ap.parse_args()
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse(bench_parser(__doc__), argv, "vae")
     params = load_params(args.params)
     width, height = params.ingest.depth_size
-    batch = params.vae.batch_size
-    torch.set_num_threads(params.vae.threads)
+    batch, threads = params.vae.batch_size, params.vae.threads
+    steps, warmup, sgemm_reps = STEPS, WARMUP, SGEMM_REPS
+    if args.smoke:
+        batch, threads = SMOKE_BATCH, 1
+        steps, warmup, sgemm_reps = SMOKE_STEPS, SMOKE_WARMUP, SMOKE_SGEMM_REPS
+    torch.set_num_threads(threads)
     torch.use_deterministic_algorithms(True)
     runs: dict[str, list[float]] = {"nchw": [], "nhwc": []}
     for _ in range(2):
         for name in runs:
-            runs[name].append(step_ms(name == "nhwc", batch, height, width))
+            runs[name].append(step_ms(name == "nhwc", batch, height, width, steps, warmup))
     flops = conv_flops_per_frame(height, width) * batch
-    sgemm = matmul_gflops(reps=40)
+    sgemm = matmul_gflops(reps=sgemm_reps)
     figures = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                           "threads": params.vae.threads},
+                           "threads": threads},
                "frame": [height, width], "batch_size": batch,
                "sgemm_1024_gflops_same_threads": round(sgemm, 1)}
     for name, ms in runs.items():
@@ -80,7 +86,7 @@ def main() -> None:
                          "gflops": round(flops / best / 1e6, 1),
                          "share_of_sgemm": round(flops / best / 1e6 / sgemm, 3)}
     figures["nhwc_speedup"] = round(min(runs["nchw"]) / min(runs["nhwc"]), 2)
-    write_results(figures, args.out)
+    write_results(figures, args.out, args.smoke)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""DVC stage ``train@<protocol>-<modality>``: the residual GRU on every fold of a protocol."""
+"""DVC stage ``train@<protocol>``: the residual GRU of every variant on every fold of a protocol."""
 
 import sys
 

@@ -109,7 +109,8 @@ def build_dataset(real_params: Params, root: Path, ticks: int = TICKS) -> Params
     tp = real_params.train.model_copy(update={
         "max_epochs": EPOCHS, "patience": EPOCHS, "seeds": 1, "hidden": HIDDEN,
         "batch_size": 32, "threads": 1, "device": "cpu",
-        "models_dir": str(root / "models"), "predictions_dir": str(root / "pred")})
+        "models_dir": str(root / "models"), "predictions_dir": str(root / "pred"),
+        "report_dir": str(root / "training")})
     vp = real_params.vae.model_copy(update={"latents_dir": str(root / "latents"),
                                             "models_dir": str(root / "vae")})
     return real_params.model_copy(update={"windows": wp, "folds": fp, "train": tp, "vae": vp})

@@ -171,7 +171,7 @@ def stage(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> dict
         mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/m.db")
         mp.setattr(train, "log_gru_model", lambda model, config, checkpoint: None)
         for protocol in ("seen", "unseen"):
-            train.run_train_stage(params, protocol, "R", progress=False)
+            train.run_train_stage(params, protocol, ["R"], progress=False)
         out = adapt_stage.run_adapt_stage(params, "R", progress=False)
         parents = tracking.MlflowClient().search_runs(
             [tracking.setup()], "tags.role = 'parent' and tags.kind = 'adapt'")

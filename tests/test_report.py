@@ -524,7 +524,7 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
     ours = world["summary"]["metrics"]["seen"]
     params = world["params"]
     good = tracking.parent_run("gru", "seen", "R",  # display name "R"
-                               tracking.identity("train@seen-R", params))
+                               tracking.identity("train@seen", params))
     stale = tracking.parent_run("baseline", "seen", "delayed_robot",
                                 tracking.identity("baselines@seen", params))
     for run_id, method, shift in ((good, "R", 0.0), (stale, "delayed_robot", 0.01)):

@@ -12,6 +12,7 @@ from hapticguide.data.features import ModelData
 from hapticguide.models import adam_kernel, stacked_gru
 from hapticguide.models import stacked_training as st
 from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.regularization import Regularization
 
 OBS, PRED, N_ROBOT = 8, 12, 5
 CPU = torch.device("cpu")
@@ -40,8 +41,9 @@ def time_major(a: torch.Tensor) -> torch.Tensor:
     return a.permute(2, 0, 3, 1).contiguous()
 
 
-@pytest.mark.parametrize("n_state", [3, 5, 10])
-def test_stacked_gradients_equal_autograd_model_by_model(n_state: int) -> None:
+@pytest.mark.parametrize(("n_state", "dropout"), [(3, False), (5, False), (10, False),
+                                                  (5, True)])
+def test_stacked_gradients_equal_autograd_model_by_model(n_state: int, dropout: bool) -> None:
     torch.manual_seed(n_state)
     m, b, hidden = 3, 7, 16
     models = [ResidualGRU(N_ROBOT, n_state, hidden) for _ in range(m)]
@@ -53,11 +55,16 @@ def test_stacked_gradients_equal_autograd_model_by_model(n_state: int) -> None:
     target = torch.randn(m, b, PRED, 3)
     mask = torch.ones(m, b)
     mask[1, 4:] = 0  # model 1's batch is padded: 4 real rows
-    loss, grads = stacked_gru.loss_and_grads(w, time_major(robot), time_major(state),
-                                             time_major(target), mask)
+    # between-cell dropout: a different mask per model, window and step (p = 0.4)
+    keep = ((torch.rand(m, b, OBS + PRED - 1, hidden) > 0.4).float() / 0.6 if dropout
+            else None)
+    loss, grads = stacked_gru.loss_and_grads(
+        w, time_major(robot), time_major(state), time_major(target), mask,
+        h1_keep=None if keep is None else time_major(keep))
     for i, net in enumerate(models):
         n = int(mask[i].sum())
-        ref = torch.mean((net(robot[i, :n], state[i, :n], PRED)[..., :3] - target[i, :n]) ** 2)
+        out = net(robot[i, :n], state[i, :n], PRED, None if keep is None else keep[i, :n])
+        ref = torch.mean((out[..., :3] - target[i, :n]) ** 2)
         ref.backward()
         assert float(loss[i]) == pytest.approx(float(ref.detach()), rel=1e-5)
         for name, p in net.named_parameters():
@@ -162,6 +169,45 @@ def test_a_stack_equals_its_models_trained_one_by_one() -> None:
     assert all(t.stop_epoch + 1 == len(t.val_loss) for t in stacked)
 
 
+def test_a_stack_of_variants_with_regularization_equals_its_models_alone() -> None:
+    """Models of different inputs (R, R+H, R+D and R+H+D widths placed in one 10-column
+    state) with their own weight decay, dropout, input dropout and noise: each equals the
+    model trained alone with the same regularization, draws included."""
+    s = settings(max_epochs=6, patience=3)
+    layout = {3: (0, 1, 2), 5: (0, 1, 2, 3, 4), 8: (0, 1, 2, 5, 6, 7, 8, 9),
+              10: tuple(range(10))}
+    regs = [Regularization(weight_decay=0.05),
+            Regularization(dropout=0.3, state_noise=(0.0, 0.0, 0.0, 0.2, 0.1)),
+            Regularization(state_dropout=(0.0, 0.0, 0.0) + (0.25,) * 5, weight_decay=0.01),
+            Regularization()]
+    mixed = [st.Job(31 + i, windows(40 + 9 * i, n, 40 + i), windows(12, n, 50 + i), reg=r,
+                    columns=layout[n])
+             for i, (n, r) in enumerate(zip((3, 5, 8, 10), regs, strict=True))]
+    stacked = st.train_stack(mixed, s, CPU)
+    for job, a in zip(mixed, stacked, strict=True):
+        assert a.state_dict["cell1.weight_ih"].shape[1] == N_ROBOT + job.train.state.shape[-1]
+        assert_same_training(a, st.train_one(job, s, CPU))
+    # regularization changes the training: without it, the first three differ
+    plain = st.train_stack([st.Job(j.seed, j.train, j.val, columns=j.columns) for j in mixed],
+                           s, CPU)
+    assert all(a.val_loss != b.val_loss for a, b in zip(stacked[:3], plain[:3], strict=True))
+    assert stacked[3].val_loss == pytest.approx(plain[3].val_loss, rel=1e-5)
+
+
+@pytest.mark.parametrize(("kw", "message"), [
+    ({"dropout": 1.0}, "dropout"), ({"state_dropout": (0.0, -0.1)}, "state_dropout"),
+    ({"weight_decay": -1.0}, "weight_decay"), ({"state_noise": (-0.1,)}, "state_noise")])
+def test_bad_regularization_is_refused(kw: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        Regularization(**kw)
+
+
+def test_a_job_whose_columns_do_not_fit_is_refused() -> None:
+    with pytest.raises(ValueError, match="columns"):
+        st.Stack([st.Job(1, windows(5, 5, 1), windows(5, 5, 2), columns=(0, 1, 2, 3))],
+                 settings(), CPU)
+
+
 def test_learning_rate_plateau_rule_follows_torch_reduce_lr_on_plateau() -> None:
     """With a noisy model the plateau rule fires; the stack still equals torch's scheduler."""
     s = settings(lr_patience=0, patience=6, max_epochs=10)
@@ -240,3 +286,19 @@ def test_bad_training_params_name_the_key(override: dict, message: str) -> None:
 def test_seeds_as_a_count_or_a_list() -> None:
     assert parse_params(train_params(seeds=3)).train.seed_list == [1, 2, 3]
     assert parse_params(train_params(seeds=[7, 2])).train.seed_list == [7, 2]
+
+
+def test_the_gate_kernels_keep_torchs_thread_count() -> None:
+    """Launching numba's OpenMP layer resets the process's OpenMP thread count: a stage
+    set to one thread must stay on one, in PyTorch and in the kernels (a fresh process,
+    since the layer launches once)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import torch; torch.set_num_threads(1); import numba; "
+            "from hapticguide.models import gru_gates; gru_gates.use_torch_threads(); "
+            "print(torch.get_num_threads(), numba.get_num_threads())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "NUMBA_NUM_THREADS": "2"})
+    assert out.stdout.split() == ["1", "1"]

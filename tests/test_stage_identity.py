@@ -40,13 +40,13 @@ def test_hashes_equal_dvcs_own(tmp_path: Path) -> None:
 
 
 def test_declaration_comes_from_dvc_yaml(real_params: Params) -> None:
-    deps, keys = declared("train@unseen-RD", real_params, ROOT / "dvc.yaml")
+    deps, keys = declared("train@unseen", real_params, ROOT / "dvc.yaml")
     assert keys == ["train", "ingest.tick_hz"]
     assert {"data/windows", "data/folds.json", "data/norm", "data/latents/unseen",
             "src/hapticguide/pipeline/train.py", "stages/train.py"} <= set(deps)
     assert "src/hapticguide/evaluation/report.py" not in deps
-    with pytest.raises(ValueError, match="no matrix entry 'train@seen-XY'"):
-        declared("train@seen-XY", real_params, ROOT / "dvc.yaml")
+    with pytest.raises(ValueError, match="no matrix entry 'train@seen-R'"):
+        declared("train@seen-R", real_params, ROOT / "dvc.yaml")
     with pytest.raises(ValueError, match="no stage 'training'"):
         declared("training@seen-R", real_params, ROOT / "dvc.yaml")
 

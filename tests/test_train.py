@@ -73,7 +73,8 @@ def params(dataset: Params, empty_store: Path, tmp_path: Path,
     MlflowClient(tracking_uri=uri).create_experiment(
         tracking.EXPERIMENT, artifact_location=(tmp_path / "mlruns").as_uri())
     tp = dataset.train.model_copy(update={"models_dir": str(tmp_path / "models"),
-                                          "predictions_dir": str(tmp_path / "pred")})
+                                          "predictions_dir": str(tmp_path / "pred"),
+                                          "report_dir": str(tmp_path / "training")})
     vp = dataset.vae.model_copy(update={"latents_dir": str(tmp_path / "latents")})
     return dataset.model_copy(update={"train": tp, "vae": vp})
 
@@ -259,9 +260,9 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     from mlflow.tracking import MlflowClient
 
     wa, folds = load(params)
-    out = train.run_train_stage(params, "unseen", "RH", progress=False)
+    out = train.run_train_stage(params, "unseen", ["RH"], progress=False)
     fold_list = folds["protocols"]["unseen"]
-    assert set(out) == {(f["fold"], 1) for f in fold_list}
+    assert set(out) == {("RH", f["fold"], 1) for f in fold_list}
     assert len(spy_jobs) == len(fold_list)  # one model per (fold, seed), one stack
     for job, fold in zip(spy_jobs, fold_list, strict=True):
         k = fold["fold"]
@@ -290,12 +291,12 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     assert par.info.run_id == pid
     for key, v in metrics.items():
         assert run.data.metrics[f"test_{key}"] == pytest.approx(v, rel=1e-12, abs=0)
-        assert out[(0, 1)][key] == v
+        assert out[("RH", 0, 1)][key] == v
     tags = run.data.tags
     assert (tags["protocol"], tags["modality"], tags["fold"], tags["seed"], tags["stage"]) == \
-        ("unseen", "R+H", "0", "1", "train@unseen-RH")
+        ("unseen", "R+H", "0", "1", "train@unseen")
     assert tags["git_commit"] == tracking.git_commit()
-    assert tags["stopped_by"] == out[(0, 1)]["stopped_by"] == "max_epochs"
+    assert tags["stopped_by"] == out[("RH", 0, 1)]["stopped_by"] == "max_epochs"
     assert run.data.params["train_windows"] == str(len(spy_jobs[0].train.target))
     # the windows it trained, was validated and scored on: DVC md5 as digest, sessions
     windows = params.windows.out_dir
@@ -315,7 +316,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     for h in hist.values():
         assert sorted(x.step for x in h) == list(range(EPOCHS))
     val = [x.value for x in sorted(hist["val_loss"], key=lambda x: x.step)]
-    assert out[(0, 1)]["best_epoch"] == int(np.argmin(val))
+    assert out[("RH", 0, 1)]["best_epoch"] == int(np.argmin(val))
     assert run.data.metrics["best_val_loss"] == pytest.approx(min(val))
     assert run.data.metrics["stop_epoch"] == EPOCHS - 1
 
@@ -323,7 +324,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     path = train.checkpoint_path(params, "unseen", "RH", 0, 1)
     raw = torch.load(path, weights_only=True)
     assert set(raw) == {"state_dict", "config", "normalizer", "info"}
-    assert raw["info"]["seed"] == 1 and raw["info"]["best_epoch"] == out[(0, 1)]["best_epoch"]
+    assert raw["info"]["seed"] == 1 and raw["info"]["best_epoch"] == out[("RH", 0, 1)]["best_epoch"]
     model, cfg, norm = checkpoints.load_gru(path)
     assert (cfg["n_robot"], cfg["n_state"], cfg["hidden"]) == (5, 5, HIDDEN)
     assert (cfg["obs_steps"], cfg["pred_steps"], cfg["groups"]) == (OBS, PRED, ["P", "H"])
@@ -351,8 +352,8 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
 def test_every_seed_of_every_fold_is_trained_and_written(
         params: Params, no_model_logging: None, spy_jobs: list) -> None:
     p = params.model_copy(update={"train": params.train.model_copy(update={"seeds": [4, 9]})})
-    out = train.run_train_stage(p, "seen", "R", progress=False)
-    assert set(out) == {(k, s) for k in (0, 1) for s in (4, 9)}
+    out = train.run_train_stage(p, "seen", ["R"], progress=False)
+    assert set(out) == {("R", k, s) for k in (0, 1) for s in (4, 9)}
     assert sorted(j.seed for j in spy_jobs) == sorted(
         train.model_seed(s, k) for k in (0, 1) for s in (4, 9))
     for k in (0, 1):
@@ -364,23 +365,58 @@ def test_every_seed_of_every_fold_is_trained_and_written(
     (par,) = runs("tags.role = 'parent'")
     assert par.data.metrics["folds"] == 2
     assert par.data.metrics["test_MDE_mean"] == pytest.approx(np.mean(
-        [np.mean([out[(k, s)]["MDE"] for s in (4, 9)]) for k in (0, 1)]))
+        [np.mean([out[("R", k, s)]["MDE"] for s in (4, 9)]) for k in (0, 1)]))
+
+
+def test_variants_share_one_stack_and_train_as_they_would_alone(
+        params: Params, no_model_logging: None, spy_jobs: list, tmp_path: Path) -> None:
+    """R and R+H in one stack (R's state in columns 0-2 of the R+H width) give each variant
+    what a stack of that variant alone gives: same epochs, predictions to float rounding."""
+    both = train.run_train_stage(params, "seen", ["R", "RH"], progress=False)
+    assert [j.columns for j in spy_jobs] == [(0, 1, 2)] * 2 + [(0, 1, 2, 3, 4)] * 2
+    for modality in ("R", "RH"):
+        alone_params = params.model_copy(update={"train": params.train.model_copy(update={
+            "predictions_dir": str(tmp_path / f"alone-{modality}")})})
+        alone = train.run_train_stage(alone_params, "seen", [modality], progress=False)
+        for (m, k, seed), metrics in alone.items():
+            ours = both[(m, k, seed)]
+            assert (ours["best_epoch"], ours["stop_epoch"]) == (metrics["best_epoch"],
+                                                                metrics["stop_epoch"])
+            a, b = (read_predictions(prediction_path(p.train.predictions_dir, "seen", m, k,
+                                                     seed)) for p in (params, alone_params))
+            np.testing.assert_allclose(a.pred, b.pred, rtol=0, atol=1e-5)
+
+
+def test_regularization_params_reach_each_variants_columns(params: Params) -> None:
+    tp = params.train.model_copy(update={
+        "weight_decay": 0.01, "dropout": 0.2,
+        "input_dropout": params.train.input_dropout.model_copy(update={"D": 0.3}),
+        "input_noise": params.train.input_noise.model_copy(update={"H": 0.05})})
+    widths = {"P": 3, "H": 2, "D": 5}
+    assert train.state_columns(["R", "RD"], widths) == {"R": (0, 1, 2),
+                                                       "RD": (0, 1, 2, 3, 4, 5, 6, 7)}
+    assert train.state_columns(["RH", "RHD"], widths)["RHD"] == tuple(range(10))
+    reg = train.regularization(tp, "RHD", widths)
+    assert (reg.weight_decay, reg.dropout) == (0.01, 0.2)
+    assert reg.state_dropout == (0.0,) * 5 + (0.3,) * 5
+    assert reg.state_noise == (0.0,) * 3 + (0.05,) * 2 + (0.0,) * 5
+    assert not train.regularization(params.train, "RHD", widths).stochastic
 
 
 def test_same_seed_same_metrics(params: Params, no_model_logging: None,
                                 tmp_path: Path) -> None:
-    first = train.run_train_stage(params, "seen", "R", progress=False)
+    first = train.run_train_stage(params, "seen", ["R"], progress=False)
     ckpt = train.checkpoint_path(params, "seen", "R", 1, 1)
     weights = checkpoints.load_gru(ckpt)[0].state_dict()
-    again = train.run_train_stage(params, "seen", "R", progress=False)
+    again = train.run_train_stage(params, "seen", ["R"], progress=False)
     assert again == first
     rerun = checkpoints.load_gru(ckpt)[0].state_dict()
     assert all(torch.equal(weights[k], rerun[k]) for k in weights)  # bit-identical
     other = params.model_copy(update={"train": params.train.model_copy(update={
         "seeds": [2], "predictions_dir": str(tmp_path / "other"),
         "models_dir": str(tmp_path / "other_models")})})
-    out = train.run_train_stage(other, "seen", "R", progress=False)
-    assert out[(1, 2)]["MDE"] != first[(1, 1)]["MDE"]
+    out = train.run_train_stage(other, "seen", ["R"], progress=False)
+    assert out[("R", 1, 2)]["MDE"] != first[("R", 1, 1)]["MDE"]
 
 
 def test_failed_model_marks_its_run_failed_and_reraises(
@@ -390,7 +426,7 @@ def test_failed_model_marks_its_run_failed_and_reraises(
 
     monkeypatch.setattr(train, "write_predictions", boom)
     with pytest.raises(RuntimeError, match="disk full"):
-        train.run_train_stage(params, "unseen", "R", progress=False)
+        train.run_train_stage(params, "unseen", ["R"], progress=False)
     (run,) = runs("tags.role = 'fold'")
     assert run.info.status == "FAILED"
     assert not train.checkpoint_path(params, "unseen", "R", 0, 1).exists()
@@ -442,7 +478,7 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     np.testing.assert_array_equal(train.usable(wa, "RHD", lat), usable & wa.has_haptic)
 
     write_latents(params, "unseen", 1, get_fold(folds, "unseen", 1), wa, set())
-    train.run_train_stage(params, "unseen", "RHD", progress=False)
+    train.run_train_stage(params, "unseen", ["RHD"], progress=False)
     d = spy_jobs[0].train
     assert d.state.shape[-1] == 3 + 2 + 5
     assert len(d.target) == int((wa.in_sessions(fold["train"]) & usable & wa.has_haptic).sum())
@@ -466,7 +502,7 @@ def test_stage_rejects_a_modality_not_in_train_modalities(
     monkeypatch.setattr(train, "train_stack", never)
     p = params.model_copy(update={"train": params.train.model_copy(update={"modalities": ["R"]})})
     with pytest.raises(ValueError, match=r"'RH' is not in train\.modalities"):
-        train.run_train_stage(p, "seen", "RH", progress=False)
+        train.run_train_stage(p, "seen", ["RH"], progress=False)
     assert runs("") == []
     assert not Path(params.train.predictions_dir).exists()
 
@@ -482,19 +518,19 @@ def test_stage_rejects_a_haptic_variant_on_data_without_haptic(
     p = params.model_copy(update={"windows": wp})
     for modality in ("RH", "RHD"):
         with pytest.raises(ValueError, match=r"R\+H.* needs haptic data"):
-            train.run_train_stage(p, "unseen", modality, progress=False)
+            train.run_train_stage(p, "unseen", [modality], progress=False)
     assert runs("") == []
 
 
 def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) -> None:
-    first = train.run_train_stage(params, "unseen", "R", progress=False)
+    first = train.run_train_stage(params, "unseen", ["R"], progress=False)
     root = Path(params.train.predictions_dir)
     stale = prediction_path(root, "unseen", "R", 7, 1)  # a fold of an older folds.json
     stale.write_bytes(prediction_path(root, "unseen", "R", 0, 1).read_bytes())
     old_seed = train.checkpoint_path(params, "unseen", "R", 0, 5)  # a seed no longer trained
     old_seed.write_bytes(train.checkpoint_path(params, "unseen", "R", 0, 1).read_bytes())
-    again = train.run_train_stage(params, "unseen", "R", progress=False)
-    assert set(first) == set(again) == {(0, 1), (1, 1)}
+    again = train.run_train_stage(params, "unseen", ["R"], progress=False)
+    assert set(first) == set(again) == {("R", 0, 1), ("R", 1, 1)}
     assert again == first
     assert not stale.exists() and not old_seed.exists()
     assert sorted(p.name for p in (root / "unseen" / "R").iterdir()) == \
@@ -505,6 +541,6 @@ def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) ->
     assert len(children) == 4 and {r.info.status for r in children} == {"FINISHED"}
     assert par.data.metrics["folds"] == 2
     assert par.data.metrics["test_MDE_mean"] == pytest.approx(
-        np.mean([again[(k, 1)]["MDE"] for k in (0, 1)]))
+        np.mean([again[("R", k, 1)]["MDE"] for k in (0, 1)]))
     for k in (0, 1):
         assert train.checkpoint_path(params, "unseen", "R", k, 1).is_file()

@@ -1,5 +1,5 @@
-"""Depth VAE and latents stages on tiny synthetic synced sessions
-(hapticguide.pipeline.depth_latents)."""
+"""Depth VAE (hapticguide.models.vae, hapticguide.models.vae_training) and the vae and
+latents stages (hapticguide.pipeline.depth_latents) on tiny synthetic synced sessions."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from hapticguide.config import Params
 from hapticguide.data.folds import validate_folds
 from hapticguide.data.schema import POSE_COLUMNS, synced_schema
 from hapticguide.io import latents_path
+from hapticguide.models import vae_training as vt
 from hapticguide.models.vae import DepthVAE, encode_frames, scale_depth
 from hapticguide.pipeline import depth_latents as dl
 
@@ -190,8 +191,8 @@ def test_odd_input_sizes_round_trip():
 def test_training_decreases_loss():
     rng = np.random.default_rng(2)
     frames = np.stack([render(t % 2, t % 3, t, rng) for t in range(96)])
-    with dl.torch_settings(1):
-        fit = dl.fit_vae(frames[:80], frames[80:], epochs=4, batch_size=16, lr=1e-3, beta=1.0,
+    with vt.torch_settings(1):
+        fit = vt.fit_vae(frames[:80], frames[80:], epochs=4, batch_size=16, lr=1e-3, beta=1.0,
                          latent_dim=5, max_depth_mm=4500, seed=3)
     train = [h["train_loss"] for h in fit.history]
     val = [h["val_loss"] for h in fit.history]
@@ -206,10 +207,10 @@ def test_training_is_bit_identical_for_a_seed():
     rng = np.random.default_rng(4)
     frames = np.stack([render(t % 2, t % 3, t, rng) for t in range(40)])
     fits = []
-    with dl.torch_settings(2):
+    with vt.torch_settings(2):
         assert not torch.are_deterministic_algorithms_enabled()
         for _ in range(2):
-            fits.append(dl.fit_vae(frames[:32], frames[32:], epochs=2, batch_size=8, lr=1e-3,
+            fits.append(vt.fit_vae(frames[:32], frames[32:], epochs=2, batch_size=8, lr=1e-3,
                                    beta=1.0, latent_dim=5, max_depth_mm=4500, seed=5))
     one, two = (f.model.state_dict() for f in fits)
     assert all(torch.equal(one[k], two[k]) for k in one)
@@ -265,7 +266,7 @@ def test_checkpoint_format_and_bit_exact_latents(world):
         model = DepthVAE.from_config(ckpt["config"])
         model.load_state_dict(ckpt["state_dict"])
         z_file, keys = dl.load_latents(latents_path(vp.latents_dir, "unseen", fold))
-        with dl.torch_settings(1):
+        with vt.torch_settings(1):
             z = encode_frames(model, frames)
         assert keys.to_pydict() == frame_keys.to_pydict()  # same rows, same order
         assert z.dtype == np.float32 and np.array_equal(z, z_file)
@@ -358,7 +359,7 @@ def test_training_without_depth_fails_clearly_and_marks_run_failed(world, tmp_pa
     folds = {"protocols": {"seen": [{"protocol": "seen", "fold": 9, "name": "seen-9",
                                      "train": ids[:1], "val": ids[1:2], "test": ids[2:]}]}}
     params = with_paths(world["params"], tmp_path, synced)
-    with pytest.raises(dl.DepthDataError, match="no depth frame"):
+    with pytest.raises(vt.DepthDataError, match="no depth frame"):
         dl.train_vae_fold(params, "seen", 9, folds)
     assert not dl.vae_path(params.vae.models_dir, "seen", 9).exists()
     client = MlflowClient()

@@ -101,9 +101,9 @@ def _train(args: argparse.Namespace) -> int:
     from hapticguide.data.features import DISPLAY
     from hapticguide.pipeline.train import run_train_stage
 
-    results = run_train_stage(load_params(args.params), args.protocol, args.modality)
-    for (fold, seed), m in results.items():
-        print(f"{args.protocol} {DISPLAY[args.modality]} fold {fold} seed {seed}: "
+    results = run_train_stage(load_params(args.params), args.protocol, args.modality or None)
+    for (modality, fold, seed), m in results.items():
+        print(f"{args.protocol} {DISPLAY[modality]} fold {fold} seed {seed}: "
               f"MDE {m['MDE']:.4f} m, FDE {m['FDE']:.4f} m, MAE {m['MAE']:.2f} deg, "
               f"FAE {m['FAE']:.2f} deg (best epoch {m['best_epoch']}, stopped at "
               f"{m['stop_epoch']} by {m['stopped_by']})")
@@ -250,9 +250,13 @@ def build_parser() -> argparse.ArgumentParser:
         cmd = sub.add_parser(name, help=text)
         cmd.add_argument("protocol", choices=["seen", "unseen"])
         cmd.set_defaults(func=_protocol_stage)
-    tr = sub.add_parser("train", help="train the residual GRU on every fold (params: train)")
+    tr = sub.add_parser("train", help="train the residual GRU of every variant on every fold "
+                                      "as one stack (params: train)")
     tr.add_argument("protocol", choices=["seen", "unseen"])
-    tr.add_argument("modality", choices=["R", "RH", "RD", "RHD"])
+    # no argparse choices: with nargs="*" they reject the empty default (bpo-9625); the
+    # stage checks each variant against train.modalities
+    tr.add_argument("modality", nargs="*", metavar="{R,RH,RD,RHD}",
+                    help="variants to train (default: all of train.modalities)")
     tr.set_defaults(func=_train)
     ada = sub.add_parser("adapt", help="few-shot adaptation of a variant's unseen models to "
                                        "each held-out participant (params: adapt)")

@@ -239,6 +239,25 @@ class VaeParams(_Strict):
 Modality = Literal["R", "RH", "RD", "RHD"]
 
 
+Probability = Annotated[float, Field(ge=0, lt=1)]
+
+
+class GroupProbabilities(_Strict):
+    """A dropout probability per state group of the observed inputs."""
+
+    P: Probability
+    H: Probability
+    D: Probability
+
+
+class GroupScales(_Strict):
+    """A noise standard deviation (normalized units) per state group of the observed inputs."""
+
+    P: NonNeg
+    H: NonNeg
+    D: NonNeg
+
+
 class TrainParams(_Strict):
     """The ``train`` section: the paper's residual GRU, one model per fold and seed."""
 
@@ -251,12 +270,17 @@ class TrainParams(_Strict):
     lr_patience: Annotated[int, Field(ge=0)]
     hidden: Annotated[int, Field(ge=1)]
     grad_clip: Pos
+    weight_decay: NonNeg  # decoupled (AdamW)
+    dropout: Probability  # between the two GRU cells
+    input_dropout: GroupProbabilities
+    input_noise: GroupScales
     seeds: Annotated[int, Field(ge=1)] | Annotated[
         list[Annotated[int, Field(ge=0)]], Field(min_length=1)]
     device: Literal["auto", "cpu", "cuda"]
     threads: Annotated[int, Field(ge=1)]
     models_dir: str
     predictions_dir: str
+    report_dir: str
 
     @model_validator(mode="after")
     def _check(self) -> TrainParams:

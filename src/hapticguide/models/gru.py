@@ -29,12 +29,15 @@ class ResidualGRU(nn.Module):
         self.cell2 = nn.GRUCell(hidden, hidden)
         self.head = nn.Linear(hidden, n_state)
 
-    def forward(self, robot: torch.Tensor, state_obs: torch.Tensor, pred: int) -> torch.Tensor:
+    def forward(self, robot: torch.Tensor, state_obs: torch.Tensor, pred: int,
+                h1_keep: torch.Tensor | None = None) -> torch.Tensor:
         """Predict ``pred`` future states.
 
         ``robot``: ``(B, obs + pred, n_robot)``, known for all ticks (the last one unused);
         ``state_obs``: ``(B, obs, n_state)`` observed P ⊕ H ⊕ D. Returns ``(B, pred, n_state)``:
-        the states of ticks ``obs .. obs + pred - 1``.
+        the states of ticks ``obs .. obs + pred - 1``. ``h1_keep`` ``(B, obs + pred - 1,
+        hidden)``: training only, dropout multipliers of cell 1's output as cell 2's input
+        (:mod:`hapticguide.models.regularization`).
         """
         b, obs = state_obs.shape[0], state_obs.shape[1]
         h1 = state_obs.new_zeros(b, self.hidden)
@@ -44,7 +47,7 @@ class ResidualGRU(nn.Module):
         for t in range(obs + pred - 1):
             s = state_obs[:, t] if t < obs else y  # observed data, then own predictions
             h1 = self.cell1(torch.cat([robot[:, t], s], dim=-1), h1)
-            h2 = self.cell2(h1, h2)
+            h2 = self.cell2(h1 if h1_keep is None else h1 * h1_keep[:, t], h2)
             y = self.head(h2) + s  # residual: the network models the change
             if t >= obs - 1:
                 outputs.append(y)

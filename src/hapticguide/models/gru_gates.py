@@ -30,8 +30,13 @@ JIT = {"fastmath": True, "error_model": "numpy", "cache": True}
 
 
 def use_torch_threads() -> None:
-    """Run the kernels on as many threads as PyTorch's operators (``train.threads``)."""
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    """Run the kernels on as many threads as PyTorch's operators (``train.threads``).
+
+    The first call launches numba's OpenMP layer, which resets the process's OpenMP thread
+    count to ``NUMBA_NUM_THREADS``, PyTorch's included; so PyTorch's count is set back."""
+    threads = torch.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    torch.set_num_threads(threads)
 
 
 @numba.njit(inline="always", **JIT)

@@ -119,17 +119,24 @@ class Tape:
     n2: torch.Tensor
     ghn2: torch.Tensor
     obs: int
+    #: between-cell dropout: ``(T, M, H, B)`` multipliers of h1 as cell 2's input, and
+    #: cell 2's inputs so dropped; ``None`` without dropout
+    h1_keep: torch.Tensor | None = None
+    h1_in2: torch.Tensor | None = None
 
 
 def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
-            ws: Workspace | None = None, keep_tape: bool = True) -> tuple[torch.Tensor, Tape]:
+            ws: Workspace | None = None, keep_tape: bool = True,
+            h1_keep: torch.Tensor | None = None) -> tuple[torch.Tensor, Tape]:
     """Predicted states ``(pred, M, n_state, B)`` of ticks ``obs .. obs + pred - 1``.
 
     Same semantics as :meth:`ResidualGRU.forward` for each model. Inputs:
     ``robot (steps, M, n_robot, B)`` with at least ``obs + pred - 1`` ticks (the last tick
     of a window is never an input) and ``state (obs, M, n_state, B)``. Without
     ``keep_tape`` (evaluation) the gates and hidden states of a step overwrite the
-    previous step's, and the returned tape cannot be differentiated.
+    previous step's, and the returned tape cannot be differentiated. ``h1_keep``
+    ``(obs + pred - 1, M, H, B)``: dropout multipliers of cell 1's output as cell 2's
+    input (training with dropout; :mod:`hapticguide.models.regularization`).
     """
     view, cell, _ = gate_kernels(state.device)
     obs, m, n_state, b = state.shape
@@ -157,6 +164,7 @@ def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
                              ("ghn2", 1))}
     gi2, gh = ws.get("gi2", (m, 3 * hid, b), state), ws.get("gh", (m, 3 * hid, b), state)
     out = ws.get("out", (pred, m, n_state, b), state)
+    h1_in2 = None if h1_keep is None else ws.get("h1_in2", (steps, m, hid, b), state)
     # the gate kernels' views of the buffers (numpy on the CPU), step-indexed in the loop
     gi1_k, gi2_k, gh_k, h1_k, h2_k, b1i_k, b1h_k, b2i_k, b2h_k = (
         view(a) for a in (gi1, gi2, gh, h1, h2, b1i, b1h, b2i, b2h))
@@ -168,7 +176,9 @@ def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
         g, h, h_next = (t, t, t + 1) if keep_tape else (0, t % 2, (t + 1) % 2)
         torch.bmm(w["cell1.weight_hh"], h1[h], out=gh)
         cell(gi1_k[t], b1i_k, gh_k, b1h_k, h1_k[h], h1_k[h_next], rz1[g], n1[g], ghn1[g])
-        torch.bmm(w["cell2.weight_ih"], h1[h_next], out=gi2)
+        into2 = h1[h_next] if h1_in2 is None else torch.mul(h1[h_next], h1_keep[t],
+                                                            out=h1_in2[t])
+        torch.bmm(w["cell2.weight_ih"], into2, out=gi2)
         torch.bmm(w["cell2.weight_hh"], h2[h], out=gh)
         cell(gi2_k, b2i_k, gh_k, b2h_k, h2_k[h], h2_k[h_next], rz2[g], n2[g], ghn2[g])
         if t >= obs - 1:  # earlier outputs are never used: observed data replace them
@@ -177,7 +187,7 @@ def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
             y += x[t, :, n_robot:]
             if t + 1 < steps:
                 x[t + 1, :, n_robot:] = y
-    return out, Tape(x, h1, h2, obs=obs, **tape)
+    return out, Tape(x, h1, h2, obs=obs, h1_keep=h1_keep, h1_in2=h1_in2, **tape)
 
 
 def backward(w: Weights, tape: Tape, dout: torch.Tensor,
@@ -194,7 +204,8 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor,
     dgi1, dgh1, dgi2, dgh2 = (ws.get(k, (m, 3 * hid, steps, b), dout)  # model-major
                               for k in ("dgi1", "dgh1", "dgi2", "dgh2"))
     dys = ws.get("dys", (pred, m, n_state, b), dout)  # total gradient of each output
-    dh1, dh2, carry = (ws.get(k, (m, hid, b), dout) for k in ("dh1", "dh2", "carry"))
+    dh1, dh2, carry, dh1_in2 = (ws.get(k, (m, hid, b), dout)
+                                for k in ("dh1", "dh2", "carry", "dh1_in2"))
     dh1.zero_()
     dh2.zero_()
     dy = torch.zeros(m, n_state, b, device=dout.device, dtype=dout.dtype)
@@ -214,7 +225,11 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor,
         cell_backward(dh2_k, *(tape_k[k][t] for k in ("h2", "rz2", "n2", "ghn2")), dgi2_k,
                       dgh2_k, t, carry_k)
         torch.baddbmm(carry, wt["cell2.weight_hh"], dgh2[:, :, t], out=dh2)
-        dh1.baddbmm_(wt["cell2.weight_ih"], dgi2[:, :, t])
+        if tape.h1_keep is None:
+            dh1.baddbmm_(wt["cell2.weight_ih"], dgi2[:, :, t])
+        else:  # through the dropout: only the kept units, scaled
+            dh1.addcmul_(torch.bmm(wt["cell2.weight_ih"], dgi2[:, :, t], out=dh1_in2),
+                         tape.h1_keep[t])
         cell_backward(dh1_k, *(tape_k[k][t] for k in ("h1", "rz1", "n1", "ghn1")), dgi1_k,
                       dgh1_k, t, carry_k)
         torch.baddbmm(carry, wt["cell1.weight_hh"], dgh1[:, :, t], out=dh1)
@@ -230,9 +245,10 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor,
         return out.view(m, f, t * b)
 
     h1, h2 = model_major("h1_t", tape.h1), model_major("h2_t", tape.h2)  # (M, H, (T+1) B)
+    into2 = h1[:, :, b:] if tape.h1_in2 is None else model_major("h1_in2_t", tape.h1_in2)
     grads: Weights = {}
     for layer, dgi, dgh, inputs, hidden in ((1, dgi1, dgh1, model_major("x_t", tape.x), h1),
-                                            (2, dgi2, dgh2, h1[:, :, b:], h2)):
+                                            (2, dgi2, dgh2, into2, h2)):
         for part, dg, a in (("ih", dgi, inputs), ("hh", dgh, hidden[:, :, : steps * b])):
             dg = dg.view(m, 3 * hid, steps * b)
             grads[f"cell{layer}.weight_{part}"] = torch.bmm(dg, a.transpose(1, 2))
@@ -260,10 +276,11 @@ def mse_grad(out: torch.Tensor, target: torch.Tensor,
 
 
 def loss_and_grads(w: Weights, robot: torch.Tensor, state: torch.Tensor, target: torch.Tensor,
-                   mask: torch.Tensor, ws: Workspace | None = None
-                   ) -> tuple[torch.Tensor, Weights]:
-    """Per-model training loss ``(M,)`` and the gradient of each model's own loss."""
+                   mask: torch.Tensor, ws: Workspace | None = None,
+                   h1_keep: torch.Tensor | None = None) -> tuple[torch.Tensor, Weights]:
+    """Per-model training loss ``(M,)`` and the gradient of each model's own loss
+    (``h1_keep``: between-cell dropout, as in :func:`forward`)."""
     ws = ws or Workspace()
-    out, tape = forward(w, robot, state, target.shape[0], ws)
+    out, tape = forward(w, robot, state, target.shape[0], ws, h1_keep=h1_keep)
     loss, dout = mse_grad(out, target, mask)
     return loss, backward(w, tape, dout, ws)

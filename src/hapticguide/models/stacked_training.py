@@ -15,6 +15,16 @@ Each model of the stack keeps the semantics of training it alone
   reference uses), its own best epoch, and its own early stop (``patience`` epochs
   without improvement, at most ``max_epochs``).
 
+Each model has its own regularization (:class:`~hapticguide.models.regularization.Regularization`:
+decoupled weight decay, between-cell dropout, dropout and noise of its observed inputs;
+none by default), drawn from its own generator as the reference draws it. Models of
+different variants (inputs) share one stack: a model's state features sit at its
+:attr:`Job.columns` of the stack's state input, and the columns it lacks hold zeros, as
+do the weights that would read or write them (its input weights' columns, its head's
+rows). Those zeros stay exactly zero through training (their inputs and gradients are
+exactly zero), so each model computes what it would alone; only the order of the
+batched products' sums can round differently.
+
 Models whose training sets differ in size take different numbers of steps per epoch: a
 model that has finished its epoch sits out the remaining steps (its rows are padding, its
 Adam state untouched). A model that stops leaves the stack at the end of that epoch, so
@@ -40,6 +50,7 @@ import torch
 from hapticguide.data.features import ModelData
 from hapticguide.models import adam_kernel, stacked_gru
 from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.regularization import Regularization, draw, generator
 
 BETAS = (0.9, 0.999)  # torch.optim.Adam defaults, as the reference uses
 EPS = 1e-8
@@ -49,11 +60,24 @@ VAL_CHUNK = 1024  # validation windows per model and forward pass
 
 @dataclass
 class Job:
-    """One model to train: its seed and its training and validation windows."""
+    """One model to train: its seed, its training and validation windows, its
+    regularization, and where its state features sit in the stack's state input
+    (``None``: its own columns ``0 .. n_state - 1``; P, the target, always first)."""
 
     seed: int
     train: ModelData
     val: ModelData
+    reg: Regularization = field(default_factory=Regularization)
+    columns: tuple[int, ...] | None = None
+
+    def state_columns(self) -> tuple[int, ...]:
+        """The stack columns of this model's state features, in its own order."""
+        own = self.train.state.shape[-1]
+        cols = tuple(range(own)) if self.columns is None else tuple(self.columns)
+        if len(cols) != own or cols[:3] != (0, 1, 2) or len(set(cols)) != own:
+            raise ValueError(f"job {self.seed}: columns {cols} do not place its {own} state "
+                             "features (distinct, P first at 0, 1, 2)")
+        return cols
 
 
 @dataclass
@@ -135,6 +159,36 @@ def stack_size(jobs: Sequence[Job], s: Settings, dev: torch.device) -> int:
     return max(1, min(len(jobs), free_bytes(dev) // 2 // need))
 
 
+def _embed(sd: Mapping[str, torch.Tensor], cols: tuple[int, ...], width: int,
+           n_robot: int) -> dict[str, torch.Tensor]:
+    """A model's ``state_dict`` in a stack of ``width`` state columns: its state weights at
+    ``cols``, zeros elsewhere."""
+    out = {k: v.detach().float() for k, v in sd.items()}
+    if cols == tuple(range(width)):
+        return out
+    idx = torch.tensor(cols)
+    w_ih = out["cell1.weight_ih"]
+    full = w_ih.new_zeros(w_ih.shape[0], n_robot + width)
+    full[:, :n_robot] = w_ih[:, :n_robot]
+    full[:, n_robot + idx] = w_ih[:, n_robot:]
+    head_w = out["head.weight"].new_zeros(width, out["head.weight"].shape[1])
+    head_w[idx] = out["head.weight"]
+    head_b = out["head.bias"].new_zeros(width)
+    head_b[idx] = out["head.bias"]
+    return {**out, "cell1.weight_ih": full, "head.weight": head_w, "head.bias": head_b}
+
+
+def _compact(sd: dict[str, torch.Tensor], cols: tuple[int, ...],
+             n_robot: int) -> dict[str, torch.Tensor]:
+    """The inverse of :func:`_embed`: the model's own ``ResidualGRU.state_dict()``."""
+    if cols == tuple(range(sd["head.bias"].shape[0])):
+        return sd
+    idx = torch.tensor(cols)
+    w_ih = sd["cell1.weight_ih"]
+    return {**sd, "cell1.weight_ih": torch.cat([w_ih[:, :n_robot], w_ih[:, n_robot + idx]], 1),
+            "head.weight": sd["head.weight"][idx], "head.bias": sd["head.bias"][idx]}
+
+
 class Stack:
     """Weights, Adam state and data of the models still training, on one device."""
 
@@ -143,18 +197,24 @@ class Stack:
         """``start``: each model's initial ``state_dict`` (adaptation); by default the
         reference's initialisation from the job's seed."""
         self.s, self.dev = s, dev
-        first = jobs[0].train
-        n_robot, n_state = first.robot.shape[-1], first.state.shape[-1]
+        self.n_robot = jobs[0].train.robot.shape[-1]
+        self.columns = [j.state_columns() for j in jobs]
+        width = max(max(c) for c in self.columns) + 1
         if start is None:
-            start = [initial_weights(n_robot, n_state, s.hidden, j.seed).state_dict()
-                     for j in jobs]
-        self.w = {k: torch.stack([m[k].detach().float() for m in start]).to(dev)
-                  for k in stacked_gru.NAMES}
+            start = [initial_weights(self.n_robot, len(c), s.hidden, j.seed).state_dict()
+                     for j, c in zip(jobs, self.columns, strict=True)]
+        start = [_embed(m, c, width, self.n_robot)
+                 for m, c in zip(start, self.columns, strict=True)]
+        self.w = {k: torch.stack([m[k] for m in start]).to(dev) for k in stacked_gru.NAMES}
         self.lr = torch.full((len(jobs),), s.lr, dtype=torch.float64, device=dev)
+        self.weight_decay = torch.tensor([j.reg.weight_decay for j in jobs],
+                                         dtype=torch.float64, device=dev)
+        self.regs = [j.reg for j in jobs]
+        self.gens = [generator(j.seed) if j.reg.stochastic else None for j in jobs]
         self.reset_adam()
         self.slots = list(range(len(jobs)))  # job index of each row of the stack
-        self.train = Pool([j.train for j in jobs], dev)
-        self.val = Pool([j.val for j in jobs], dev)
+        self.train = Pool([j.train for j in jobs], dev, self.columns, width)
+        self.val = Pool([j.val for j in jobs], dev, self.columns, width)
         self.ws = stacked_gru.Workspace()  # training steps
         self.ws_val = stacked_gru.Workspace()
 
@@ -170,8 +230,9 @@ class Stack:
         self.steps = torch.zeros(len(self.lr), dtype=torch.float64, device=self.dev)
 
     def state_dict(self, row: int) -> dict[str, torch.Tensor]:
-        """Model ``row``'s weights, as ``ResidualGRU.state_dict()`` (CPU copies)."""
-        return {k: v[row].detach().cpu().clone() for k, v in self.w.items()}
+        """Model ``row``'s weights, as its own ``ResidualGRU.state_dict()`` (CPU copies)."""
+        return _compact({k: v[row].detach().cpu().clone() for k, v in self.w.items()},
+                        self.columns[self.slots[row]], self.n_robot)
 
     def keep(self, rows: list[int]) -> None:
         """Shrink the stack to ``rows`` (models that stopped leave it)."""
@@ -180,6 +241,7 @@ class Stack:
         self.m, self.v = self.m.index_select(0, idx), self.v.index_select(0, idx)
         self.steps = self.steps.index_select(0, idx)
         self.lr = self.lr.index_select(0, idx)
+        self.weight_decay = self.weight_decay.index_select(0, idx)
         self.slots = [self.slots[r] for r in rows]
         self.train.keep(rows)
         self.val.keep(rows)
@@ -189,8 +251,11 @@ class Stack:
         """One Adam step per active model, each with its own clip; returns the losses.
 
         ``trainable``: per weight, a ``(M,)`` 0/1 mask of the models that update it (the
-        others' gradient is zero, so it neither counts in their clip nor moves them)."""
-        loss, grads = stacked_gru.loss_and_grads(self.w, *batch, ws=self.ws)
+        others' gradient is zero, so it neither counts in their clip nor moves them).
+        Each model's regularization applies: its inputs are perturbed
+        (:meth:`_perturb`), and its weights decay before its Adam update (AdamW's order)."""
+        batch, h1_keep = self._perturb(batch)
+        loss, grads = stacked_gru.loss_and_grads(self.w, *batch, ws=self.ws, h1_keep=h1_keep)
         if trainable is not None:
             for k, g in grads.items():
                 g.mul_(trainable[k].to(g.dtype).view((-1,) + (1,) * (g.dim() - 1)))
@@ -208,10 +273,45 @@ class Stack:
             b2_keep=1 - (1 - b2) * af, bc2_sqrt=torch.sqrt(1 - b2 ** t).to(g.dtype),
             step_size=((self.lr / (1 - b1 ** t)) * a).to(g.dtype),  # 0: a model sitting out
             eps=EPS, update=update)
+        decay = None
+        if bool(self.weight_decay.any()):
+            decay = (1 - self.lr * self.weight_decay * a).to(g.dtype)[:, None]
         widths = [self.w[k][0].numel() for k in stacked_gru.NAMES]
         for k, u in zip(stacked_gru.NAMES, update.split(widths, dim=1), strict=True):
-            self.w[k].view(m, -1).sub_(u)
+            flat = self.w[k].view(m, -1)
+            if decay is not None:
+                flat.mul_(decay)
+            flat.sub_(u)
         return loss
+
+    def _perturb(self, batch: tuple[torch.Tensor, ...]
+                 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor | None]:
+        """The batch with each stochastic model's observed state perturbed, and the
+        between-cell dropout multipliers ``(steps, M, H, B)`` (``None`` when no model has
+        dropout). Each model draws for its own real rows from its own generator, in its
+        own column order, exactly as :func:`train_one` draws for the model alone."""
+        rows = [(i, self.slots[i]) for i in range(len(self.slots))
+                if self.gens[self.slots[i]] is not None]
+        if not rows:
+            return batch, None
+        robot, state, target, mask = batch
+        steps, hid = robot.shape[0] - 1, self.s.hidden
+        counts = mask.sum(dim=1).long().tolist()
+        h1_keep = None
+        if any(self.regs[j].dropout > 0 for _, j in rows):
+            h1_keep = torch.ones(steps, len(self.slots), hid, mask.shape[1], device=self.dev)
+        for i, j in rows:
+            n = counts[i]
+            if n == 0:
+                continue
+            cols = torch.tensor(self.columns[j], device=self.dev)
+            own = state[:, i, cols, :n].permute(2, 0, 1).cpu()  # (n, obs, n_own)
+            d = draw(self.regs[j], self.gens[j], own, steps, hid)
+            if d.state is not None:
+                state[:, i, cols, :n] = d.state.permute(1, 2, 0).to(self.dev)
+            if d.h1_keep is not None:
+                h1_keep[:, i, :, :n] = d.h1_keep.permute(1, 2, 0).to(self.dev)
+        return (robot, state, target, mask), h1_keep
 
     def val_loss(self, chunk: int = VAL_CHUNK) -> torch.Tensor:
         """Each model's mean validation loss (MSE of P over its validation windows), in
@@ -230,17 +330,30 @@ class Stack:
 
 
 class Pool:
-    """The windows of every model of a stack, concatenated, gathered into padded batches."""
+    """The windows of every model of a stack, concatenated, gathered into padded batches.
 
-    def __init__(self, parts: Sequence[ModelData], dev: torch.device):
+    ``columns``/``width``: each part's state features are placed at its columns of a
+    ``width``-column state (zeros elsewhere); by default every part has the same width."""
+
+    def __init__(self, parts: Sequence[ModelData], dev: torch.device,
+                 columns: Sequence[tuple[int, ...]] | None = None, width: int | None = None):
         self.sizes = [len(p) for p in parts]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]]).astype(np.int64)
 
-        def cat(name: str) -> torch.Tensor:
-            a = np.concatenate([getattr(p, name) for p in parts]).astype(np.float32)
-            return torch.from_numpy(a).to(dev)
+        def placed(p: ModelData, cols: tuple[int, ...]) -> np.ndarray:
+            if width is None or cols == tuple(range(width)):
+                return p.state
+            out = np.zeros((*p.state.shape[:-1], width), np.float32)
+            out[..., list(cols)] = p.state
+            return out
 
-        self.robot, self.state, self.target = cat("robot"), cat("state"), cat("target")
+        def cat(arrays: Sequence[np.ndarray]) -> torch.Tensor:
+            return torch.from_numpy(np.concatenate(arrays).astype(np.float32)).to(dev)
+
+        cols = columns or [tuple(range(p.state.shape[-1])) for p in parts]
+        self.robot, self.target = (cat([getattr(p, k) for p in parts])
+                                   for k in ("robot", "target"))
+        self.state = cat([placed(p, c) for p, c in zip(parts, cols, strict=True)])
         self.dev = dev
 
     def keep(self, rows: list[int]) -> None:
@@ -356,20 +469,32 @@ class _Stopping:
                        self.val_loss)
 
 
-def _mse(model: ResidualGRU, d: ModelData, idx: np.ndarray, dev: torch.device) -> torch.Tensor:
+def _mse(model: ResidualGRU, d: ModelData, idx: np.ndarray, dev: torch.device,
+         reg: Regularization | None = None, gen: torch.Generator | None = None
+         ) -> torch.Tensor:
+    """The batch's loss; with ``gen``, its inputs perturbed by ``reg`` (training)."""
     def tensor(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a[idx], dtype=torch.float32, device=dev)
 
-    out = model(tensor(d.robot), tensor(d.state), d.target.shape[1])
+    robot, state, pred = tensor(d.robot), tensor(d.state), d.target.shape[1]
+    h1_keep = None
+    if gen is not None:
+        drawn = draw(reg, gen, state.cpu(), robot.shape[1] - 1, model.hidden)
+        state = state if drawn.state is None else drawn.state.to(dev)
+        h1_keep = None if drawn.h1_keep is None else drawn.h1_keep.to(dev)
+    out = model(robot, state, pred, h1_keep)
     return torch.mean((out[..., :3] - tensor(d.target)) ** 2)
 
 
 def train_one(job: Job, s: Settings, dev: torch.device) -> Trained:
-    """The one-model reference: what every model of a stack must equal, step for step."""
+    """The one-model reference: what every model of a stack must equal, step for step
+    (``torch.optim.AdamW``, which is Adam at ``weight_decay`` 0)."""
     first = job.train
     model = initial_weights(first.robot.shape[-1], first.state.shape[-1], s.hidden,
                             job.seed).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=s.lr, betas=BETAS, eps=EPS)
+    opt = torch.optim.AdamW(model.parameters(), lr=s.lr, betas=BETAS, eps=EPS,
+                            weight_decay=job.reg.weight_decay)
+    gen = generator(job.seed) if job.reg.stochastic else None
     plateau = (torch.optim.lr_scheduler.ReduceLROnPlateau(
         opt, factor=s.lr_factor, patience=s.lr_patience, threshold=0.0)
         if s.lr_factor != 1.0 else None)
@@ -383,7 +508,7 @@ def train_one(job: Job, s: Settings, dev: torch.device) -> Trained:
         for i in range(0, n, s.batch_size):
             idx = order[i:i + s.batch_size]
             opt.zero_grad()
-            loss = _mse(model, job.train, idx, dev)
+            loss = _mse(model, job.train, idx, dev, job.reg, gen)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
             opt.step()

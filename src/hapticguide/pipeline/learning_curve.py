@@ -89,7 +89,8 @@ def size_params(base: Params, sessions: int, root: Path) -> Params:
     data["vae"].update(models_dir=str(root / "models" / "vae"),
                        latents_dir=str(root / "latents"))
     data["train"].update(models_dir=str(root / "models" / "gru"),
-                         predictions_dir=str(root / "predictions"))
+                         predictions_dir=str(root / "predictions"),
+                         report_dir=str(root / "training"))
     return parse_params(data, f"params.yaml with {sessions} sessions per participant")
 
 
@@ -115,8 +116,7 @@ def pipeline_steps(params: Params, protocol: str) -> list[tuple[str, Callable[[]
         steps += [("vae", lambda: run_vae_stage(params, protocol)),
                   ("latents", lambda: run_latents_stage(params, protocol))]
     steps.append(("baselines", lambda: run_baselines(params, protocol, methods=[BASELINE])))
-    steps += [(f"train {m}", lambda m=m: run_train_stage(params, protocol, m))
-              for m in params.train.modalities]
+    steps.append(("train", lambda: run_train_stage(params, protocol)))
     return steps
 
 

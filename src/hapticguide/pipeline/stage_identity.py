@@ -81,7 +81,7 @@ def _dvc_yaml(path: Path) -> dict[str, Any]:
 
 
 def declared(stage: str, params: Params, dvc_yaml: Path) -> tuple[list[str], list[str]]:
-    """``(deps, params keys)`` of ``stage`` (``train@seen-R`` for a matrix entry) as DVC
+    """``(deps, params keys)`` of ``stage`` (``train@seen`` for a matrix entry) as DVC
     resolves them with these parameters."""
     values = params.model_dump(mode="json")
     name, _, _ = stage.partition("@")

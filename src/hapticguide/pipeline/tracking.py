@@ -228,12 +228,13 @@ def update_parent(parent_id: str, keys: tuple[str, ...] = ("MDE", "FDE", "MAE", 
     for (fold, _), metrics in latest.items():
         per_fold.setdefault(fold, []).append(metrics)
     agg = {}
-    for k in keys:
-        vals = [np.mean([m[f"test_{k}"] for m in runs]) for runs in per_fold.values()
-                if all(f"test_{k}" in m for m in runs)]
+    # the test metrics, and model selection's own figure (validation windows only)
+    for name in [f"test_{k}" for k in keys] + ["best_val_loss"]:
+        vals = [np.mean([m[name] for m in runs]) for runs in per_fold.values()
+                if all(name in m for m in runs)]
         if vals:
-            agg[f"test_{k}_mean"] = float(np.mean(vals))
-            agg[f"test_{k}_std"] = float(np.std(vals))
+            agg[f"{name}_mean"] = float(np.mean(vals))
+            agg[f"{name}_std"] = float(np.std(vals))
     agg["folds"] = float(len(per_fold))
     now = int(time.time() * 1000)
     client.log_batch(parent_id, metrics=[mlflow.entities.Metric(k, v, now, 0)

@@ -1,4 +1,4 @@
-"""The ``train`` stage: the residual GRU for one (protocol, modality), every fold and seed.
+"""The ``train`` stage: the residual GRU of every variant of a protocol, every fold and seed.
 
 Per fold: build inputs from the window shards, normalize with the fold's normalizer
 (``data/norm``; R, P, H fitted on training sessions) and, for depth variants, a latent
@@ -7,15 +7,20 @@ normalizer fitted here on the training windows' latents (from the fold's own VAE
 (:mod:`hapticguide.models.stacked_training`): each on its fold's training sessions, with the loss
 on the fold's *validation* sessions after every epoch, stopped when that loss has not
 improved for ``train.patience`` epochs (at most ``train.max_epochs``), and its best epoch
-kept (**our addition**: the paper trains a fixed 500 epochs and states no selection).
+kept (**our addition**: the paper trains a fixed 500 epochs and states no selection), with
+the regularization of ``train`` (weight decay, dropout, input dropout and noise per state
+group: :mod:`hapticguide.models.regularization`; all zero is the paper's training).
 Each model predicts its fold's test windows
 (:func:`hapticguide.evaluation.baselines.evaluation_windows`,
 shared with the baselines so every method is scored on the same windows), written in
 physical units to ``data/predictions/<protocol>/<modality>/fold-<k>-seed-<s>.parquet``.
 
-Why all folds and seeds run inside one stage: they share one stacked network (the models
-are small; one batched product for all of them costs far less than one per model), and
-importing torch and mlflow costs seconds per process (``bench/results/train.json``).
+Why every variant, fold and seed runs inside one stage: they share one stacked network
+(the models are small; one batched product for all of them costs far less than one per
+model; a variant's absent inputs are zero columns of the stack's state, so each model is
+what it would be alone), and importing torch and mlflow costs seconds per process
+(``bench/results/train.json``). Each variant keeps its own MLflow parent run, checkpoints
+and prediction files.
 
 Checkpoints (``models/gru/<protocol>-<modality>/fold-<k>-seed-<s>.pt``) hold the state
 dict, the model config and both normalizers as plain types, so
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,10 +50,12 @@ from hapticguide.data.predictions import Predictions, prediction_path, write_pre
 from hapticguide.data.windows import WindowArrays, load_windows, window_arrays
 from hapticguide.evaluation.baselines import evaluation_windows
 from hapticguide.evaluation.metrics import summarize
+from hapticguide.evaluation.training_curves import plot_training_curves
 from hapticguide.geometry import compose
-from hapticguide.io import latents_path, list_column, remove_stale
+from hapticguide.io import atomic_write_json, latents_path, list_column, remove_stale
 from hapticguide.models.checkpoints import save_gru
 from hapticguide.models.gru import PackedGRU, ResidualGRU
+from hapticguide.models.regularization import Regularization
 from hapticguide.models.stacked_training import (
     Job,
     Trained,
@@ -292,23 +300,57 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
     return {**metrics, **info, "stopped_by": trained.stopped_by}
 
 
+def _outputs(params: Params, protocol: str, modality: str, fold: int,
+             seed: int) -> tuple[Path, Path]:
+    """The prediction file and checkpoint of one model."""
+    return (prediction_path(params.train.predictions_dir, protocol, modality, fold, seed),
+            checkpoint_path(params, protocol, modality, fold, seed))
+
+
 def _remove_stale(params: Params, protocol: str, modality: str, keep: set[Path]) -> None:
     """Prediction files and checkpoints of folds or seeds this run does not write."""
     remove_stale(Path(params.train.predictions_dir, protocol, modality), ["fold-*.parquet"], keep)
     remove_stale(Path(params.train.models_dir, f"{protocol}-{modality}"), ["fold-*.pt"], keep)
 
 
-def run_train_stage(params: Params, protocol: str, modality: str,
-                    progress: bool = True) -> dict[tuple[int, int], dict]:
-    """Train every (fold, seed) of ``protocol`` for variant ``modality`` as one stack.
+def state_columns(variants: Sequence[str], widths: Mapping[str, int]
+                  ) -> dict[str, tuple[int, ...]]:
+    """Where each variant's state features sit in the state input of one stack of
+    ``variants``: the groups any of them reads, in :data:`GROUPS` order (P first), each
+    ``widths[group]`` columns wide."""
+    used = [g for g in GROUPS["RHD"] if any(g in GROUPS[v] for v in variants)]
+    offsets = dict(zip(used, np.cumsum([0] + [widths[g] for g in used]).tolist(),
+                       strict=False))
+    return {v: tuple(c for g in GROUPS[v] for c in range(offsets[g], offsets[g] + widths[g]))
+            for v in variants}
 
-    Returns the test metrics, best and stop epoch of each model, keyed ``(fold, seed)``.
+
+def regularization(tp, modality: str, widths: Mapping[str, int]) -> Regularization:
+    """A variant's :class:`Regularization` from the ``train`` params: the per-group input
+    dropout and noise spread over the group's state columns."""
+    def per_column(values) -> tuple[float, ...]:
+        return tuple(float(getattr(values, g)) for g in GROUPS[modality]
+                     for _ in range(widths[g]))
+
+    return Regularization(weight_decay=tp.weight_decay, dropout=tp.dropout,
+                          state_dropout=per_column(tp.input_dropout),
+                          state_noise=per_column(tp.input_noise))
+
+
+def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | None = None,
+                    progress: bool = True) -> dict[tuple[str, int, int], dict]:
+    """Train every (variant, fold, seed) of ``protocol`` as one stack.
+
+    ``modalities``: the variants to train (default: all of ``train.modalities``). Returns
+    the test metrics, best and stop epoch of each model, keyed ``(modality, fold, seed)``.
     """
     from hapticguide.pipeline import tracking
     tp = params.train
-    if modality not in tp.modalities:
-        raise ValueError(f"modality {modality!r} is not in train.modalities "
-                         f"{tp.modalities}")
+    variants = list(tp.modalities if modalities is None else modalities)
+    for modality in variants:
+        if modality not in tp.modalities:
+            raise ValueError(f"modality {modality!r} is not in train.modalities "
+                             f"{tp.modalities}")
     torch.set_num_threads(tp.threads)
     dev = device_for(tp.device)
     deterministic_kernels(dev)
@@ -317,14 +359,20 @@ def run_train_stage(params: Params, protocol: str, modality: str,
     if not fold_list:
         raise ValueError(f"protocol {protocol!r} has no folds in {params.folds.out}")
     wa = window_arrays(load_windows(params.windows.out_dir))
-    for group, have, what in (("H", wa.has_haptic, "haptic"), ("D", wa.has_depth, "depth")):
-        if group in GROUPS[modality] and not have.any():
-            raise ValueError(f"variant {DISPLAY[modality]} needs {what} data, but no window "
-                             "has it (sessions without that modality serve R only)")
-    stage = f"train@{protocol}-{modality}"
-    setups = [prepare_fold(params, protocol, modality, f, wa) for f in fold_list]
-    models = [(setup, seed) for setup in setups for seed in tp.seed_list]
-    jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val) for setup, seed in models]
+    for modality in variants:
+        for group, have, what in (("H", wa.has_haptic, "haptic"), ("D", wa.has_depth, "depth")):
+            if group in GROUPS[modality] and not have.any():
+                raise ValueError(f"variant {DISPLAY[modality]} needs {what} data, but no "
+                                 "window has it (sessions without that modality serve R only)")
+    stage = f"train@{protocol}"
+    setups = {v: [prepare_fold(params, protocol, v, f, wa) for f in fold_list]
+              for v in variants}
+    widths = {g: len(setups[v][0].norm.features[g]) for v in variants for g in GROUPS[v]}
+    columns = state_columns(variants, widths)
+    models = [(v, setup, seed) for v in variants for setup in setups[v]
+              for seed in tp.seed_list]
+    jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val,
+                regularization(tp, v, widths), columns[v]) for v, setup, seed in models]
     bar = tqdm(total=tp.max_epochs, desc=stage, unit="epoch", disable=not progress)
 
     def on_epoch(epoch: int, live: int) -> None:
@@ -335,13 +383,52 @@ def run_train_stage(params: Params, protocol: str, modality: str,
                           notify=bar.write)
     bar.close()
     ident = tracking.identity(stage, params)
-    parent = tracking.parent_run("gru", protocol, DISPLAY[modality], ident)
-    keep = {p for setup, seed in models for p in (
-        prediction_path(tp.predictions_dir, protocol, modality, setup.fold, seed),
-        checkpoint_path(params, protocol, modality, setup.fold, seed))}
-    _remove_stale(params, protocol, modality, keep)
-    results = {(setup.fold, seed): finish_model(params, protocol, modality, setup, seed, t,
-                                                parent, ident, dev)
-               for (setup, seed), t in zip(models, trained, strict=True)}
-    tracking.update_parent(parent, folds=[s.fold for s in setups])
+    parents = {v: tracking.parent_run("gru", protocol, DISPLAY[v], ident) for v in variants}
+    for v in variants:
+        _remove_stale(params, protocol, v, {p for setup in setups[v] for seed in tp.seed_list
+                                            for p in _outputs(params, protocol, v, setup.fold,
+                                                              seed)})
+    results = {}
+    for (v, setup, seed), t in tqdm(list(zip(models, trained, strict=True)),
+                                    desc=f"{stage} logging", unit="model",
+                                    disable=not progress):
+        results[(v, setup.fold, seed)] = finish_model(params, protocol, v, setup, seed, t,
+                                                      parents[v], ident, dev)
+    for v in variants:
+        tracking.update_parent(parents[v], folds=[s.fold for s in setups[v]])
+    atomic_write_json(training_summary(protocol, tp, results),
+                      Path(tp.report_dir) / f"{protocol}.json")
+    plot_training_curves(f"{protocol}: every model's training and validation loss (bold: mean "
+                         "over the models still training)",
+                         {DISPLAY[v]: [(t.train_loss, t.val_loss) for (m, _, _), t in
+                                       zip(models, trained, strict=True) if m == v]
+                          for v in variants}, Path(tp.report_dir) / f"{protocol}.png")
     return results
+
+
+def training_summary(protocol: str, tp, results: Mapping[tuple[str, int, int], dict]) -> dict:
+    """The stage's DVC metric (``<train.report_dir>/<protocol>.json``): per variant, the
+    validation loss of the kept epochs (a fold's seed mean, then mean and std over folds,
+    and the mean seed SD within a fold) and the epochs. Validation windows only: what
+    ``dvc exp show`` compares when a sweep chooses settings; the test metrics stay in the
+    prediction files and the report."""
+    out: dict = {"protocol": protocol, "regularization": {
+        "weight_decay": tp.weight_decay, "dropout": tp.dropout,
+        "input_dropout": tp.input_dropout.model_dump(),
+        "input_noise": tp.input_noise.model_dump()}, "variants": {}}
+    for v in dict.fromkeys(m for m, _, _ in results):
+        runs = {key: r for key, r in results.items() if key[0] == v}
+        folds = sorted({k for _, k, _ in runs})
+        per_fold = [[r["best_val_loss"] for (_, k, _), r in runs.items() if k == fold]
+                    for fold in folds]
+        means = [float(np.mean(x)) for x in per_fold]
+        out["variants"][DISPLAY[v]] = {
+            "best_val_loss_mean": float(np.mean(means)),
+            "best_val_loss_std": float(np.std(means)),
+            "best_val_loss_seed_sd": float(np.mean([np.std(x, ddof=1) if len(x) > 1 else 0.0
+                                                    for x in per_fold])),
+            "best_epoch_min": min(r["best_epoch"] for r in runs.values()),
+            "best_epoch_max": max(r["best_epoch"] for r in runs.values()),
+            "stop_epoch_max": max(r["stop_epoch"] for r in runs.values()),
+            "models": len(runs)}
+    return out
