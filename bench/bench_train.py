@@ -9,7 +9,8 @@ Figures (written to the results file), all measured in the same run:
 * training throughput of the **stacked engine** the train stage uses
   (:mod:`hapticguide.models.stacked_training`: ``M`` models as one network, batch
   ``train.batch_size`` each, ``train.threads`` threads) in model-windows/s, for the stack
-  sizes of the default profile (folds x seeds of each protocol), next to the **eager
+  sizes of the default profile (variants x folds x seeds of each protocol: the stage's
+  one stack per protocol) and smaller ones (a variant's folds x seeds), next to the **eager
   reference** (one ``ResidualGRU``, ``nn.GRUCell`` stepped in Python, ``torch.optim.Adam``,
   ``clip_grad_norm_``, batch 128, the same threads);
 * achieved GFLOP/s of both (analytic FLOPs of the GRU) next to a 1024^3 sgemm on the same
@@ -18,8 +19,8 @@ Figures (written to the results file), all measured in the same run:
   median and p99, eager, TorchScript, and the compiled kernel the Predictor serves with;
 * per-stage start-up cost (import torch + mlflow, open the store);
 * projected GRU training time of the paper-scale profile (44 k training windows per fold,
-  11 folds x 4 variants, the 500-epoch cap, batch 128 as the README's command sets it) with
-  the stacked engine.
+  11 folds x 4 variants, one seed, the 500-epoch cap, batch 128 as the README's command
+  sets it: one stack of 4 x 5 and one of 4 x 6 models) with the stacked engine.
 Targets: stacked >= 3x the reference's model-windows/s and >= 40 % of the sgemm GFLOP/s;
 paper projection <= 12 h; median inference <= 200 us.
 """
@@ -180,15 +181,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     ref_one_thread = reference(1)
     ref_stage_batch = reference(tp.threads, tp.batch_size)
     ref = reference(tp.threads)
-    seeds = len(tp.seed_list)
-    sizes = sorted({params.folds.seen_folds * seeds, len(params.sim.participants) * seeds,
-                    params.folds.seen_folds, len(params.sim.participants),
-                    len(params.sim.participants) * 3})
+    seeds, variants = len(tp.seed_list), len(tp.modalities)
+    folds = (params.folds.seen_folds, len(params.sim.participants))  # seen, unseen
+    stage_sizes = [variants * f * seeds for f in folds]
+    paper_sizes = [variants * f for f in folds]  # one seed
+    sizes = sorted({*stage_sizes, *paper_sizes, *(f * seeds for f in folds)})
     stacked = {(m, b): stacked_windows_per_s(m, b, max(min_steps, args.batches * 32 // (m * b)))
                for b in sorted({tp.batch_size, ref_batch, PAPER_BATCH}) for m in sizes}
     mm = matmul_gflops()
     fpw = flops_per_window()
-    stage_m = params.folds.seen_folds * seeds
     training = {
         "reference_eager_batch128": {"windows_per_s": round(ref, 1),
                                      "gflops": round(ref * fpw / 1e9, 2),
@@ -208,22 +209,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     latency = inference_latency(eager, reps, warmup)
     torch.set_num_threads(tp.threads)
     start = startup_s(open_store=not args.smoke)
-    # paper scale: per variant one stack of 5 (seen) and one of 6 (unseen) folds x seeds
+    # paper scale: one stack per protocol of every variant and fold, one seed
     paper_windows = 44_000
-    per_variant_s = sum(m * paper_windows * 500 / stacked[(m, PAPER_BATCH)]
-                        for m in (params.folds.seen_folds, len(params.sim.participants)))
+    paper_s = sum(m * paper_windows * 500 / stacked[(m, PAPER_BATCH)] for m in paper_sizes)
     figures = {
         "threads": tp.threads, "batch_size": tp.batch_size, "reference_batch_size": ref_batch,
-        "training": training, "stage_stack_size_seen": stage_m,
+        "training": training, "stage_stack_sizes_seen_unseen": stage_sizes,
         "targets": {"speedup": 3.0, "share_of_sgemm": 0.4, "paper_projection_h": 12},
         "sgemm_1024_gflops_same_threads": round(mm, 1), "flops_per_window_train": fpw,
         "inference_batch1_one_thread": latency, "target_median_us": 200,
         "stage_startup_s": round(start, 2),
         "paper_profile_projection": {
-            "stacks": "per variant: seen (5 folds) and unseen (6 folds), one seed, "
-                      f"batch {PAPER_BATCH} (the README's paper-scale command)",
-            "train_windows_per_fold": paper_windows, "epochs_cap": 500, "variants": 4,
-            "gru_training_hours": round(4 * per_variant_s / 3600, 1),
+            "stacks": f"one per protocol of {paper_sizes} models (variants x folds, one "
+                      f"seed), batch {PAPER_BATCH} (the README's paper-scale command)",
+            "train_windows_per_fold": paper_windows, "epochs_cap": 500,
+            "variants": variants, "gru_training_hours": round(paper_s / 3600, 1),
             "note": "at the 500-epoch cap; early stopping ends most models sooner"},
     }
     write_results(figures, args.out, args.smoke)

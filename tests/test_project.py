@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import configparser
+import itertools
 import re
 from pathlib import Path
 
@@ -46,19 +47,23 @@ def test_dvc_analytics_and_update_checks_are_off():
 def test_readme_experiment_overrides_are_valid_params():
     """Every ``dvc exp run -S key=value`` command the README shows names existing
     parameters and, all its overrides applied together, gives a valid params file (a
-    renamed key would otherwise fail only for a user)."""
+    renamed key would otherwise fail only for a user). A sweep (``-S 'key=a,b'``, DVC's
+    grid) is checked at every point of its grid."""
     text = (ROOT / "README.md").read_text().replace("\\\n", " ")
     commands = [re.findall(r"-S\s+(\S+)", ln) for ln in text.splitlines()
                 if ln.strip().startswith("dvc exp run")]
     assert ["train.batch_size=128" in c for c in commands].count(True) == 1  # paper scale
+    assert any("," in o for c in commands for o in c)  # the regularization sweep
     for overrides in filter(None, commands):
-        data = yaml.safe_load((ROOT / "params.yaml").read_text())
-        for override in overrides:
-            key, value = override.split("=", 1)
-            *path, last = key.split(".")
-            node = data
-            for part in path:
-                node = node[part]
-            assert last in node, f"README override {override}: no such parameter"
-            node[last] = yaml.safe_load(value)
-        parse_params(data, f"params.yaml with -S {' -S '.join(overrides)}")
+        grid = [(key, values.split(",")) for key, values in
+                (o.strip("'\"").split("=", 1) for o in overrides)]
+        for point in itertools.product(*(values for _, values in grid)):
+            data = yaml.safe_load((ROOT / "params.yaml").read_text())
+            for (key, _), value in zip(grid, point, strict=True):
+                *path, last = key.split(".")
+                node = data
+                for part in path:
+                    node = node[part]
+                assert last in node, f"README override {key}: no such parameter"
+                node[last] = yaml.safe_load(value)
+            parse_params(data, f"params.yaml with -S {' -S '.join(overrides)} at {point}")

@@ -549,3 +549,26 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
     assert {"report/metrics.json", "report/table1.md", "report/ablation.md"} <= names
     plots = {a.path for a in client.list_artifacts(s["run_id"], "report/plots")}
     assert "report/plots/horizon_seen.png" in plots
+
+
+def test_informed_modalities_are_checked_against_twice_the_seed_sd() -> None:
+    """Only where the probe finds a modality informative; 'no' when the GRU with it is
+    worse by more than twice the seed SD, 'yes' within it, undecided with one seed."""
+    def row(d: float, verdict: str, sd: float | None) -> dict:
+        return {"window_dMDE_m": d, "verdict": verdict, "seed_sd_dMDE_m": sd}
+
+    rows = {"RH_vs_R": row(-0.002, "better", 0.0003),
+            "ridge_RH_vs_ridge_R": row(-0.002, "better", 0.0),
+            "RD_vs_R": row(0.0009, "worse", 0.0003),  # 0.9 mm > 2 x 0.3 mm
+            "ridge_RD_vs_ridge_R": row(-0.0017, "better", 0.0),
+            "RHD_vs_RH": row(0.0005, "worse", 0.0003),  # 0.5 mm <= 0.6 mm
+            "ridge_RHD_vs_ridge_RH": row(-0.0012, "better", 0.0)}
+    text = "\n".join(rp.informed_modalities_markdown(rows))
+    assert "| H | -2.0 | -2.0 (better) | 0.6 | yes |" in text
+    assert "| D | -1.7 | +0.9 (worse) | 0.6 | **no** |" in text
+    assert "| D given H | -1.2 | +0.5 (worse) | 0.6 | yes |" in text
+    rows["ridge_RD_vs_ridge_R"] = row(-0.0001, "no clear difference", 0.0)
+    assert "| D |" not in "\n".join(rp.informed_modalities_markdown(rows))  # no information
+    rows["RH_vs_R"] = row(0.001, "undecided (1 seed)", None)
+    assert "| H | -2.0 | +1.0 (undecided (1 seed)) | — | not measured (1 seed) |" in \
+        "\n".join(rp.informed_modalities_markdown(rows))

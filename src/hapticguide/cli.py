@@ -180,6 +180,21 @@ def _learning_curve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sweep_table(args: argparse.Namespace) -> int:
+    from hapticguide.io import atomic_write_text
+    from hapticguide.pipeline.sweep import dvc_exp_show, runs_of, sweep_markdown
+
+    runs = runs_of(dvc_exp_show(args.rev), load_params(args.params).train.report_dir)
+    if not runs:
+        raise ValueError("no finished revision has the training metrics; run dvc repro and "
+                         "the sweep first")
+    text = sweep_markdown(runs, args.baseline or runs[0].name)
+    if args.out:
+        atomic_write_text(args.out, text)
+    print(text, end="")
+    return 0
+
+
 def _ui(args: argparse.Namespace) -> int:
     import subprocess
 
@@ -283,6 +298,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="table, figure and summary (default: reports/learning_curve)")
     lc.add_argument("--keep-raw", action="store_true", help="keep the simulated MCAP files")
     lc.set_defaults(func=_learning_curve)
+    sw = sub.add_parser("sweep-table", help="validation loss of finished DVC experiments "
+                                            "against a baseline (dvc exp show)")
+    sw.add_argument("--rev", help="the baseline commit whose experiments to list "
+                                  "(default: HEAD)")
+    sw.add_argument("--baseline", help="the revision or experiment name the others are "
+                                       "compared with (default: the baseline commit)")
+    sw.add_argument("--out", help="also write the table to this Markdown file")
+    sw.set_defaults(func=_sweep_table)
     ui = sub.add_parser("ui", help="the MLflow UI on this project's runs (prints the link "
                                    "that opens on the runs table)")
     ui.add_argument("--host", default="127.0.0.1", help="bind address (default: localhost)")

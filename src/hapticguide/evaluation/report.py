@@ -28,9 +28,9 @@ Outputs (``out_dir``, default ``reports/``):
     R+H, R+D, R+H+D, then our extra baselines; ``mean ± std`` over folds, best per column in
     bold, "—" for a method that has no prediction files), followed by the paper's own numbers.
 ``ablation.md``
-    Each variant vs R (and R vs the paper's baseline): per-fold paired differences, a
-    session-clustered sign-flip permutation test and bootstrap 95 % CI on per-window mean
-    displacement error, and a window-level Wilcoxon signed-rank test.
+    Each variant vs R, R+H+D vs R+H (and R vs the paper's baseline): per-fold paired
+    differences, a session-clustered sign-flip permutation test and bootstrap 95 % CI on
+    per-window mean displacement error, and a window-level Wilcoxon signed-rank test.
 ``ratios.md``
     The quantities that transfer across data sets (R / baseline, R+H / R, FDE / MDE,
     unseen / seen, ...) beside the paper's (:mod:`hapticguide.evaluation.paper_ratios`); also under
@@ -122,12 +122,14 @@ COLORS = {"delayed_robot": "tab:red", "R": "tab:blue", "RH": "tab:orange", "RD":
 COLORS.update({f"ridge_{v}": COLORS[v] for v in VARIANTS})
 #: The paper's Fig. 5 shows its baseline, R and R+H+D.
 TRAJECTORY_METHODS = ("delayed_robot", "R", "RHD")
-#: (B, A) pairs of the ablation: each variant against R, R against the paper's baseline,
-#: and each GRU variant against the ridge of the same inputs.
-COMPARISONS = (("RH", "R"), ("RD", "R"), ("RHD", "R"), ("R", "delayed_robot"),
+#: (B, A) pairs of the ablation: each variant against R, depth on top of haptics (R+H+D
+#: against R+H: does D help when H is there?), R against the paper's baseline, and each
+#: GRU variant against the ridge of the same inputs.
+COMPARISONS = (("RH", "R"), ("RD", "R"), ("RHD", "R"), ("RHD", "RH"), ("R", "delayed_robot"),
                *((v, f"ridge_{v}") for v in VARIANTS),
                # linear probes of the data: does a modality help a linear model?
-               *((f"ridge_{v}", "ridge_R") for v in VARIANTS[1:]))
+               *((f"ridge_{v}", "ridge_R") for v in VARIANTS[1:]),
+               ("ridge_RHD", "ridge_RH"))
 TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by session"),
           "unseen": ("table2.md", "Table II",
                      "unseen participants: leave one participant out")}
@@ -642,7 +644,42 @@ def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
                 parts.append(f"|  | ({r['unmatched']} windows evaluated by only one of the "
                              "two were left out) | | | | | | | | |")
         parts.append("")
+        parts += informed_modalities_markdown(rows)
     return "\n".join(parts)
+
+
+#: (modality, GRU with, GRU without): the additions a linear probe can vouch for
+PROBED = (("H", "RH", "R"), ("D", "RD", "R"), ("D given H", "RHD", "RH"))
+
+
+def informed_modalities_markdown(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Where the linear probe finds that a modality carries information (its ridge with
+    the modality beats the ridge without), whether the GRU with it is at most twice the
+    seed SD worse than the GRU without: a model that cannot use an informative input
+    should at least not be hurt by it."""
+    out = []
+    for name, with_, without in PROBED:
+        gru, probe = (rows.get(f"{b}_vs_{a}") for b, a in (
+            (with_, without), (f"ridge_{with_}", f"ridge_{without}")))
+        if gru is None or probe is None or probe["verdict"] != "better":
+            continue
+        sd = gru["seed_sd_dMDE_m"]
+        holds = ("not measured (1 seed)" if sd is None else
+                 "yes" if gru["window_dMDE_m"] <= 2 * sd else "**no**")
+        out.append(f"| {name} | {probe['window_dMDE_m'] * 1000:+.1f} | "
+                   f"{gru['window_dMDE_m'] * 1000:+.1f} ({gru['verdict']}) | "
+                   f"{DASH if sd is None else f'{2 * sd * 1000:.1f}'} | {holds} |")
+    if not out:
+        return []
+    return ["Modalities the linear probe finds informative (ridge with − ridge without is "
+            "better): is the GRU with the modality at most twice the seed SD worse than "
+            "the GRU without? ΔMDE per window in mm. Where it is not, the GRU fails to use "
+            "an input that carries information: see the training curves "
+            "(`reports/training/<protocol>.png`) and the per-participant errors "
+            "(`unseen_participants.md`).", "",
+            "| modality | probe: ridge with − without | GRU with − without (verdict) | "
+            "2 × seed SD | not worse by more |", "| --- | --- | --- | --- | --- |",
+            *out, ""]
 
 
 # --------------------------------------------------------------------------------------
