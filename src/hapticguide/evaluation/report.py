@@ -671,14 +671,14 @@ def informed_modalities_markdown(rows: Mapping[str, Mapping[str, Any]]) -> list[
                    f"{DASH if sd is None else f'{2 * sd * 1000:.1f}'} | {holds} |")
     if not out:
         return []
-    return ["Modalities the linear probe finds informative (ridge with − ridge without is "
+    return ["Modalities the linear probe finds informative (ridge with - ridge without is "
             "better): is the GRU with the modality at most twice the seed SD worse than "
             "the GRU without? ΔMDE per window in mm. Where it is not, the GRU fails to use "
             "an input that carries information: see the training curves "
             "(`reports/training/<protocol>.png`) and the per-participant errors "
             "(`unseen_participants.md`).", "",
-            "| modality | probe: ridge with − without | GRU with − without (verdict) | "
-            "2 × seed SD | not worse by more |", "| --- | --- | --- | --- | --- |",
+            "| modality | probe: ridge with - without | GRU with - without (verdict) | "
+            "2 x seed SD | not worse by more |", "| --- | --- | --- | --- | --- |",
             *out, ""]
 
 
