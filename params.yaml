@@ -123,7 +123,9 @@ folds:
   norm_dir: data/norm
 
 vae:                              # depth VAE, one per fold, training-session frames only
-  epochs: 10                      # paper: 100
+  epochs: 5                       # paper: 100. Ours 5, not 10: the D variants' val loss
+                                  #   was no worse (-0.29 % mean, vae5 in
+                                  #   reports/experiments/regularization), about 40 s less
   batch_size: 64
   lr: 0.001                       # paper: Adam 1e-3
   latent_dim: 5                   # paper: latent size 5
@@ -137,7 +139,10 @@ vae:                              # depth VAE, one per fold, training-session fr
 train:                            # the paper's residual two-layer GRU
   modalities: [R, RH, RD, RHD]    # variants: R, R+H, R+D, R+H+D
   max_epochs: 500                 # paper: 500 (ours: the checkpoint is the best validation epoch)
-  patience: 8                     # ours: stop after this many epochs without a better val loss
+  patience: 5                     # ours: stop after this many epochs without a better val loss.
+                                  #   5, not 8: 17 % fewer model-epochs for a +0.29 % mean val
+                                  #   loss, read exactly off the noiseD sweep's histories
+                                  #   (reports/experiments/regularization)
   batch_size: 32                  # not in the paper. Whole train stages, seen R and unseen
                                   #   R+H (bench/results/batch.json): 128 is slower and worse
                                   #   on val loss. 64 at lr 5e-3 on all 8 variants
@@ -148,10 +153,14 @@ train:                            # the paper's residual two-layer GRU
   lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)
   hidden: 64                      # paper: 64 for both GRU cells
   grad_clip: 5.0                  # paper: gradient-norm clip 5, per model
-  weight_decay: 0.0               # ours: decoupled weight decay (AdamW); 0: the paper's Adam
-  dropout: 0.0                    # ours: dropout between the two GRU cells (training only)
-  input_dropout: {P: 0.0, H: 0.0, D: 0.0}  # ours: dropout of each observed state group
-  input_noise: {P: 0.0, H: 0.0, D: 0.0}    # ours: Gaussian noise std (normalized units)
+  # ours, chosen on validation windows by the sweep of reports/experiments/regularization
+  # (all zero is the paper's training): noise on the depth latent lowered the D variants'
+  # val loss by 1.8-4.1 % (mean over all 8 variants -1.39 %; dropout of D -1.15 %, weight
+  # decay 0.05 -0.56 %, 0.01 -0.18 %) and left R and R+H as they were
+  weight_decay: 0.0               # decoupled weight decay (AdamW); 0: the paper's Adam
+  dropout: 0.0                    # dropout between the two GRU cells (training only)
+  input_dropout: {P: 0.0, H: 0.0, D: 0.0}  # dropout of each observed state group
+  input_noise: {P: 0.0, H: 0.0, D: 0.3}    # Gaussian noise std (normalized units)
   seeds: 3                        # a count (seeds 1..N) or a list; one model per fold and seed.
                                   #   Ours: 3, so every verdict has a seed SD and is decided;
                                   #   -S train.seeds=1 is the fast check (verdicts between

@@ -208,6 +208,19 @@ def test_a_job_whose_columns_do_not_fit_is_refused() -> None:
                  settings(), CPU)
 
 
+def test_a_shorter_patience_is_read_exactly_off_a_longer_ones_history() -> None:
+    """with_patience(history, p) is what training with patience p gives: the same
+    trajectory (the learning-rate rule reads only validation losses), stopped sooner; in a
+    stack, to the rounding of products whose stack shrinks at other epochs."""
+    long = st.train_stack(jobs(), settings(patience=6, max_epochs=20, lr_patience=1), CPU)
+    short = st.train_stack(jobs(), settings(patience=2, max_epochs=20, lr_patience=1), CPU)
+    assert any(a.stop_epoch > b.stop_epoch for a, b in zip(long, short, strict=True))
+    for a, b in zip(long, short, strict=True):
+        loss, epochs = st.with_patience(a.val_loss, 2)
+        assert epochs == b.stop_epoch + 1 and loss == pytest.approx(b.best_val_loss, rel=1e-5)
+        assert st.with_patience(a.val_loss, 6) == (a.best_val_loss, a.stop_epoch + 1)
+
+
 def test_learning_rate_plateau_rule_follows_torch_reduce_lr_on_plateau() -> None:
     """With a noisy model the plateau rule fires; the stack still equals torch's scheduler."""
     s = settings(lr_patience=0, patience=6, max_epochs=10)

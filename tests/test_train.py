@@ -6,6 +6,7 @@ with a delay), hidden 8, 2 epochs: the whole file runs in a few seconds on CPU.
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -274,6 +275,16 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
         assert len(job.train.target) == int(
             (wa.in_sessions(fold["train"]) & wa.has_haptic).sum())
         assert not np.isnan(job.train.state).any()
+
+    # the stage's DVC metric: validation figures only, and what a shorter patience gives
+    summary = json.loads((Path(params.train.report_dir) / "unseen.json").read_text())
+    assert set(summary["variants"]) == {"R+H"}
+    assert summary["variants"]["R+H"]["models"] == len(fold_list)
+    assert summary["variants"]["R+H"]["best_val_loss_mean"] == pytest.approx(np.mean(
+        [r["best_val_loss"] for r in out.values()]))
+    assert set(summary["shorter_patience"]) == {str(p) for p in range(1, EPOCHS)}
+    assert not any("test" in k for k in json.dumps(summary).split('"'))
+    assert (Path(params.train.report_dir) / "unseen.png").stat().st_size > 10_000
 
     fold = get_fold(folds, "unseen", 0)
     # prediction file: the fold's evaluation windows, metrics as logged

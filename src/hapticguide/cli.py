@@ -184,7 +184,8 @@ def _sweep_table(args: argparse.Namespace) -> int:
     from hapticguide.io import atomic_write_text
     from hapticguide.pipeline.sweep import dvc_exp_show, runs_of, sweep_markdown
 
-    runs = runs_of(dvc_exp_show(args.rev), load_params(args.params).train.report_dir)
+    runs = runs_of(dvc_exp_show(args.rev, args.commits),
+                   load_params(args.params).train.report_dir)
     if not runs:
         raise ValueError("no finished revision has the training metrics; run dvc repro and "
                          "the sweep first")
@@ -302,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
                                             "against a baseline (dvc exp show)")
     sw.add_argument("--rev", help="the baseline commit whose experiments to list "
                                   "(default: HEAD)")
+    sw.add_argument("--commits", type=_at_least_one, default=1,
+                    help="also the experiments of this many commits back (default: 1)")
     sw.add_argument("--baseline", help="the revision or experiment name the others are "
                                        "compared with (default: the baseline commit)")
     sw.add_argument("--out", help="also write the table to this Markdown file")

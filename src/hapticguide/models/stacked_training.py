@@ -469,6 +469,21 @@ class _Stopping:
                        self.val_loss)
 
 
+def with_patience(val_loss: Sequence[float], patience: int) -> tuple[float, int]:
+    """``(best validation loss, epochs trained)`` of a model trained with ``patience``
+    instead, from its validation history under a larger one. Not an estimate: the
+    learning-rate schedule reads only the validation losses, so a shorter patience trains
+    the same trajectory and only stops sooner (exactly for a model alone; in a stack, to
+    the rounding of batched products whose stack shrinks at other epochs)."""
+    best, best_epoch = math.inf, -1
+    for epoch, v in enumerate(val_loss):
+        if v < best:
+            best, best_epoch = v, epoch
+        if epoch - best_epoch >= patience:
+            return best, epoch + 1
+    return best, len(val_loss)
+
+
 def _mse(model: ResidualGRU, d: ModelData, idx: np.ndarray, dev: torch.device,
          reg: Regularization | None = None, gen: torch.Generator | None = None
          ) -> torch.Tensor:

@@ -98,6 +98,8 @@ def sweep_markdown(runs: Sequence[Run], baseline: str) -> str:
              "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in runs:
         rel = relative_changes(r, base)
+        if r is not base and r.params == base.params and not any(rel.values()):
+            continue  # another commit of the same baseline (code changes only)
         cells = [f"{100 * rel[pair]:+.2f}" if pair in rel else "—" for pair in pairs]
         mean = sum(rel.values()) / len(rel) if rel else float("nan")
         lines.append("| " + " | ".join([r.name, *(str(r.params.get(k)) for k in changed),
@@ -105,9 +107,10 @@ def sweep_markdown(runs: Sequence[Run], baseline: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def dvc_exp_show(rev: str | None = None) -> list[dict[str, Any]]:
-    """``dvc exp show --json`` of the repository in the working directory (the
-    experiments of ``rev``, default HEAD)."""
-    cmd = [sys.executable, "-m", "dvc", "exp", "show", "--json", *(["--rev", rev] if rev else [])]
+def dvc_exp_show(rev: str | None = None, commits: int = 1) -> list[dict[str, Any]]:
+    """``dvc exp show --json`` of the repository in the working directory: the
+    experiments of ``commits`` commits back from ``rev`` (default HEAD)."""
+    cmd = [sys.executable, "-m", "dvc", "exp", "show", "--json", "-n", str(commits),
+           *(["--rev", rev] if rev else [])]
     done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(done.stdout)

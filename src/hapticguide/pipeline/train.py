@@ -62,6 +62,7 @@ from hapticguide.models.stacked_training import (
     deterministic_kernels,
     settings_of,
     train_stack,
+    with_patience,
 )
 from hapticguide.pipeline.stage_identity import StageIdentity
 
@@ -396,7 +397,7 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
                                                       parents[v], ident, dev)
     for v in variants:
         tracking.update_parent(parents[v], folds=[s.fold for s in setups[v]])
-    atomic_write_json(training_summary(protocol, tp, results),
+    atomic_write_json(training_summary(protocol, tp, results, [t.val_loss for t in trained]),
                       Path(tp.report_dir) / f"{protocol}.json")
     plot_training_curves(f"{protocol}: every model's training and validation loss (bold: mean "
                          "over the models still training)",
@@ -406,12 +407,16 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     return results
 
 
-def training_summary(protocol: str, tp, results: Mapping[tuple[str, int, int], dict]) -> dict:
+def training_summary(protocol: str, tp, results: Mapping[tuple[str, int, int], dict],
+                     histories: Sequence[Sequence[float]]) -> dict:
     """The stage's DVC metric (``<train.report_dir>/<protocol>.json``): per variant, the
     validation loss of the kept epochs (a fold's seed mean, then mean and std over folds,
-    and the mean seed SD within a fold) and the epochs. Validation windows only: what
-    ``dvc exp show`` compares when a sweep chooses settings; the test metrics stay in the
-    prediction files and the report."""
+    and the mean seed SD within a fold) and the epochs; and for each shorter patience,
+    what it would have given (exactly: :func:`with_patience`, from every model's
+    validation ``histories``): the share of model-epochs saved, the models whose kept
+    epoch changes and the mean relative rise of their validation loss. Validation windows
+    only: what ``dvc exp show`` compares when a sweep chooses settings; the test metrics
+    stay in the prediction files and the report."""
     out: dict = {"protocol": protocol, "regularization": {
         "weight_decay": tp.weight_decay, "dropout": tp.dropout,
         "input_dropout": tp.input_dropout.model_dump(),
@@ -431,4 +436,13 @@ def training_summary(protocol: str, tp, results: Mapping[tuple[str, int, int], d
             "best_epoch_max": max(r["best_epoch"] for r in runs.values()),
             "stop_epoch_max": max(r["stop_epoch"] for r in runs.values()),
             "models": len(runs)}
+    full = [with_patience(h, tp.patience) for h in histories]
+    epochs = sum(n for _, n in full)
+    for p in range(1, tp.patience):
+        short = [with_patience(h, p) for h in histories]
+        out.setdefault("shorter_patience", {})[str(p)] = {
+            "epochs_saved_share": 1 - sum(n for _, n in short) / epochs,
+            "models_changed": sum(b > a for (a, _), (b, _) in zip(full, short, strict=True)),
+            "val_loss_rise_mean": float(np.mean([b / a - 1 for (a, _), (b, _) in
+                                                 zip(full, short, strict=True)]))}
     return out
