@@ -399,10 +399,13 @@ def test_variants_share_one_stack_and_train_as_they_would_alone(
 
 
 def test_regularization_params_reach_each_variants_columns(params: Params) -> None:
+    zeros = {"P": 0.0, "H": 0.0, "D": 0.0}
+    no_drop = params.train.input_dropout.model_copy(update=zeros)
+    no_noise = params.train.input_noise.model_copy(update=zeros)
     tp = params.train.model_copy(update={
         "weight_decay": 0.01, "dropout": 0.2,
-        "input_dropout": params.train.input_dropout.model_copy(update={"D": 0.3}),
-        "input_noise": params.train.input_noise.model_copy(update={"H": 0.05})})
+        "input_dropout": no_drop.model_copy(update={"D": 0.3}),
+        "input_noise": no_noise.model_copy(update={"H": 0.05})})
     widths = {"P": 3, "H": 2, "D": 5}
     assert train.state_columns(["R", "RD"], widths) == {"R": (0, 1, 2),
                                                        "RD": (0, 1, 2, 3, 4, 5, 6, 7)}
@@ -411,7 +414,9 @@ def test_regularization_params_reach_each_variants_columns(params: Params) -> No
     assert (reg.weight_decay, reg.dropout) == (0.01, 0.2)
     assert reg.state_dropout == (0.0,) * 5 + (0.3,) * 5
     assert reg.state_noise == (0.0,) * 3 + (0.05,) * 2 + (0.0,) * 5
-    assert not train.regularization(params.train, "RHD", widths).stochastic
+    none = tp.model_copy(update={"weight_decay": 0.0, "dropout": 0.0,
+                                 "input_dropout": no_drop, "input_noise": no_noise})
+    assert not train.regularization(none, "RHD", widths).stochastic
 
 
 def test_same_seed_same_metrics(params: Params, no_model_logging: None,
