@@ -211,6 +211,10 @@ class Stack:
                                          dtype=torch.float64, device=dev)
         self.regs = [j.reg for j in jobs]
         self.gens = [generator(j.seed) if j.reg.stochastic else None for j in jobs]
+        # index tensors of the stochastic models' state columns, made once, not per step
+        self.column_index = {i: torch.tensor(c, device=dev)
+                             for i, (c, g) in enumerate(zip(self.columns, self.gens,
+                                                            strict=True)) if g is not None}
         self.reset_adam()
         self.slots = list(range(len(jobs)))  # job index of each row of the stack
         self.train = Pool([j.train for j in jobs], dev, self.columns, width)
@@ -304,7 +308,7 @@ class Stack:
             n = counts[i]
             if n == 0:
                 continue
-            cols = torch.tensor(self.columns[j], device=self.dev)
+            cols = self.column_index[j]
             own = state[:, i, cols, :n].permute(2, 0, 1).cpu()  # (n, obs, n_own)
             d = draw(self.regs[j], self.gens[j], own, steps, hid)
             if d.state is not None:
