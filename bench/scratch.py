@@ -30,8 +30,8 @@ from hapticguide.config import Params
 from hapticguide.data.features import GROUPS
 from hapticguide.data.folds import get_fold, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
-from hapticguide.models.checkpoints import save_checkpoint, save_gru
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.checkpoints import save_checkpoint
+from hapticguide.models.gru import ResidualGRU, save_gru
 from hapticguide.models.vae import DepthVAE
 
 TESTS_DIR = Path(__file__).resolve().parents[1] / "tests"

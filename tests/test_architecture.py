@@ -89,8 +89,7 @@ sys.modules.update(dict.fromkeys(BLOCKED))  # None: import fails, find_spec find
 from pathlib import Path
 import numpy as np
 from hapticguide.data.normalize import MinMaxNormalizer
-from hapticguide.models.checkpoints import save_gru
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru import ResidualGRU, save_gru
 from hapticguide.serving.export import check_export, export_checkpoint
 from hapticguide.serving.predictor import Predictor, RobotPlan
 from hapticguide.serving.ticks import Tick

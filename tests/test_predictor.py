@@ -22,9 +22,8 @@ from hapticguide.config import Params
 from hapticguide.data.features import GROUPS
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import load_windows, window_arrays
-from hapticguide.models import checkpoints
 from hapticguide.models.checkpoints import CheckpointError
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru import ResidualGRU, load_gru, save_gru
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.pipeline import tracking, train
 from hapticguide.serving.export import EXTRA_FILE, check_export, export_checkpoint
@@ -53,7 +52,7 @@ def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path
     config = {"modality": modality, "n_robot": 5, "n_state": n_state, "hidden": 8,
               "obs_steps": OBS, "pred_steps": PRED, "tick_hz": 4.0,
               "groups": list(GROUPS[modality])}
-    checkpoints.save_gru(path, model, config, norm, {})
+    save_gru(path, model, config, norm, {})
     return path
 
 
@@ -70,7 +69,7 @@ def session_ticks(params: Params, participant: str = "p01", session: str = "s000
 def reference(params: Params, checkpoint: Path, modality: str) -> tuple[np.ndarray, object]:
     """World predictions of the training code on every window that has the modality."""
     wa = window_arrays(load_windows(params.windows.out_dir))
-    model, _, norm = checkpoints.load_gru(checkpoint)
+    model, _, norm = load_gru(checkpoint)
     wa = wa.select(train.usable(wa, modality, None))
     d = train.fold_inputs(wa, modality, norm, None)
     return train.predict_world(model, d, norm, torch.device("cpu")), wa
@@ -258,7 +257,7 @@ def test_adaptation_windows_are_the_training_windows(dataset: Params, rh_model: 
     assert not breaks and not rejected
     wa = window_arrays(load_windows(dataset.windows.out_dir))
     wa = wa.select(wa.session_id == "p02/s000")
-    _, _, norm = checkpoints.load_gru(rh_model)
+    _, _, norm = load_gru(rh_model)
     d = train.fold_inputs(wa, "RH", norm, None)
     row = {t: i for i, t in enumerate(samples.t_ns[:, 0].tolist())}
     idx = [row[t] for t in wa.t_ns[:, 0].tolist()]  # every shard window is a sample

@@ -21,8 +21,7 @@ from hapticguide import cli
 from hapticguide.config import Params
 from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.data.windows import session_windows
-from hapticguide.models import checkpoints
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru import ResidualGRU, save_gru
 from hapticguide.serving.replay import TOPICS, ReplayError, run_predict, synced_ticks
 
 
@@ -43,7 +42,7 @@ def model(recording, tmp_path_factory: pytest.TempPathFactory) -> Path:
     config = {"modality": "RH", "n_robot": 5, "n_state": 5, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "H"]}
     out = tmp_path_factory.mktemp("model") / "rh.pt"
-    checkpoints.save_gru(out, ResidualGRU(5, 5, 16), config, norm, {})
+    save_gru(out, ResidualGRU(5, 5, 16), config, norm, {})
     return out
 
 
@@ -157,7 +156,7 @@ def test_depth_variant_encodes_each_tick_with_the_vae(recording, tmp_path: Path)
     config = {"modality": "RD", "n_robot": 5, "n_state": 8, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "D"]}
     ckpt = tmp_path / "rd.pt"
-    checkpoints.save_gru(ckpt, ResidualGRU(5, 8, 16), config, norm, {})
+    save_gru(ckpt, ResidualGRU(5, 8, 16), config, norm, {})
     with pytest.raises(ValueError, match="VAE checkpoint"):
         run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest)
     s = run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest, vae=vae_path)

@@ -39,8 +39,7 @@ from hapticguide.data.windows import (
 from hapticguide.evaluation.baselines import evaluation_windows
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.io import latents_path
-from hapticguide.models import checkpoints
-from hapticguide.models.gru import PackedGRU, ResidualGRU
+from hapticguide.models.gru import PackedGRU, ResidualGRU, load_gru
 from hapticguide.pipeline import depth_latents, tracking, train
 from hapticguide.pipeline.stage_identity import dvc_md5
 from hapticguide.serving.predictor import Predictor
@@ -336,7 +335,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     raw = torch.load(path, weights_only=True)
     assert set(raw) == {"state_dict", "config", "normalizer", "info"}
     assert raw["info"]["seed"] == 1 and raw["info"]["best_epoch"] == out[("RH", 0, 1)]["best_epoch"]
-    model, cfg, norm = checkpoints.load_gru(path)
+    model, cfg, norm = load_gru(path)
     assert (cfg["n_robot"], cfg["n_state"], cfg["hidden"]) == (5, 5, HIDDEN)
     assert (cfg["obs_steps"], cfg["pred_steps"], cfg["groups"]) == (OBS, PRED, ["P", "H"])
     assert norm.to_dict() == MinMaxNormalizer.load(
@@ -423,10 +422,10 @@ def test_same_seed_same_metrics(params: Params, no_model_logging: None,
                                 tmp_path: Path) -> None:
     first = train.run_train_stage(params, "seen", ["R"], progress=False)
     ckpt = train.checkpoint_path(params, "seen", "R", 1, 1)
-    weights = checkpoints.load_gru(ckpt)[0].state_dict()
+    weights = load_gru(ckpt)[0].state_dict()
     again = train.run_train_stage(params, "seen", ["R"], progress=False)
     assert again == first
-    rerun = checkpoints.load_gru(ckpt)[0].state_dict()
+    rerun = load_gru(ckpt)[0].state_dict()
     assert all(torch.equal(weights[k], rerun[k]) for k in weights)  # bit-identical
     other = params.model_copy(update={"train": params.train.model_copy(update={
         "seeds": [2], "predictions_dir": str(tmp_path / "other"),
@@ -499,7 +498,7 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     assert d.state.shape[-1] == 3 + 2 + 5
     assert len(d.target) == int((wa.in_sessions(fold["train"]) & usable & wa.has_haptic).sum())
     assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
-    _, cfg, norm = checkpoints.load_gru(train.checkpoint_path(params, "unseen", "RHD", 0, 1))
+    _, cfg, norm = load_gru(train.checkpoint_path(params, "unseen", "RHD", 0, 1))
     assert cfg["groups"] == ["P", "H", "D"] and cfg["n_state"] == 10
     # val/test latents are offset by 100: a D range fitted on them would show it
     assert norm.is_fitted("D") and float(norm.max["D"].max()) < 50

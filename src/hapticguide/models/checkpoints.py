@@ -8,7 +8,10 @@ expected, not end in a stack trace from deep inside ``torch.load``.
 Contents (``data/README.md``, sections ``models/gru`` and ``models/vae``): a GRU
 checkpoint holds ``state_dict``, ``config`` (variant, sizes, feature groups, ticks),
 ``normalizer`` (its fold's min/max) and ``info`` (best epoch, seed, ...); a VAE checkpoint
-``state_dict``, ``config`` and what the ``vae`` stage adds.
+``state_dict``, ``config`` and what the ``vae`` stage adds. Each network's reader and
+writer live beside it (:func:`hapticguide.models.gru.load_gru`,
+:func:`hapticguide.models.vae.load_vae`), so a stage that uses one network does not depend
+on the other's code.
 """
 
 from __future__ import annotations
@@ -19,10 +22,7 @@ from typing import Any
 
 import torch
 
-from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.io import atomic_path
-from hapticguide.models.gru import ResidualGRU
-from hapticguide.models.vae import DepthVAE
 
 
 class CheckpointError(ValueError):
@@ -63,32 +63,3 @@ def save_checkpoint(ckpt: Mapping[str, Any], path: Path | str) -> Path:
     with atomic_path(path) as tmp:
         torch.save(dict(ckpt), tmp)
     return Path(path)
-
-
-def save_gru(path: Path | str, model: ResidualGRU, config: dict, norm: MinMaxNormalizer,
-             info: dict) -> Path:
-    """A GRU checkpoint: weights, model config, its fold's normalizer, training info."""
-    return save_checkpoint({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
-                            "config": config, "normalizer": norm.to_dict(), "info": info}, path)
-
-
-def load_gru(path: Path | str) -> tuple[ResidualGRU, dict, MinMaxNormalizer]:
-    """Model (eval mode), config and normalizer of a GRU checkpoint.
-
-    Raises :class:`CheckpointError` (one line naming the file) for a file that is not one."""
-    ckpt = read_checkpoint(path, "hapticguide GRU", ("config", "state_dict", "normalizer"))
-    cfg = ckpt["config"]
-    try:
-        model = ResidualGRU(cfg["n_robot"], cfg["n_state"], cfg["hidden"])
-    except (KeyError, TypeError) as err:
-        raise CheckpointError(f"{path}: the GRU checkpoint's config lacks {err}") from None
-    load_weights(model, ckpt, path, "GRU")
-    return model.eval(), cfg, MinMaxNormalizer.from_dict(ckpt["normalizer"])
-
-
-def load_vae(path: Path | str) -> tuple[DepthVAE, dict[str, Any]]:
-    """Model (eval mode) and checkpoint dict of a file written by the ``vae`` stage."""
-    ckpt = read_checkpoint(path, "hapticguide depth VAE", ("config", "state_dict"))
-    model = DepthVAE.from_config(ckpt["config"])
-    load_weights(model, ckpt, path, "VAE")
-    return model.eval(), ckpt

@@ -15,8 +15,18 @@ sizes used here (per-call overhead of single-step decoding dominates); see
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from torch import nn
+
+from hapticguide.data.normalize import MinMaxNormalizer
+from hapticguide.models.checkpoints import (
+    CheckpointError,
+    load_weights,
+    read_checkpoint,
+    save_checkpoint,
+)
 
 
 class ResidualGRU(nn.Module):
@@ -69,3 +79,24 @@ class PackedGRU(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n = self.model.n_robot
         return self.model(x[..., :n], x[:, : self.obs, n:], self.pred)
+
+
+def save_gru(path: Path | str, model: ResidualGRU, config: dict, norm: MinMaxNormalizer,
+             info: dict) -> Path:
+    """A GRU checkpoint: weights, model config, its fold's normalizer, training info."""
+    return save_checkpoint({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
+                            "config": config, "normalizer": norm.to_dict(), "info": info}, path)
+
+
+def load_gru(path: Path | str) -> tuple[ResidualGRU, dict, MinMaxNormalizer]:
+    """Model (eval mode), config and normalizer of a GRU checkpoint.
+
+    Raises :class:`CheckpointError` (one line naming the file) for a file that is not one."""
+    ckpt = read_checkpoint(path, "hapticguide GRU", ("config", "state_dict", "normalizer"))
+    cfg = ckpt["config"]
+    try:
+        model = ResidualGRU(cfg["n_robot"], cfg["n_state"], cfg["hidden"])
+    except (KeyError, TypeError) as err:
+        raise CheckpointError(f"{path}: the GRU checkpoint's config lacks {err}") from None
+    load_weights(model, ckpt, path, "GRU")
+    return model.eval(), cfg, MinMaxNormalizer.from_dict(ckpt["normalizer"])

@@ -28,11 +28,14 @@ GRU reads is the mean ``mu`` (:meth:`DepthVAE.encode`).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
+
+from hapticguide.models.checkpoints import load_weights, read_checkpoint
 
 MIN_VALID = 0.02  # smallest value of a valid pixel: valid never collides with invalid (0)
 DEFAULT_CHANNELS = (16, 32, 64)
@@ -200,3 +203,11 @@ def encode_frames(model: DepthVAE, frames: np.ndarray, batch_size: int = 256) ->
     if not out:
         return np.zeros((0, model.latent_dim), dtype=np.float32)
     return torch.cat(out).numpy().astype(np.float32, copy=False)
+
+
+def load_vae(path: Path | str) -> tuple[DepthVAE, dict[str, Any]]:
+    """Model (eval mode) and checkpoint dict of a file written by the ``vae`` stage."""
+    ckpt = read_checkpoint(path, "hapticguide depth VAE", ("config", "state_dict"))
+    model = DepthVAE.from_config(ckpt["config"])
+    load_weights(model, ckpt, path, "VAE")
+    return model.eval(), ckpt

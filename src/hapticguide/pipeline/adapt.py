@@ -54,8 +54,7 @@ from hapticguide.data.windows import WindowArrays
 from hapticguide.evaluation.baselines import evaluation_windows
 from hapticguide.io import latents_path, remove_stale
 from hapticguide.models.adaptation import CPU, finetune_stack, holdout_split, reptile_stack
-from hapticguide.models.checkpoints import load_gru
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru import ResidualGRU, load_gru
 from hapticguide.models.stacked_training import deterministic_kernels
 from hapticguide.pipeline.train import (
     FoldData,

@@ -28,7 +28,7 @@ because start-up dominates a fold's cost):
 
 Checkpoint ``<vae.models_dir>/<protocol>/fold-<fold>.pt`` (``torch.save`` of a plain dict,
 loadable with ``torch.load(path, weights_only=True)``; see
-:func:`hapticguide.models.checkpoints.load_vae`)::
+:func:`hapticguide.models.vae.load_vae`)::
 
     {"format_version": 1, "state_dict": {...},
      "config": {"height": 48, "width": 64, "latent_dim": 5, "channels": [16, 32, 64],
@@ -87,12 +87,13 @@ import torch
 from hapticguide.config import Params
 from hapticguide.data.folds import PROTOCOLS, get_fold, load_folds
 from hapticguide.io import atomic_path, latents_path, list_column, remove_stale
-from hapticguide.models.checkpoints import load_vae, save_checkpoint
+from hapticguide.models.checkpoints import save_checkpoint
 from hapticguide.models.vae import (
     DEFAULT_CHANNELS,
     DepthVAE,
     LatentMeanEncoder,
     encode_frames,
+    load_vae,
     scale_depth,
 )
 from hapticguide.models.vae_training import (

@@ -33,8 +33,7 @@ class GRUCheckpointModel(mlflow.pyfunc.PythonModel):
     _skip_type_hint_validation = True
 
     def load_context(self, context: Any) -> None:
-        from hapticguide.models.checkpoints import load_gru
-        from hapticguide.models.gru import PackedGRU
+        from hapticguide.models.gru import PackedGRU, load_gru
 
         net, config, _ = load_gru(context.artifacts[ARTIFACT])
         self.packed = PackedGRU(net, config["obs_steps"], config["pred_steps"]).eval()

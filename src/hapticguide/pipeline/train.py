@@ -25,7 +25,7 @@ and prediction files.
 Checkpoints (``models/gru/<protocol>-<modality>/fold-<k>-seed-<s>.pt``) hold the state
 dict, the model config and both normalizers as plain types, so
 ``torch.load(weights_only=True)`` opens them and a checkpoint is usable on new data alone
-(:func:`hapticguide.models.checkpoints.load_gru`).
+(:func:`hapticguide.models.gru.load_gru`).
 """
 
 from __future__ import annotations
@@ -53,8 +53,7 @@ from hapticguide.evaluation.metrics import summarize
 from hapticguide.evaluation.training_curves import plot_training_curves
 from hapticguide.geometry import compose
 from hapticguide.io import atomic_write_json, latents_path, list_column, remove_stale
-from hapticguide.models.checkpoints import save_gru
-from hapticguide.models.gru import PackedGRU, ResidualGRU
+from hapticguide.models.gru import PackedGRU, ResidualGRU, save_gru
 from hapticguide.models.regularization import Regularization
 from hapticguide.models.stacked_training import (
     Job,

@@ -33,8 +33,7 @@ from torch import nn
 from hapticguide.data.features import model_state
 from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.io import atomic_path
-from hapticguide.models.checkpoints import load_gru
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru import ResidualGRU, load_gru
 
 EXTRA_FILE = "hapticguide.json"
 

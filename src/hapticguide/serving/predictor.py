@@ -50,10 +50,9 @@ import numpy as np
 from hapticguide.data.features import ModelData, model_state, person_features, robot_features
 from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.geometry import compose
-from hapticguide.models.checkpoints import load_gru, load_vae
-from hapticguide.models.gru import ResidualGRU
+from hapticguide.models.gru import ResidualGRU, load_gru
 from hapticguide.models.gru_kernel import GRUKernel
-from hapticguide.models.vae import encode_frames
+from hapticguide.models.vae import encode_frames, load_vae
 from hapticguide.serving.ticks import Tick
 
 #: a tick more than this many periods after the previous one is a gap
