@@ -9,22 +9,50 @@ stages:
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
       - src/hapticguide/data/__init__.py
-      - src/hapticguide/data/features.py
       - src/hapticguide/data/ros2msgs.py
-      - src/hapticguide/data/windows.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
+      - src/hapticguide/sim/__init__.py
+      - src/hapticguide/sim/depth.py
+      - src/hapticguide/sim/gait.py
+      - src/hapticguide/sim/intent.py
+      - src/hapticguide/sim/participants.py
+      - src/hapticguide/sim/physics.py
+      - src/hapticguide/sim/recorder.py
+      - src/hapticguide/sim/simulate.py
+      - src/hapticguide/sim/truth.py
+    params:
+      - sim
+      - ingest.tick_hz
+      - calibration.spread_points
+      - calibration.spread_replicas
+      - calibration.spread_horizon_s
+      - calibration.truth_file
+    outs:
+      - ${sim.out_dir}
+      - ${calibration.truth_file}
+  calibrate:
+    cmd: python stages/calibrate.py
+    deps:
+      - stages/calibrate.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
       - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
-      - src/hapticguide/sim
+      - src/hapticguide/sim/__init__.py
+      - src/hapticguide/sim/calibration.py
+      - src/hapticguide/sim/truth.py
+      - ${calibration.truth_file}
     params:
-      - sim
-      - ingest.tick_hz
-      - windows
-      - calibration
-    outs:
-      - ${sim.out_dir}
+      - calibration.max_delay_steps
+      - calibration.truth_file
+      - calibration.report_json
+      - windows.obs_steps
+      - windows.pred_steps
     metrics:
       - ${calibration.report_json}:
           cache: false
@@ -150,8 +178,6 @@ stages:
       - src/hapticguide/data/schema.py
       - src/hapticguide/data/windows.py
       - src/hapticguide/evaluation/__init__.py
-      - src/hapticguide/evaluation/baselines.py
-      - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/evaluation/training_curves.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
@@ -205,7 +231,6 @@ stages:
       - src/hapticguide/data/windows.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
-      - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/evaluation/training_curves.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
@@ -253,7 +278,6 @@ stages:
       - src/hapticguide/data/windows.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
-      - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
@@ -286,7 +310,6 @@ stages:
       - src/hapticguide/data/windows.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/adapt_report.py
-      - src/hapticguide/evaluation/baselines.py
       - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/evaluation/plots.py
       - src/hapticguide/evaluation/report.py
@@ -327,6 +350,30 @@ stages:
     metrics:
       - ${adapt.report_dir}/${item.modality}.json:
           cache: false
+  evaluate:
+    cmd: python stages/evaluate.py
+    deps:
+      - stages/evaluate.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/evaluate.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/tracking.py
+      - ${train.predictions_dir}
+    params:
+      - train.predictions_dir
+    metrics:
+      - reports/evaluation.json:
+          cache: false
   report:
     cmd: python stages/report.py
     deps:
@@ -353,9 +400,11 @@ stages:
       - src/hapticguide/pipeline/tracking.py
       - src/hapticguide/sim/__init__.py
       - src/hapticguide/sim/calibration.py
+      - src/hapticguide/sim/truth.py
       - ${train.predictions_dir}
       - ${windows.out_dir}
       - ${calibration.report_json}
+      - reports/evaluation.json
     params:
       - train.predictions_dir
       - windows.out_dir

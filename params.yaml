@@ -201,4 +201,5 @@ calibration:
   spread_points: 2                # intrinsic spread: branch instants per session,
   spread_replicas: 6              #   person-noise replicas per instant,
   spread_horizon_s: 3.0           #   and how far ahead the spread is measured
+  truth_file: data/sim_truth.parquet  # written by simulate: true paths and spreads
   report_json: reports/sim_calibration.json

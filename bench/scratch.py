@@ -93,9 +93,10 @@ def random_vae(params: Params, protocol: str, fold: int) -> Path:
 
 def sim_profile(params: Params, root: Path, **sim: Any) -> Params:
     """``params`` with ``sim`` fields replaced (e.g. ``duration_s``, ``participants``) and
-    the simulator's outputs (sessions, calibration report) under ``root``."""
+    the simulator's outputs (sessions, truth, calibration report) under ``root``."""
     s = params.sim.model_copy(update={"out_dir": str(root / "raw"), **sim})
-    cal = params.calibration.model_copy(update={"report_json": str(root / "calibration.json")})
+    cal = params.calibration.model_copy(update={"report_json": str(root / "calibration.json"),
+                                                "truth_file": str(root / "truth.parquet")})
     return params.model_copy(update={"sim": s, "calibration": cal})
 
 

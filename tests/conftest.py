@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from hapticguide.config import Params, load_params
+from hapticguide.sim.calibration import run_calibration
 from hapticguide.sim.simulate import SessionResult, run_simulation
 
 PARAMS_YAML = Path(__file__).parents[1] / "params.yaml"
@@ -25,6 +26,7 @@ def tiny_profile(params: Params, root: Path) -> Params:
     )
     calibration = params.calibration.model_copy(
         update={
+            "truth_file": str(root / "sim_truth.parquet"),
             "report_json": str(root / "reports" / "sim_calibration.json"),
         }
     )
@@ -56,6 +58,7 @@ def tiny_params(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -
 
 @pytest.fixture(scope="session")
 def tiny_run(tiny_params: Params) -> tuple[Params, list[SessionResult]]:
-    """The tiny profile simulated once: ``(params, results)``."""
+    """The tiny profile simulated (and its truth calibrated) once: ``(params, results)``."""
     results = run_simulation(tiny_params, progress=False)
+    run_calibration(tiny_params)
     return tiny_params, results

@@ -25,7 +25,7 @@ def main(workspace: str, name: str, runs: int) -> None:
 
             for step in range(200):
                 mlflow.log_metric("loss", 1.0 / (step + 1), step=step)
-    tracking.update_parent(parent, keys=("loss",))
+    tracking.update_parent(parent, ["test_loss"])
     Path(workspace, f"{name}.done").write_text("ok\n")
 
 

@@ -14,9 +14,11 @@ from hapticguide.data.predictions import prediction_path, read_predictions
 from hapticguide.data.windows import (
     WindowArrays,
     build_windows,
+    evaluation_windows,
     load_windows,
     session_windows,
     sessions_with_windows,
+    test_windows,
     window_arrays,
     windows_table,
 )
@@ -24,6 +26,7 @@ from hapticguide.evaluation import baselines as bl
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.geometry import compose, wrap_angle
 from hapticguide.pipeline.baselines import run_baselines
+from hapticguide.pipeline.evaluate import run_evaluate
 
 MAX_DELAY = OBS - 1 + HIST  # 11
 
@@ -150,8 +153,8 @@ def _fold_runs(protocol: str):
         f"tags.role = 'fold' and tags.kind = 'baseline' and tags.protocol = '{protocol}'"))
 
 
-def test_stage_fits_on_train_writes_files_and_logs_the_same_metrics(
-        stage_params: Params) -> None:
+def test_stage_fits_on_train_writes_files_and_evaluate_logs_their_metrics(
+        stage_params: Params, tmp_path: Path) -> None:
     import mlflow
 
     root = Path(stage_params.train.predictions_dir)
@@ -170,7 +173,7 @@ def test_stage_fits_on_train_writes_files_and_logs_the_same_metrics(
             fold = get_fold(folds, "unseen", k)
             p = read_predictions(prediction_path(root, "unseen", method, k))
             assert (p.protocol, p.fold, p.method) == ("unseen", k, method)
-            test = bl.test_windows(wa, fold)  # every test window, nothing else
+            test = test_windows(wa, fold)  # every test window, nothing else
             assert len(p.start_t_ns) == len(test) > 0
             assert set(np.char.add(np.char.add(p.participant, "/"), p.session)) == \
                 set(fold["test"])
@@ -178,22 +181,38 @@ def test_stage_fits_on_train_writes_files_and_logs_the_same_metrics(
             np.testing.assert_array_equal(p.t_ns, test.t_ns[:, OBS:])
             row = runs[(runs["tags.modality"] == method) & (runs["tags.fold"] == str(k))]
             assert len(row) == 1
-            for key, v in summarize(p.pred, p.true).items():
-                assert row[f"metrics.test_{key}"].iloc[0] == pytest.approx(v, rel=1e-12)
+            assert row["tags.predictions"].iloc[0] == \
+                prediction_path(root, "unseen", method, k).as_posix()
+            assert "metrics.test_MDE" not in row or row["metrics.test_MDE"].isna().all()
             if method == "delayed_robot":
                 assert row["params.n"].iloc[0] == str(out["folds"][k]["n"])
                 assert row["params.train_sessions"].iloc[0] == str(len(fold["train"]))
+    # the evaluate stage puts each file's metrics on the run that wrote it
+    account = run_evaluate(stage_params, tmp_path / "evaluation.json", progress=False)
+    assert account["files"] == account["runs_updated"] == 2 * len(bl.METHODS)
+    assert account["parents_updated"] == len(bl.METHODS) and not account["without_run"]
+    runs = _fold_runs("unseen")
+    for method in bl.METHODS:
+        for k in (0, 1):
+            p = read_predictions(prediction_path(root, "unseen", method, k))
+            row = runs[(runs["tags.modality"] == method) & (runs["tags.fold"] == str(k))]
+            for key, v in summarize(p.pred, p.true).items():
+                assert row[f"metrics.test_{key}"].iloc[0] == pytest.approx(v, rel=1e-12)
     # delayed robot with the test participant's own delay would be exact; with n from the
     # other participant it is not: the test sessions did not leak into the fit
-    assert out["metrics"]["delayed_robot"][0]["MDE"] > 0.01
+    delayed = [summarize(p.pred, p.true)["MDE"] for p in
+               (read_predictions(prediction_path(root, "unseen", "delayed_robot", k))
+                for k in (0, 1))]
+    assert delayed[0] > 0.01
     parents = mlflow.search_runs(experiment_names=["hapticguide"],
                                  filter_string="tags.role = 'parent'")
     assert len(parents) == len(bl.METHODS)
     mean = parents.set_index("tags.modality")["metrics.test_MDE_mean"]
-    assert mean["delayed_robot"] == pytest.approx(out["mean"]["delayed_robot"]["MDE"])
+    assert mean["delayed_robot"] == pytest.approx(np.mean(delayed))
 
 
-def test_stage_rerun_keeps_one_parent_and_removes_stale_folds(stage_params: Params) -> None:
+def test_stage_rerun_keeps_one_parent_and_removes_stale_folds(stage_params: Params,
+                                                              tmp_path: Path) -> None:
     import mlflow
 
     root = Path(stage_params.train.predictions_dir)
@@ -211,8 +230,9 @@ def test_stage_rerun_keeps_one_parent_and_removes_stale_folds(stage_params: Para
                                  filter_string="tags.role = 'parent'")
     assert sorted(parents["tags.modality"]) == ["const_relative", "delayed_robot"]
     assert len(_fold_runs("seen")) == 2 * 2 * 2  # 2 runs x 2 methods x 2 folds
-    assert set(out["parents"]["delayed_robot"]) >= {"test_MDE_mean", "test_MDE_std", "folds"}
-    assert out["parents"]["delayed_robot"]["folds"] == 2
+    run_evaluate(stage_params, tmp_path / "evaluation.json", progress=False)
+    parent = mlflow.get_run(out["parents"]["delayed_robot"]).data.metrics
+    assert {"test_MDE_mean", "test_MDE_std"} <= set(parent) and parent["folds"] == 2
 
 
 def test_stage_rejects_a_delay_range_the_windows_cannot_hold(stage_params: Params) -> None:
@@ -227,7 +247,7 @@ def test_stage_rejects_a_delay_range_the_windows_cannot_hold(stage_params: Param
 def test_evaluation_windows_is_the_test_sessions_mask() -> None:
     wa = arrays(*retracing(40, 2, 0), name="s000")
     fold = {"test": ["p/s000"], "train": []}
-    mask = bl.evaluation_windows(wa, fold)
+    mask = evaluation_windows(wa, fold)
     assert mask.dtype == bool and mask.all()
-    assert len(bl.test_windows(wa, fold)) == len(wa)
-    assert not bl.evaluation_windows(wa, {"test": ["p/other"]}).any()
+    assert len(test_windows(wa, fold)) == len(wa)
+    assert not evaluation_windows(wa, {"test": ["p/other"]}).any()

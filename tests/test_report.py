@@ -23,6 +23,7 @@ from hapticguide.data.predictions import (
 from hapticguide.data.windows import build_windows, load_windows, window_arrays
 from hapticguide.evaluation import report as rp
 from hapticguide.evaluation.metrics import (
+    METRIC_NAMES,
     angle_errors_deg,
     bootstrap_mean_ci,
     displacement_errors,
@@ -92,7 +93,7 @@ def test_horizon_and_window_errors_agree_with_summarize() -> None:
     assert h["DE_m"].shape == h["AE_deg"].shape == (PRED,)
     assert h["DE_m"].mean() == pytest.approx(s["MDE"]) and h["DE_m"][-1] == pytest.approx(s["FDE"])
     assert h["AE_deg"].mean() == pytest.approx(s["MAE"])
-    for k in rp.METRICS:
+    for k in METRIC_NAMES:
         assert w[k].shape == (7,) and w[k].mean() == pytest.approx(s[k])
 
 
@@ -236,7 +237,7 @@ def test_report_recomputes_summarize_from_the_files(world: dict) -> None:
         per_fold = [summarize(world["written"][(method, k)].pred,
                               world["written"][(method, k)].true) for k in (0, 1)]
         entry = metrics["seen"][method]
-        for m in rp.METRICS:
+        for m in METRIC_NAMES:
             vals = [f[m] for f in per_fold]
             assert entry[m]["mean"] == pytest.approx(np.mean(vals), rel=1e-12)
             assert entry[m]["std"] == pytest.approx(np.std(vals), rel=1e-9)
@@ -257,7 +258,7 @@ def test_metrics_json_layout(world: dict) -> None:
     for entry in metrics["seen"].values():
         assert set(entry) == {"MDE", "FDE", "MAE", "FAE", "folds", "seeds", "windows"}
         assert entry["seeds"] == 1
-        assert all(set(entry[m]) == {"mean", "std", "seed_sd"} for m in rp.METRICS)
+        assert all(set(entry[m]) == {"mean", "std", "seed_sd"} for m in METRIC_NAMES)
         assert entry["MDE"]["seed_sd"] == 0.0  # these files carry no seed: deterministic
     abl = metrics["ablation"]["seen"]
     assert set(abl) == {"RHD_vs_R", "R_vs_delayed_robot"}  # RH/RD were not run
@@ -296,7 +297,7 @@ def test_tables_bold_best_and_dash_for_missing(world: dict) -> None:
 
 def test_format_table_ties_and_partial_folds() -> None:
     def entry(mde: float, folds: int = 3) -> dict:
-        return {**{m: {"mean": mde, "std": 0.001, "seed_sd": 0.0005} for m in rp.METRICS},
+        return {**{m: {"mean": mde, "std": 0.001, "seed_sd": 0.0005} for m in METRIC_NAMES},
                 "folds": folds, "windows": 10, "seeds": 3}
 
     text = rp.format_table({"R": entry(0.04), "RH": entry(0.04), "RD": entry(0.05, 2)})
@@ -528,7 +529,7 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
     stale = tracking.parent_run("baseline", "seen", "delayed_robot",
                                 tracking.identity("baselines@seen", params))
     for run_id, method, shift in ((good, "R", 0.0), (stale, "delayed_robot", 0.01)):
-        for m in rp.METRICS:
+        for m in METRIC_NAMES:
             client.log_metric(run_id, f"test_{m}_mean", ours[method][m]["mean"] + shift)
 
     s = report_stage.run_report(world["params"], tmp_path / "rep", trajectories=False)

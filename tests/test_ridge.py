@@ -9,8 +9,7 @@ from synthetic_sessions import OBS, PRED, STEPS, build_dataset
 from hapticguide.config import Params
 from hapticguide.data.folds import load_folds
 from hapticguide.data.predictions import prediction_path, read_predictions
-from hapticguide.data.windows import load_windows, window_arrays
-from hapticguide.evaluation.baselines import evaluation_windows
+from hapticguide.data.windows import evaluation_windows, load_windows, window_arrays
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.pipeline import ridge
 from hapticguide.pipeline.train import FoldData
@@ -70,5 +69,7 @@ def test_stage_writes_every_variant_on_the_gru_evaluation_windows(
             test = wa.select(evaluation_windows(wa, fold))
             np.testing.assert_array_equal(p.start_t_ns, test.start_t_ns)
             np.testing.assert_array_equal(p.true, test.human_world[:, OBS:])
-            assert summarize(p.pred, p.true)["MDE"] == out[modality][k]["MDE"]
+            assert out[modality][k]["predictions"] == str(
+                prediction_path(tp.predictions_dir, "unseen", f"ridge_{modality}", k))
+            assert 0 < summarize(p.pred, p.true)["MDE"] < 1.0  # metres: a real prediction
             assert out[modality][k]["penalty"] in params.ridge.penalties

@@ -24,6 +24,7 @@ from hapticguide.sim.participants import draw_participant, seed_sequence, sessio
 from hapticguide.sim.physics import MIN_SEPARATION_M, Truth, physics_steps, simulate_truth
 from hapticguide.sim.recorder import TOPICS, session_start_ns
 from hapticguide.sim.simulate import SessionResult, session_name, simulate_session
+from hapticguide.sim.truth import read_truth
 
 POSE_TOPICS = (TOPICS["robot_pose"][0], TOPICS["human_pose"][0])
 HAPTIC, FORCE = TOPICS["haptic"][0], TOPICS["force"][0]
@@ -633,7 +634,8 @@ def test_cli_rejects_missing_file(tmp_path: Path, capsys) -> None:
 def test_cli_simulates(tiny_params: Params, tmp_path: Path, capsys) -> None:
     data = tiny_params.model_dump(mode="json")
     data["sim"]["participants"] = ["p01"]
-    data["calibration"]["report_json"] = str(tmp_path / "cal.json")
+    data["calibration"].update(report_json=str(tmp_path / "cal.json"),
+                               truth_file=str(tmp_path / "truth.parquet"))
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(data))
     out = tmp_path / "cli_out"
@@ -641,6 +643,11 @@ def test_cli_simulates(tiny_params: Params, tmp_path: Path, capsys) -> None:
                  "--sessions", "1"]) == 0
     assert "wrote 1 sessions" in capsys.readouterr().out
     assert [p.name for p in out.glob("*/*.mcap")] == ["s001.mcap"]
+    sessions, meta = read_truth(tmp_path / "truth.parquet")
+    assert [(s.participant, s.session) for s in sessions] == [("p01", "s001")]
+    assert float(meta["tick_hz"]) == tiny_params.ingest.tick_hz
+    assert not (tmp_path / "cal.json").exists()  # the calibrate stage's, from the truth
+    assert main(["--params", str(path), "calibrate"]) == 0
     assert json.loads((tmp_path / "cal.json").read_text())["profile"]["sessions"] == 1
 
 
@@ -656,7 +663,8 @@ def test_cli_rejects_invalid_overrides(tiny_params: Params, tmp_path: Path, caps
     data = tiny_params.model_dump(mode="json")
     data["sim"].update(participants=["p01"], sessions_per_participant=1, duration_s=[6.0, 6.0],
                        out_dir=str(tmp_path / "out"))
-    data["calibration"].update(report_json=str(tmp_path / "c.json"))
+    data["calibration"].update(report_json=str(tmp_path / "c.json"),
+                               truth_file=str(tmp_path / "t.parquet"))
     path = tmp_path / "params.yaml"
     path.write_text(yaml.safe_dump(data))
     keep = tmp_path / "out" / "p01" / "s001.mcap"

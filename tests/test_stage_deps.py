@@ -20,9 +20,11 @@ from hapticguide.cli import PROTOCOL_STAGES
 ROOT = Path(__file__).parents[1]
 SRC = ROOT / "src"
 #: subcommand -> module, for the stages that are not in cli.PROTOCOL_STAGES
-STAGE_MODULES = {"simulate": "hapticguide.sim.simulate", "sync": "hapticguide.pipeline.sync",
+STAGE_MODULES = {"simulate": "hapticguide.sim.simulate",
+                 "calibrate": "hapticguide.sim.calibration", "sync": "hapticguide.pipeline.sync",
                  "windows": "hapticguide.pipeline.windows", "train": "hapticguide.pipeline.train",
-                 "report": "hapticguide.pipeline.report", "adapt": "hapticguide.pipeline.adapt"}
+                 "report": "hapticguide.pipeline.report", "adapt": "hapticguide.pipeline.adapt",
+                 "evaluate": "hapticguide.pipeline.evaluate"}
 
 
 def module_file(name: str) -> Path | None:
@@ -33,10 +35,32 @@ def module_file(name: str) -> Path | None:
     return None
 
 
+def _type_checking(node: ast.AST) -> bool:
+    """An ``if TYPE_CHECKING:`` block: imports for type checkers, never executed."""
+    test = getattr(node, "test", None)
+    return isinstance(node, ast.If) and (
+        (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING")
+        or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"))
+
+
+def _executed(tree: ast.AST) -> list[ast.AST]:
+    """Every node of ``tree`` outside ``if TYPE_CHECKING:`` blocks."""
+    out, todo = [], [tree]
+    while todo:
+        node = todo.pop()
+        if _type_checking(node):
+            todo += node.orelse
+            continue
+        out.append(node)
+        todo += list(ast.iter_child_nodes(node))
+    return out
+
+
 def imported(path: Path, top_level_only: bool = False) -> set[str]:
-    """``hapticguide`` modules that ``path`` imports (submodules of ``from x import y``)."""
+    """``hapticguide`` modules that ``path`` imports when it runs (submodules of ``from x
+    import y``; not the type checkers' imports)."""
     tree = ast.parse(path.read_text())
-    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    nodes = tree.body if top_level_only else _executed(tree)
     out: set[str] = set()
     for node in nodes:
         if isinstance(node, ast.Import):

@@ -33,14 +33,15 @@ from hapticguide.data.folds import get_fold
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.predictions import prediction_path, read_predictions
 from hapticguide.data.windows import (
+    evaluation_windows,
     load_windows,
     window_arrays,
 )
-from hapticguide.evaluation.baselines import evaluation_windows
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.io import latents_path
 from hapticguide.models.gru import PackedGRU, ResidualGRU, load_gru
 from hapticguide.pipeline import depth_latents, tracking, train
+from hapticguide.pipeline.evaluate import run_evaluate
 from hapticguide.pipeline.stage_identity import dvc_md5
 from hapticguide.serving.predictor import Predictor
 
@@ -296,12 +297,21 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     np.testing.assert_array_equal(p.true, test.human_world[:, OBS:])
     metrics = summarize(p.pred, p.true)
     (run,) = runs("tags.role = 'fold' and tags.fold = '0'")
+    assert not any(k.startswith("test_") for k in run.data.metrics)  # evaluate's, not train's
+    assert run.data.tags["predictions"] == out[("RH", 0, 1)]["predictions"] == \
+        prediction_path(params.train.predictions_dir, "unseen", "RH", 0, 1).as_posix()
+    account = run_evaluate(params, Path(params.train.report_dir) / "evaluation.json",
+                           progress=False)
+    assert account["runs_updated"] == account["files"] == len(fold_list)
+    (run,) = runs("tags.role = 'fold' and tags.fold = '0'")
     pid = run.data.tags["mlflow.parentRunId"]
     (par,) = runs("tags.role = 'parent'")
     assert par.info.run_id == pid
     for key, v in metrics.items():
         assert run.data.metrics[f"test_{key}"] == pytest.approx(v, rel=1e-12, abs=0)
-        assert out[("RH", 0, 1)][key] == v
+    assert par.data.metrics["test_MDE_mean"] == pytest.approx(np.mean(
+        [summarize(q.pred, q.true)["MDE"] for q in (read_predictions(Path(r["predictions"]))
+                                                    for r in out.values())]))
     tags = run.data.tags
     assert (tags["protocol"], tags["modality"], tags["fold"], tags["seed"], tags["stage"]) == \
         ("unseen", "R+H", "0", "1", "train@unseen")
@@ -374,8 +384,16 @@ def test_every_seed_of_every_fold_is_trained_and_written(
         assert train.checkpoint_path(p, "seen", "R", k, 9).is_file()
     (par,) = runs("tags.role = 'parent'")
     assert par.data.metrics["folds"] == 2
+    # a fold counts once, with its seed mean: of the validation loss here, of the test
+    # metrics once evaluate has scored the files
+    assert par.data.metrics["best_val_loss_mean"] == pytest.approx(np.mean(
+        [np.mean([out[("R", k, s)]["best_val_loss"] for s in (4, 9)]) for k in (0, 1)]))
+    run_evaluate(p, Path(p.train.report_dir) / "evaluation.json", progress=False)
+    (par,) = runs("tags.role = 'parent'")
+    mde = {key: summarize(q.pred, q.true)["MDE"] for key, q in
+           ((key, read_predictions(Path(r["predictions"]))) for key, r in out.items())}
     assert par.data.metrics["test_MDE_mean"] == pytest.approx(np.mean(
-        [np.mean([out[("R", k, s)]["MDE"] for s in (4, 9)]) for k in (0, 1)]))
+        [np.mean([mde[("R", k, s)] for s in (4, 9)]) for k in (0, 1)]))
 
 
 def test_variants_share_one_stack_and_train_as_they_would_alone(
@@ -431,7 +449,7 @@ def test_same_seed_same_metrics(params: Params, no_model_logging: None,
         "seeds": [2], "predictions_dir": str(tmp_path / "other"),
         "models_dir": str(tmp_path / "other_models")})})
     out = train.run_train_stage(other, "seen", ["R"], progress=False)
-    assert out[("R", 1, 2)]["MDE"] != first[("R", 1, 1)]["MDE"]
+    assert out[("R", 1, 2)]["best_val_loss"] != first[("R", 1, 1)]["best_val_loss"]
 
 
 def test_failed_model_marks_its_run_failed_and_reraises(
@@ -555,7 +573,7 @@ def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) ->
     children = runs(f"tags.mlflow.parentRunId = '{par.info.run_id}'")
     assert len(children) == 4 and {r.info.status for r in children} == {"FINISHED"}
     assert par.data.metrics["folds"] == 2
-    assert par.data.metrics["test_MDE_mean"] == pytest.approx(
-        np.mean([again[("R", k, 1)]["MDE"] for k in (0, 1)]))
+    assert par.data.metrics["best_val_loss_mean"] == pytest.approx(
+        np.mean([again[("R", k, 1)]["best_val_loss"] for k in (0, 1)]))
     for k in (0, 1):
         assert train.checkpoint_path(params, "unseen", "R", k, 1).is_file()

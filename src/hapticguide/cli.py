@@ -34,7 +34,20 @@ def _simulate(args: argparse.Namespace) -> int:
     results = run_simulation(params, progress=not args.quiet)
     size = sum(r.bytes for r in results) / 2**20
     print(f"wrote {len(results)} sessions ({size:.1f} MiB) under {params.sim.out_dir}; "
-          f"calibration figures: {params.calibration.report_json}")
+          f"their truth: {params.calibration.truth_file}")
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from hapticguide.sim.calibration import run_calibration
+
+    params = load_params(args.params)
+    overall = run_calibration(params)["overall"]
+    failed = [k for k, ok in overall["meets"].items() if not ok]
+    print(f"{overall['sessions']} sessions: delayed-robot n {overall['best_n']}, speed "
+          f"{overall['speed_m_s']:.2f} m/s, sway {overall['sway_pp_m'] * 100:.1f} cm, "
+          f"intrinsic spread {overall['intrinsic_spread_m'] * 100:.1f} cm; targets missed: "
+          f"{', '.join(failed) or 'none'}; figures: {params.calibration.report_json}")
     return 0
 
 
@@ -103,10 +116,20 @@ def _train(args: argparse.Namespace) -> int:
 
     results = run_train_stage(load_params(args.params), args.protocol, args.modality or None)
     for (modality, fold, seed), m in results.items():
-        print(f"{args.protocol} {DISPLAY[modality]} fold {fold} seed {seed}: "
-              f"MDE {m['MDE']:.4f} m, FDE {m['FDE']:.4f} m, MAE {m['MAE']:.2f} deg, "
-              f"FAE {m['FAE']:.2f} deg (best epoch {m['best_epoch']}, stopped at "
-              f"{m['stop_epoch']} by {m['stopped_by']})")
+        print(f"{args.protocol} {DISPLAY[modality]} fold {fold} seed {seed}: val loss "
+              f"{m['best_val_loss']:.5f} (best epoch {m['best_epoch']}, stopped at "
+              f"{m['stop_epoch']} by {m['stopped_by']}) -> {m['predictions']}")
+    print("test metrics: hapticguide evaluate (then hapticguide report)")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from hapticguide.pipeline.evaluate import run_evaluate
+
+    s = run_evaluate(load_params(args.params), args.out)
+    print(f"{s['files']} prediction files scored ({', '.join(s['metrics'])}); "
+          f"{s['runs_updated']} fold runs and {s['parents_updated']} parents updated; "
+          f"account: {args.out}")
     return 0
 
 
@@ -252,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--workers", type=int, help="override sim.workers")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=_simulate)
+    cal = sub.add_parser("calibrate", help="the simulator's model-free calibration figures "
+                                           "from its truth file (params: calibration)")
+    cal.set_defaults(func=_calibrate)
     syn = sub.add_parser("sync", help="MCAP sessions -> 4 Hz synced Parquet (params: ingest)")
     syn.add_argument("raw_dir", nargs="?", help="override ingest.raw_dir")
     syn.add_argument("out_dir", nargs="?", help="override ingest.out_dir")
@@ -274,6 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("modality", nargs="*", metavar="{R,RH,RD,RHD}",
                     help="variants to train (default: all of train.modalities)")
     tr.set_defaults(func=_train)
+    ev = sub.add_parser("evaluate", help="test metrics of every prediction file, logged on "
+                                         "the MLflow fold runs and parents that made them")
+    ev.add_argument("--out", type=Path, default=Path("reports/evaluation.json"),
+                    help="the account: files scored, runs updated, files without a run")
+    ev.set_defaults(func=_evaluate)
     ada = sub.add_parser("adapt", help="few-shot adaptation of a variant's unseen models to "
                                        "each held-out participant (params: adapt)")
     ada.add_argument("modality", choices=["R", "RH", "RD", "RHD"])

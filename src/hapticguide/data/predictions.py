@@ -42,6 +42,12 @@ def prediction_path(root: Path | str, protocol: str, method: str, fold: int,
     return Path(root) / protocol / method / name
 
 
+def prediction_files(root: Path | str) -> list[Path]:
+    """Every ``<protocol>/<method>/fold-<k>[-seed-<s>].parquet`` under ``root`` (temp files
+    excluded)."""
+    return sorted(Path(root).glob("*/*/fold-*.parquet"))
+
+
 def write_predictions(p: Predictions, root: Path | str) -> Path:
     """Write atomically (temp file, then rename)."""
     steps = p.t_ns.shape[1]

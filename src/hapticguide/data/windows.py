@@ -574,3 +574,37 @@ def load_windows(out_dir: Path | str, sessions: Iterable[str] | None = None,
     table = pa.concat_tables(tables)
     return table.sort_by([("participant", "ascending"), ("session", "ascending"),
                           ("start_t_ns", "ascending")])
+
+
+# --- the windows of a fold ---------------------------------------------------------
+
+
+def fold_windows(wa: WindowArrays, fold: Mapping[str, Any], role: str) -> WindowArrays:
+    """The windows of the fold's ``role`` sessions (``"train"``, ``"val"`` or ``"test"``)."""
+    return wa.select(wa.in_sessions(fold[role]))
+
+
+def evaluation_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> np.ndarray:
+    """THE evaluation set of a fold as a bool mask over ``wa``, for every method.
+
+    Baselines and GRU variants alike score exactly these windows: the windows of the
+    fold's ``test`` sessions that have every modality the data set offers on their
+    observed ticks (haptic if any window has haptic, depth if any has depth). A variant
+    that reads a modality cannot predict a window without it, and comparing methods on
+    different windows would not be an ablation. Windows left out (e.g. around a dropped
+    depth frame) are counted in each run's ``test_windows_excluded``.
+    """
+    mask = wa.in_sessions(fold["test"])
+    if wa.has_haptic.any():
+        mask &= wa.has_haptic
+    if wa.has_depth.any():
+        mask &= wa.has_depth
+    return mask
+
+
+def test_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> WindowArrays:
+    """The windows of :func:`evaluation_windows` (``wa.select`` of its mask)."""
+    return wa.select(evaluation_windows(wa, fold))
+
+
+test_windows.__test__ = False  # a library function, not a pytest test

@@ -15,9 +15,8 @@ per-window Python loop:
   observed tick (``P`` at ``t0``), composed with the known future robot poses. It is the
   delayed-robot baseline with ``n = 0``.
 
-Only ``delayed_robot`` is fitted. :func:`evaluation_windows` (a mask; :func:`test_windows`
-selects it) is THE evaluation set of a fold, shared by the baselines and the GRU training
-stage so every method is scored on the same windows.
+Only ``delayed_robot`` is fitted. Every method is scored on the same windows of a fold:
+:func:`hapticguide.data.windows.evaluation_windows`.
 """
 
 from __future__ import annotations
@@ -202,34 +201,3 @@ def predict_baseline(method: str, wa: WindowArrays,
     if method == "const_relative":
         return predict_const_relative(wa)
     raise ValueError(f"unknown baseline {method!r}; have {list(METHODS)}")
-
-
-def fold_windows(wa: WindowArrays, fold: Mapping[str, Any], role: str) -> WindowArrays:
-    """The windows of the fold's ``role`` sessions (``"train"``, ``"val"`` or ``"test"``)."""
-    return wa.select(wa.in_sessions(fold[role]))
-
-
-def evaluation_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> np.ndarray:
-    """THE evaluation set of a fold as a bool mask over ``wa``, for every method.
-
-    Baselines and GRU variants alike score exactly these windows: the windows of the
-    fold's ``test`` sessions that have every modality the data set offers on their
-    observed ticks (haptic if any window has haptic, depth if any has depth). A variant
-    that reads a modality cannot predict a window without it, and comparing methods on
-    different windows would not be an ablation. Windows left out (e.g. around a dropped
-    depth frame) are counted in each run's ``test_windows_excluded``.
-    """
-    mask = wa.in_sessions(fold["test"])
-    if wa.has_haptic.any():
-        mask &= wa.has_haptic
-    if wa.has_depth.any():
-        mask &= wa.has_depth
-    return mask
-
-
-def test_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> WindowArrays:
-    """The windows of :func:`evaluation_windows` (``wa.select`` of its mask)."""
-    return wa.select(evaluation_windows(wa, fold))
-
-
-test_windows.__test__ = False  # a library function, not a pytest test

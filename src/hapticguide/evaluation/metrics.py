@@ -3,9 +3,16 @@
 All functions take predicted and true future poses shaped ``(windows, steps, 3)`` with
 ``(x, y, yaw)`` in metres/radians and return errors per window and step, so the report can
 aggregate per horizon, per fold or per window (for paired tests) from the same numbers.
+
+Adding a metric is one :class:`Metric` in :data:`METRICS` (or, for a new kind of error,
+one :class:`StepError` in :data:`STEP_ERRORS` too): the ``evaluate`` stage logs it on every
+fold run and parent, the report's tables, ``metrics.json`` and ablation show it.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,40 +29,104 @@ def angle_errors_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     return np.degrees(np.abs(wrap_angle(pred[..., 2] - true[..., 2])))
 
 
+# --- the registry: one declaration per step error and per metric ----------------------
+
+
+@dataclass(frozen=True)
+class StepError:
+    """An error of every window at every predicted step: what the horizon curves show
+    (``plots/horizon_<protocol>.csv`` column and MLflow curve ``test_<key>``) and what the
+    metrics reduce."""
+
+    key: str  # column and curve name, unit included: "DE_m"
+    unit: str
+    of: Callable[[np.ndarray, np.ndarray], np.ndarray]  # (pred, true) -> (windows, steps)
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One number per window and per file: a :class:`StepError` reduced over the predicted
+    steps (their mean, or the last step's). Tables, ``metrics.json``, the MLflow fold runs
+    (``test_<name>``) and parents (``test_<name>_mean`` / ``_std``) and the ablation read
+    these declarations, in this order."""
+
+    name: str
+    description: str
+    error: StepError
+    final_step: bool  # the last predicted step only (FDE, FAE), else all steps
+    decimals: int  # shown in the markdown tables
+    in_paper: bool  # the paper's Tables I and II report it
+    verdict: bool = False  # the ablation's verdicts (better / worse) are decided on it
+
+    @property
+    def unit(self) -> str:
+        return self.error.unit
+
+    def per_window(self, errors: np.ndarray) -> np.ndarray:
+        """``(windows,)`` from this metric's step errors ``(windows, steps)``."""
+        return errors[:, -1] if self.final_step else errors.mean(axis=1)
+
+    def value(self, errors: np.ndarray) -> float:
+        """The metric of a set of windows (the mean of :meth:`per_window`, computed over
+        all steps at once for a mean metric)."""
+        return float(errors[:, -1].mean() if self.final_step else errors.mean())
+
+
+DE = StepError("DE_m", "m", displacement_errors)
+AE = StepError("AE_deg", "deg", angle_errors_deg)
+STEP_ERRORS = (DE, AE)
+METRICS = (
+    Metric("MDE", "mean displacement error over the predicted steps", DE, False, 4, True,
+           verdict=True),
+    Metric("FDE", "displacement error at the last predicted step", DE, True, 4, True),
+    Metric("MAE", "mean heading error over the predicted steps", AE, False, 3, True),
+    Metric("FAE", "heading error at the last predicted step", AE, True, 3, True),
+)
+METRIC_NAMES = tuple(m.name for m in METRICS)
+VERDICT_METRIC = next(m for m in METRICS if m.verdict)
+
+
+def metric(name: str) -> Metric:
+    """The declaration of metric ``name``."""
+    for m in METRICS:
+        if m.name == name:
+            return m
+    raise KeyError(f"no metric {name!r} (declared: {', '.join(METRIC_NAMES)})")
+
+
+def step_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:
+    """Every :class:`StepError`, ``(windows, steps)`` each, keyed by its ``key``."""
+    return {e.key: e.of(pred, true) for e in STEP_ERRORS}
+
+
+def metrics_of(errors: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """Every metric of a set of windows from its :func:`step_errors`."""
+    return {m.name: m.value(errors[m.error.key]) for m in METRICS}
+
+
 def summarize(pred: np.ndarray, true: np.ndarray) -> dict[str, float]:
-    """MDE/FDE [m] and MAE/FAE [deg]: mean over all steps, and the final step only."""
-    de = displacement_errors(pred, true)
-    ae = angle_errors_deg(pred, true)
-    return {
-        "MDE": float(de.mean()),
-        "FDE": float(de[:, -1].mean()),
-        "MAE": float(ae.mean()),
-        "FAE": float(ae[:, -1].mean()),
-    }
+    """Every metric (MDE/FDE [m], MAE/FAE [deg] ...) of predicted against true poses."""
+    return metrics_of(step_errors(pred, true))
 
 
 # --- per-horizon and per-window errors (report stage) ----------------------------------
 
 
 def horizon_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:
-    """Mean error per predicted step over windows: ``{"DE_m": (steps,), "AE_deg": (steps,)}``.
-
-    Their means over steps are ``summarize``'s MDE and MAE, their last entries FDE and FAE.
-    """
-    return {"DE_m": displacement_errors(pred, true).mean(axis=0),
-            "AE_deg": angle_errors_deg(pred, true).mean(axis=0)}
+    """Mean of each step error per predicted step over windows: ``{"DE_m": (steps,),
+    "AE_deg": (steps,)}``. Their means over steps are ``summarize``'s MDE and MAE, their
+    last entries FDE and FAE."""
+    return {k: v.mean(axis=0) for k, v in step_errors(pred, true).items()}
 
 
 def window_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:
-    """MDE/FDE [m] and MAE/FAE [deg] of every window, ``(windows,)`` each.
+    """Every metric of every window, ``(windows,)`` each.
 
     The mean over windows of each entry is the corresponding :func:`summarize` value; these
     are the paired samples of :func:`paired_sign_flip_test` and :func:`bootstrap_mean_ci`.
     """
-    de = displacement_errors(pred, true)
-    ae = angle_errors_deg(pred, true)
-    return {"MDE": de.mean(axis=1), "FDE": de[:, -1], "MAE": ae.mean(axis=1),
-            "FAE": ae[:, -1]}
+    errors = step_errors(pred, true)
+    return {m.name: m.per_window(errors[m.error.key]) for m in METRICS}
 
 
 # --- paired comparisons ------------------------------------------------------------------

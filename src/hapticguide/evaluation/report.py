@@ -75,13 +75,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from hapticguide.data.predictions import prediction_path, read_predictions
+from hapticguide.data.predictions import prediction_files, prediction_path, read_predictions
 from hapticguide.evaluation.metrics import (
-    angle_errors_deg,
+    DE,
+    METRIC_NAMES,
+    METRICS,
+    STEP_ERRORS,
+    VERDICT_METRIC,
+    Metric,
     bootstrap_mean_ci,
-    displacement_errors,
+    metrics_of,
     paired_sign_flip_test,
-    summarize,
+    step_errors,
     wilcoxon_p,
 )
 
@@ -100,8 +105,6 @@ __all__ = [
     "seed_sd",
 ]
 
-METRICS = ("MDE", "FDE", "MAE", "FAE")
-UNITS = {"MDE": "m", "FDE": "m", "MAE": "deg", "FAE": "deg"}
 VARIANTS = ("R", "RH", "RD", "RHD")
 VARIANT_LABELS = {"R": "R", "RH": "R+H", "RD": "R+D", "RHD": "R+H+D"}
 #: Rows of the tables, in the paper's order, then our references: the ridge of each
@@ -181,20 +184,25 @@ class FoldEval:
     fold: int
     path: Path
     keys: pd.DataFrame  # participant, session, start_t_ns per window (file order)
-    de: np.ndarray  # (n, steps) displacement error, m
-    ae: np.ndarray  # (n, steps) angle error, deg
-    metrics: dict[str, float]  # summarize() of the file (the seed mean: see seed_mean)
+    errors: dict[str, np.ndarray]  # (n, steps) per StepError key (metrics.STEP_ERRORS)
+    metrics: dict[str, float]  # metrics_of() the file (the seed mean: see seed_mean)
     tick_s: float  # time step of the predicted ticks, s
     seeded: bool = False  # a trained model's file (metadata ``seed``): seed-to-seed noise
     seeds: int = 1  # training seeds averaged (path: the first seed's file)
     seed_de: np.ndarray | None = None  # (seeds, n, steps) per-seed displacement errors
-    seed_metrics: tuple[dict[str, float], ...] = ()  # summarize() of each seed's file
+    seed_metrics: tuple[dict[str, float], ...] = ()  # metrics_of() each seed's file
 
     def __post_init__(self) -> None:
         if self.seed_de is None:
             self.seed_de = self.de[None]
         if not self.seed_metrics:
             self.seed_metrics = (self.metrics,)
+
+    @property
+    def de(self) -> np.ndarray:
+        """``(n, steps)`` displacement errors [m]: the verdicts', horizon bands' and
+        trajectory choice's error."""
+        return self.errors[DE.key]
 
     @property
     def windows(self) -> int:
@@ -209,12 +217,6 @@ def method_rank(method: str) -> tuple[int, str]:
 
 def label(method: str) -> str:
     return LABELS.get(method, method)
-
-
-def prediction_files(root: Path | str) -> list[Path]:
-    """Every ``<protocol>/<method>/fold-<k>[-seed-<s>].parquet`` under ``root`` (temp files
-    excluded)."""
-    return sorted(Path(root).glob("*/*/fold-*.parquet"))
 
 
 def evaluate_file(path: Path) -> FoldEval:
@@ -237,9 +239,9 @@ def evaluate_file(path: Path) -> FoldEval:
         raise ValueError(f"{path}: a window (participant, session, start_t_ns) appears twice")
     dt = np.diff(p.t_ns, axis=1)
     tick_s = float(np.median(dt)) / 1e9 if dt.size else math.nan
+    errors = step_errors(p.pred, p.true)
     return FoldEval(protocol=p.protocol, method=p.method, fold=p.fold, path=path, keys=keys,
-                    de=displacement_errors(p.pred, p.true), ae=angle_errors_deg(p.pred, p.true),
-                    metrics=summarize(p.pred, p.true), tick_s=tick_s,
+                    errors=errors, metrics=metrics_of(errors), tick_s=tick_s,
                     seeded=p.seed is not None)
 
 
@@ -258,8 +260,8 @@ def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
         return first
     return FoldEval(protocol=first.protocol, method=first.method, fold=first.fold,
                     path=first.path, keys=first.keys,
-                    de=np.mean([ev.de for ev in evs], axis=0),
-                    ae=np.mean([ev.ae for ev in evs], axis=0),
+                    errors={e.key: np.mean([ev.errors[e.key] for ev in evs], axis=0)
+                            for e in STEP_ERRORS},
                     metrics={m: float(np.mean([ev.metrics[m] for ev in evs]))
                              for m in first.metrics},
                     tick_s=first.tick_s, seeded=first.seeded, seeds=len(evs),
@@ -308,7 +310,7 @@ def aggregate(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) -> dict
         for method in sorted(evals[protocol], key=method_rank):
             folds = evals[protocol][method]
             entry: dict[str, Any] = {}
-            for m in METRICS:
+            for m in METRIC_NAMES:
                 vals = np.array([folds[k].metrics[m] for k in sorted(folds)])
                 entry[m] = {"mean": float(vals.mean()), "std": float(vals.std()),
                             "seed_sd": seed_sd(folds.values(), m)}
@@ -343,7 +345,7 @@ def per_fold_frame(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) ->
     rows = [{"protocol": p, "method": m, "fold": k, "windows": ev.windows, **ev.metrics}
             for p in sorted(evals) for m in sorted(evals[p], key=method_rank)
             for k, ev in sorted(evals[p][m].items())]
-    return pd.DataFrame(rows, columns=["protocol", "method", "fold", "windows", *METRICS])
+    return pd.DataFrame(rows, columns=["protocol", "method", "fold", "windows", *METRIC_NAMES])
 
 
 # --------------------------------------------------------------------------------------
@@ -388,7 +390,7 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
     common = sorted(set(folds_b) & set(folds_a))
     if not common:
         raise ValueError("the two methods share no fold")
-    per_fold: dict[str, list[float]] = {m: [] for m in METRICS}
+    per_fold: dict[str, list[float]] = {m.name: [] for m in METRICS}
     diffs, clusters, seed_diffs = [], [], []
     matched = unmatched = 0
     n_seeds = _paired_seeds(folds_b[common[0]], folds_a[common[0]])
@@ -399,14 +401,13 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
             raise ValueError(f"fold {k}: {a.path} and {b.path} share no window")
         matched += ia.size
         unmatched += a.windows + b.windows - 2 * ia.size
-        de_a, de_b, ae_a, ae_b = a.de[ia], b.de[ib], a.ae[ia], b.ae[ib]
-        per_fold["MDE"].append(float(de_b.mean() - de_a.mean()))
-        per_fold["FDE"].append(float(de_b[:, -1].mean() - de_a[:, -1].mean()))
-        per_fold["MAE"].append(float(ae_b.mean() - ae_a.mean()))
-        per_fold["FAE"].append(float(ae_b[:, -1].mean() - ae_a[:, -1].mean()))
-        diffs.append(de_b.mean(axis=1) - de_a.mean(axis=1))
-        seed_diffs.append([b.seed_de[min(s, b.seeds - 1)][ib].mean(axis=1)
-                           - a.seed_de[min(s, a.seeds - 1)][ia].mean(axis=1)
+        for m in METRICS:
+            err_a, err_b = a.errors[m.error.key][ia], b.errors[m.error.key][ib]
+            per_fold[m.name].append(m.value(err_b) - m.value(err_a))
+        v = VERDICT_METRIC
+        diffs.append(v.per_window(b.de[ib]) - v.per_window(a.de[ia]))
+        seed_diffs.append([v.per_window(b.seed_de[min(s, b.seeds - 1)][ib])
+                           - v.per_window(a.seed_de[min(s, a.seeds - 1)][ia])
                            for s in range(n_seeds)])
         keys = a.keys.iloc[ia]
         clusters.append((f"{k}/" + keys["participant"] + "/" + keys["session"]).to_numpy())
@@ -435,9 +436,8 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
     out: dict[str, Any] = {"folds": len(common), "windows": int(matched),
                            "unmatched": int(unmatched),
                            "sessions": int(np.unique(groups).size)}
-    for m in METRICS:
-        vals = np.array(per_fold[m])
-        out[f"d{m}"] = {"mean": float(vals.mean()), "std": float(vals.std())}
+    for m, vals in per_fold.items():
+        out[f"d{m}"] = {"mean": float(np.mean(vals)), "std": float(np.std(vals))}
     out.update(window_dMDE_m=float(diff.mean()), ci95_low=lo, ci95_high=hi, p_sign_flip=p,
                p_wilcoxon=wilcoxon_p(diff), seeds=n_seeds, seed_sd_dMDE_m=sd,
                verdict=verdict)
@@ -472,8 +472,14 @@ def ablation(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]],
 DASH = "—"
 
 
-def _decimals(metric: str) -> int:
-    return 4 if UNITS[metric] == "m" else 3
+def _header(metrics: Sequence[Metric], *extra: str) -> str:
+    """A table's header row: Method, each metric with its unit, then ``extra`` columns."""
+    return "| " + " | ".join(["Method", *(f"{m.name} [{m.unit}]" for m in metrics),
+                              *extra]) + " |"
+
+
+def _rule(columns: int) -> str:
+    return "| " + " | ".join(["---"] * columns) + " |"
 
 
 def _best(values: Mapping[str, float | None]) -> set[str]:
@@ -500,23 +506,24 @@ def format_table(protocol_metrics: Mapping[str, Mapping[str, Any]],
     rows = [*methods, *sorted((m for m in protocol_metrics if m not in methods),
                               key=method_rank)]
     most = max((e["folds"] for e in protocol_metrics.values()), default=0)
-    best = {m: _best({r: protocol_metrics[r][m]["mean"] if r in protocol_metrics else None
-                      for r in rows}) for m in METRICS}
-    lines = ["| Method | MDE [m] | FDE [m] | MAE [deg] | FAE [deg] | Folds (windows) "
-             "| Seeds (seed SD of MDE [m]) |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    best = {m.name: _best({r: protocol_metrics[r][m.name]["mean"] if r in protocol_metrics
+                           else None for r in rows}) for m in METRICS}
+    v = VERDICT_METRIC
+    lines = [_header(METRICS, "Folds (windows)", f"Seeds (seed SD of {v.name} [{v.unit}])"),
+             _rule(len(METRICS) + 3)]
     for r in rows:
         e = protocol_metrics.get(r)
         if e is None:
-            lines.append(f"| {label(r)} | " + " | ".join([DASH] * 6) + " |")
+            lines.append(f"| {label(r)} | " + " | ".join([DASH] * (len(METRICS) + 2)) + " |")
             continue
         cells = []
         for m in METRICS:
-            d = _decimals(m)
-            cells.append(_bold(f"{e[m]['mean']:.{d}f} ± {e[m]['std']:.{d}f}", r in best[m]))
+            mean, std = e[m.name]["mean"], e[m.name]["std"]
+            cells.append(_bold(f"{mean:.{m.decimals}f} ± {std:.{m.decimals}f}",
+                               r in best[m.name]))
         partial = " †" if e["folds"] < most else ""
         cells.append(f"{e['folds']}{partial} ({e['windows']})")
-        sd = e["MDE"].get("seed_sd")
+        sd = e[v.name].get("seed_sd")
         cells.append("deterministic" if sd == 0.0 else f"{e['seeds']} ({_sd(sd)})")
         lines.append(f"| {label(r)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -525,11 +532,12 @@ def format_table(protocol_metrics: Mapping[str, Mapping[str, Any]],
 def format_paper_table(protocol: str) -> str:
     paper = PAPER_TABLES[protocol]
     rows = [m for m in METHOD_ORDER if m in paper]
-    best = {m: _best({r: paper[r][m] for r in rows}) for m in METRICS}
-    lines = ["| Method | MDE [m] | FDE [m] | MAE [deg] | FAE [deg] |",
-             "| --- | --- | --- | --- | --- |"]
+    shown = [m for m in METRICS if m.in_paper]
+    best = {m.name: _best({r: paper[r][m.name] for r in rows}) for m in shown}
+    lines = [_header(shown), _rule(len(shown) + 1)]
     for r in rows:
-        cells = [_bold(f"{paper[r][m]:.{_decimals(m)}f}", r in best[m]) for m in METRICS]
+        cells = [_bold(f"{paper[r][m.name]:.{m.decimals}f}", r in best[m.name])
+                 for m in shown]
         lines.append(f"| {'Baseline' if r == 'delayed_robot' else label(r)} | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -694,18 +702,20 @@ def horizon_frame(protocol_evals: Mapping[str, Mapping[int, FoldEval]]) -> pd.Da
     rows = []
     for method in sorted(protocol_evals, key=method_rank):
         folds = [protocol_evals[method][k] for k in sorted(protocol_evals[method])]
-        de = np.stack([f.de.mean(axis=0) for f in folds])
-        ae = np.stack([f.ae.mean(axis=0) for f in folds])
+        curves = {e.key: np.stack([f.errors[e.key].mean(axis=0) for f in folds])
+                  for e in STEP_ERRORS}
+        steps = folds[0].de.shape[1]
         seed_sd_de = seed_spread(folds, lambda f: f.seed_de.mean(axis=1))
         if seed_sd_de is None:
-            seed_sd_de = np.full(de.shape[1], np.nan)
-        for s in range(de.shape[1]):
+            seed_sd_de = np.full(steps, np.nan)
+        for s in range(steps):
             rows.append({"method": method, "step": s + 1,
-                         "DE_m": float(de[:, s].mean()), "AE_deg": float(ae[:, s].mean()),
-                         "DE_m_std": float(de[:, s].std()), "AE_deg_std": float(ae[:, s].std()),
-                         "DE_m_seed_sd": float(seed_sd_de[s]), "label": label(method)})
-    return pd.DataFrame(rows, columns=["method", "step", "DE_m", "AE_deg", "DE_m_std",
-                                       "AE_deg_std", "DE_m_seed_sd", "label"])
+                         **{k: float(c[:, s].mean()) for k, c in curves.items()},
+                         **{f"{k}_std": float(c[:, s].std()) for k, c in curves.items()},
+                         f"{DE.key}_seed_sd": float(seed_sd_de[s]), "label": label(method)})
+    keys = [e.key for e in STEP_ERRORS]
+    return pd.DataFrame(rows, columns=["method", "step", *keys, *(f"{k}_std" for k in keys),
+                                       f"{DE.key}_seed_sd", "label"])
 
 
 def horizon_wide(long: pd.DataFrame, value: str) -> pd.DataFrame:

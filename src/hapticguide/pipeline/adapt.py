@@ -50,8 +50,7 @@ from hapticguide.data.predictions import (
     read_predictions,
     write_predictions,
 )
-from hapticguide.data.windows import WindowArrays
-from hapticguide.evaluation.baselines import evaluation_windows
+from hapticguide.data.windows import WindowArrays, evaluation_windows
 from hapticguide.io import latents_path, remove_stale
 from hapticguide.models.adaptation import CPU, finetune_stack, holdout_split, reptile_stack
 from hapticguide.models.gru import ResidualGRU, load_gru
@@ -292,7 +291,7 @@ def _log_mlflow(params: Params, variant: str, records: list[dict], summary: dict
                     mlflow.log_metrics({
                         "test_MDE": mde,
                         "best_step": float(np.mean([r["best_step"] for r in mine]))})
-            tracking.update_parent(parent, keys=("MDE",))
+            tracking.update_parent(parent, ["test_MDE"])
             client = tracking.MlflowClient()
             client.log_metric(parent, "pooled_MDE", row["MDE"])
             if row["gap_closure"]["value"] is not None:

@@ -5,18 +5,16 @@ For every fold of a protocol (``data/folds.json``) and every method of
 
 1. fit on the fold's ``train`` sessions only (only ``delayed_robot`` has a parameter, the
    delay ``n`` in ``0..baselines.max_delay_steps``; ``val`` sessions are not used);
-2. predict the fold's evaluation windows (:func:`hapticguide.evaluation.baselines.test_windows`, the
+2. predict the fold's evaluation windows (:func:`hapticguide.data.windows.test_windows`, the
    same set the GRU stage scores);
 3. write ``<train.predictions_dir>/<protocol>/<method>/fold-<k>.parquet``
    (:func:`hapticguide.data.predictions.write_predictions`);
 4. log one MLflow run per (method, fold), nested under the parent run of
-   (kind ``baseline``, protocol, modality = method): params (``n`` and its search range for
-   ``delayed_robot``, session and window counts), the delay curve (metric
-   ``train_delay_distance_m`` with step = delay), per-horizon ``test_DE_m``/``test_AE_deg``
-   (step = predicted tick 1..pred) and ``test_MDE/test_FDE/test_MAE/test_FAE``, computed
-   by :func:`hapticguide.evaluation.metrics.summarize` on the file read back, so MLflow and
-   the report
-   agree by construction. The parent then holds the fold mean and std.
+   (kind ``baseline``, protocol, modality = method), tagged with its prediction file:
+   params (``n`` and its search range for ``delayed_robot``, session and window counts)
+   and the delay curve (metric ``train_delay_distance_m`` with step = delay). The test
+   metrics and horizon curves are the ``evaluate`` stage's, computed from the file as the
+   report computes them.
 
 Prediction files of folds the protocol no longer has (an earlier ``folds.json``) are
 removed from the method folders this run writes, so the report never mixes fold layouts.
@@ -36,20 +34,22 @@ from hapticguide.data.folds import PROTOCOLS, iter_folds, load_folds
 from hapticguide.data.predictions import (
     Predictions,
     prediction_path,
-    read_predictions,
     write_predictions,
 )
-from hapticguide.data.windows import WindowArrays, load_windows, window_arrays
+from hapticguide.data.windows import (
+    WindowArrays,
+    evaluation_windows,
+    fold_windows,
+    load_windows,
+    test_windows,
+    window_arrays,
+)
 from hapticguide.evaluation.baselines import (
     METHODS,
     check_max_delay,
-    evaluation_windows,
     fit_baseline,
-    fold_windows,
     predict_baseline,
-    test_windows,
 )
-from hapticguide.evaluation.metrics import angle_errors_deg, displacement_errors, summarize
 from hapticguide.io import remove_stale
 from hapticguide.pipeline.stage_identity import StageIdentity
 
@@ -86,20 +86,21 @@ def remove_stale_folds(root: Path | str, protocol: str, methods: Sequence[str],
 
 def log_fold(parent: str, method: str, protocol: str, fold: dict[str, Any],
              ident: StageIdentity, inputs: Sequence[str], params: dict[str, Any],
-             metrics: dict[str, float], curves: dict[str, dict[int, float]]) -> None:
-    """One nested MLflow run: params, the data ``inputs`` as datasets, final metrics (step
-    0) and curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
+             predictions: Path, curves: dict[str, dict[int, float]]) -> None:
+    """One nested MLflow run: params, the data ``inputs`` as datasets, the prediction file
+    (tag) and fitting curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
     import mlflow
 
     from hapticguide.pipeline.tracking import fold_run, log_datasets
 
     now = int(time.time() * 1000)
-    with fold_run(parent, KIND, protocol, method, int(fold["fold"]), ident, params) as run:
+    with fold_run(parent, KIND, protocol, method, int(fold["fold"]), ident, params,
+                  predictions=predictions) as run:
         log_datasets(run.info.run_id, ident, inputs, fold)
-        ms = [mlflow.entities.Metric(k, float(v), now, 0) for k, v in metrics.items()]
-        ms += [mlflow.entities.Metric(name, float(v), now, int(x))
-               for name, curve in curves.items() for x, v in curve.items()]
-        mlflow.tracking.MlflowClient().log_batch(run.info.run_id, metrics=ms)
+        ms = [mlflow.entities.Metric(name, float(v), now, int(x))
+              for name, curve in curves.items() for x, v in curve.items()]
+        if ms:
+            mlflow.tracking.MlflowClient().log_batch(run.info.run_id, metrics=ms)
 
 
 def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | None = None,
@@ -109,8 +110,8 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
     ``methods`` defaults to ``params.baselines.methods``; ``track=False`` skips MLflow
     (ad-hoc use). Summary: ``{"protocol", "stage", "methods", "folds": {k: {"n",
     "delay_distance_m", "train_sessions", "train_windows", "test_sessions",
-    "test_windows"}}, "metrics": {method: {k: {MDE, FDE, MAE, FAE}}}, "mean": {method:
-    {MDE, ...}}, "files": [...], "removed": [...], "seconds"}``.
+    "test_windows"}}, "files": [...], "removed": [...], "seconds"}`` (the metrics of the
+    files: the ``evaluate`` stage).
     """
     start = time.perf_counter()
     if protocol not in PROTOCOLS:
@@ -129,14 +130,13 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
     parents: dict[str, str] = {}
     ident = None
     if track:
-        from hapticguide.pipeline.tracking import identity, parent_run, update_parent
+        from hapticguide.pipeline.tracking import identity, parent_run
 
         ident = identity(stage, params)
         parents = {m: parent_run(KIND, protocol, m, ident) for m in methods}
 
     summary: dict[str, Any] = {"protocol": protocol, "stage": stage, "methods": methods,
-                               "folds": {}, "metrics": {m: {} for m in methods},
-                               "files": [], "removed": []}
+                               "folds": {}, "files": [], "removed": []}
     fold_ids = []
     for fold in iter_folds(folds, protocol):
         k = int(fold["fold"])
@@ -153,40 +153,26 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
             fitted = fit_baseline(method, train, params.baselines.max_delay_steps)
             pred = predict_baseline(method, test, fitted)
             path = write_predictions(predictions_of(test, pred, protocol, k, method), root)
-            back = read_predictions(path)  # metrics from the file, as the report does
-            metrics = summarize(back.pred, back.true)
-            summary["metrics"][method][k] = metrics
             summary["files"].append(str(path))
+            if method == "delayed_robot":
+                info.update(n=fitted["n"], delay_distance_m=fitted["curve"][fitted["n"]])
             if ident is None:
-                if method == "delayed_robot":
-                    info.update(n=fitted["n"], delay_distance_m=fitted["curve"][fitted["n"]])
                 continue
             run_params: dict[str, Any] = {"method": method, "protocol": protocol, "fold": k,
                                           **counts, "fit_on": "train",
                                           "obs_steps": test.obs_steps,
                                           "pred_steps": test.pred_steps,
                                           "predictions": str(path)}
-            curves = {
-                "test_DE_m": dict(enumerate(
-                    displacement_errors(back.pred, back.true).mean(axis=0), start=1)),
-                "test_AE_deg": dict(enumerate(
-                    angle_errors_deg(back.pred, back.true).mean(axis=0), start=1)),
-            }
+            curves = {}
             if method == "delayed_robot":
-                info.update(n=fitted["n"], delay_distance_m=fitted["curve"][fitted["n"]])
                 run_params.update(n=fitted["n"],
                                   max_delay_steps=params.baselines.max_delay_steps)
                 curves["train_delay_distance_m"] = fitted["curve"]
             log_fold(parents[method], method, protocol, fold, ident,
-                     [params.windows.out_dir], run_params,
-                     {f"test_{key}": v for key, v in metrics.items()}, curves)
+                     [params.windows.out_dir], run_params, path, curves)
         summary["folds"][k] = info
     summary["removed"] = [str(p) for p in remove_stale_folds(root, protocol, methods, fold_ids)]
-    summary["mean"] = {m: {key: float(np.mean([f[key] for f in per_fold.values()]))
-                           for key in ("MDE", "FDE", "MAE", "FAE")}
-                       for m, per_fold in summary["metrics"].items()}
     if track:
-        summary["parents"] = {m: {"run_id": parents[m], **update_parent(parents[m], folds=fold_ids)}
-                              for m in methods}
+        summary["parents"] = {m: parents[m] for m in methods}
     summary["seconds"] = time.perf_counter() - start
     return summary

@@ -339,7 +339,7 @@ def train_vae_fold(params: Params, protocol: str, fold_id: int,
         model_uri = _log_model(model)
         save_checkpoint(ckpt, path)  # last: a run that fails on the way leaves no model file
         run_id = run.info.run_id
-    tracking.update_parent(parent, keys=PARENT_KEYS)
+    tracking.update_parent(parent, [f"test_{k}" for k in PARENT_KEYS])
     return {"protocol": protocol, "fold": int(fold_id), "path": str(path),
             "epoch": fit.epoch, "val_loss": fit.val_loss, "selection": fit.selection,
             "test": test, "frames": counts, "run_id": run_id, "model_uri": model_uri,

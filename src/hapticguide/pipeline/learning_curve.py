@@ -81,7 +81,8 @@ def size_params(base: Params, sessions: int, root: Path) -> Params:
     data = base.model_dump(mode="json")
     raw = str(root / "raw")
     data["sim"].update(sessions_per_participant=sessions, out_dir=raw)
-    data["calibration"]["report_json"] = str(root / "sim_calibration.json")
+    data["calibration"].update(report_json=str(root / "sim_calibration.json"),
+                               truth_file=str(root / "sim_truth.parquet"))
     data["ingest"].update(raw_dir=raw, out_dir=str(root / "synced"),
                           report=str(root / "sync.json"))
     data["windows"].update(synced_dir=str(root / "synced"), out_dir=str(root / "windows"))

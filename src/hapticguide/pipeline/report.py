@@ -18,11 +18,12 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from hapticguide.config import Params
+from hapticguide.data.predictions import prediction_files
+from hapticguide.evaluation.metrics import METRIC_NAMES
 from hapticguide.evaluation.paper_ratios import ratios, ratios_markdown
 from hapticguide.evaluation.report import (
     ALPHA,
     LABELS,
-    METRICS,
     N_BOOT,
     N_PERM,
     PAPER_TABLES,
@@ -39,7 +40,6 @@ from hapticguide.evaluation.report import (
     per_fold_frame,
     plot_horizon,
     plot_trajectories,
-    prediction_files,
     source_note,
     table_markdown,
 )
@@ -142,11 +142,11 @@ def check_parents(metrics: Mapping[str, Any], params: Params,
         key = f"{protocol}/{method}"
         if ours is None or protocol in SUMMARY_KEYS or key in out:
             continue
-        theirs = {m: run.data.metrics.get(f"test_{m}_mean") for m in METRICS}
+        theirs = {m: run.data.metrics.get(f"test_{m}_mean") for m in METRIC_NAMES}
         if any(v is None for v in theirs.values()):
             continue
         agrees = all(math.isclose(theirs[m], ours[m]["mean"], rel_tol=rel_tol, abs_tol=1e-12)
-                     for m in METRICS)
+                     for m in METRIC_NAMES)
         out[key] = {"run_id": run.info.run_id, "agrees": agrees}
     return out
 

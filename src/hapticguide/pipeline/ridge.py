@@ -30,7 +30,6 @@ from hapticguide.config import Params
 from hapticguide.data.features import DISPLAY
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
-from hapticguide.evaluation.metrics import summarize
 from hapticguide.geometry import compose
 from hapticguide.pipeline.train import FoldData, data_inputs, prepare_fold
 
@@ -89,9 +88,10 @@ def fit_ridge(train: FoldData, val: FoldData, penalties: list[float]) -> Ridge:
 def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dict[str, Any]:
     """The ``ridge@<protocol>`` stage: every variant of ``train.modalities``, every fold.
 
-    Returns ``{modality: {fold: {"penalty", "MDE", "FDE", "MAE", "FAE"}}}``.
+    Returns ``{modality: {fold: {"penalty", "predictions"}}}`` (the file's metrics: the
+    ``evaluate`` stage).
     """
-    from hapticguide.data.predictions import read_predictions, write_predictions
+    from hapticguide.data.predictions import write_predictions
     from hapticguide.pipeline.baselines import KIND, log_fold, predictions_of, remove_stale_folds
 
     folds = load_folds(params.folds.out)
@@ -119,9 +119,7 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
             pred = compose(test.windows.robot_window[:, test.windows.obs_steps:], rel)
             path = write_predictions(predictions_of(test.windows, pred, protocol, setup.fold,
                                                     method), root)
-            back = read_predictions(path)
-            metrics = summarize(back.pred, back.true)
-            out[modality][setup.fold] = {"penalty": model.penalty, **metrics}
+            out[modality][setup.fold] = {"penalty": model.penalty, "predictions": str(path)}
             if parent is not None and ident is not None:
                 run_params = {"method": method, "protocol": protocol, "fold": setup.fold,
                               "inputs": DISPLAY[modality], "penalty": model.penalty,
@@ -130,12 +128,7 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
                               "test_windows": len(test.target), "predictions": str(path)}
                 curve = {i: v for i, v in enumerate(model.val_loss.values())}
                 log_fold(parent, method, protocol, fold, ident,
-                         data_inputs(params, protocol, modality), run_params,
-                         {f"test_{k}": v for k, v in metrics.items()},
+                         data_inputs(params, protocol, modality), run_params, path,
                          {"val_loss_by_penalty_index": curve})
         remove_stale_folds(root, protocol, [method], [int(f["fold"]) for f in fold_list])
-        if parent is not None:
-            from hapticguide.pipeline.tracking import update_parent
-
-            update_parent(parent, folds=[int(f["fold"]) for f in fold_list])
     return out

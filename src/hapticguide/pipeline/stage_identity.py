@@ -80,27 +80,36 @@ def _dvc_yaml(path: Path) -> dict[str, Any]:
     return yaml.safe_load(path.read_text())["stages"]
 
 
+def _entries(params: Params, dvc_yaml: Path) -> dict[str, tuple[dict[str, Any], dict]]:
+    """Every stage of ``dvc_yaml`` as DVC names it (``train@seen`` for a matrix entry):
+    its declaration and the values its ``${...}`` are filled from."""
+    values = params.model_dump(mode="json")
+    out: dict[str, tuple[dict[str, Any], dict]] = {}
+    for name, entry in _dvc_yaml(dvc_yaml).items():
+        if "matrix" not in entry:
+            out[name] = (entry, values)
+            continue
+        axes = {k: _fill(v, values) if isinstance(v, str) else v
+                for k, v in entry["matrix"].items()}
+        for combo in itertools.product(*axes.values()):
+            item = dict(zip(axes, combo, strict=True))
+            out[f"{name}@" + "-".join(str(v) for v in item.values())] = (
+                entry, {**values, "item": item})
+    return out
+
+
 def declared(stage: str, params: Params, dvc_yaml: Path) -> tuple[list[str], list[str]]:
     """``(deps, params keys)`` of ``stage`` (``train@seen`` for a matrix entry) as DVC
     resolves them with these parameters."""
-    values = params.model_dump(mode="json")
-    name, _, _ = stage.partition("@")
-    stages = _dvc_yaml(dvc_yaml)
-    if name not in stages:
-        raise ValueError(f"{dvc_yaml} has no stage {name!r}")
-    entry = stages[name]
-    items: list[dict[str, Any]] = [{}]
-    if "matrix" in entry:
-        axes = {k: _fill(v, values) if isinstance(v, str) else v
-                for k, v in entry["matrix"].items()}
-        items = [dict(zip(axes, combo, strict=True))
-                 for combo in itertools.product(*axes.values())]
-    for item in items:
-        if (f"{name}@" + "-".join(str(v) for v in item.values()) if item else name) == stage:
-            scope = {**values, "item": item}
-            return ([str(_fill(d, scope)) for d in entry.get("deps", [])],
-                    [str(p) for p in entry.get("params", [])])
-    raise ValueError(f"{dvc_yaml}: stage {name!r} has no matrix entry {stage!r}")
+    entries = _entries(params, dvc_yaml)
+    if stage not in entries:
+        name = stage.partition("@")[0]
+        if name not in _dvc_yaml(dvc_yaml):
+            raise ValueError(f"{dvc_yaml} has no stage {name!r}")
+        raise ValueError(f"{dvc_yaml}: stage {name!r} has no matrix entry {stage!r}")
+    entry, scope = entries[stage]
+    return ([str(_fill(d, scope)) for d in entry.get("deps", [])],
+            [str(p) for p in entry.get("params", [])])
 
 
 def _digest(obj: Any) -> str:

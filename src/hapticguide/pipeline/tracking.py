@@ -52,6 +52,8 @@ SQLITE_TIMEOUT_S = 60
 MAX_PARAM_CHARS = 6000  # MLflow's limit on a param value
 MAX_INPUT_TAG_CHARS = 500  # MLflow's limit on a dataset input's tag value
 SPLIT_CONTEXTS = {"train": "training", "val": "validation", "test": "testing"}
+#: tag of a fold run: the prediction file it wrote (a path relative to the repository)
+PREDICTIONS_TAG = "predictions"
 
 
 def workspace(start: Path | None = None) -> Path:
@@ -159,12 +161,17 @@ def parent_run(kind: str, protocol: str, modality: str, ident: StageIdentity) ->
 
 @contextmanager
 def fold_run(parent_id: str, kind: str, protocol: str, modality: str, fold: int,
-             ident: StageIdentity, params: dict,
-             seed: int | None = None) -> Iterator[mlflow.ActiveRun]:
-    """A nested run for one fold (and seed); an exception marks it FAILED and propagates."""
+             ident: StageIdentity, params: dict, seed: int | None = None,
+             predictions: Path | str | None = None) -> Iterator[mlflow.ActiveRun]:
+    """A nested run for one fold (and seed); an exception marks it FAILED and propagates.
+
+    ``predictions``: the prediction file the run writes (tag ``predictions``), by which
+    the ``evaluate`` stage finds the run to log the file's test metrics on."""
     setup()
     tags = {"role": "fold", "kind": kind, "protocol": protocol, "modality": modality,
             "fold": str(fold), "mlflow.parentRunId": parent_id, **ident.tags()}
+    if predictions is not None:
+        tags[PREDICTIONS_TAG] = Path(predictions).as_posix()
     name = f"{kind}-{protocol}-{modality}-fold{fold}"
     if seed is not None:
         tags["seed"] = str(seed)
@@ -204,13 +211,16 @@ def log_datasets(run_id: str, ident: StageIdentity, inputs: Sequence[str],
     MlflowClient().log_inputs(run_id, datasets=items)
 
 
-def update_parent(parent_id: str, keys: tuple[str, ...] = ("MDE", "FDE", "MAE", "FAE"),
+def update_parent(parent_id: str, names: Iterable[str],
                   folds: Iterable[int] | None = None) -> dict:
-    """Fold mean/std of the newest finished child runs, logged on the parent.
+    """Fold mean/std (``<name>_mean``, ``<name>_std``) of the children's metrics ``names``,
+    and ``folds``, logged on the parent.
 
     A fold's value is the mean over its seeds of the newest finished run per (fold, seed).
     Only ``folds`` count when given (a fold of an older ``folds.json`` does not), and the
-    aggregate is logged with the current time so the UI shows the newest values.
+    aggregate is logged with the current time so the UI shows the newest values. Each
+    stage aggregates what it logs: the training stages their validation figures, the
+    ``evaluate`` stage the test metrics.
     """
     client = MlflowClient()
     parent = client.get_run(parent_id)
@@ -228,8 +238,7 @@ def update_parent(parent_id: str, keys: tuple[str, ...] = ("MDE", "FDE", "MAE", 
     for (fold, _), metrics in latest.items():
         per_fold.setdefault(fold, []).append(metrics)
     agg = {}
-    # the test metrics, and model selection's own figure (validation windows only)
-    for name in [f"test_{k}" for k in keys] + ["best_val_loss"]:
+    for name in names:
         vals = [np.mean([m[name] for m in runs]) for runs in per_fold.values()
                 if all(name in m for m in runs)]
         if vals:

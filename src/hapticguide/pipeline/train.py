@@ -11,7 +11,7 @@ kept (**our addition**: the paper trains a fixed 500 epochs and states no select
 the regularization of ``train`` (weight decay, dropout, input dropout and noise per state
 group: :mod:`hapticguide.models.regularization`; all zero is the paper's training).
 Each model predicts its fold's test windows
-(:func:`hapticguide.evaluation.baselines.evaluation_windows`,
+(:func:`hapticguide.data.windows.evaluation_windows`,
 shared with the baselines so every method is scored on the same windows), written in
 physical units to ``data/predictions/<protocol>/<modality>/fold-<k>-seed-<s>.parquet``.
 
@@ -47,9 +47,12 @@ from hapticguide.data.features import DISPLAY, GROUPS, ModelData, model_state
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.predictions import Predictions, prediction_path, write_predictions
-from hapticguide.data.windows import WindowArrays, load_windows, window_arrays
-from hapticguide.evaluation.baselines import evaluation_windows
-from hapticguide.evaluation.metrics import summarize
+from hapticguide.data.windows import (
+    WindowArrays,
+    evaluation_windows,
+    load_windows,
+    window_arrays,
+)
 from hapticguide.evaluation.training_curves import plot_training_curves
 from hapticguide.geometry import compose
 from hapticguide.io import atomic_write_json, latents_path, list_column, remove_stale
@@ -257,7 +260,8 @@ def log_gru_model(model, config: dict, checkpoint: Path) -> None:
 def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup, seed: int,
                  trained: Trained, parent_id: str, ident: StageIdentity,
                  dev: torch.device) -> dict:
-    """Log, predict and save one trained (fold, seed) model; returns its test metrics."""
+    """Log, predict and save one trained (fold, seed) model; returns its training figures
+    and prediction file. Its test metrics are the ``evaluate`` stage's (from that file)."""
     import mlflow
 
     from hapticguide.pipeline import tracking
@@ -269,8 +273,9 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                   "train_windows": len(d_train.target), "val_windows": len(setup.val.target),
                   "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
                   "device": str(dev)}
+    path = prediction_path(tp.predictions_dir, protocol, modality, k, seed)
     with tracking.fold_run(parent_id, "gru", protocol, DISPLAY[modality], k, ident, run_params,
-                           seed=seed) as run:
+                           seed=seed, predictions=path) as run:
         _log_history(run.info.run_id, trained)
         tracking.log_datasets(run.info.run_id, ident, data_inputs(params, protocol, modality),
                               setup.entry)
@@ -283,10 +288,9 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                             predict_world(model, d_test, setup.norm, torch.device("cpu")),
                             d_test.windows.human_world[:, obs:], seed=seed)
         write_predictions(preds, tp.predictions_dir)
-        metrics = summarize(preds.pred, preds.true)
         info = {"best_epoch": trained.best_epoch, "stop_epoch": trained.stop_epoch,
                 "best_val_loss": trained.best_val_loss}
-        mlflow.log_metrics({**{f"test_{m}": v for m, v in metrics.items()}, **info})
+        mlflow.log_metrics(info)
         mlflow.set_tag("stopped_by", trained.stopped_by)
         config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
                   "n_state": d_train.state.shape[-1], "hidden": tp.hidden,
@@ -297,7 +301,7 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                         {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
                          "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
         log_gru_model(model, config, ckpt)
-    return {**metrics, **info, "stopped_by": trained.stopped_by}
+    return {**info, "stopped_by": trained.stopped_by, "predictions": str(path)}
 
 
 def _outputs(params: Params, protocol: str, modality: str, fold: int,
@@ -342,7 +346,8 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     """Train every (variant, fold, seed) of ``protocol`` as one stack.
 
     ``modalities``: the variants to train (default: all of ``train.modalities``). Returns
-    the test metrics, best and stop epoch of each model, keyed ``(modality, fold, seed)``.
+    each model's best and stop epoch, best validation loss and prediction file, keyed
+    ``(modality, fold, seed)``.
     """
     from hapticguide.pipeline import tracking
     tp = params.train
@@ -395,7 +400,7 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
         results[(v, setup.fold, seed)] = finish_model(params, protocol, v, setup, seed, t,
                                                       parents[v], ident, dev)
     for v in variants:
-        tracking.update_parent(parents[v], folds=[s.fold for s in setups[v]])
+        tracking.update_parent(parents[v], ["best_val_loss"], folds=[s.fold for s in setups[v]])
     atomic_write_json(training_summary(protocol, tp, results, [t.val_loss for t in trained]),
                       Path(tp.report_dir) / f"{protocol}.json")
     plot_training_curves(f"{protocol}: every model's training and validation loss (bold: mean "

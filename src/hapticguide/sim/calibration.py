@@ -4,7 +4,8 @@ Per participant, on 4 Hz samples of the truth: mean walking speed, lateral sway
 peak-to-peak, torso yaw oscillation, and the paper's delayed-robot baseline (``n`` fitted on
 that participant's sessions, evaluated on 20-tick windows: 8 observed, 12 predicted). From
 the simulator itself: the intrinsic spread of the future (the same robot path and past,
-other person noise; :func:`hapticguide.sim.simulate.intrinsic_spread`). From the pipeline's
+other person noise; :func:`hapticguide.sim.simulate.intrinsic_spread`, read from the
+simulator's truth file: :mod:`hapticguide.sim.truth`). From the pipeline's
 ridge references: linear probes of what H and D carry beyond R and P
 (:func:`calibration_markdown`, rendered by the report stage).
 
@@ -16,28 +17,22 @@ future from being a deterministic function of the robot's path.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from hapticguide.config import Params
 from hapticguide.evaluation.baselines import delayed_robot_predict, fit_delay
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.geometry import relative_pose, wrap_angle
+from hapticguide.io import atomic_write_json
+from hapticguide.sim.truth import SessionTruth, TickSamples, read_truth
 
 PAPER_BASELINE = {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978}
 TOLERANCE = 0.35
 TARGETS = {"best_n": (6, 10), "sway_pp_m": (0.04, 0.08), "speed_m_s": (0.3, 0.6),
            "intrinsic_spread_m": (0.02, 0.06)}
 RANGE_TARGETS = ("best_n", "sway_pp_m", "speed_m_s", "intrinsic_spread_m")
-
-
-@dataclass
-class TickSamples:
-    """One session's truth sampled on the tick grid (the same instants ``sync`` uses)."""
-
-    robot: np.ndarray  # (T, 3)
-    torso: np.ndarray  # (T, 3) torso marker pose
-    walk: np.ndarray  # (T, 3) walking path without gait (to isolate sway and yaw wobble)
 
 
 def _windows(a: np.ndarray, length: int) -> np.ndarray:
@@ -108,6 +103,59 @@ def check_targets(fig: dict[str, object]) -> dict[str, bool]:
     for k, paper in PAPER_BASELINE.items():
         ok[k] = k in base and abs(base[k] - paper) <= TOLERANCE * paper
     return ok
+
+
+def _spread(sessions: Sequence[SessionTruth]) -> dict[str, float | int]:
+    values = np.concatenate([s.spread_m for s in sessions])
+    minutes = sum(s.duration_s for s in sessions) / 60
+    return {"intrinsic_spread_m": float(np.sqrt(np.mean(values**2))),
+            "spread_branches": int(values.size),
+            "hesitations_per_min": float(sum(s.hesitations for s in sessions) / minutes)}
+
+
+def calibration_report(params: Params, sessions: Sequence[SessionTruth],
+                       meta: Mapping[str, str]) -> dict:
+    """Calibration figures per participant and overall, with the targets they are held to.
+
+    ``meta``: how the truth file was made (:func:`hapticguide.sim.truth.write_truth`)."""
+    args = (float(meta["tick_hz"]), params.windows.obs_steps, params.windows.pred_steps,
+            params.calibration.max_delay_steps)
+    participants = list(dict.fromkeys(s.participant for s in sessions))
+    per = {}
+    for p in participants:
+        group = [s for s in sessions if s.participant == p]
+        fig = {**calibrate([s.ticks for s in group], *args), **_spread(group)}
+        per[p] = {**fig, "meets": check_targets(fig)}
+    overall = {**calibrate([s.ticks for s in sessions], *args), **_spread(sessions)}
+    overall["meets"] = check_targets(overall)
+    return {
+        "paper_baseline": PAPER_BASELINE,
+        "tolerance": TOLERANCE,
+        "targets": {k: list(v) for k, v in TARGETS.items()},
+        "spread": {"horizon_s": float(meta["spread_horizon_s"]),
+                   "points_per_session": int(meta["spread_points"]),
+                   "replicas": int(meta["spread_replicas"])},
+        "profile": {
+            "participants": len(participants),
+            "sessions": len(sessions),
+            "recorded_s": round(sum(s.duration_s for s in sessions), 1),
+            "disk_bytes": sum(s.bytes for s in sessions),
+            "depth_camera": meta["depth_camera"],
+        },
+        "overall": overall,
+        "participants": per,
+    }
+
+
+def run_calibration(params: Params) -> dict:
+    """The ``calibrate`` stage: the figures of the simulator's truth file, written to
+    ``calibration.report_json`` (the report stage renders them with the probes)."""
+    sessions, meta = read_truth(params.calibration.truth_file)
+    if not sessions:
+        raise ValueError(f"{params.calibration.truth_file}: no sessions")
+    report = calibration_report(params, sessions, meta)
+    atomic_write_json(report, params.calibration.report_json)
+    return report
 
 
 #: Linear probes: the ridge of a variant against the ridge of R (R + observed P).

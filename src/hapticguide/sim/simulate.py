@@ -1,4 +1,7 @@
-"""The ``simulate`` stage: generate every session of the profile and its calibration figures.
+"""The ``simulate`` stage: generate every session of the profile and its ground truth.
+
+The truth (``calibration.truth_file``: :mod:`hapticguide.sim.truth`) is what the
+``calibrate`` stage computes the simulator's model-free figures from.
 
 Sessions are independent and seeded by (seed, participant, session), so they run in worker
 processes in any order and still give identical files.
@@ -14,15 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hapticguide.config import Params
-from hapticguide.io import atomic_write_json, remove_stale
-from hapticguide.sim.calibration import (
-    PAPER_BASELINE,
-    TARGETS,
-    TOLERANCE,
-    TickSamples,
-    calibrate,
-    check_targets,
-)
+from hapticguide.io import remove_stale
 from hapticguide.sim.intent import PersonNoise
 from hapticguide.sim.participants import (
     Participant,
@@ -32,21 +27,16 @@ from hapticguide.sim.participants import (
 )
 from hapticguide.sim.physics import Truth, physics_steps, simulate_truth
 from hapticguide.sim.recorder import SessionRecorder, session_start_ns
+from hapticguide.sim.truth import SessionTruth, TickSamples, write_truth
 
 
-@dataclass
-class SessionResult:
-    """What one generated session reports back to the parent process."""
+@dataclass(kw_only=True)
+class SessionResult(SessionTruth):
+    """What one generated session reports back to the parent process: its truth, and the
+    file written."""
 
-    participant: str
-    session: str
     path: str
-    duration_s: float
-    bytes: int
-    messages: dict[str, int]
-    ticks: TickSamples
-    spread_m: list[float]  # intrinsic spread at each branch instant (RMS about the mean)
-    hesitations: int
+    messages: dict[str, int]  # messages per topic
 
 
 def session_name(index: int) -> str:
@@ -119,8 +109,10 @@ def simulate_session(params: Params, participant: str, index: int, order: int) -
     ticks = TickSamples(truth.robot[idx], truth.torso[idx], truth.walk[idx])
     spread = intrinsic_spread(params, participant, index, person, noise, truth)
     hesitations = int(np.sum(truth.hesitating[1:] & ~truth.hesitating[:-1]))
-    return SessionResult(participant, session_name(index), str(out), duration,
-                         out.stat().st_size, counts, ticks, spread, hesitations)
+    return SessionResult(participant=participant, session=session_name(index),
+                         duration_s=duration, bytes=out.stat().st_size,
+                         hesitations=hesitations, spread_m=spread, ticks=ticks, path=str(out),
+                         messages=counts)
 
 
 def _clean(out_dir: Path, participants: list[str]) -> None:
@@ -132,7 +124,7 @@ def _clean(out_dir: Path, participants: list[str]) -> None:
 
 
 def run_simulation(params: Params, progress: bool = True) -> list[SessionResult]:
-    """Generate all sessions (in parallel workers) and write the calibration figures."""
+    """Generate all sessions (in parallel workers) and write their truth file."""
     sim = params.sim
     out_dir = Path(sim.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -155,50 +147,9 @@ def run_simulation(params: Params, progress: bool = True) -> list[SessionResult]
                     raise RuntimeError(f"simulating {p}/{session_name(i)} failed: {err}") from err
                 bar.update()
     bar.close()
-    write_calibration(params, results)
-    return results
-
-
-def _spread(results: list[SessionResult]) -> dict[str, float | int]:
-    values = np.concatenate([r.spread_m for r in results])
-    minutes = sum(r.duration_s for r in results) / 60
-    return {"intrinsic_spread_m": float(np.sqrt(np.mean(values**2))),
-            "spread_branches": int(values.size),
-            "hesitations_per_min": float(sum(r.hesitations for r in results) / minutes)}
-
-
-def calibration_report(params: Params, results: list[SessionResult]) -> dict:
-    """Calibration figures per participant and overall, with the targets they are held to."""
-    args = (params.ingest.tick_hz, params.windows.obs_steps, params.windows.pred_steps,
-            params.calibration.max_delay_steps)
-    groups = {p: [r for r in results if r.participant == p] for p in params.sim.participants}
-    per = {}
-    for p, rs in groups.items():
-        fig = {**calibrate([r.ticks for r in rs], *args), **_spread(rs)}
-        per[p] = {**fig, "meets": check_targets(fig)}
-    overall = {**calibrate([r.ticks for r in results], *args), **_spread(results)}
-    overall["meets"] = check_targets(overall)
     cal = params.calibration
-    return {
-        "paper_baseline": PAPER_BASELINE,
-        "tolerance": TOLERANCE,
-        "targets": {k: list(v) for k, v in TARGETS.items()},
-        "spread": {"horizon_s": cal.spread_horizon_s, "points_per_session": cal.spread_points,
-                   "replicas": cal.spread_replicas},
-        "profile": {
-            "participants": len(params.sim.participants),
-            "sessions": len(results),
-            "recorded_s": round(sum(r.duration_s for r in results), 1),
-            "disk_bytes": sum(r.bytes for r in results),
-            "depth_camera": params.sim.sensors.depth_camera,
-        },
-        "overall": overall,
-        "participants": per,
-    }
-
-
-def write_calibration(params: Params, results: list[SessionResult]) -> dict:
-    """Write the calibration figures (JSON); the report stage renders them with the probes."""
-    report = calibration_report(params, results)
-    atomic_write_json(report, params.calibration.report_json)
-    return report
+    write_truth(results, cal.truth_file, {
+        "tick_hz": params.ingest.tick_hz, "spread_horizon_s": cal.spread_horizon_s,
+        "spread_points": cal.spread_points, "spread_replicas": cal.spread_replicas,
+        "depth_camera": sim.sensors.depth_camera})
+    return results

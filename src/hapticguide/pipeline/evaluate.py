@@ -1,0 +1,116 @@
+"""The ``evaluate`` stage: every prediction file's test metrics, on its MLflow runs.
+
+The stages that predict (``train``, ``ridge``, ``baselines``) write prediction files and
+tag the fold run of each with its path (:data:`hapticguide.pipeline.tracking.PREDICTIONS_TAG`);
+they compute no test metric. This stage scores every file under ``train.predictions_dir``
+with the metric registry (:data:`hapticguide.evaluation.metrics.METRICS`) and logs on the
+file's fold run ``test_<metric>`` and the horizon curves ``test_<step error>`` (step = the
+predicted tick, 1-based), then on each parent the fold mean and std
+(:func:`hapticguide.pipeline.tracking.update_parent`). So editing a metric reruns this stage
+and the report, never a training.
+
+Which run wrote a file: the newest fold run tagged with the file's path whose stage's
+``content_key`` is the stage's now (its params and inputs: the execution that made the
+file on disk). A file whose
+run is not found (the tracking store was reset, or another store is configured) is
+listed with the reason in ``reports/evaluation.json``; nothing is dropped silently.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from hapticguide.config import Params
+from hapticguide.data.predictions import prediction_files, read_predictions
+from hapticguide.evaluation.metrics import METRIC_NAMES, horizon_errors, summarize
+from hapticguide.io import atomic_write_json
+from hapticguide.pipeline import tracking
+
+
+def file_metrics(path: Path) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """The metrics (``{name: value}``) and horizon curves (``{step error: (steps,)}``) of
+    one prediction file."""
+    p = read_predictions(path)
+    return summarize(p.pred, p.true), horizon_errors(p.pred, p.true)
+
+
+def current_runs(params: Params, root: Path | str) -> dict[str, Any]:
+    """``{prediction file: fold run}`` for every file under ``root`` some fold run is tagged
+    with: the newest run whose stage's ``content_key`` is the stage's now."""
+    exp = tracking.setup()
+    runs = tracking.MlflowClient().search_runs(
+        [exp], filter_string=(f"tags.role = 'fold' and tags.{tracking.PREDICTIONS_TAG} LIKE "
+                              f"'{Path(root).as_posix()}/%'"),
+        order_by=["attributes.start_time DESC"], max_results=50_000)
+    keys: dict[str, str] = {}  # stage -> its content key now
+    out: dict[str, Any] = {}
+    for run in runs:
+        tags = run.data.tags
+        path, stage = tags[tracking.PREDICTIONS_TAG], tags.get("stage", "")
+        if path in out:
+            continue
+        if stage not in keys:
+            keys[stage] = tracking.identity(stage, params).content_key
+        if tags.get("content_key") == keys[stage]:
+            out[path] = run
+    return out
+
+
+def log_file(run_id: str, metrics: Mapping[str, float],
+             curves: Mapping[str, np.ndarray]) -> None:
+    """``test_<metric>`` (step 0) and ``test_<step error>`` (step = predicted tick)."""
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    batch = [Metric(f"test_{k}", float(v), now, 0) for k, v in metrics.items()]
+    batch += [Metric(f"test_{k}", float(v), now, step)
+              for k, curve in curves.items() for step, v in enumerate(curve, start=1)]
+    tracking.MlflowClient().log_batch(run_id, metrics=batch)
+
+
+def run_evaluate(params: Params, report: Path | str, files: Sequence[Path] | None = None,
+                 progress: bool = True) -> dict[str, Any]:
+    """The ``evaluate`` stage; returns and writes (``report``: ``reports/evaluation.json``
+    in ``dvc.yaml``) its account.
+
+    ``files``: the prediction files to score (default: every one under
+    ``train.predictions_dir``). Account: ``{"files", "runs_updated", "parents_updated",
+    "without_run": {file: reason}, "metrics": [names]}``.
+    """
+    files = list(prediction_files(params.train.predictions_dir) if files is None else files)
+    if not files:
+        raise ValueError(f"no prediction files under {params.train.predictions_dir}: run "
+                         "the train, ridge and baselines stages first")
+    runs = current_runs(params, params.train.predictions_dir)
+    without: dict[str, str] = {}
+    parents: dict[str, set[int]] = {}
+    for path in tqdm(files, desc="evaluate", unit="file", disable=not progress):
+        metrics, curves = file_metrics(path)
+        run = runs.get(Path(path).as_posix())
+        if run is None:
+            without[str(path)] = ("no fold run of the stage that wrote it, as the stage is "
+                                  "now (params and inputs), is tagged with it in "
+                                  f"{tracking.tracking_uri()}: rerun that stage with this "
+                                  "tracking store")
+            continue
+        log_file(run.info.run_id, metrics, curves)
+        parent = run.data.tags.get("mlflow.parentRunId")
+        if parent:
+            parents.setdefault(parent, set()).add(int(run.data.tags["fold"]))
+    names = [f"test_{m}" for m in METRIC_NAMES]
+    for parent, folds in parents.items():
+        tracking.update_parent(parent, names, folds=sorted(folds))
+    account = {"files": len(files), "runs_updated": len(files) - len(without),
+               "parents_updated": len(parents), "without_run": without,
+               "metrics": list(METRIC_NAMES)}
+    atomic_write_json(account, report)
+    if without:
+        print(f"warning: {len(without)} of {len(files)} prediction files have no MLflow run "
+              f"to log on (listed in {report})")
+    return account

@@ -1,0 +1,91 @@
+"""The simulator's ground truth of every session, for the model-free calibration stage.
+
+The ``simulate`` stage knows what no recording shows: the robot's and the person's true
+paths (the torso, and the walking path without the gait's sway) and the intrinsic spread of
+the person's future (the same session replayed with other person noise). It writes them to
+one Parquet file (``calibration.truth_file``; ``data/README.md``, "data/sim_truth.parquet"),
+one row per session, so the ``calibrate`` stage computes its figures from the file alone and
+editing a figure (or a metric it uses) never reruns the simulation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from hapticguide.io import atomic_path
+
+#: columns holding a ``(ticks, 3)`` path, flattened row by row (x, y, yaw per tick)
+PATHS = ("robot", "torso", "walk")
+
+
+@dataclass
+class TickSamples:
+    """One session's truth sampled on the tick grid (the same instants ``sync`` uses)."""
+
+    robot: np.ndarray  # (T, 3)
+    torso: np.ndarray  # (T, 3) torso marker pose
+    walk: np.ndarray  # (T, 3) walking path without gait (to isolate sway and yaw wobble)
+
+
+@dataclass
+class SessionTruth:
+    """What the calibration needs of one simulated session."""
+
+    participant: str
+    session: str
+    duration_s: float
+    bytes: int  # size of the session's MCAP file
+    hesitations: int  # hesitation onsets
+    spread_m: list[float]  # intrinsic spread at each branch instant (RMS about the mean)
+    ticks: TickSamples
+
+
+def _schema(metadata: Mapping[str, str]) -> pa.Schema:
+    path = pa.list_(pa.float64())
+    return pa.schema([("participant", pa.string()), ("session", pa.string()),
+                      ("duration_s", pa.float64()), ("bytes", pa.int64()),
+                      ("hesitations", pa.int64()), ("spread_m", pa.list_(pa.float64())),
+                      *((name, path) for name in PATHS)],
+                     metadata={k.encode(): str(v).encode() for k, v in metadata.items()})
+
+
+def write_truth(sessions: Sequence[SessionTruth], path: Path | str,
+                metadata: Mapping[str, str]) -> Path:
+    """Write ``sessions`` (atomically) with ``metadata`` (how the file was made: tick rate,
+    spread settings, camera mode) in the schema's metadata."""
+    columns = {"participant": [s.participant for s in sessions],
+               "session": [s.session for s in sessions],
+               "duration_s": [s.duration_s for s in sessions],
+               "bytes": [s.bytes for s in sessions],
+               "hesitations": [s.hesitations for s in sessions],
+               "spread_m": [list(s.spread_m) for s in sessions],
+               **{name: [np.asarray(getattr(s.ticks, name), np.float64).reshape(-1)
+                         for s in sessions] for name in PATHS}}
+    table = pa.table(columns, schema=_schema(metadata))
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+    return Path(path)
+
+
+def read_truth(path: Path | str) -> tuple[list[SessionTruth], dict[str, str]]:
+    """The sessions and metadata of a file :func:`write_truth` wrote."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no simulator truth file (run the simulate stage)")
+    table = pq.read_table(path)
+    missing = [f.name for f in _schema({}) if f.name not in table.column_names]
+    if missing:
+        raise ValueError(f"{path}: not a simulator truth file (it lacks columns {missing})")
+    rows = table.to_pylist()
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    return [SessionTruth(r["participant"], r["session"], r["duration_s"], r["bytes"],
+                         r["hesitations"], list(r["spread_m"]),
+                         TickSamples(*(np.asarray(r[name], np.float64).reshape(-1, 3)
+                                       for name in PATHS)))
+            for r in rows], meta
