@@ -172,6 +172,7 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/data/__init__.py
       - src/hapticguide/data/features.py
+      - src/hapticguide/data/fold_inputs.py
       - src/hapticguide/data/folds.py
       - src/hapticguide/data/normalize.py
       - src/hapticguide/data/predictions.py
@@ -184,6 +185,7 @@ stages:
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/adam_kernel.py
       - src/hapticguide/models/checkpoints.py
+      - src/hapticguide/models/fold_model.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/regularization.py
@@ -224,6 +226,7 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/data/__init__.py
       - src/hapticguide/data/features.py
+      - src/hapticguide/data/fold_inputs.py
       - src/hapticguide/data/folds.py
       - src/hapticguide/data/normalize.py
       - src/hapticguide/data/predictions.py
@@ -231,24 +234,13 @@ stages:
       - src/hapticguide/data/windows.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
-      - src/hapticguide/evaluation/training_curves.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
-      - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/adam_kernel.py
-      - src/hapticguide/models/checkpoints.py
-      - src/hapticguide/models/gru.py
-      - src/hapticguide/models/gru_gates.py
-      - src/hapticguide/models/regularization.py
-      - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/models/stacked_training.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/baselines.py
-      - src/hapticguide/pipeline/gru_pyfunc.py
       - src/hapticguide/pipeline/ridge.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
-      - src/hapticguide/pipeline/train.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
@@ -303,6 +295,7 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/data/__init__.py
       - src/hapticguide/data/features.py
+      - src/hapticguide/data/fold_inputs.py
       - src/hapticguide/data/folds.py
       - src/hapticguide/data/normalize.py
       - src/hapticguide/data/predictions.py
@@ -313,13 +306,13 @@ stages:
       - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/evaluation/plots.py
       - src/hapticguide/evaluation/report.py
-      - src/hapticguide/evaluation/training_curves.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/adam_kernel.py
       - src/hapticguide/models/adaptation.py
       - src/hapticguide/models/checkpoints.py
+      - src/hapticguide/models/fold_model.py
       - src/hapticguide/models/gru.py
       - src/hapticguide/models/gru_gates.py
       - src/hapticguide/models/regularization.py
@@ -327,10 +320,8 @@ stages:
       - src/hapticguide/models/stacked_training.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/adapt.py
-      - src/hapticguide/pipeline/gru_pyfunc.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
-      - src/hapticguide/pipeline/train.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}

@@ -30,8 +30,8 @@ from results_file import bench_parser, nothing_measured, parse, require_inputs, 
 from hapticguide.config import Params, load_params
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
+from hapticguide.models.fold_model import checkpoint_path
 from hapticguide.pipeline.adapt import recording_order
-from hapticguide.pipeline.train import checkpoint_path
 from hapticguide.serving.predictor import Predictor
 from hapticguide.serving.replay import ticks_of
 

@@ -33,9 +33,9 @@ from results_file import bench_parser, nothing_measured, parse, write_results
 
 from hapticguide.config import Params, load_params
 from hapticguide.data.features import DISPLAY, GROUPS
+from hapticguide.models.fold_model import checkpoint_path
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.pipeline.depth_latents import vae_path
-from hapticguide.pipeline.train import checkpoint_path
 from hapticguide.serving.predictor import Predictor, RobotPlan
 from hapticguide.serving.replay import ticks_of
 from hapticguide.serving.ticks import Tick

@@ -28,9 +28,11 @@ import torch
 
 from hapticguide.config import Params
 from hapticguide.data.features import GROUPS
+from hapticguide.data.fold_inputs import fold_normalizer
 from hapticguide.data.folds import get_fold, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.models.checkpoints import save_checkpoint
+from hapticguide.models.fold_model import checkpoint_path, model_seed
 from hapticguide.models.gru import ResidualGRU, save_gru
 from hapticguide.models.vae import DepthVAE
 
@@ -58,7 +60,7 @@ def tiny_workspace(params: Params, root: Path, ticks: int = 40) -> Params:
 def random_gru(params: Params, protocol: str, modality: str, fold: int, seed: int) -> Path:
     """An untrained GRU of ``modality`` at the fold's checkpoint path, with the fold's
     normalizer (depth variants: a D range fitted on random latents)."""
-    from hapticguide.pipeline.train import checkpoint_path, fold_normalizer, model_seed
+
 
     wa = window_arrays(load_windows(params.windows.out_dir))
     latents = None

@@ -1,7 +1,7 @@
 """Serving a trained model: the compiled kernel, the streaming Predictor, the torch.export program.
 
-The reference everywhere is the training code's own path (``train.fold_inputs`` ->
-``ResidualGRU`` -> ``train.predict_world``) on the synthetic windows of
+The reference everywhere is the training code's own path (``fold_inputs`` ->
+``ResidualGRU`` -> ``predict_world``) on the synthetic windows of
 :mod:`synthetic_sessions`; models are randomly initialised (what is tested is that serving
 computes the same function, not how good it is).
 """
@@ -20,12 +20,14 @@ from synthetic_sessions import OBS, PRED, TICK_NS, build_dataset
 from hapticguide.cli import main
 from hapticguide.config import Params
 from hapticguide.data.features import GROUPS
+from hapticguide.data.fold_inputs import fold_inputs, merge_normalizers, usable
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.models.checkpoints import CheckpointError
+from hapticguide.models.fold_model import predict_world
 from hapticguide.models.gru import ResidualGRU, load_gru, save_gru
 from hapticguide.models.gru_kernel import GRUKernel
-from hapticguide.pipeline import tracking, train
+from hapticguide.pipeline import tracking
 from hapticguide.serving.export import EXTRA_FILE, check_export, export_checkpoint
 from hapticguide.serving.predictor import Predictor, RobotPlan
 from hapticguide.serving.replay import replay, ticks_of
@@ -45,7 +47,7 @@ def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path
     if "D" in GROUPS[modality]:
         lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(5))})
         lat.fit({"D": np.random.default_rng(0).normal(size=(10, 8, 5))})
-        norm = MinMaxNormalizer.from_dict(train._merge(norm.to_dict(), lat.to_dict()))
+        norm = merge_normalizers(norm, lat)
     n_state = sum(len(norm.features[g]) for g in GROUPS[modality])
     torch.manual_seed(seed)
     model = ResidualGRU(5, n_state, 8)
@@ -70,9 +72,9 @@ def reference(params: Params, checkpoint: Path, modality: str) -> tuple[np.ndarr
     """World predictions of the training code on every window that has the modality."""
     wa = window_arrays(load_windows(params.windows.out_dir))
     model, _, norm = load_gru(checkpoint)
-    wa = wa.select(train.usable(wa, modality, None))
-    d = train.fold_inputs(wa, modality, norm, None)
-    return train.predict_world(model, d, norm, torch.device("cpu")), wa
+    wa = wa.select(usable(wa, modality, None))
+    d = fold_inputs(wa, modality, norm, None)
+    return predict_world(model, d, norm, torch.device("cpu")), wa
 
 
 # --- the compiled kernel -----------------------------------------------------------------
@@ -212,7 +214,7 @@ def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modalit
     ckpt = save_model(dataset, modality, tmp_path / f"{modality}.pt", seed=3)
     out = export_checkpoint(ckpt, tmp_path / f"{modality}.pt2")
     wa = window_arrays(load_windows(dataset.windows.out_dir))
-    wa = wa.select(train.usable(wa, modality, None))
+    wa = wa.select(usable(wa, modality, None))
     parts = {"P": wa.P[:, :OBS], "H": wa.H[:, :OBS]}
     state = np.concatenate([parts[g] for g in GROUPS[modality]], axis=-1)
     assert check_export(out, ckpt, wa.R, state) < TOL
@@ -258,7 +260,7 @@ def test_adaptation_windows_are_the_training_windows(dataset: Params, rh_model: 
     wa = window_arrays(load_windows(dataset.windows.out_dir))
     wa = wa.select(wa.session_id == "p02/s000")
     _, _, norm = load_gru(rh_model)
-    d = train.fold_inputs(wa, "RH", norm, None)
+    d = fold_inputs(wa, "RH", norm, None)
     row = {t: i for i, t in enumerate(samples.t_ns[:, 0].tolist())}
     idx = [row[t] for t in wa.t_ns[:, 0].tolist()]  # every shard window is a sample
     assert len(idx) == len(wa) > 0

@@ -7,12 +7,12 @@ import pytest
 from synthetic_sessions import OBS, PRED, STEPS, build_dataset
 
 from hapticguide.config import Params
+from hapticguide.data.fold_inputs import FoldData
 from hapticguide.data.folds import load_folds
 from hapticguide.data.predictions import prediction_path, read_predictions
 from hapticguide.data.windows import evaluation_windows, load_windows, window_arrays
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.pipeline import ridge
-from hapticguide.pipeline.train import FoldData
 
 
 def linear_data(n: int, seed: int, noise: float) -> FoldData:

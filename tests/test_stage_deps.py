@@ -110,3 +110,19 @@ def test_stage_deps_are_exactly_the_code_it_imports(name: str) -> None:
     unused = [d for d in deps
               if not any(str(f) == d or str(f).startswith(d.rstrip("/") + "/") for f in code)]
     assert not unused, f"dvc.yaml stage {name} lists code it never imports: {unused}"
+
+
+@pytest.mark.parametrize(("module", "expected"), [
+    # a metric: the stages that score predictions (the adaptation scores its own), never a
+    # training or the simulation
+    ("evaluation/metrics.py", {"calibrate", "evaluate", "report", "adapt"}),
+    # the GRU: the stages that train or adapt it, not the VAE, the ridge or the baselines
+    ("models/gru.py", {"train", "adapt"}),
+    # the VAE: its own training and the latents, not the GRU's training
+    ("models/vae.py", {"vae", "latents"}),
+])
+def test_an_edit_reruns_exactly_the_stages_that_compute_with_it(module: str,
+                                                              expected: set[str]) -> None:
+    path = f"src/hapticguide/{module}"
+    flagged = {name for name, stage in stages().items() if path in stage["deps"]}
+    assert flagged == expected

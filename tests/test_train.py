@@ -29,6 +29,7 @@ from synthetic_sessions import (
 from torch import nn
 
 from hapticguide.config import Params
+from hapticguide.data.fold_inputs import fold_inputs, usable, window_latents
 from hapticguide.data.folds import get_fold
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.predictions import prediction_path, read_predictions
@@ -39,6 +40,7 @@ from hapticguide.data.windows import (
 )
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.io import latents_path
+from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
 from hapticguide.models.gru import PackedGRU, ResidualGRU, load_gru
 from hapticguide.pipeline import depth_latents, tracking, train
 from hapticguide.pipeline.evaluate import run_evaluate
@@ -200,14 +202,14 @@ def test_packed_gru_equals_residual_gru_on_split_inputs() -> None:
 def test_usable_and_fold_inputs_normalized_to_unit_range(dataset: Params) -> None:
     wa, folds = load(dataset)
     assert 0 < wa.has_haptic.sum() < len(wa)  # the haptic gaps cost some windows
-    assert train.usable(wa, "R", None).all()
-    np.testing.assert_array_equal(train.usable(wa, "RH", None), wa.has_haptic)
+    assert usable(wa, "R", None).all()
+    np.testing.assert_array_equal(usable(wa, "RH", None), wa.has_haptic)
     for fold in [*folds["protocols"]["seen"], *folds["protocols"]["unseen"]]:
         k = fold["fold"]
         norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold["protocol"], k))
         for modality, width in (("R", 3), ("RH", 5)):
-            mask = wa.in_sessions(fold["train"]) & train.usable(wa, modality, None)
-            d = train.fold_inputs(wa.select(mask), modality, norm, None)
+            mask = wa.in_sessions(fold["train"]) & usable(wa, modality, None)
+            d = fold_inputs(wa.select(mask), modality, norm, None)
             n = int(mask.sum())
             assert d.robot.shape == (n, STEPS, 5)
             assert d.state.shape == (n, OBS, width)
@@ -267,7 +269,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     assert len(spy_jobs) == len(fold_list)  # one model per (fold, seed), one stack
     for job, fold in zip(spy_jobs, fold_list, strict=True):
         k = fold["fold"]
-        assert job.seed == train.model_seed(1, k)
+        assert job.seed == model_seed(1, k)
         # the test sessions never reach training or model selection
         assert ids(job.train.windows) <= set(fold["train"])
         assert ids(job.val.windows) <= set(fold["val"])
@@ -341,7 +343,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     assert run.data.metrics["stop_epoch"] == EPOCHS - 1
 
     # the checkpoint opens without unpickling code and reproduces the predictions exactly
-    path = train.checkpoint_path(params, "unseen", "RH", 0, 1)
+    path = checkpoint_path(params, "unseen", "RH", 0, 1)
     raw = torch.load(path, weights_only=True)
     assert set(raw) == {"state_dict", "config", "normalizer", "info"}
     assert raw["info"]["seed"] == 1 and raw["info"]["best_epoch"] == out[("RH", 0, 1)]["best_epoch"]
@@ -350,8 +352,8 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     assert (cfg["obs_steps"], cfg["pred_steps"], cfg["groups"]) == (OBS, PRED, ["P", "H"])
     assert norm.to_dict() == MinMaxNormalizer.load(
         norm_path(params.folds.norm_dir, "unseen", 0)).to_dict()
-    d = train.fold_inputs(test, "RH", norm, None)
-    pred = train.predict_world(model, d, norm, torch.device("cpu"))
+    d = fold_inputs(test, "RH", norm, None)
+    pred = predict_world(model, d, norm, torch.device("cpu"))
     np.testing.assert_array_equal(pred, p.pred)
     # the logged MLflow model carries the checkpoint: its URI loads a Predictor
     served = Predictor.load(f"runs:/{run.info.run_id}/model")
@@ -375,13 +377,13 @@ def test_every_seed_of_every_fold_is_trained_and_written(
     out = train.run_train_stage(p, "seen", ["R"], progress=False)
     assert set(out) == {("R", k, s) for k in (0, 1) for s in (4, 9)}
     assert sorted(j.seed for j in spy_jobs) == sorted(
-        train.model_seed(s, k) for k in (0, 1) for s in (4, 9))
+        model_seed(s, k) for k in (0, 1) for s in (4, 9))
     for k in (0, 1):
         a, b = (read_predictions(prediction_path(p.train.predictions_dir, "seen", "R", k, s))
                 for s in (4, 9))
         np.testing.assert_array_equal(a.start_t_ns, b.start_t_ns)
         assert not np.array_equal(a.pred, b.pred)  # different seeds, different models
-        assert train.checkpoint_path(p, "seen", "R", k, 9).is_file()
+        assert checkpoint_path(p, "seen", "R", k, 9).is_file()
     (par,) = runs("tags.role = 'parent'")
     assert par.data.metrics["folds"] == 2
     # a fold counts once, with its seed mean: of the validation loss here, of the test
@@ -439,7 +441,7 @@ def test_regularization_params_reach_each_variants_columns(params: Params) -> No
 def test_same_seed_same_metrics(params: Params, no_model_logging: None,
                                 tmp_path: Path) -> None:
     first = train.run_train_stage(params, "seen", ["R"], progress=False)
-    ckpt = train.checkpoint_path(params, "seen", "R", 1, 1)
+    ckpt = checkpoint_path(params, "seen", "R", 1, 1)
     weights = load_gru(ckpt)[0].state_dict()
     again = train.run_train_stage(params, "seen", ["R"], progress=False)
     assert again == first
@@ -462,7 +464,7 @@ def test_failed_model_marks_its_run_failed_and_reraises(
         train.run_train_stage(params, "unseen", ["R"], progress=False)
     (run,) = runs("tags.role = 'fold'")
     assert run.info.status == "FAILED"
-    assert not train.checkpoint_path(params, "unseen", "R", 0, 1).exists()
+    assert not checkpoint_path(params, "unseen", "R", 0, 1).exists()
     import mlflow
 
     assert mlflow.active_run() is None
@@ -500,23 +502,23 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     gap_session = fold["train"][0]
     path = write_latents(params, "unseen", 0, fold, wa,
                          {(gap_session, t) for t in range(10, 13)})
-    lat = train.window_latents(wa, path)
+    lat = window_latents(wa, path)
     assert lat.shape == (len(wa), STEPS, 5)
     ok = np.isfinite(lat).all(axis=-1)
     tick = (wa.t_ns - T0) // TICK_NS
     np.testing.assert_allclose(lat[ok][:, 0] % 100, (tick[ok] * 0.01) % 100, atol=1e-5)
-    usable = train.usable(wa, "RD", lat)
-    lost = wa.in_sessions([gap_session]) & ~usable
-    assert lost.any() and usable[~wa.in_sessions([gap_session])].all()
-    np.testing.assert_array_equal(train.usable(wa, "RHD", lat), usable & wa.has_haptic)
+    rd = usable(wa, "RD", lat)
+    lost = wa.in_sessions([gap_session]) & ~rd
+    assert lost.any() and rd[~wa.in_sessions([gap_session])].all()
+    np.testing.assert_array_equal(usable(wa, "RHD", lat), rd & wa.has_haptic)
 
     write_latents(params, "unseen", 1, get_fold(folds, "unseen", 1), wa, set())
     train.run_train_stage(params, "unseen", ["RHD"], progress=False)
     d = spy_jobs[0].train
     assert d.state.shape[-1] == 3 + 2 + 5
-    assert len(d.target) == int((wa.in_sessions(fold["train"]) & usable & wa.has_haptic).sum())
+    assert len(d.target) == int((wa.in_sessions(fold["train"]) & rd & wa.has_haptic).sum())
     assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
-    _, cfg, norm = load_gru(train.checkpoint_path(params, "unseen", "RHD", 0, 1))
+    _, cfg, norm = load_gru(checkpoint_path(params, "unseen", "RHD", 0, 1))
     assert cfg["groups"] == ["P", "H", "D"] and cfg["n_state"] == 10
     # val/test latents are offset by 100: a D range fitted on them would show it
     assert norm.is_fitted("D") and float(norm.max["D"].max()) < 50
@@ -560,8 +562,8 @@ def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) ->
     root = Path(params.train.predictions_dir)
     stale = prediction_path(root, "unseen", "R", 7, 1)  # a fold of an older folds.json
     stale.write_bytes(prediction_path(root, "unseen", "R", 0, 1).read_bytes())
-    old_seed = train.checkpoint_path(params, "unseen", "R", 0, 5)  # a seed no longer trained
-    old_seed.write_bytes(train.checkpoint_path(params, "unseen", "R", 0, 1).read_bytes())
+    old_seed = checkpoint_path(params, "unseen", "R", 0, 5)  # a seed no longer trained
+    old_seed.write_bytes(checkpoint_path(params, "unseen", "R", 0, 1).read_bytes())
     again = train.run_train_stage(params, "unseen", ["R"], progress=False)
     assert set(first) == set(again) == {("R", 0, 1), ("R", 1, 1)}
     assert again == first
@@ -576,4 +578,4 @@ def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) ->
     assert par.data.metrics["best_val_loss_mean"] == pytest.approx(
         np.mean([again[("R", k, 1)]["best_val_loss"] for k in (0, 1)]))
     for k in (0, 1):
-        assert train.checkpoint_path(params, "unseen", "R", k, 1).is_file()
+        assert checkpoint_path(params, "unseen", "R", k, 1).is_file()

@@ -44,6 +44,8 @@ from tqdm import tqdm
 
 from hapticguide.config import Params
 from hapticguide.data.features import GROUPS
+from hapticguide.data.fold_inputs import FoldData, FoldSetup, fold_inputs, usable, window_latents
+from hapticguide.data.fold_inputs import prepare_fold as prepare_train_fold
 from hapticguide.data.predictions import (
     Predictions,
     prediction_path,
@@ -53,19 +55,9 @@ from hapticguide.data.predictions import (
 from hapticguide.data.windows import WindowArrays, evaluation_windows
 from hapticguide.io import latents_path, remove_stale
 from hapticguide.models.adaptation import CPU, finetune_stack, holdout_split, reptile_stack
+from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
 from hapticguide.models.gru import ResidualGRU, load_gru
 from hapticguide.models.stacked_training import deterministic_kernels
-from hapticguide.pipeline.train import (
-    FoldData,
-    FoldSetup,
-    checkpoint_path,
-    fold_inputs,
-    model_seed,
-    predict_world,
-    usable,
-    window_latents,
-)
-from hapticguide.pipeline.train import prepare_fold as prepare_train_fold
 
 PROTOCOL = "unseen"
 LAYERS = {"finetune_head": "head", "finetune_last": "last", "finetune_all": "all",

@@ -1,7 +1,7 @@
 """Ridge regression on the GRU's own inputs: the linear reference every GRU variant must beat.
 
 **Our addition** (the paper has no linear model). For each variant (R, R+H, R+D, R+H+D)
-and fold the inputs are exactly the GRU's (:func:`hapticguide.pipeline.train.prepare_fold`: the
+and fold the inputs are exactly the GRU's (:func:`hapticguide.data.fold_inputs.prepare_fold`: the
 fold's normalizers, fitted on its training sessions):
 
 * features: normalized R on the ticks the GRU reads (``0 .. obs + pred - 2``; the last
@@ -28,10 +28,10 @@ import numpy as np
 
 from hapticguide.config import Params
 from hapticguide.data.features import DISPLAY
+from hapticguide.data.fold_inputs import FoldData, data_inputs, prepare_fold
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.geometry import compose
-from hapticguide.pipeline.train import FoldData, data_inputs, prepare_fold
 
 
 def method_name(modality: str) -> str:

@@ -1,9 +1,8 @@
 """The ``train`` stage: the residual GRU of every variant of a protocol, every fold and seed.
 
-Per fold: build inputs from the window shards, normalize with the fold's normalizer
-(``data/norm``; R, P, H fitted on training sessions) and, for depth variants, a latent
-normalizer fitted here on the training windows' latents (from the fold's own VAE). Every
-(fold, seed) model is then trained at once as one stacked network
+Per fold, the variant's normalized inputs (:mod:`hapticguide.data.fold_inputs`: only the
+fold's training sessions reach its normalizers). Every (fold, seed) model is then trained
+at once as one stacked network
 (:mod:`hapticguide.models.stacked_training`): each on its fold's training sessions, with the loss
 on the fold's *validation* sessions after every epoch, stopped when that loss has not
 improved for ``train.patience`` epochs (at most ``train.max_epochs``), and its best epoch
@@ -22,7 +21,7 @@ what it would be alone), and importing torch and mlflow costs seconds per proces
 (``bench/results/train.json``). Each variant keeps its own MLflow parent run, checkpoints
 and prediction files.
 
-Checkpoints (``models/gru/<protocol>-<modality>/fold-<k>-seed-<s>.pt``) hold the state
+Checkpoints (:func:`hapticguide.models.fold_model.checkpoint_path`) hold the state
 dict, the model config and both normalizers as plain types, so
 ``torch.load(weights_only=True)`` opens them and a checkpoint is usable on new data alone
 (:func:`hapticguide.models.gru.load_gru`).
@@ -33,29 +32,21 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
-import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
 from hapticguide.config import Params
-from hapticguide.data.features import DISPLAY, GROUPS, ModelData, model_state
+from hapticguide.data.features import DISPLAY, GROUPS
+from hapticguide.data.fold_inputs import FoldSetup, data_inputs, prepare_fold
 from hapticguide.data.folds import iter_folds, load_folds
-from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.predictions import Predictions, prediction_path, write_predictions
-from hapticguide.data.windows import (
-    WindowArrays,
-    evaluation_windows,
-    load_windows,
-    window_arrays,
-)
+from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.evaluation.training_curves import plot_training_curves
-from hapticguide.geometry import compose
-from hapticguide.io import atomic_write_json, latents_path, list_column, remove_stale
+from hapticguide.io import atomic_write_json, remove_stale
+from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
 from hapticguide.models.gru import PackedGRU, ResidualGRU, save_gru
 from hapticguide.models.regularization import Regularization
 from hapticguide.models.stacked_training import (
@@ -69,151 +60,10 @@ from hapticguide.models.stacked_training import (
 from hapticguide.pipeline.stage_identity import StageIdentity
 
 
-def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
-    """The data folders a variant's models read, as ``dvc.yaml`` names them (MLflow
-    dataset inputs): the window shards, and the protocol's latents for depth variants."""
-    inputs = [params.windows.out_dir]
-    if "D" in GROUPS[modality]:
-        inputs.append(f"{params.vae.latents_dir}/{protocol}")
-    return inputs
-
-
 def device_for(choice: str) -> torch.device:
     if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()):
         return torch.device("cuda")
     return torch.device("cpu")
-
-
-def window_latents(wa: WindowArrays, path: Path) -> np.ndarray:
-    """``(n, steps, latent)`` latent means of each window tick; NaN where a tick has none."""
-    table = pq.read_table(path, columns=["participant", "session", "t_ns", "z"])
-    z = list_column(table, "z", (table.schema.field("z").type.list_size,))[0].astype(np.float64)
-    lat = pd.DataFrame({"participant": table.column("participant").to_numpy(zero_copy_only=False),
-                        "session": table.column("session").to_numpy(zero_copy_only=False),
-                        "t_ns": table.column("t_ns").to_numpy(), "row": np.arange(len(z))})
-    n, steps = wa.t_ns.shape
-    ticks = pd.DataFrame({"participant": np.repeat(wa.participant, steps),
-                          "session": np.repeat(wa.session, steps),
-                          "t_ns": wa.t_ns.reshape(-1)})
-    rows = ticks.merge(lat, on=["participant", "session", "t_ns"], how="left")["row"]
-    out = np.full((n * steps, z.shape[1]), np.nan)
-    ok = rows.notna().to_numpy()
-    out[ok] = z[rows[ok].astype(int).to_numpy()]
-    return out.reshape(n, steps, z.shape[1])
-
-
-@dataclass
-class FoldData(ModelData):
-    """Normalized model inputs of one set of windows, and the windows themselves.
-
-    ``robot (n, steps, 5)``: normalized R on every tick (known robot data); ``state
-    (n, obs, k)``: normalized P ⊕ H ⊕ D on the observed ticks; ``target (n, pred, 3)``:
-    normalized P on the predicted ticks.
-    """
-
-    windows: WindowArrays
-
-
-def usable(wa: WindowArrays, modality: str, latents: np.ndarray | None) -> np.ndarray:
-    """Windows that have every modality the variant reads (on the observed ticks)."""
-    ok = np.ones(len(wa), bool)
-    if "H" in GROUPS[modality]:
-        ok &= wa.has_haptic
-    if "D" in GROUPS[modality]:
-        ok &= np.isfinite(latents[:, : wa.obs_steps]).all(axis=(1, 2))
-    return ok
-
-
-def fold_inputs(wa: WindowArrays, modality: str, norm: MinMaxNormalizer,
-                latents: np.ndarray | None) -> FoldData:
-    """Normalized inputs and targets of windows ``wa`` (which must all be usable)."""
-    obs = wa.obs_steps
-    groups = GROUPS[modality]
-    parts = {g: {"P": wa.P, "H": wa.H, "D": latents}[g][:, :obs] for g in groups}
-    return FoldData(robot=norm.transform(wa.R, "R"), state=model_state(parts, groups, norm),
-                    target=norm.transform(wa.P[:, obs:], "P"), windows=wa)
-
-
-def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
-    return torch.as_tensor(a, dtype=torch.float32, device=dev)
-
-
-def predict_world(model: ResidualGRU, d: FoldData, norm: MinMaxNormalizer,
-                  dev: torch.device) -> np.ndarray:
-    """World poses ``(n, pred, 3)`` of the person on the predicted ticks."""
-    model.eval()
-    with torch.inference_mode():
-        out = model(_tensor(d.robot, dev), _tensor(d.state, dev), d.target.shape[1])
-    rel = norm.inverse_transform(out[..., :3].double().cpu().numpy(), "P")
-    return compose(d.windows.robot_window[:, d.windows.obs_steps:], rel)
-
-
-def model_seed(seed: int, fold: int) -> int:
-    """The torch/numpy seed of one (seed, fold) model."""
-    return seed * 1000 + fold
-
-
-def checkpoint_path(params: Params, protocol: str, modality: str, fold: int,
-                    seed: int) -> Path:
-    return Path(params.train.models_dir) / f"{protocol}-{modality}" / \
-        f"fold-{fold}-seed-{seed}.pt"
-
-
-def _merge(a: dict, b: dict) -> dict:
-    """One normalizer dict holding the groups of both (R, P, H and the latent D)."""
-    return {**a, "groups": {**a["groups"], **b["groups"]}}
-
-
-def fold_normalizer(params: Params, protocol: str, k: int, fold: dict, wa: WindowArrays,
-                    latents: np.ndarray | None) -> MinMaxNormalizer:
-    """The fold's R/P/H normalizer plus, for depth variants, D fitted on training latents."""
-    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, protocol, k))
-    if latents is None:
-        return norm
-    train = wa.in_sessions(fold["train"])
-    lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(latents.shape[-1]))})
-    lat.fit({"D": latents[train][:, : wa.obs_steps]}, sessions=fold["train"],
-            protocol=protocol, fold=k)
-    return MinMaxNormalizer.from_dict(_merge(norm.to_dict(), lat.to_dict()))
-
-
-@dataclass
-class FoldSetup:
-    """One fold's normalizer and normalized train / validation / test inputs."""
-
-    fold: int
-    norm: MinMaxNormalizer
-    train: FoldData
-    val: FoldData
-    test: FoldData
-    excluded: int  # test-session windows outside the evaluation set
-    entry: dict  # the fold's folds.json entry (its session lists)
-
-
-def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
-                 wa: WindowArrays) -> FoldSetup:
-    """Inputs of one fold; only its training sessions reach its normalizers."""
-    k = int(fold["fold"])
-    latents = (window_latents(wa, latents_path(params.vae.latents_dir, protocol, k))
-               if "D" in GROUPS[modality] else None)
-    norm = fold_normalizer(params, protocol, k, fold, wa, latents)
-    ok = usable(wa, modality, latents)
-
-    def subset(mask: np.ndarray) -> FoldData:
-        return fold_inputs(wa.select(mask), modality, norm,
-                           latents[mask] if latents is not None else None)
-
-    test_mask = evaluation_windows(wa, fold)
-    if not ok[test_mask].all():
-        raise ValueError(f"{protocol}-{k}: {int((~ok[test_mask]).sum())} evaluation windows "
-                         f"lack a modality {DISPLAY[modality]} needs")
-    setup = FoldSetup(k, norm, subset(wa.in_sessions(fold["train"]) & ok),
-                      subset(wa.in_sessions(fold["val"]) & ok), subset(test_mask),
-                      int((wa.in_sessions(fold["test"]) & ~test_mask).sum()), fold)
-    if len(setup.train.target) == 0 or len(setup.val.target) == 0:
-        raise ValueError(f"{protocol}-{k}: no training or validation windows with "
-                         f"{DISPLAY[modality]}'s modalities")
-    return setup
 
 
 def _log_history(run_id: str, trained: Trained) -> None:

@@ -1,0 +1,143 @@
+"""The normalized inputs of one fold of one variant: what the GRU, the ridge reference and
+the adaptation all train and are scored on.
+
+Per fold: the variant's windows (only those that have every modality it reads), normalized
+with the fold's normalizer (``data/norm``; R, P, H fitted on its training sessions) and,
+for depth variants, a latent normalizer fitted here on the training windows' latents (from
+the fold's own VAE), split into the fold's training, validation and evaluation windows
+(:func:`hapticguide.data.windows.evaluation_windows`: the same for every method). Only the
+training sessions reach a normalizer. :func:`data_inputs` names the data folders they come
+from, as the models' MLflow runs list them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+
+from hapticguide.config import Params
+from hapticguide.data.features import DISPLAY, GROUPS, ModelData, model_state
+from hapticguide.data.normalize import MinMaxNormalizer, norm_path
+from hapticguide.data.windows import WindowArrays, evaluation_windows
+from hapticguide.io import latents_path, list_column
+
+
+def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
+    """The data folders a variant's models read, as ``dvc.yaml`` names them (MLflow
+    dataset inputs): the window shards, and the protocol's latents for depth variants."""
+    inputs = [params.windows.out_dir]
+    if "D" in GROUPS[modality]:
+        inputs.append(f"{params.vae.latents_dir}/{protocol}")
+    return inputs
+
+
+def window_latents(wa: WindowArrays, path: Path) -> np.ndarray:
+    """``(n, steps, latent)`` latent means of each window tick; NaN where a tick has none."""
+    table = pq.read_table(path, columns=["participant", "session", "t_ns", "z"])
+    z = list_column(table, "z", (table.schema.field("z").type.list_size,))[0].astype(np.float64)
+    lat = pd.DataFrame({"participant": table.column("participant").to_numpy(zero_copy_only=False),
+                        "session": table.column("session").to_numpy(zero_copy_only=False),
+                        "t_ns": table.column("t_ns").to_numpy(), "row": np.arange(len(z))})
+    n, steps = wa.t_ns.shape
+    ticks = pd.DataFrame({"participant": np.repeat(wa.participant, steps),
+                          "session": np.repeat(wa.session, steps),
+                          "t_ns": wa.t_ns.reshape(-1)})
+    rows = ticks.merge(lat, on=["participant", "session", "t_ns"], how="left")["row"]
+    out = np.full((n * steps, z.shape[1]), np.nan)
+    ok = rows.notna().to_numpy()
+    out[ok] = z[rows[ok].astype(int).to_numpy()]
+    return out.reshape(n, steps, z.shape[1])
+
+
+@dataclass
+class FoldData(ModelData):
+    """Normalized model inputs of one set of windows, and the windows themselves.
+
+    ``robot (n, steps, 5)``: normalized R on every tick (known robot data); ``state
+    (n, obs, k)``: normalized P ⊕ H ⊕ D on the observed ticks; ``target (n, pred, 3)``:
+    normalized P on the predicted ticks.
+    """
+
+    windows: WindowArrays
+
+
+def usable(wa: WindowArrays, modality: str, latents: np.ndarray | None) -> np.ndarray:
+    """Windows that have every modality the variant reads (on the observed ticks)."""
+    ok = np.ones(len(wa), bool)
+    if "H" in GROUPS[modality]:
+        ok &= wa.has_haptic
+    if "D" in GROUPS[modality]:
+        ok &= np.isfinite(latents[:, : wa.obs_steps]).all(axis=(1, 2))
+    return ok
+
+
+def fold_inputs(wa: WindowArrays, modality: str, norm: MinMaxNormalizer,
+                latents: np.ndarray | None) -> FoldData:
+    """Normalized inputs and targets of windows ``wa`` (which must all be usable)."""
+    obs = wa.obs_steps
+    groups = GROUPS[modality]
+    parts = {g: {"P": wa.P, "H": wa.H, "D": latents}[g][:, :obs] for g in groups}
+    return FoldData(robot=norm.transform(wa.R, "R"), state=model_state(parts, groups, norm),
+                    target=norm.transform(wa.P[:, obs:], "P"), windows=wa)
+
+
+def merge_normalizers(a: MinMaxNormalizer, b: MinMaxNormalizer) -> MinMaxNormalizer:
+    """One normalizer holding the groups of both (R, P, H and the latent D)."""
+    da, db = a.to_dict(), b.to_dict()
+    return MinMaxNormalizer.from_dict({**da, "groups": {**da["groups"], **db["groups"]}})
+
+
+def fold_normalizer(params: Params, protocol: str, k: int, fold: dict, wa: WindowArrays,
+                    latents: np.ndarray | None) -> MinMaxNormalizer:
+    """The fold's R/P/H normalizer plus, for depth variants, D fitted on training latents."""
+    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, protocol, k))
+    if latents is None:
+        return norm
+    train = wa.in_sessions(fold["train"])
+    lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(latents.shape[-1]))})
+    lat.fit({"D": latents[train][:, : wa.obs_steps]}, sessions=fold["train"],
+            protocol=protocol, fold=k)
+    return merge_normalizers(norm, lat)
+
+
+@dataclass
+class FoldSetup:
+    """One fold's normalizer and normalized train / validation / test inputs."""
+
+    fold: int
+    norm: MinMaxNormalizer
+    train: FoldData
+    val: FoldData
+    test: FoldData
+    excluded: int  # test-session windows outside the evaluation set
+    entry: dict  # the fold's folds.json entry (its session lists)
+
+
+def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
+                 wa: WindowArrays) -> FoldSetup:
+    """Inputs of one fold; only its training sessions reach its normalizers."""
+    k = int(fold["fold"])
+    latents = (window_latents(wa, latents_path(params.vae.latents_dir, protocol, k))
+               if "D" in GROUPS[modality] else None)
+    norm = fold_normalizer(params, protocol, k, fold, wa, latents)
+    ok = usable(wa, modality, latents)
+
+    def subset(mask: np.ndarray) -> FoldData:
+        return fold_inputs(wa.select(mask), modality, norm,
+                           latents[mask] if latents is not None else None)
+
+    test_mask = evaluation_windows(wa, fold)
+    if not ok[test_mask].all():
+        raise ValueError(f"{protocol}-{k}: {int((~ok[test_mask]).sum())} evaluation windows "
+                         f"lack a modality {DISPLAY[modality]} needs")
+    setup = FoldSetup(k, norm, subset(wa.in_sessions(fold["train"]) & ok),
+                      subset(wa.in_sessions(fold["val"]) & ok), subset(test_mask),
+                      int((wa.in_sessions(fold["test"]) & ~test_mask).sum()), fold)
+    if len(setup.train.target) == 0 or len(setup.val.target) == 0:
+        raise ValueError(f"{protocol}-{k}: no training or validation windows with "
+                         f"{DISPLAY[modality]}'s modalities")
+    return setup

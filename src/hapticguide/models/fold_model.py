@@ -1,0 +1,45 @@
+"""One (fold, seed) model of a variant: its seed, its checkpoint file and its predictions.
+
+The conventions the ``train`` stage writes and the stages after it (adaptation, serving
+benchmarks) read: model ``(seed, fold)`` is seeded with :func:`model_seed` and saved at
+:func:`checkpoint_path`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hapticguide.config import Params
+from hapticguide.data.fold_inputs import FoldData
+from hapticguide.data.normalize import MinMaxNormalizer
+from hapticguide.geometry import compose
+from hapticguide.models.gru import ResidualGRU
+
+
+def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=torch.float32, device=dev)
+
+
+def predict_world(model: ResidualGRU, d: FoldData, norm: MinMaxNormalizer,
+                  dev: torch.device) -> np.ndarray:
+    """World poses ``(n, pred, 3)`` of the person on the predicted ticks."""
+    model.eval()
+    with torch.inference_mode():
+        out = model(_tensor(d.robot, dev), _tensor(d.state, dev), d.target.shape[1])
+    rel = norm.inverse_transform(out[..., :3].double().cpu().numpy(), "P")
+    return compose(d.windows.robot_window[:, d.windows.obs_steps:], rel)
+
+
+def model_seed(seed: int, fold: int) -> int:
+    """The torch/numpy seed of one (seed, fold) model."""
+    return seed * 1000 + fold
+
+
+def checkpoint_path(params: Params, protocol: str, modality: str, fold: int,
+                    seed: int) -> Path:
+    """``models/gru/<protocol>-<modality>/fold-<k>-seed-<s>.pt``."""
+    return Path(params.train.models_dir) / f"{protocol}-{modality}" / \
+        f"fold-{fold}-seed-{seed}.pt"
