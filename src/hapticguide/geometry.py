@@ -59,10 +59,3 @@ def compose(ref: np.ndarray, local: np.ndarray) -> np.ndarray:
         ],
         axis=-1,
     )
-
-
-def rotate(vec: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotate 2-D vectors ``(..., 2)`` by ``angle``."""
-    vec = np.asarray(vec, dtype=float)
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]], axis=-1)

@@ -118,13 +118,6 @@ class MinMaxNormalizer:
         lo, hi = self._stats(group)
         return (np.asarray(y, dtype=np.float64) + 1.0) * ((hi - lo) / 2.0) + lo
 
-    def transform_all(self, arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """:meth:`transform` of every fitted group present in ``arrays``."""
-        return {g: self.transform(a, g) for g, a in arrays.items()
-                if g in self.features and self.is_fitted(g)}
-
-    # -- persistence ---------------------------------------------------------------------
-
     def to_dict(self) -> dict[str, Any]:
         """JSON-able description: feature names, min, max, and what it was fitted on."""
         groups = {}

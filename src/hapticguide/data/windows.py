@@ -67,7 +67,6 @@ from hapticguide.io import atomic_path, atomic_write_json, fixed_list, list_colu
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 
-POSE = ("x", "y", "yaw")  # world frame, m / rad
 
 # Columns read from a synced session (the depth frames themselves are not needed here).
 _SYNCED_COLUMNS = ["t_ns", "segment", "robot_x", "robot_y", "robot_yaw",

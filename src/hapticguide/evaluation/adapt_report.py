@@ -26,11 +26,16 @@ import numpy as np
 
 from hapticguide.evaluation.metrics import bootstrap_mean_ci
 from hapticguide.evaluation.plots import log2_axis, paired_errorbar
-from hapticguide.evaluation.report import COLORS, FoldEval, compare_methods, evaluate_predictions
+from hapticguide.evaluation.report import (
+    COLORS,
+    N_BOOT,
+    SEED,
+    FoldEval,
+    compare_methods,
+    evaluate_predictions,
+)
 from hapticguide.io import atomic_path, atomic_write_text
 
-N_BOOT = 2000
-SEED = 0
 METHOD_LABELS = {"none": "none (unadapted)", "finetune_head": "fine-tune head",
                  "finetune_last": "fine-tune last cell + head",
                  "finetune_all": "fine-tune all weights",

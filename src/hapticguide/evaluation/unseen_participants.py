@@ -13,8 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from hapticguide.evaluation.report import VARIANTS
+
 METHODS = ("delayed_robot", "R", "RH", "RD", "RHD", "ridge_R")
-VARIANTS = ("R", "RH", "RD", "RHD")
 
 
 def participant_rows(unseen: Mapping[str, Mapping[int, Any]]) -> list[dict[str, Any]]:
