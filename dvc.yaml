@@ -119,6 +119,7 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/data/__init__.py
       - src/hapticguide/data/folds.py
+      - src/hapticguide/data/schema.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoints.py
@@ -145,6 +146,7 @@ stages:
       - src/hapticguide/config.py
       - src/hapticguide/data/__init__.py
       - src/hapticguide/data/folds.py
+      - src/hapticguide/data/schema.py
       - src/hapticguide/io.py
       - src/hapticguide/models/__init__.py
       - src/hapticguide/models/checkpoints.py

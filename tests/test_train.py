@@ -33,6 +33,7 @@ from hapticguide.data.fold_inputs import fold_inputs, usable, window_latents
 from hapticguide.data.folds import get_fold
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.predictions import prediction_path, read_predictions
+from hapticguide.data.schema import latents_schema
 from hapticguide.data.windows import (
     evaluation_windows,
     load_windows,
@@ -42,7 +43,7 @@ from hapticguide.evaluation.metrics import summarize
 from hapticguide.io import latents_path
 from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
 from hapticguide.models.gru import PackedGRU, ResidualGRU, load_gru
-from hapticguide.pipeline import depth_latents, tracking, train
+from hapticguide.pipeline import tracking, train
 from hapticguide.pipeline.evaluate import run_evaluate
 from hapticguide.pipeline.stage_identity import dvc_md5
 from hapticguide.serving.predictor import Predictor
@@ -488,7 +489,7 @@ def write_latents(params: Params, protocol: str, k: int, fold: dict, wa,
         pa.array([x[2] for x in ticks], pa.int64()),
         pa.array([x[2] - 30_000_000 for x in ticks], pa.int64()),
         pa.FixedSizeListArray.from_arrays(pa.array(z.reshape(-1), pa.float32()), 5),
-    ], schema=depth_latents.latents_schema(5))
+    ], schema=latents_schema(5))
     path = latents_path(params.vae.latents_dir, protocol, k)
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)

@@ -15,8 +15,8 @@ import torch
 
 from hapticguide.config import Params
 from hapticguide.data.folds import validate_folds
-from hapticguide.data.schema import POSE_COLUMNS, synced_schema
-from hapticguide.io import latents_path
+from hapticguide.data.schema import POSE_COLUMNS, latents_schema, synced_schema
+from hapticguide.io import latents_path, load_latents
 from hapticguide.models import vae_training as vt
 from hapticguide.models.vae import DepthVAE, encode_frames, scale_depth
 from hapticguide.pipeline import depth_latents as dl
@@ -265,7 +265,7 @@ def test_checkpoint_format_and_bit_exact_latents(world):
         assert 1 <= ckpt["epoch"] <= vp.epochs and np.isfinite(ckpt["val_loss"])
         model = DepthVAE.from_config(ckpt["config"])
         model.load_state_dict(ckpt["state_dict"])
-        z_file, keys = dl.load_latents(latents_path(vp.latents_dir, "unseen", fold))
+        z_file, keys = load_latents(latents_path(vp.latents_dir, "unseen", fold))
         with vt.torch_settings(1):
             z = encode_frames(model, frames)
         assert keys.to_pydict() == frame_keys.to_pydict()  # same rows, same order
@@ -281,7 +281,7 @@ def test_latents_file_one_row_per_frame(world):
     assert world["latents"]["files"]["unseen-0"] == str(path)
     assert path == Path(vp.latents_dir) / "unseen" / "fold-0.parquet"
     table = pq.read_table(path)
-    assert table.schema.equals(dl.latents_schema(vp.latent_dim), check_metadata=False)
+    assert table.schema.equals(latents_schema(vp.latent_dim), check_metadata=False)
     assert table.schema.field("z").type == pa.list_(pa.float32(), vp.latent_dim)
     assert table.num_rows == n
     ids = [f"{p}/{s}" for p, s in zip(table["participant"].to_pylist(),
@@ -289,7 +289,7 @@ def test_latents_file_one_row_per_frame(world):
     assert sorted(set(ids)) == sorted(world["folds"]["sessions"])
     keys = list(zip(ids, table["t_ns"].to_pylist(), strict=True))
     assert len(set(keys)) == n and keys == sorted(keys)
-    z, _ = dl.load_latents(path)
+    z, _ = load_latents(path)
     assert z.shape == (n, vp.latent_dim) and np.isfinite(z).all()
     meta = table.schema.metadata
     assert meta[b"protocol"] == b"unseen" and meta[b"fold"] == b"0"
@@ -298,12 +298,12 @@ def test_latents_file_one_row_per_frame(world):
 def test_same_seed_same_latents(world, tmp_path):
     again = with_paths(world["params"], tmp_path, world["synced"])
     dl.train_vae_fold(again, "unseen", 0, world["folds"])
-    z2, _ = dl.load_latents(dl.write_latents_fold(again, "unseen", 0, world["folds"]))
-    z1, _ = dl.load_latents(latents_path(world["params"].vae.latents_dir, "unseen", 0))
+    z2, _ = load_latents(dl.write_latents_fold(again, "unseen", 0, world["folds"]))
+    z1, _ = load_latents(latents_path(world["params"].vae.latents_dir, "unseen", 0))
     assert np.array_equal(z1, z2)
     other = with_paths(world["params"], tmp_path / "b", world["synced"], seed=99)
     dl.train_vae_fold(other, "unseen", 0, world["folds"])
-    z3, _ = dl.load_latents(dl.write_latents_fold(other, "unseen", 0, world["folds"]))
+    z3, _ = load_latents(dl.write_latents_fold(other, "unseen", 0, world["folds"]))
     assert not np.array_equal(z1, z3)
 
 

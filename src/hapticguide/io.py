@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 
 @contextmanager
@@ -107,3 +108,11 @@ def list_column(table: pa.Table, name: str, shape: tuple[int, ...],
     if not valid.all():
         out[~valid] = fill
     return out, valid
+
+
+def load_latents(path: Path | str) -> tuple[np.ndarray, pa.Table]:
+    """``(z (N, latent_dim) float32, keys table)`` of a latents file."""
+    table = pq.read_table(path)
+    dim = table.schema.field("z").type.list_size
+    z = list_column(table, "z", (dim,))[0]
+    return z, table.drop_columns(["z"])

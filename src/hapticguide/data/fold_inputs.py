@@ -17,13 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 
 from hapticguide.config import Params
 from hapticguide.data.features import DISPLAY, GROUPS, ModelData, model_state
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import WindowArrays, evaluation_windows
-from hapticguide.io import latents_path, list_column
+from hapticguide.io import latents_path, load_latents
 
 
 def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
@@ -37,8 +36,8 @@ def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
 
 def window_latents(wa: WindowArrays, path: Path) -> np.ndarray:
     """``(n, steps, latent)`` latent means of each window tick; NaN where a tick has none."""
-    table = pq.read_table(path, columns=["participant", "session", "t_ns", "z"])
-    z = list_column(table, "z", (table.schema.field("z").type.list_size,))[0].astype(np.float64)
+    z, table = load_latents(path)
+    z = z.astype(np.float64)
     lat = pd.DataFrame({"participant": table.column("participant").to_numpy(zero_copy_only=False),
                         "session": table.column("session").to_numpy(zero_copy_only=False),
                         "t_ns": table.column("t_ns").to_numpy(), "row": np.arange(len(z))})

@@ -6,6 +6,9 @@ describes the same columns for people opening the files with pandas or pyarrow.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import pyarrow as pa
 
 # --- synced session: data/synced/<participant>/<session>.parquet -------------------------
@@ -49,3 +52,15 @@ def predictions_schema(pred_steps: int, metadata: dict[str, str] | None = None) 
 
 
 PREDICTION_META_KEYS = ("protocol", "fold", "method", "pred_steps")
+
+
+def latents_schema(latent_dim: int, metadata: Mapping[str, Any] | None = None) -> pa.Schema:
+    """Schema of ``<latents_dir>/<protocol>/fold-<fold>.parquet`` (the ``latents`` stage:
+    :mod:`hapticguide.pipeline.depth_latents`)."""
+    return pa.schema([
+        pa.field("participant", pa.string(), nullable=False),
+        pa.field("session", pa.string(), nullable=False),
+        pa.field("t_ns", pa.int64(), nullable=False),
+        pa.field("depth_t_ns", pa.int64(), nullable=False),
+        pa.field("z", pa.list_(pa.float32(), latent_dim), nullable=False),
+    ], metadata={k.encode(): str(v).encode() for k, v in (metadata or {}).items()})

@@ -51,8 +51,9 @@ with signature). The parent holds the fold mean/std of the test metrics.
 ``latents`` stage (:func:`run_latents_stage`): every depth frame of *all* the fold's
 sessions (train, val and test: the latent is an input feature, and it comes from the fold's
 own VAE, which never saw a test frame) is encoded to the latent mean and written to
-``<vae.latents_dir>/<protocol>/fold-<fold>.parquet`` (:func:`latents_schema`), one row per depth
-frame, sorted by ``(participant, session, t_ns)``::
+``<vae.latents_dir>/<protocol>/fold-<fold>.parquet``
+(:func:`hapticguide.data.schema.latents_schema`), one row per depth frame, sorted by
+``(participant, session, t_ns)``::
 
     participant: string, session: string,
     t_ns: int64         (the tick, as in the synced session and the windows),
@@ -86,7 +87,8 @@ import torch
 
 from hapticguide.config import Params
 from hapticguide.data.folds import PROTOCOLS, get_fold, load_folds
-from hapticguide.io import atomic_path, latents_path, list_column, remove_stale
+from hapticguide.data.schema import latents_schema
+from hapticguide.io import atomic_path, latents_path, remove_stale
 from hapticguide.models.checkpoints import save_checkpoint
 from hapticguide.models.vae import (
     DEFAULT_CHANNELS,
@@ -392,17 +394,6 @@ def run_vae_stage(params: Params, protocol: str | None = None, *,
 # --------------------------------------------------------------------------------------
 
 
-def latents_schema(latent_dim: int, metadata: Mapping[str, Any] | None = None) -> pa.Schema:
-    """Schema of ``<latents_dir>/<protocol>/fold-<fold>.parquet`` (module docstring)."""
-    return pa.schema([
-        pa.field("participant", pa.string(), nullable=False),
-        pa.field("session", pa.string(), nullable=False),
-        pa.field("t_ns", pa.int64(), nullable=False),
-        pa.field("depth_t_ns", pa.int64(), nullable=False),
-        pa.field("z", pa.list_(pa.float32(), latent_dim), nullable=False),
-    ], metadata={k.encode(): str(v).encode() for k, v in (metadata or {}).items()})
-
-
 def write_latents_fold(params: Params, protocol: str, fold: int,
                        folds: Mapping[str, Any] | None = None, *,
                        frames: tuple[np.ndarray, pa.Table] | None = None) -> Path:
@@ -448,14 +439,6 @@ def write_latents_fold(params: Params, protocol: str, fold: int,
     with atomic_path(out) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     return out
-
-
-def load_latents(path: Path | str) -> tuple[np.ndarray, pa.Table]:
-    """``(z (N, latent_dim) float32, keys table)`` of a latents file."""
-    table = pq.read_table(path)
-    dim = table.schema.field("z").type.list_size
-    z = list_column(table, "z", (dim,))[0]
-    return z, table.drop_columns(["z"])
 
 
 def run_latents_stage(params: Params, protocol: str | None = None, *,
