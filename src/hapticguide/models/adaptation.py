@@ -43,6 +43,7 @@ from hapticguide.models.stacked_training import (
     Pool,
     Settings,
     Stack,
+    batch_loss,
     stack_size,
 )
 
@@ -74,19 +75,11 @@ def holdout_split(start_ns: np.ndarray, end_ns: np.ndarray,
     return train, val
 
 
-def _mse(model: ResidualGRU, d: ModelData, idx: np.ndarray | slice) -> torch.Tensor:
-    def t(a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(a[idx], dtype=torch.float32)
-
-    out = model(t(d.robot), t(d.state), d.target.shape[1])
-    return torch.mean((out[..., :3] - t(d.target)) ** 2)
-
-
 def loss(model: ResidualGRU, d: ModelData) -> float:
     """Mean squared error of the normalized P over all windows of ``d``."""
     model.eval()
     with torch.inference_mode():
-        return float(_mse(model, d, slice(None)))
+        return float(batch_loss(model, d, slice(None), CPU))
 
 
 def _trainable(model: ResidualGRU, layers: str) -> list[torch.nn.Parameter]:
@@ -131,7 +124,7 @@ def _steps(model: ResidualGRU, params: list[torch.nn.Parameter], data: ModelData
         idx = batches.next()
         model.train()
         opt.zero_grad()
-        _mse(model, data, idx).backward()
+        batch_loss(model, data, idx, CPU).backward()
         torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP)
         opt.step()
         if on_step is not None:

@@ -488,10 +488,12 @@ def with_patience(val_loss: Sequence[float], patience: int) -> tuple[float, int]
     return best, len(val_loss)
 
 
-def _mse(model: ResidualGRU, d: ModelData, idx: np.ndarray, dev: torch.device,
-         reg: Regularization | None = None, gen: torch.Generator | None = None
-         ) -> torch.Tensor:
-    """The batch's loss; with ``gen``, its inputs perturbed by ``reg`` (training)."""
+def batch_loss(model: ResidualGRU, d: ModelData, idx: np.ndarray | slice, dev: torch.device,
+               reg: Regularization | None = None, gen: torch.Generator | None = None
+               ) -> torch.Tensor:
+    """The paper's loss of windows ``idx`` of ``d``: the mean squared error of the
+    predicted normalized P (the stacked engine's, ``stacked_gru``, equals it per model);
+    with ``gen``, the inputs perturbed by ``reg`` (training)."""
     def tensor(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a[idx], dtype=torch.float32, device=dev)
 
@@ -527,15 +529,16 @@ def train_one(job: Job, s: Settings, dev: torch.device) -> Trained:
         for i in range(0, n, s.batch_size):
             idx = order[i:i + s.batch_size]
             opt.zero_grad()
-            loss = _mse(model, job.train, idx, dev, job.reg, gen)
+            loss = batch_loss(model, job.train, idx, dev, job.reg, gen)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
             opt.step()
             total += loss.item() * idx.size
         model.eval()
         with torch.inference_mode():
-            val = sum(float(_mse(model, job.val, np.arange(i, min(i + VAL_CHUNK, len(job.val))),
-                                 dev)) * min(VAL_CHUNK, len(job.val) - i)
+            val = sum(float(batch_loss(model, job.val,
+                                       np.arange(i, min(i + VAL_CHUNK, len(job.val))), dev))
+                      * min(VAL_CHUNK, len(job.val) - i)
                       for i in range(0, len(job.val), VAL_CHUNK)) / len(job.val)
         done = stop.update(epoch, total / n, val, lambda: {
             k: v.detach().cpu().clone() for k, v in model.state_dict().items()})
