@@ -9,15 +9,20 @@ same :func:`hapticguide.evaluation.metrics.summarize` on the same arrays).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from hapticguide.data.schema import predictions_schema
-from hapticguide.io import atomic_path, fixed_list, list_column
+from hapticguide.io import atomic_path, fixed_list, list_column, remove_stale
+
+if TYPE_CHECKING:
+    from hapticguide.data.windows import WindowArrays
 
 
 @dataclass
@@ -40,6 +45,26 @@ def prediction_path(root: Path | str, protocol: str, method: str, fold: int,
                     seed: int | None = None) -> Path:
     name = f"fold-{fold}.parquet" if seed is None else f"fold-{fold}-seed-{seed}.parquet"
     return Path(root) / protocol / method / name
+
+
+def predictions_of(wa: WindowArrays, pred: np.ndarray, protocol: str, fold: int,
+                   method: str, seed: int | None = None) -> Predictions:
+    """The :class:`Predictions` record of ``pred`` ``(n, pred, 3)`` on the windows ``wa``:
+    the one constructor every predicting stage uses."""
+    obs = wa.obs_steps
+    return Predictions(protocol=protocol, fold=fold, method=method,
+                       participant=wa.participant, session=wa.session,
+                       start_t_ns=wa.start_t_ns, t_ns=wa.t_ns[:, obs:],
+                       pred=pred, true=wa.human_world[:, obs:], seed=seed)
+
+
+def remove_stale_folds(root: Path | str, protocol: str, methods: Sequence[str],
+                 folds: Sequence[int]) -> list[Path]:
+    """Delete ``fold-<k>.parquet`` (and leftover ``.tmp``) of folds not in ``folds``."""
+    keep = {prediction_path(root, protocol, m, k) for m in methods for k in folds}
+    return [f for m in methods
+            for f in remove_stale(Path(root) / protocol / m, ["fold-*.parquet", "fold-*.tmp"],
+                                  keep)]
 
 
 def prediction_files(root: Path | str) -> list[Path]:

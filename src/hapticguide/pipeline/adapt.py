@@ -49,6 +49,7 @@ from hapticguide.data.fold_inputs import prepare_fold as prepare_train_fold
 from hapticguide.data.predictions import (
     Predictions,
     prediction_path,
+    predictions_of,
     read_predictions,
     write_predictions,
 )
@@ -127,11 +128,8 @@ def reptile_tasks(wa: WindowArrays, fold: dict, variant: str, setup: FoldSetup,
 
 def _predictions(d: FoldData, model, setup: FoldSetup, fold: int, method: str,
                  seed: int) -> Predictions:
-    w = d.windows
-    return Predictions(PROTOCOL, fold, method, w.participant, w.session, w.start_t_ns,
-                       w.t_ns[:, w.obs_steps:],
-                       predict_world(model, d, setup.norm, torch.device("cpu")),
-                       w.human_world[:, w.obs_steps:], seed=seed)
+    return predictions_of(d.windows, predict_world(model, d, setup.norm, torch.device("cpu")),
+                          PROTOCOL, fold, method, seed)
 
 
 def seen_reference(params: Params, variant: str, fold: int, evaluation: FoldData,
@@ -159,9 +157,7 @@ def seen_reference(params: Params, variant: str, fold: int, evaluation: FoldData
             raise ValueError(f"{root}: the seen predictions of seed {seed} lack {missing} of "
                              f"the {len(keys)} evaluation windows of unseen fold {fold} "
                              "(run the train stage of the seen protocol)")
-        out.append(Predictions(PROTOCOL, fold, method_id(variant, "seen"), w.participant,
-                               w.session, w.start_t_ns, w.t_ns[:, w.obs_steps:], pred,
-                               w.human_world[:, w.obs_steps:], seed=seed))
+        out.append(predictions_of(w, pred, PROTOCOL, fold, method_id(variant, "seen"), seed))
     return out
 
 

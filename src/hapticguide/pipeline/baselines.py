@@ -27,18 +27,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from hapticguide.config import Params
 from hapticguide.data.folds import PROTOCOLS, iter_folds, load_folds
-from hapticguide.data.predictions import (
-    Predictions,
-    prediction_path,
-    write_predictions,
-)
+from hapticguide.data.predictions import predictions_of, remove_stale_folds, write_predictions
 from hapticguide.data.windows import (
-    WindowArrays,
-    evaluation_windows,
     fold_windows,
     load_windows,
     test_windows,
@@ -50,57 +42,13 @@ from hapticguide.evaluation.baselines import (
     fit_baseline,
     predict_baseline,
 )
-from hapticguide.io import remove_stale
-from hapticguide.pipeline.stage_identity import StageIdentity
 
-__all__ = ["KIND", "evaluation_windows", "log_fold", "predictions_of", "remove_stale_folds",
-           "run_baselines",
-           "stage_name", "test_windows"]
-
-KIND = "baseline"
+__all__ = ["run_baselines", "stage_name"]
 
 
 def stage_name(protocol: str) -> str:
     """The DVC stage name logged on every run (``baselines@<protocol>``)."""
     return f"baselines@{protocol}"
-
-
-def predictions_of(wa: WindowArrays, pred: np.ndarray, protocol: str, fold: int,
-                   method: str) -> Predictions:
-    """The :class:`Predictions` record of ``pred`` on the windows ``wa``."""
-    obs = wa.obs_steps
-    return Predictions(protocol=protocol, fold=fold, method=method,
-                       participant=wa.participant, session=wa.session,
-                       start_t_ns=wa.start_t_ns, t_ns=wa.t_ns[:, obs:],
-                       pred=pred, true=wa.human_world[:, obs:])
-
-
-def remove_stale_folds(root: Path | str, protocol: str, methods: Sequence[str],
-                 folds: Sequence[int]) -> list[Path]:
-    """Delete ``fold-<k>.parquet`` (and leftover ``.tmp``) of folds not in ``folds``."""
-    keep = {prediction_path(root, protocol, m, k) for m in methods for k in folds}
-    return [f for m in methods
-            for f in remove_stale(Path(root) / protocol / m, ["fold-*.parquet", "fold-*.tmp"],
-                                  keep)]
-
-
-def log_fold(parent: str, method: str, protocol: str, fold: dict[str, Any],
-             ident: StageIdentity, inputs: Sequence[str], params: dict[str, Any],
-             predictions: Path, curves: dict[str, dict[int, float]]) -> None:
-    """One nested MLflow run: params, the data ``inputs`` as datasets, the prediction file
-    (tag) and fitting curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
-    import mlflow
-
-    from hapticguide.pipeline.tracking import fold_run, log_datasets
-
-    now = int(time.time() * 1000)
-    with fold_run(parent, KIND, protocol, method, int(fold["fold"]), ident, params,
-                  predictions=predictions) as run:
-        log_datasets(run.info.run_id, ident, inputs, fold)
-        ms = [mlflow.entities.Metric(name, float(v), now, int(x))
-              for name, curve in curves.items() for x, v in curve.items()]
-        if ms:
-            mlflow.tracking.MlflowClient().log_batch(run.info.run_id, metrics=ms)
 
 
 def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | None = None,
@@ -130,10 +78,15 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
     parents: dict[str, str] = {}
     ident = None
     if track:
-        from hapticguide.pipeline.tracking import identity, parent_run
+        from hapticguide.pipeline.tracking import (
+            BASELINE_KIND,
+            identity,
+            log_fitted_fold,
+            parent_run,
+        )
 
         ident = identity(stage, params)
-        parents = {m: parent_run(KIND, protocol, m, ident) for m in methods}
+        parents = {m: parent_run(BASELINE_KIND, protocol, m, ident) for m in methods}
 
     summary: dict[str, Any] = {"protocol": protocol, "stage": stage, "methods": methods,
                                "folds": {}, "files": [], "removed": []}
@@ -168,7 +121,7 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
                 run_params.update(n=fitted["n"],
                                   max_delay_steps=params.baselines.max_delay_steps)
                 curves["train_delay_distance_m"] = fitted["curve"]
-            log_fold(parents[method], method, protocol, fold, ident,
+            log_fitted_fold(parents[method], BASELINE_KIND, method, protocol, fold, ident,
                      [params.windows.out_dir], run_params, path, curves)
         summary["folds"][k] = info
     summary["removed"] = [str(p) for p in remove_stale_folds(root, protocol, methods, fold_ids)]

@@ -91,8 +91,7 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
     Returns ``{modality: {fold: {"penalty", "predictions"}}}`` (the file's metrics: the
     ``evaluate`` stage).
     """
-    from hapticguide.data.predictions import write_predictions
-    from hapticguide.pipeline.baselines import KIND, log_fold, predictions_of, remove_stale_folds
+    from hapticguide.data.predictions import predictions_of, remove_stale_folds, write_predictions
 
     folds = load_folds(params.folds.out)
     fold_list = list(iter_folds(folds, protocol))
@@ -103,13 +102,18 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
     stage = f"ridge@{protocol}"
     ident = None
     if track:
-        from hapticguide.pipeline.tracking import identity, parent_run
+        from hapticguide.pipeline.tracking import (
+            BASELINE_KIND,
+            identity,
+            log_fitted_fold,
+            parent_run,
+        )
 
         ident = identity(stage, params)
     out: dict[str, Any] = {}
     for modality in params.train.modalities:
         method = method_name(modality)
-        parent = None if ident is None else parent_run(KIND, protocol, method, ident)
+        parent = None if ident is None else parent_run(BASELINE_KIND, protocol, method, ident)
         out[modality] = {}
         for fold in fold_list:
             setup = prepare_fold(params, protocol, modality, fold, wa)
@@ -127,7 +131,7 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
                               "val_windows": len(setup.val.target),
                               "test_windows": len(test.target), "predictions": str(path)}
                 curve = {i: v for i, v in enumerate(model.val_loss.values())}
-                log_fold(parent, method, protocol, fold, ident,
+                log_fitted_fold(parent, BASELINE_KIND, method, protocol, fold, ident,
                          data_inputs(params, protocol, modality), run_params, path,
                          {"val_loss_by_penalty_index": curve})
         remove_stale_folds(root, protocol, [method], [int(f["fold"]) for f in fold_list])

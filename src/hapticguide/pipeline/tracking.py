@@ -54,6 +54,8 @@ MAX_INPUT_TAG_CHARS = 500  # MLflow's limit on a dataset input's tag value
 SPLIT_CONTEXTS = {"train": "training", "val": "validation", "test": "testing"}
 #: tag of a fold run: the prediction file it wrote (a path relative to the repository)
 PREDICTIONS_TAG = "predictions"
+#: ``kind`` of the runs of fitted references (the baselines and the ridge)
+BASELINE_KIND = "baseline"
 
 
 def workspace(start: Path | None = None) -> Path:
@@ -209,6 +211,23 @@ def log_datasets(run_id: str, ident: StageIdentity, inputs: Sequence[str],
                       InputTag("sessions_count", str(len(sessions))),
                       InputTag("sessions", listed)]))
     MlflowClient().log_inputs(run_id, datasets=items)
+
+
+def log_fitted_fold(parent: str, kind: str, method: str, protocol: str,
+                    fold: Mapping[str, Any], ident: StageIdentity, inputs: Sequence[str],
+                    params: dict[str, Any], predictions: Path,
+                    curves: Mapping[str, Mapping[int, float]]) -> None:
+    """The fold run of a fitted (not trained) method, such as a baseline or the ridge:
+    params, the data ``inputs`` as datasets, the prediction file (tag) and the fitting
+    curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
+    now = int(time.time() * 1000)
+    with fold_run(parent, kind, protocol, method, int(fold["fold"]), ident, params,
+                  predictions=predictions) as run:
+        log_datasets(run.info.run_id, ident, inputs, fold)
+        ms = [mlflow.entities.Metric(name, float(v), now, int(x))
+              for name, curve in curves.items() for x, v in curve.items()]
+        if ms:
+            mlflow.tracking.MlflowClient().log_batch(run.info.run_id, metrics=ms)
 
 
 def update_parent(parent_id: str, names: Iterable[str],

@@ -42,7 +42,7 @@ from hapticguide.config import Params
 from hapticguide.data.features import DISPLAY, GROUPS
 from hapticguide.data.fold_inputs import FoldSetup, data_inputs, prepare_fold
 from hapticguide.data.folds import iter_folds, load_folds
-from hapticguide.data.predictions import Predictions, prediction_path, write_predictions
+from hapticguide.data.predictions import prediction_path, predictions_of, write_predictions
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.evaluation.training_curves import plot_training_curves
 from hapticguide.io import atomic_write_json, remove_stale
@@ -132,12 +132,9 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
         model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden)
         model.load_state_dict(trained.state_dict)
         obs = d_test.windows.obs_steps
-        preds = Predictions(protocol, k, modality, d_test.windows.participant,
-                            d_test.windows.session, d_test.windows.start_t_ns,
-                            d_test.windows.t_ns[:, obs:],
-                            predict_world(model, d_test, setup.norm, torch.device("cpu")),
-                            d_test.windows.human_world[:, obs:], seed=seed)
-        write_predictions(preds, tp.predictions_dir)
+        write_predictions(predictions_of(
+            d_test.windows, predict_world(model, d_test, setup.norm, torch.device("cpu")),
+            protocol, k, modality, seed), tp.predictions_dir)
         info = {"best_epoch": trained.best_epoch, "stop_epoch": trained.stop_epoch,
                 "best_val_loss": trained.best_val_loss}
         mlflow.log_metrics(info)
@@ -148,8 +145,8 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                   "tick_hz": params.ingest.tick_hz, "groups": list(GROUPS[modality])}
         ckpt = checkpoint_path(params, protocol, modality, k, seed)
         save_gru(ckpt, model, config, setup.norm,
-                        {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
-                         "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
+                 {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
+                  "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
         log_gru_model(model, config, ckpt)
     return {**info, "stopped_by": trained.stopped_by, "predictions": str(path)}
 
