@@ -1,4 +1,5 @@
-"""ROS 2 message definitions (``ros2msg`` schema text) for the topics hapticguide writes.
+"""ROS 2 message definitions (``ros2msg`` schema text) for the topics hapticguide writes
+and the input types ``hapticguide serve`` subscribes to over DDS.
 
 The text follows rosbag2's convention: the top-level definition, then each dependency once
 after a ``====`` separator line and ``MSG: pkg/Type``. Tools such as Foxglove and the
@@ -19,6 +20,15 @@ _DEFS: dict[str, str] = {
     "geometry_msgs/Twist": "Vector3 linear\nVector3 angular",
     "geometry_msgs/Wrench": "Vector3 force\nVector3 torque",
     "geometry_msgs/PoseStamped": "std_msgs/Header header\nPose pose",
+    "geometry_msgs/PoseWithCovariance": "Pose pose\nfloat64[36] covariance",
+    "geometry_msgs/PoseWithCovarianceStamped": "std_msgs/Header header\nPoseWithCovariance pose",
+    "geometry_msgs/TwistStamped": "std_msgs/Header header\nTwist twist",
+    "geometry_msgs/TwistWithCovariance": "Twist twist\nfloat64[36] covariance",
+    "geometry_msgs/Vector3Stamped": "std_msgs/Header header\nVector3 vector",
+    "nav_msgs/Odometry": (
+        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+        "geometry_msgs/TwistWithCovariance twist"
+    ),
     "geometry_msgs/PointStamped": "std_msgs/Header header\nPoint point",
     "geometry_msgs/WrenchStamped": "std_msgs/Header header\nWrench wrench",
     "geometry_msgs/Transform": "Vector3 translation\nQuaternion rotation",
@@ -31,6 +41,7 @@ _DEFS: dict[str, str] = {
         "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
         "uint8 is_bigendian\nuint32 step\nuint8[] data"
     ),
+    "sensor_msgs/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data",
 }
 
 _DEPS: dict[str, list[str]] = {
@@ -39,6 +50,15 @@ _DEPS: dict[str, list[str]] = {
     "geometry_msgs/Twist": ["geometry_msgs/Vector3"],
     "geometry_msgs/Wrench": ["geometry_msgs/Vector3"],
     "geometry_msgs/PoseStamped": ["std_msgs/Header", "geometry_msgs/Pose"],
+    "geometry_msgs/PoseWithCovariance": ["geometry_msgs/Pose"],
+    "geometry_msgs/PoseWithCovarianceStamped": ["std_msgs/Header",
+                                                "geometry_msgs/PoseWithCovariance"],
+    "geometry_msgs/TwistStamped": ["std_msgs/Header", "geometry_msgs/Twist"],
+    "geometry_msgs/TwistWithCovariance": ["geometry_msgs/Twist"],
+    "geometry_msgs/Vector3Stamped": ["std_msgs/Header", "geometry_msgs/Vector3"],
+    "nav_msgs/Odometry": ["std_msgs/Header", "geometry_msgs/PoseWithCovariance",
+                          "geometry_msgs/TwistWithCovariance"],
+    "sensor_msgs/CompressedImage": ["std_msgs/Header"],
     "geometry_msgs/PointStamped": ["std_msgs/Header", "geometry_msgs/Point"],
     "geometry_msgs/WrenchStamped": ["std_msgs/Header", "geometry_msgs/Wrench"],
     "sensor_msgs/Image": ["std_msgs/Header"],
