@@ -59,3 +59,28 @@ def tiny_run(tiny_params: Params) -> tuple[Params, list[SessionResult]]:
     """The tiny profile simulated once: ``(params, results)``."""
     results = run_simulation(tiny_params, progress=False)
     return tiny_params, results
+
+
+@pytest.fixture(scope="session")
+def tiny_rh_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A randomly initialised R+H model whose normalizer is fitted on the windows of the
+    first tiny session (``tiny_run``)."""
+    import torch
+
+    from hapticguide.data.normalize import MinMaxNormalizer
+    from hapticguide.data.windows import session_windows
+    from hapticguide.models import checkpoints
+    from hapticguide.models.gru import ResidualGRU
+    from hapticguide.serving.replay import synced_ticks
+
+    params, results = tiny_run
+    _, table = synced_ticks(Path(results[0].path), params.ingest)
+    sw = session_windows(table, 8, 12, 4)
+    assert sw.t_ns.shape[0] > 0
+    norm = MinMaxNormalizer().fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8]})
+    torch.manual_seed(0)
+    config = {"modality": "RH", "n_robot": 5, "n_state": 5, "hidden": 16, "obs_steps": 8,
+              "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "H"]}
+    out = tmp_path_factory.mktemp("model") / "rh.pt"
+    checkpoints.save_gru(out, ResidualGRU(5, 5, 16), config, norm, {})
+    return out

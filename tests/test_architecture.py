@@ -112,6 +112,7 @@ export_checkpoint(out / "m.pt", out / "m.pt2")
 robot, state = np.zeros((2, 20, 5)), np.zeros((2, 8, 3))
 assert check_export(out / "m.pt2", out / "m.pt", robot, state) < 1e-5
 import hapticguide.serving.live_sync, hapticguide.serving.replay  # noqa: E401
+import hapticguide.serving.serve, hapticguide.serving.play  # noqa: E401 (the ros extra)
 print("served", sorted(m for m, v in sys.modules.items() if v is not None
                       and m.split(".")[0] in BLOCKED))
 """

@@ -1,8 +1,7 @@
 """``hapticguide predict``: a simulated recording replayed through a model, end to end.
 
 Uses the tiny simulated sessions of ``conftest.tiny_run`` (real MCAP files as the recorder
-writes them) and a randomly initialised R+H model whose normalizer is fitted on the
-recording's own windows.
+writes them) and ``conftest.tiny_rh_model``.
 """
 
 from __future__ import annotations
@@ -33,18 +32,8 @@ def recording(tiny_run) -> tuple[Params, Path]:
 
 
 @pytest.fixture(scope="module")
-def model(recording, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    params, path = recording
-    _, table = synced_ticks(path, params.ingest)
-    sw = session_windows(table, 8, 12, 4)
-    assert sw.t_ns.shape[0] > 0
-    norm = MinMaxNormalizer().fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8]})
-    torch.manual_seed(0)
-    config = {"modality": "RH", "n_robot": 5, "n_state": 5, "hidden": 16, "obs_steps": 8,
-              "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "H"]}
-    out = tmp_path_factory.mktemp("model") / "rh.pt"
-    checkpoints.save_gru(out, ResidualGRU(5, 5, 16), config, norm, {})
-    return out
+def model(tiny_rh_model: Path) -> Path:
+    return tiny_rh_model
 
 
 def topic_counts(path: Path) -> Counter:

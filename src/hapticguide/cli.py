@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import gc
 import importlib
+import os
 import sys
 from pathlib import Path
 
@@ -234,6 +235,32 @@ def _predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    from hapticguide.serving.serve import run_serve
+
+    s = run_serve(args.model, load_params(args.params).ingest, vae=args.vae,
+                  record=Path(args.record) if args.record else None,
+                  foxglove_port=args.foxglove_port if args.foxglove else None,
+                  domain_id=args.domain)
+    print(f"{s['ticks']} ticks: {s['predicted']} predicted, {s['filling_history']} filling "
+          f"the history, {s['no_recorded_future']} without a recorded future, rejected "
+          f"{s['rejected'] or 'none'}; stream breaks {s['stream_breaks'] or 'none'}; samples "
+          f"{s['received']}, malformed {s['malformed'] or 'none'}, dropped "
+          f"{s['dropped_samples'] or 'none'}; {s['tick_ms_median']} ms per tick (median)")
+    return 0
+
+
+def _play(args: argparse.Namespace) -> int:
+    from hapticguide.serving.play import run_play
+
+    s = run_play(Path(args.recording), args.rate, topics=args.topics, wait_s=args.wait,
+                 domain_id=args.domain)
+    print(f"published {sum(s['published'].values())} messages on {len(s['published'])} "
+          f"topics in {s['seconds']} s (rate {s['rate']}); matched {s['matched'] or 'none'}"
+          + (f"; skipped (not CDR) {s['skipped']}" if s["skipped"] else ""))
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from hapticguide.serving.export import export_checkpoint
 
@@ -330,6 +357,26 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--no-png", action="store_true", help="no figure")
     pre.add_argument("--no-video", action="store_true", help="no video")
     pre.set_defaults(func=_predict)
+    srv = sub.add_parser("serve", help="live predictions as a ROS 2 node over DDS: the topic "
+                                       "map's streams in, the predict topics out")
+    srv.add_argument("--model", required=True, help="GRU checkpoint (models/gru/...pt)")
+    srv.add_argument("--vae", help="the fold's VAE checkpoint (depth variants only)")
+    srv.add_argument("--record", help="also write everything published to this MCAP")
+    srv.add_argument("--foxglove", action="store_true",
+                     help="Foxglove WebSocket server on 127.0.0.1 with inputs and predictions")
+    srv.add_argument("--foxglove-port", type=int, default=8765, help="(default: 8765)")
+    ply = sub.add_parser("play", help="publish a recording over DDS with its timing "
+                                      "(like ros2 bag play)")
+    ply.add_argument("recording", help="MCAP with ROS 2 (CDR) messages")
+    ply.add_argument("--rate", type=float, default=1.0, help="speed-up (default: 1.0)")
+    ply.add_argument("--topics", nargs="+", help="only these topics (default: all)")
+    ply.add_argument("--wait", type=float, default=5.0,
+                     help="seconds to wait for subscribers before starting (default: 5)")
+    for cmd in (srv, ply):
+        cmd.add_argument("--domain", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", 0)),
+                         help="DDS domain (default: $ROS_DOMAIN_ID or 0)")
+    srv.set_defaults(func=_serve)
+    ply.set_defaults(func=_play)
     exp = sub.add_parser("export", help="GRU checkpoint -> self-contained torch.export "
                                         "program (.pt2), normalization included")
     exp.add_argument("checkpoint", help="GRU checkpoint (models/gru/...pt)")

@@ -27,7 +27,8 @@ from __future__ import annotations
 
 import json
 import tempfile
-from collections.abc import Iterator
+from collections import Counter
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -96,36 +97,48 @@ def list_column_2d(table: Any, names: tuple[str, ...]) -> tuple[np.ndarray, np.n
     return np.stack([table[c].fill_null(np.nan).to_numpy() for c in names], -1), ok
 
 
-def replay(predictor: Predictor, ticks: list[Tick]) -> tuple[list[dict], dict[str, Any]]:
-    """Push ``ticks`` in order; returns one record per prediction and the tick accounting.
+def replay_tick(predictor: Predictor, ticks: list[Tick], i: int) -> tuple[str, dict | None]:
+    """Push ``ticks[i]`` (``ticks[i + 1:]``: the recorded ticks after it); returns the tick's
+    outcome (``predicted``, ``filling_history``, ``rejected``, ``no_recorded_future``) and,
+    when predicted, its record (without ``index``).
 
     A prediction at tick ``i`` needs the ``pred`` recorded ticks after it, one period apart
     (the robot's plan and the truth); at the end of a segment there are none.
     """
-    pred, tick_ns = predictor.pred, predictor.tick_ns
-    t = np.array([k.t_ns for k in ticks], np.int64)
-    records, no_future, filling = [], 0, 0
-    for i, tick in enumerate(ticks):
-        rejected_before = sum(predictor.rejected.values())
-        if not predictor.push(tick):
-            filling += sum(predictor.rejected.values()) == rejected_before
-            continue
-        ahead = t[i + 1: i + 1 + pred] - t[i]
-        if ahead.size < pred or not np.array_equal(ahead, tick_ns * np.arange(1, pred + 1)):
-            no_future += 1
-            continue
-        future = ticks[i + 1: i + 1 + pred]
-        plan = RobotPlan(np.stack([k.robot for k in future]), np.stack([k.wheels for k in future]))
-        observed = ticks[i - predictor.obs + 1: i + 1]
-        records.append({"index": i, "prediction": predictor.predict(plan),
-                        "true": np.stack([k.human for k in future]),
-                        "observed": np.stack([k.human for k in observed])})
-    accounting = {
-        "ticks": len(ticks), "predicted": len(records), "no_recorded_future": no_future,
-        "rejected": dict(predictor.rejected), "filling_history": filling,
-        "stream_breaks": dict(predictor.breaks),
-    }
-    return records, accounting
+    pred, tick_ns, tick = predictor.pred, predictor.tick_ns, ticks[i]
+    rejected_before = sum(predictor.rejected.values())
+    if not predictor.push(tick):
+        rejected = sum(predictor.rejected.values()) > rejected_before
+        return ("rejected" if rejected else "filling_history"), None
+    future = ticks[i + 1: i + 1 + pred]
+    ahead = np.array([k.t_ns - tick.t_ns for k in future], np.int64)
+    if ahead.size < pred or not np.array_equal(ahead, tick_ns * np.arange(1, pred + 1)):
+        return "no_recorded_future", None
+    plan = RobotPlan(np.stack([k.robot for k in future]), np.stack([k.wheels for k in future]))
+    observed = ticks[i - predictor.obs + 1: i + 1]
+    return "predicted", {"prediction": predictor.predict(plan),
+                         "true": np.stack([k.human for k in future]),
+                         "observed": np.stack([k.human for k in observed])}
+
+
+def accounting(outcomes: Counter, predictor: Predictor) -> dict[str, Any]:
+    """How every tick was used (:func:`replay_tick`'s outcomes and the predictor's counts)."""
+    return {"ticks": sum(outcomes.values()), "predicted": outcomes["predicted"],
+            "no_recorded_future": outcomes["no_recorded_future"],
+            "rejected": dict(predictor.rejected),
+            "filling_history": outcomes["filling_history"],
+            "stream_breaks": dict(predictor.breaks)}
+
+
+def replay(predictor: Predictor, ticks: list[Tick]) -> tuple[list[dict], dict[str, Any]]:
+    """Push ``ticks`` in order; returns one record per prediction and the tick accounting."""
+    records, outcomes = [], Counter()
+    for i in range(len(ticks)):
+        outcome, record = replay_tick(predictor, ticks, i)
+        outcomes[outcome] += 1
+        if record is not None:
+            records.append({"index": i, **record})
+    return records, accounting(outcomes, predictor)
 
 
 # --- output MCAP ---------------------------------------------------------------------------
@@ -156,7 +169,7 @@ def tf_msg(t_ns: int, robot: np.ndarray) -> dict:
                       "rotation": _quaternion(robot[2])}}]}
 
 
-def _replay_messages(ticks: list[Tick], records: list[dict],
+def replay_messages(ticks: list[Tick], records: list[dict],
                      tick_ns: int) -> Iterator[tuple[str, int, dict]]:
     """``(topic, log time, message)`` of everything the replay adds, in time order."""
     by_index = {r["index"]: r for r in records}
@@ -210,27 +223,38 @@ def copy_records(src: Path, writer: Writer) -> str | None:
     return None
 
 
+def topic_encoders(topics: dict[str, str]) -> dict[str, Callable[[dict], bytes]]:
+    """Per topic (topic -> ROS 2 type), the CDR encoder of its messages given as dicts."""
+    from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2's Writer uses
+
+    return {topic: serialize_dynamic(t, schema_text(t))[t] for topic, t in topics.items()}
+
+
+def register_topics(writer: Writer, topics: dict[str, str]) -> dict[str, int]:
+    """Register ``topics`` (topic -> ROS 2 type) on ``writer``: their channel ids."""
+    schemas: dict[str, int] = {}
+    channels = {}
+    for topic, ros_type in topics.items():
+        if ros_type not in schemas:
+            schemas[ros_type] = writer.register_schema(ros_type, "ros2msg",
+                                                       schema_text(ros_type).encode())
+        channels[topic] = writer.register_channel(topic, "cdr", schemas[ros_type])
+    return channels
+
+
 def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tick_ns: int,
                summary: dict[str, Any]) -> str:
     """The output MCAP (module docstring), written atomically.
 
     Returns ``"complete"`` or what stopped the copy of the input (:func:`copy_records`).
     """
-    from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2's Writer uses
-
     with atomic_path(out) as tmp, tmp.open("wb") as fh:
         writer = Writer(fh, compression=CompressionType.ZSTD)
         writer.start(profile="ros2", library="hapticguide predict")
         copied = copy_records(src, writer) or "complete"
-        schemas, channels, encoders = {}, {}, {}
-        for topic, ros_type in TOPICS.items():
-            text = schema_text(ros_type)
-            if ros_type not in schemas:
-                schemas[ros_type] = writer.register_schema(ros_type, "ros2msg", text.encode())
-            channels[topic] = writer.register_channel(topic, "cdr", schemas[ros_type])
-            encoders[topic] = serialize_dynamic(ros_type, text)[ros_type]
+        channels, encoders = register_topics(writer, TOPICS), topic_encoders(TOPICS)
         counts: dict[str, int] = {}
-        for topic, t_ns, msg in _replay_messages(ticks, records, tick_ns):
+        for topic, t_ns, msg in replay_messages(ticks, records, tick_ns):
             writer.add_message(channels[topic], t_ns, encoders[topic](msg), t_ns,
                                counts.get(topic, 0))
             counts[topic] = counts.get(topic, 0) + 1
@@ -239,6 +263,16 @@ def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tic
             k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()})
         writer.finish()
     return copied
+
+
+def load_predictor(model: Path | str, vae: Path | str | None,
+                   ingest: IngestParams) -> Predictor:
+    """The :class:`Predictor` of ``model``; refused if it was trained on another tick rate."""
+    predictor = Predictor.load(model, vae)
+    if abs(predictor.tick_hz - ingest.tick_hz) > 1e-9:
+        raise ReplayError(f"model {model} was trained on {predictor.tick_hz} Hz ticks; "
+                          f"ingest.tick_hz is {ingest.tick_hz}")
+    return predictor
 
 
 def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestParams, *,
@@ -252,10 +286,7 @@ def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestPar
     """
     from hapticguide.serving.replay_plots import plot_replay, write_video
 
-    predictor = Predictor.load(model, vae)
-    if abs(predictor.tick_hz - ingest.tick_hz) > 1e-9:
-        raise ReplayError(f"model {model} was trained on {predictor.tick_hz} Hz ticks; "
-                          f"ingest.tick_hz is {ingest.tick_hz}")
+    predictor = load_predictor(model, vae, ingest)
     entry, table = synced_ticks(recording, ingest)
     for group, name in (("H", "haptic"), ("D", "depth")):
         if group in predictor.groups and not entry["modalities"][name]:

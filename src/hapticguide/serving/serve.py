@@ -1,0 +1,205 @@
+"""``hapticguide serve``: the predictor as a ROS 2 node over DDS.
+
+It subscribes to the topics of the topic map (``params.yaml: ingest.topics``), decodes each
+sample with the ingest's code (:mod:`hapticguide.serving.live_decode`), turns samples into
+ticks with :class:`~hapticguide.serving.live_sync.LiveSync`, and handles every tick as
+``hapticguide predict`` does (:func:`hapticguide.serving.replay.replay_tick`): the same
+``nav_msgs/Path`` and ``tf2_msgs/TFMessage`` messages, built by the same code
+(:func:`~hapticguide.serving.replay.replay_messages`), are published on the same topics
+(:data:`hapticguide.serving.replay.TOPICS`). A recording played into it
+(``hapticguide play``) therefore gets the answer ``predict`` gives offline.
+
+The robot's plan: the model decodes with the robot's motion over the next 3 s. No planner
+topic is read yet, so, as in ``predict``, the robot's actual motion stands in for it: a
+tick is predicted once the ``pred_steps`` ticks after it have arrived, 3 s late. (A
+planner's ``nav_msgs/Path`` would remove the wait; not built.)
+
+A reader is created for a mapped topic once a writer on it is discovered, with the type
+that writer announces; a type the ingest cannot read for that stream stops the node with
+an error naming the topic. Samples are handled in the order they were published (their
+source timestamps), batch by batch; malformed ones are counted per topic, not fatal.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hapticguide.config import IngestParams
+from hapticguide.data.ros2msgs import schema_text
+from hapticguide.serving.dds import Bus, Publication, RawReader, RawWriter
+from hapticguide.serving.live_decode import SampleError, WireTypeError, check_type, decode
+from hapticguide.serving.live_sinks import FoxgloveView, McapRecorder
+from hapticguide.serving.live_sync import LiveSync
+from hapticguide.serving.predictor import Predictor
+from hapticguide.serving.replay import (
+    TOPICS,
+    accounting,
+    load_predictor,
+    replay_messages,
+    replay_tick,
+    topic_encoders,
+)
+from hapticguide.serving.ticks import Tick
+
+
+class LiveServer:
+    """Readers, tick synchronisation, prediction and publication of one session."""
+
+    def __init__(self, predictor: Predictor, ingest: IngestParams, bus: Bus, *,
+                 record: McapRecorder | None = None, view: FoxgloveView | None = None):
+        self.predictor, self.ingest, self.bus = predictor, ingest, bus
+        self.record, self.view = record, view
+        topics = {s: t for s, t in ingest.topics.model_dump().items() if t}
+        for group, name in (("H", "haptic"), ("D", "depth")):
+            if group in predictor.groups and name not in topics:
+                raise ValueError(f"model {predictor.config['modality']} reads {name}, but "
+                                 f"the topic map (ingest.topics) has no {name} topic")
+        self.stream_of: dict[str, str] = {}
+        for stream, topic in topics.items():  # one topic may carry two streams (odometry)
+            self.stream_of.setdefault(topic, stream)
+        self.streams = {t: [s for s, u in topics.items() if u == t] for t in self.stream_of}
+        self.readers: dict[str, RawReader] = {}
+        self.writers: dict[str, RawWriter] = {
+            topic: bus.writer(topic, ros_type, schema_text(ros_type))
+            for topic, ros_type in TOPICS.items()}
+        self.encoders = topic_encoders(TOPICS)
+        self.live = LiveSync(ingest)
+        self.window: list[Tick] = []  # the last observed ticks and those not handled yet
+        self.cursor = 0  # index in window of the next tick to handle
+        self.outcomes: Counter[str] = Counter()
+        self.received: Counter[str] = Counter()
+        self.malformed: Counter[str] = Counter()
+        self.tick_seconds: list[float] = []  # handling and publishing, per tick
+
+    def poll(self, timeout_s: float) -> None:
+        """Wait for data (at most ``timeout_s``), then handle everything that arrived."""
+        self.bus.wait(timeout_s)
+        for pub in self.bus.publications():
+            self._discovered(pub)
+        batch = [(ts, topic, data) for topic, reader in self.readers.items()
+                 for ts, data in reader.take()]
+        batch.sort(key=lambda b: b[0])  # publication order across topics
+        for source_ns, topic, data in batch:
+            self._sample(topic, source_ns, data)
+
+    def _discovered(self, pub: Publication) -> None:
+        if pub.topic not in self.stream_of:
+            return
+        for stream in self.streams[pub.topic]:
+            check_type(stream, pub.topic, pub.ros_type)
+        reader = self.readers.get(pub.topic)
+        if reader is None:
+            self.readers[pub.topic] = self.bus.reader(pub.topic, pub.ros_type,
+                                                      schema_text(pub.ros_type))
+            if self.view is not None:
+                self.view.add_topic(pub.topic, pub.ros_type)
+        elif reader.ros_type != pub.ros_type:
+            raise WireTypeError(f"topic {pub.topic} has writers of two types: "
+                                f"{reader.ros_type!r} and {pub.ros_type!r}")
+
+    def _sample(self, topic: str, source_ns: int, data: bytes) -> None:
+        self.received[topic] += 1
+        ros_type = self.readers[topic].ros_type
+        if self.view is not None:
+            self.view.log(topic, source_ns, data)
+        for stream in self.streams[topic]:
+            try:
+                stamp, value = decode(stream, ros_type, data, tuple(self.ingest.depth_size))
+            except SampleError as err:
+                if not self.malformed[topic]:
+                    print(f"warning: topic {topic}: malformed sample ({err}); counted, "
+                          "not used", file=sys.stderr)
+                self.malformed[topic] += 1
+                return
+            t = stamp if stamp is not None and self.ingest.time_source == "header" \
+                else source_ns
+            for tick in self.live.add(stream, t, value):
+                self._tick(tick)
+
+    def _tick(self, tick: Tick | None) -> None:
+        """Queue ``tick``, then handle the ticks whose future has arrived (all on None)."""
+        if tick is not None:
+            self.window.append(tick)
+        pred = self.predictor.pred
+        while len(self.window) - self.cursor > (pred if tick is not None else 0):
+            start = time.perf_counter()
+            outcome, record = replay_tick(self.predictor, self.window, self.cursor)
+            self.outcomes[outcome] += 1
+            records = [] if record is None else [{"index": 0, **record}]
+            for topic, t_ns, msg in replay_messages([self.window[self.cursor]], records,
+                                                    self.predictor.tick_ns):
+                self._publish(topic, t_ns, self.encoders[topic](msg))
+            self.tick_seconds.append(time.perf_counter() - start)
+            self.cursor += 1
+            while self.cursor > self.predictor.obs:
+                self.window.pop(0)
+                self.cursor -= 1
+
+    def _publish(self, topic: str, t_ns: int, data: bytes) -> None:
+        self.writers[topic].write(data)
+        for sink in (self.record, self.view):
+            if sink is not None:
+                sink.log(topic, t_ns, data)
+
+    def finish(self) -> dict[str, Any]:
+        """End of the session: take what is still queued, emit and handle the last ticks.
+
+        Returns the summary: how every tick was used, the samples per topic (received,
+        malformed, dropped by the live sync and why) and the handling time per tick.
+        """
+        self.poll(0)
+        for tick in self.live.finish():
+            self._tick(tick)
+        self._tick(None)
+        for writer in self.writers.values():
+            writer.wait_for_acks(2.0)  # matched readers have every prediction
+        ms = np.array(self.tick_seconds) * 1e3
+        return {**accounting(self.outcomes, self.predictor),
+                "received": dict(self.received), "malformed": dict(self.malformed),
+                "dropped_samples": dict(self.live.dropped), "clock_jumps": self.live.clock_jumps,
+                "types": {t: r.ros_type for t, r in self.readers.items()},
+                "tick_ms_median": round(float(np.median(ms)), 3) if ms.size else None,
+                "tick_ms_max": round(float(ms.max()), 3) if ms.size else None}
+
+
+def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None = None,
+              record: Path | None = None, foxglove_port: int | None = None,
+              domain_id: int = 0, stop: threading.Event | None = None) -> dict[str, Any]:
+    """Serve ``model`` until ``stop`` is set, or SIGINT/SIGTERM (in the main thread).
+
+    ``record``: an MCAP of everything published; ``foxglove_port``: a Foxglove WebSocket
+    server on 127.0.0.1 with the inputs and the predictions. Returns the summary of
+    :meth:`LiveServer.finish`.
+    """
+    predictor = load_predictor(model, vae, ingest)
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    with ExitStack() as stack:
+        recorder = McapRecorder(record, TOPICS) if record is not None else None
+        view = FoxgloveView(TOPICS, port=foxglove_port) if foxglove_port is not None else None
+        for sink in (recorder, view):
+            if sink is not None:
+                stack.callback(sink.close)  # also when the node stops on an error
+        server = LiveServer(predictor, ingest, Bus(domain_id), record=recorder, view=view)
+        print(f"serving {predictor.config['modality']} on DDS domain {domain_id}: "
+              f"{sorted(server.stream_of)} -> {sorted(TOPICS)}"
+              + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
+        while not stop.is_set():
+            server.poll(0.1)
+        summary = server.finish()
+        if recorder is not None:
+            recorder.metadata = {k: v if isinstance(v, str) else json.dumps(v)
+                                 for k, v in summary.items()}
+    return summary

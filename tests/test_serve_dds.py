@@ -1,0 +1,163 @@
+"""``hapticguide serve`` and ``play`` over DDS on the loopback interface.
+
+A tiny simulated session is played faster than real time into the node; what it publishes
+must be what ``hapticguide predict`` writes for the same session and model. Every test
+uses its own DDS domain (from the process id), so parallel runs do not hear each other.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from hapticguide.config import Params
+from hapticguide.data.ros2msgs import schema_text
+from hapticguide.serving import dds
+from hapticguide.serving.dds import Bus
+from hapticguide.serving.live_decode import WireTypeError
+from hapticguide.serving.play import run_play
+from hapticguide.serving.replay import TOPICS, load_predictor, run_predict, topic_encoders
+from hapticguide.serving.serve import LiveServer, run_serve
+
+DOMAIN = 100 + os.getpid() % 100
+
+
+def mcap_messages(path: Path, topics) -> dict[str, list[tuple[int, bytes]]]:
+    """Topic -> ``(log time, CDR bytes)`` of ``topics`` in ``path``, in file order."""
+    out: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    with path.open("rb") as fh:
+        for _, channel, message in make_reader(fh).iter_messages(topics=list(topics)):
+            out[channel.topic].append((message.log_time, message.data))
+    return out
+
+
+def wait_for(condition, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def session(tiny_run) -> tuple[Params, Path]:
+    params, results = tiny_run
+    return params, Path(results[0].path)
+
+
+def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path,
+                                                tmp_path: Path) -> None:
+    params, path = session
+    offline = run_predict(path, tiny_rh_model, tmp_path / "offline.mcap", params.ingest)
+    expected = mcap_messages(tmp_path / "offline.mcap", TOPICS)
+    assert offline["predicted"] > 5
+
+    stop, result = threading.Event(), {}
+    node = threading.Thread(target=lambda: result.update(run_serve(
+        tiny_rh_model, params.ingest, record=tmp_path / "live.mcap", domain_id=DOMAIN,
+        stop=stop)))
+    node.start()
+    try:
+        listener = Bus(DOMAIN)  # a robot-side node: reads the predictions off the wire
+        ros_type = TOPICS["/hapticguide/prediction"]
+        wire = listener.reader("/hapticguide/prediction", ros_type, schema_text(ros_type))
+        mapped = [t for t in params.ingest.topics.model_dump().values() if t]
+        start = time.monotonic()
+        played = run_play(path, rate=4.0, topics=mapped, wait_s=60.0, domain_id=DOMAIN)
+        play_s = time.monotonic() - start
+        assert played["acknowledged"] and sorted(played["matched"]) == sorted(mapped)
+    finally:
+        stop.set()
+        node.join(60)
+    # every tick accounted for, and the same ones as offline
+    for key in ("ticks", "predicted", "filling_history", "no_recorded_future", "rejected",
+                "stream_breaks"):
+        assert result[key] == offline[key], key
+    assert result["ticks"] == result["predicted"] + result["filling_history"] + \
+        result["no_recorded_future"] + sum(result["rejected"].values())
+    assert result["received"] == played["published"] and not result["malformed"]
+    # the predictions on the wire and in the recording are the offline messages, byte for byte
+    received = [data for _, data in wire.take()]
+    assert received == [data for _, data in expected["/hapticguide/prediction"]]
+    recorded = mcap_messages(tmp_path / "live.mcap", TOPICS)
+    for topic in TOPICS:
+        assert recorded[topic] == expected[topic], topic
+    print(f"played {sum(played['published'].values())} samples in {play_s:.2f} s; "
+          f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
+
+
+def test_cli_serve_stops_cleanly_on_sigint(session, tiny_rh_model: Path,
+                                           tmp_path: Path) -> None:
+    params, _ = session
+    cfg = tmp_path / "params.yaml"
+    cfg.write_text(yaml.safe_dump(params.model_dump(mode="json")))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hapticguide.cli", "--params", str(cfg), "serve", "--model",
+         str(tiny_rh_model), "--record", str(tmp_path / "r.mcap"), "--foxglove",
+         "--foxglove-port", "0", "--domain", str(DOMAIN + 1)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    assert "serving RH on DDS domain" in line, proc.stderr.read() if proc.poll() else line
+    port = int(line.rsplit(":", 1)[1])  # "...; Foxglove on ws://127.0.0.1:<port>"
+    socket.create_connection(("127.0.0.1", port), timeout=5).close()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "0 ticks: 0 predicted" in out
+    with (tmp_path / "r.mcap").open("rb") as fh:  # a complete file, with the summary
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    assert meta["hapticguide_serve"]["ticks"] == "0"
+
+
+def test_a_wrong_type_on_the_wire_is_refused(session, tiny_rh_model: Path) -> None:
+    params, _ = session
+    predictor = load_predictor(tiny_rh_model, None, params.ingest)
+    server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 2))
+    robot = Bus(DOMAIN + 2)
+    topic, ros_type = params.ingest.topics.robot_cmd, "geometry_msgs/msg/PoseStamped"
+    robot.writer(topic, ros_type, schema_text(ros_type))
+    with pytest.raises(WireTypeError, match=f"topic {topic} \\(robot_cmd\\) has type "
+                                            f"'{ros_type}' on the wire; supported"):
+        for _ in range(100):
+            server.poll(0.05)
+
+
+def test_malformed_samples_are_counted(session, tiny_rh_model: Path) -> None:
+    """Depth images DDS delivers (they fit the type) but the ingest cannot read: counted
+    per topic, the node keeps running. (Bytes that do not fit the type at all are refused
+    by Cyclone DDS itself, on writing and on receipt.)"""
+    params, _ = session
+    predictor = load_predictor(tiny_rh_model, None, params.ingest)
+    server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 3))
+    robot = Bus(DOMAIN + 3)
+    topic, ros_type = params.ingest.topics.depth, "sensor_msgs/msg/Image"
+    writer = robot.writer(topic, ros_type, schema_text(ros_type))
+    encode = topic_encoders({topic: ros_type})[topic]
+    wait_for(lambda: (server.poll(0.02), writer.matched)[1])
+    header = {"stamp": {"sec": 1, "nanosec": 0}, "frame_id": "camera"}
+    for encoding, data in (("bgr8", bytes(48)), ("16UC1", bytes(10))):  # 4 x 4 pixels
+        writer.write(encode({"header": header, "height": 4, "width": 4, "encoding": encoding,
+                             "is_bigendian": 0, "step": 8, "data": data}))
+    assert writer.wait_for_acks(5.0)
+    server.poll(0)
+    assert server.malformed == {topic: 2} and server.received == {topic: 2}
+    assert server.finish()["ticks"] == 0
+
+
+def test_the_loopback_configuration_is_set_unless_given(monkeypatch) -> None:
+    monkeypatch.delenv("CYCLONEDDS_URI", raising=False)
+    assert dds.configure() == dds.LOOPBACK_CONFIG == os.environ["CYCLONEDDS_URI"]
+    monkeypatch.setenv("CYCLONEDDS_URI", "file:///etc/robot.xml")
+    assert dds.configure() == "file:///etc/robot.xml"
+    assert 'NetworkInterface name="lo"' in dds.LOOPBACK_CONFIG
+    assert "<AllowMulticast>false</AllowMulticast>" in dds.LOOPBACK_CONFIG
