@@ -102,3 +102,17 @@ def test_unknown_definitions_are_named() -> None:
     with pytest.raises(MessageTypeError, match="not a ROS 2 message type"):
         idl_type("Thing", "int32 a\n")
 
+
+
+def test_cli_play(tmp_path, capsys: pytest.CaptureFixture) -> None:
+    from hapticguide import cli
+
+    args = ["--rate", "100", "--wait", "0", "--domain", str(DOMAIN + 1)]
+    assert cli.main(["play", str(fixture("real_rosbag2_talker.mcap")), *args]) == 0
+    assert "published 20 messages on 2 topics" in capsys.readouterr().out
+    assert cli.main(["play", str(fixture("real_rosbag2_wrong_encoding.mcap")), *args]) == 0
+    assert "skipped (not CDR) ['/array_topic', '/test_topic']" in capsys.readouterr().out
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file")
+    assert cli.main(["play", str(junk), *args]) == 2
+    assert "junk.mcap: cannot read the recording" in capsys.readouterr().err
