@@ -161,3 +161,10 @@ def test_the_loopback_configuration_is_set_unless_given(monkeypatch) -> None:
     assert dds.configure() == "file:///etc/robot.xml"
     assert 'NetworkInterface name="lo"' in dds.LOOPBACK_CONFIG
     assert "<AllowMulticast>false</AllowMulticast>" in dds.LOOPBACK_CONFIG
+
+
+def test_a_configuration_cyclone_refuses_is_reported(monkeypatch) -> None:
+    monkeypatch.setenv("CYCLONEDDS_URI", "<CycloneDDS><Domain><NoSuchSetting/></Domain>"
+                                         "</CycloneDDS>")
+    with pytest.raises(dds.DdsError, match="cannot join DDS domain .* CYCLONEDDS_URI="):
+        Bus(DOMAIN + 4)

@@ -9,9 +9,11 @@ endpoints call the same C-layer functions they call afterwards (``ddspy_write_ts
 ``ddspy_take``) with the bytes directly. Types are described by
 :func:`hapticguide.serving.dds_types.idl_type`.
 
-Quality of service: reliable, as ROS 2's default, and keep-all history, so that a
-recording played faster than real time never has samples overwritten before a busy reader
-took them (history is not part of DDS QoS matching: ROS 2's keep-last endpoints match).
+Quality of service: reliable, as ROS 2's default. Readers, and the writers of a played
+recording, keep all history, so that a recording played faster than real time never has
+samples overwritten before a busy reader took them; the node's own outputs keep the last
+:data:`LATEST_DEPTH` per topic, so a slow subscriber never blocks the node. (History is not
+part of DDS QoS matching: ROS 2's keep-last endpoints match both.)
 
 Network: unless ``CYCLONEDDS_URI`` is set, :func:`configure` points Cyclone DDS at
 :data:`LOOPBACK_CONFIG` (loopback interface only, no multicast, unicast discovery of
@@ -27,7 +29,14 @@ from dataclasses import dataclass
 
 from cyclonedds._clayer import ddspy_take, ddspy_write_ts
 from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsPublication
-from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
+from cyclonedds.core import (
+    DDSException,
+    InstanceState,
+    ReadCondition,
+    SampleState,
+    ViewState,
+    WaitSet,
+)
 from cyclonedds.domain import DomainParticipant
 from cyclonedds.pub import DataWriter
 from cyclonedds.qos import Policy, Qos
@@ -44,6 +53,9 @@ LOOPBACK_CONFIG = (
     "<MaxAutoParticipantIndex>32</MaxAutoParticipantIndex></Discovery></Domain></CycloneDDS>"
 )
 QOS = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepAll)
+LATEST_DEPTH = 16
+LATEST_QOS = Qos(Policy.Reliability.Reliable(duration(seconds=1)),
+                 Policy.History.KeepLast(LATEST_DEPTH))
 _ANY = SampleState.Any | ViewState.Any | InstanceState.Any
 _TAKE_BATCH = 256
 
@@ -53,6 +65,10 @@ def configure() -> str:
     :data:`LOOPBACK_CONFIG` when the environment gives none. Call before the first
     participant (Cyclone reads the variable once, when its domain starts)."""
     return os.environ.setdefault("CYCLONEDDS_URI", LOOPBACK_CONFIG)
+
+
+class DdsError(ValueError):
+    """DDS could not start (usually a configuration Cyclone DDS refuses)."""
 
 
 @dataclass(frozen=True)
@@ -107,8 +123,12 @@ class Bus:
     """One DDS participant with raw endpoints on ROS 2 topics, and discovery of writers."""
 
     def __init__(self, domain_id: int = 0):
-        configure()
-        self.participant = DomainParticipant(domain_id)
+        config = configure()
+        try:
+            self.participant = DomainParticipant(domain_id)
+        except DDSException as err:
+            raise DdsError(f"cannot join DDS domain {domain_id} with CYCLONEDDS_URI="
+                           f"{config!r}: {err} (Cyclone DDS logs the reason above)") from None
         self._topics: dict[str, Topic] = {}
         self._discovery = BuiltinDataReader(self.participant, BuiltinTopicDcpsPublication)
         self._waitset = WaitSet(self.participant)
@@ -120,10 +140,12 @@ class Bus:
                                         idl_type(ros_type, schema), qos=QOS)
         return self._topics[topic]
 
-    def writer(self, topic: str, ros_type: str, schema: str) -> RawWriter:
-        """A writer of ``topic`` (``ros_type`` with its ``ros2msg`` ``schema`` text)."""
+    def writer(self, topic: str, ros_type: str, schema: str, *,
+               keep_all: bool = True) -> RawWriter:
+        """A writer of ``topic`` (``ros_type`` with its ``ros2msg`` ``schema`` text);
+        ``keep_all=False``: keep only the latest samples (module docstring)."""
         return RawWriter(DataWriter(self.participant, self._topic(topic, ros_type, schema),
-                                    qos=QOS), topic)
+                                    qos=QOS if keep_all else LATEST_QOS), topic)
 
     def reader(self, topic: str, ros_type: str, schema: str) -> RawReader:
         """A reader of ``topic``; :meth:`wait` also wakes when it has data."""

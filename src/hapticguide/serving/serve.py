@@ -18,6 +18,9 @@ A reader is created for a mapped topic once a writer on it is discovered, with t
 that writer announces; a type the ingest cannot read for that stream stops the node with
 an error naming the topic. Samples are handled in the order they were published (their
 source timestamps), batch by batch; malformed ones are counted per topic, not fatal.
+Stamps are the header stamps, as in the sync stage; unstamped types (``Twist``) and
+``time_source: log`` use the DDS source timestamp, the writer's clock (``hapticguide play``
+sets it to the recording's log time).
 """
 
 from __future__ import annotations
@@ -70,7 +73,7 @@ class LiveServer:
         self.streams = {t: [s for s, u in topics.items() if u == t] for t in self.stream_of}
         self.readers: dict[str, RawReader] = {}
         self.writers: dict[str, RawWriter] = {
-            topic: bus.writer(topic, ros_type, schema_text(ros_type))
+            topic: bus.writer(topic, ros_type, schema_text(ros_type), keep_all=False)
             for topic, ros_type in TOPICS.items()}
         self.encoders = topic_encoders(TOPICS)
         self.live = LiveSync(ingest)
