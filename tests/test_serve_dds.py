@@ -166,5 +166,15 @@ def test_the_loopback_configuration_is_set_unless_given(monkeypatch) -> None:
 def test_a_configuration_cyclone_refuses_is_reported(monkeypatch) -> None:
     monkeypatch.setenv("CYCLONEDDS_URI", "<CycloneDDS><Domain><NoSuchSetting/></Domain>"
                                          "</CycloneDDS>")
-    with pytest.raises(dds.DdsError, match="cannot join DDS domain .* CYCLONEDDS_URI="):
+    with pytest.raises(dds.DdsError, match=r"cannot join DDS domain .* CYCLONEDDS_URI="):
         Bus(DOMAIN + 4)
+
+
+def test_a_taken_foxglove_port_is_reported() -> None:
+    from hapticguide.serving.live_sinks import FoxgloveView
+
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        with pytest.raises(ValueError, match=rf"Foxglove server on 127\.0\.0\.1:{port}: .*"
+                                             "--foxglove-port"):
+            FoxgloveView(TOPICS, port=port)

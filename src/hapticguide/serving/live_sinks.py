@@ -46,7 +46,12 @@ class FoxgloveView:
         import foxglove  # imported on use: serving without a live view does not load it
 
         self._foxglove = foxglove
-        self._server = foxglove.start_server(name="hapticguide serve", host=host, port=port)
+        try:
+            self._server = foxglove.start_server(name="hapticguide serve", host=host,
+                                                 port=port)
+        except RuntimeError as err:  # FoxgloveError: the port is taken, say
+            raise ValueError(f"cannot start the Foxglove server on {host}:{port}: {err}; "
+                             "choose another port (--foxglove-port)") from None
         self.port = self._server.port
         self._channels: dict = {}
         for topic, ros_type in topics.items():
