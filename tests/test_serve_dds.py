@@ -7,6 +7,7 @@ uses its own DDS domain (from the process id), so parallel runs do not hear each
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -55,50 +56,64 @@ def session(tiny_run) -> tuple[Params, Path]:
     return params, Path(results[0].path)
 
 
-def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path,
-                                                tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def offline(session, tiny_rh_model: Path, tmp_path_factory) -> tuple[dict, dict]:
+    """``hapticguide predict`` of the session: its summary and its messages per topic."""
     params, path = session
-    offline = run_predict(path, tiny_rh_model, tmp_path / "offline.mcap", params.ingest)
-    expected = mcap_messages(tmp_path / "offline.mcap", TOPICS)
-    assert offline["predicted"] > 5
+    out = tmp_path_factory.mktemp("offline") / "offline.mcap"
+    summary = run_predict(path, tiny_rh_model, out, params.ingest)
+    assert summary["predicted"] > 5
+    return summary, mcap_messages(out, TOPICS)
 
+
+def predictions_reader(domain: int):
+    """A robot-side reader of the predictions, on its own participant."""
+    ros_type = TOPICS["/hapticguide/prediction"]
+    return Bus(domain).reader("/hapticguide/prediction", ros_type, schema_text(ros_type))
+
+
+def play_mapped(params: Params, path: Path, domain: int) -> dict:
+    """Play the session's mapped topics at 4x real time, once serve's readers matched."""
+    mapped = [t for t in params.ingest.topics.model_dump().values() if t]
+    played = run_play(path, rate=4.0, topics=mapped, wait_s=60.0, domain_id=domain)
+    assert played["acknowledged"] and sorted(played["matched"]) == sorted(mapped)
+    return played
+
+
+def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, offline,
+                                                tmp_path: Path) -> None:
+    """serve in a thread of this process; every tick accounted for as predict does."""
+    (params, path), (summary, expected) = session, offline
     stop, result = threading.Event(), {}
     node = threading.Thread(target=lambda: result.update(run_serve(
-        tiny_rh_model, params.ingest, record=tmp_path / "live.mcap", domain_id=DOMAIN,
-        stop=stop)))
+        tiny_rh_model, params.ingest, domain_id=DOMAIN, stop=stop)))
     node.start()
     try:
-        listener = Bus(DOMAIN)  # a robot-side node: reads the predictions off the wire
-        ros_type = TOPICS["/hapticguide/prediction"]
-        wire = listener.reader("/hapticguide/prediction", ros_type, schema_text(ros_type))
-        mapped = [t for t in params.ingest.topics.model_dump().values() if t]
+        wire = predictions_reader(DOMAIN)
         start = time.monotonic()
-        played = run_play(path, rate=4.0, topics=mapped, wait_s=60.0, domain_id=DOMAIN)
+        played = play_mapped(params, path, DOMAIN)
         play_s = time.monotonic() - start
-        assert played["acknowledged"] and sorted(played["matched"]) == sorted(mapped)
     finally:
         stop.set()
         node.join(60)
-    # every tick accounted for, and the same ones as offline
     for key in ("ticks", "predicted", "filling_history", "no_recorded_future", "rejected",
                 "stream_breaks"):
-        assert result[key] == offline[key], key
+        assert result[key] == summary[key], key
     assert result["ticks"] == result["predicted"] + result["filling_history"] + \
         result["no_recorded_future"] + sum(result["rejected"].values())
     assert result["received"] == played["published"] and not result["malformed"]
-    # the predictions on the wire and in the recording are the offline messages, byte for byte
-    received = [data for _, data in wire.take()]
-    assert received == [data for _, data in expected["/hapticguide/prediction"]]
-    recorded = mcap_messages(tmp_path / "live.mcap", TOPICS)
-    for topic in TOPICS:
-        assert recorded[topic] == expected[topic], topic
+    assert not result["dropped_samples"] and result["clock_jumps"] == 0
+    # the predictions on the wire are the offline messages, byte for byte
+    assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
     print(f"played {sum(played['published'].values())} samples in {play_s:.2f} s; "
           f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
 
 
-def test_cli_serve_stops_cleanly_on_sigint(session, tiny_rh_model: Path,
-                                           tmp_path: Path) -> None:
-    params, _ = session
+def test_cli_serve_in_another_process_records_and_stops_on_sigint(
+        session, tiny_rh_model: Path, offline, tmp_path: Path) -> None:
+    """The command, across processes over loopback: its recording and what it published
+    are predict's messages; SIGINT ends it with the summary."""
+    (params, path), (summary, expected) = session, offline
     cfg = tmp_path / "params.yaml"
     cfg.write_text(yaml.safe_dump(params.model_dump(mode="json")))
     proc = subprocess.Popen(
@@ -106,17 +121,25 @@ def test_cli_serve_stops_cleanly_on_sigint(session, tiny_rh_model: Path,
          str(tiny_rh_model), "--record", str(tmp_path / "r.mcap"), "--foxglove",
          "--foxglove-port", "0", "--domain", str(DOMAIN + 1)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    line = proc.stdout.readline()
-    assert "serving RH on DDS domain" in line, proc.stderr.read() if proc.poll() else line
-    port = int(line.rsplit(":", 1)[1])  # "...; Foxglove on ws://127.0.0.1:<port>"
-    socket.create_connection(("127.0.0.1", port), timeout=5).close()
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=60)
+    try:
+        line = proc.stdout.readline()
+        assert "serving RH on DDS domain" in line, proc.stderr.read() if proc.poll() else line
+        port = int(line.rsplit(":", 1)[1])  # "...; Foxglove on ws://127.0.0.1:<port>"
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+        wire = predictions_reader(DOMAIN + 1)
+        played = play_mapped(params, path, DOMAIN + 1)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
-    assert "0 ticks: 0 predicted" in out
+    assert f"{summary['ticks']} ticks: {summary['predicted']} predicted" in out
     with (tmp_path / "r.mcap").open("rb") as fh:  # a complete file, with the summary
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
-    assert meta["hapticguide_serve"]["ticks"] == "0"
+    assert json.loads(meta["hapticguide_serve"]["received"]) == played["published"]
+    recorded = mcap_messages(tmp_path / "r.mcap", TOPICS)
+    for topic in TOPICS:
+        assert recorded[topic] == expected[topic], topic
+    assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
 
 
 def test_a_wrong_type_on_the_wire_is_refused(session, tiny_rh_model: Path) -> None:
