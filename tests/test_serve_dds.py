@@ -18,18 +18,30 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
 from hapticguide.config import Params
 from hapticguide.data.ros2msgs import schema_text
+from hapticguide.geometry import wrap_angle
 from hapticguide.serving import dds
 from hapticguide.serving.dds import Bus
 from hapticguide.serving.live_decode import WireTypeError
 from hapticguide.serving.play import run_play
-from hapticguide.serving.replay import TOPICS, load_predictor, run_predict, topic_encoders
+from hapticguide.serving.replay import (
+    TOPICS,
+    load_predictor,
+    run_predict,
+    synced_ticks,
+    ticks_of,
+    topic_encoders,
+)
+from hapticguide.serving.robot_plan import hold_plan
 from hapticguide.serving.serve import LiveServer, run_serve
+from hapticguide.serving.ticks import Tick
 
 DOMAIN = 100 + os.getpid() % 100
 
@@ -201,3 +213,51 @@ def test_a_taken_foxglove_port_is_reported() -> None:
         with pytest.raises(ValueError, match=rf"Foxglove server on 127\.0\.0\.1:{port}: .*"
                                              "--foxglove-port"):
             FoxgloveView(TOPICS, port=port)
+
+
+def test_hold_plan_follows_the_differential_drive() -> None:
+    k = np.arange(1, 13) * 0.25
+    start = np.array([1.0, 2.0, np.pi / 2])
+    straight = hold_plan(Tick(0, start, np.zeros(3), np.array([0.4, 0.4])), 12, 0.25, 0.3)
+    np.testing.assert_allclose(straight.robot, np.column_stack(
+        [np.ones(12), 2 + 0.4 * k, np.full(12, np.pi / 2)]), atol=1e-12)
+    spin = hold_plan(Tick(0, start, np.zeros(3), np.array([-0.15, 0.15])), 12, 0.25, 0.3)
+    np.testing.assert_allclose(spin.robot[:, :2], np.tile(start[:2], (12, 1)), atol=1e-12)
+    np.testing.assert_allclose(spin.robot[:, 2], wrap_angle(np.pi / 2 + k))  # omega 1 rad/s
+    arc = hold_plan(Tick(0, start, np.zeros(3), np.array([0.3, 0.6])), 12, 0.25, 0.3)
+    r, centre = 0.45, start[:2] + 0.45 * np.array([-1.0, 0.0])  # v 0.45 m/s, omega 1 rad/s
+    np.testing.assert_allclose(np.hypot(*(arc.robot[:, :2] - centre).T), r)
+    np.testing.assert_allclose(arc.robot[:, 2], wrap_angle(np.pi / 2 + k))
+    np.testing.assert_array_equal(arc.wheels, np.tile([0.3, 0.6], (12, 1)))
+
+
+def test_hold_plan_predicts_at_the_tick(session, tiny_rh_model: Path, offline,
+                                        tmp_path: Path) -> None:
+    """--plan hold: every ready tick is predicted at once, with the held command as plan;
+    no recorded future is waited for or published."""
+    (params, path), (summary, _) = session, offline
+    stop, result = threading.Event(), {}
+    node = threading.Thread(target=lambda: result.update(run_serve(
+        tiny_rh_model, params.ingest, plan="hold", record=tmp_path / "hold.mcap",
+        domain_id=DOMAIN + 5, stop=stop)))
+    node.start()
+    try:
+        play_mapped(params, path, DOMAIN + 5)
+    finally:
+        stop.set()
+        node.join(60)
+    assert result["no_recorded_future"] == 0
+    assert result["predicted"] == summary["predicted"] + summary["no_recorded_future"]
+    predictor, expected = load_predictor(tiny_rh_model, None, params.ingest), []
+    for tick in ticks_of(synced_ticks(path, params.ingest)[1]):
+        if predictor.push(tick):
+            plan = hold_plan(tick, 12, 0.25, params.ingest.wheel_base_m)
+            expected.append(predictor.predict(plan).world)
+    with (tmp_path / "hold.mcap").open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        paths = [m.decoded_message for m in reader.iter_decoded_messages(
+            topics=["/hapticguide/prediction"])]
+    assert len(paths) == len(expected) == result["predicted"]
+    got = [[(p.pose.position.x, p.pose.position.y) for p in msg.poses] for msg in paths]
+    np.testing.assert_allclose(got, np.stack(expected)[:, :, :2], rtol=0, atol=1e-12)
+    assert not mcap_messages(tmp_path / "hold.mcap", ["/hapticguide/actual"])

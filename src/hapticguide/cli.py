@@ -238,7 +238,7 @@ def _predict(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     from hapticguide.serving.serve import run_serve
 
-    s = run_serve(args.model, load_params(args.params).ingest, vae=args.vae,
+    s = run_serve(args.model, load_params(args.params).ingest, vae=args.vae, plan=args.plan,
                   record=Path(args.record) if args.record else None,
                   foxglove_port=args.foxglove_port if args.foxglove else None,
                   domain_id=args.domain)
@@ -361,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
                                        "map's streams in, the predict topics out")
     srv.add_argument("--model", required=True, help="GRU checkpoint (models/gru/...pt)")
     srv.add_argument("--vae", help="the fold's VAE checkpoint (depth variants only)")
+    srv.add_argument("--plan", choices=["recorded", "hold"], default="recorded",
+                     help="the robot's next 3 s: its actual motion (predictions 3 s late, "
+                          "as predict) or its current command held (default: recorded)")
     srv.add_argument("--record", help="also write everything published to this MCAP")
     srv.add_argument("--foxglove", action="store_true",
                      help="Foxglove WebSocket server on 127.0.0.1 with inputs and predictions")

@@ -97,6 +97,16 @@ def list_column_2d(table: Any, names: tuple[str, ...]) -> tuple[np.ndarray, np.n
     return np.stack([table[c].fill_null(np.nan).to_numpy() for c in names], -1), ok
 
 
+def push(predictor: Predictor, tick: Tick) -> str | None:
+    """Push ``tick``; ``None`` when the predictor is ready, else why not (``rejected``,
+    ``filling_history``)."""
+    rejected_before = sum(predictor.rejected.values())
+    if predictor.push(tick):
+        return None
+    rejected = sum(predictor.rejected.values()) > rejected_before
+    return "rejected" if rejected else "filling_history"
+
+
 def replay_tick(predictor: Predictor, ticks: list[Tick], i: int) -> tuple[str, dict | None]:
     """Push ``ticks[i]`` (``ticks[i + 1:]``: the recorded ticks after it); returns the tick's
     outcome (``predicted``, ``filling_history``, ``rejected``, ``no_recorded_future``) and,
@@ -106,10 +116,9 @@ def replay_tick(predictor: Predictor, ticks: list[Tick], i: int) -> tuple[str, d
     (the robot's plan and the truth); at the end of a segment there are none.
     """
     pred, tick_ns, tick = predictor.pred, predictor.tick_ns, ticks[i]
-    rejected_before = sum(predictor.rejected.values())
-    if not predictor.push(tick):
-        rejected = sum(predictor.rejected.values()) > rejected_before
-        return ("rejected" if rejected else "filling_history"), None
+    not_ready = push(predictor, tick)
+    if not_ready:
+        return not_ready, None
     future = ticks[i + 1: i + 1 + pred]
     ahead = np.array([k.t_ns - tick.t_ns for k in future], np.int64)
     if ahead.size < pred or not np.array_equal(ahead, tick_ns * np.arange(1, pred + 1)):
@@ -184,8 +193,9 @@ def replay_messages(ticks: list[Tick], records: list[dict],
                                                            p.world)
         yield "/hapticguide/prediction_robot", p.t_ns, path_msg(
             p.t_ns, ROBOT_FRAME, p.future_t_ns, p.robot_frame)
-        yield "/hapticguide/actual", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, p.future_t_ns,
-                                                       rec["true"])
+        if rec["true"] is not None:  # live, with a planned future: not recorded yet
+            yield "/hapticguide/actual", p.t_ns, path_msg(p.t_ns, WORLD_FRAME,
+                                                           p.future_t_ns, rec["true"])
         yield "/hapticguide/observed", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, obs_t,
                                                          rec["observed"])
 

@@ -10,9 +10,12 @@ ticks with :class:`~hapticguide.serving.live_sync.LiveSync`, and handles every t
 (``hapticguide play``) therefore gets the answer ``predict`` gives offline.
 
 The robot's plan: the model decodes with the robot's motion over the next 3 s. No planner
-topic is read yet, so, as in ``predict``, the robot's actual motion stands in for it: a
-tick is predicted once the ``pred_steps`` ticks after it have arrived, 3 s late. (A
-planner's ``nav_msgs/Path`` would remove the wait; not built.)
+topic is read yet. With ``plan="recorded"`` (the default), as in ``predict``, the robot's
+actual motion stands in for it: a tick is predicted once the ``pred_steps`` ticks after it
+have arrived, 3 s late, and ``/hapticguide/actual`` carries the recorded future. With
+``plan="hold"`` the robot is assumed to keep its current wheel speeds
+(:func:`hapticguide.serving.robot_plan.hold_plan`): the prediction comes at the tick itself,
+and there is no ``actual`` path to publish.
 
 A reader is created for a mapped topic once a writer on it is discovered, with the type
 that writer announces; a type the ingest cannot read for that stream stops the node with
@@ -48,19 +51,27 @@ from hapticguide.serving.replay import (
     TOPICS,
     accounting,
     load_predictor,
+    push,
     replay_messages,
     replay_tick,
     topic_encoders,
 )
+from hapticguide.serving.robot_plan import hold_plan
 from hapticguide.serving.ticks import Tick
+
+#: where the robot's motion over the predicted ticks comes from (module docstring)
+PLANS = ("recorded", "hold")
 
 
 class LiveServer:
     """Readers, tick synchronisation, prediction and publication of one session."""
 
     def __init__(self, predictor: Predictor, ingest: IngestParams, bus: Bus, *,
-                 record: McapRecorder | None = None, view: FoxgloveView | None = None):
-        self.predictor, self.ingest, self.bus = predictor, ingest, bus
+                 plan: str = "recorded", record: McapRecorder | None = None,
+                 view: FoxgloveView | None = None):
+        if plan not in PLANS:
+            raise ValueError(f"unknown robot plan {plan!r}; plans: {PLANS}")
+        self.predictor, self.ingest, self.bus, self.plan = predictor, ingest, bus, plan
         self.record, self.view = record, view
         topics = {s: t for s, t in ingest.topics.model_dump().items() if t}
         for group, name in (("H", "haptic"), ("D", "depth")):
@@ -130,13 +141,14 @@ class LiveServer:
                 self._tick(tick)
 
     def _tick(self, tick: Tick | None) -> None:
-        """Queue ``tick``, then handle the ticks whose future has arrived (all on None)."""
+        """Queue ``tick``, then handle the ticks whose plan is known (all on None): with the
+        recorded plan, those whose next ``pred_steps`` ticks have arrived; else at once."""
         if tick is not None:
             self.window.append(tick)
-        pred = self.predictor.pred
-        while len(self.window) - self.cursor > (pred if tick is not None else 0):
+        wait = self.predictor.pred if self.plan == "recorded" and tick is not None else 0
+        while len(self.window) - self.cursor > wait:
             start = time.perf_counter()
-            outcome, record = replay_tick(self.predictor, self.window, self.cursor)
+            outcome, record = self._handle(self.cursor)
             self.outcomes[outcome] += 1
             records = [] if record is None else [{"index": 0, **record}]
             for topic, t_ns, msg in replay_messages([self.window[self.cursor]], records,
@@ -147,6 +159,20 @@ class LiveServer:
             while self.cursor > self.predictor.obs:
                 self.window.pop(0)
                 self.cursor -= 1
+
+    def _handle(self, i: int) -> tuple[str, dict | None]:
+        """Outcome and record of ``window[i]`` (as :func:`replay_tick`'s)."""
+        if self.plan == "recorded":
+            return replay_tick(self.predictor, self.window, i)
+        tick, obs = self.window[i], self.predictor.obs
+        not_ready = push(self.predictor, tick)
+        if not_ready:
+            return not_ready, None
+        plan = hold_plan(tick, self.predictor.pred, 1 / self.predictor.tick_hz,
+                         self.ingest.wheel_base_m)
+        return "predicted", {"prediction": self.predictor.predict(plan), "true": None,
+                             "observed": np.stack([k.human for k in self.window[i - obs + 1:
+                                                                                 i + 1]])}
 
     def _publish(self, topic: str, t_ns: int, data: bytes) -> None:
         self.writers[topic].write(data)
@@ -176,12 +202,14 @@ class LiveServer:
 
 
 def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None = None,
-              record: Path | None = None, foxglove_port: int | None = None,
-              domain_id: int = 0, stop: threading.Event | None = None) -> dict[str, Any]:
+              plan: str = "recorded", record: Path | None = None,
+              foxglove_port: int | None = None, domain_id: int = 0,
+              stop: threading.Event | None = None) -> dict[str, Any]:
     """Serve ``model`` until ``stop`` is set, or SIGINT/SIGTERM (in the main thread).
 
-    ``record``: an MCAP of everything published; ``foxglove_port``: a Foxglove WebSocket
-    server on 127.0.0.1 with the inputs and the predictions. Returns the summary of
+    ``plan``: one of :data:`PLANS`; ``record``: an MCAP of everything published;
+    ``foxglove_port``: a Foxglove WebSocket server on 127.0.0.1 with the inputs and the
+    predictions. Returns the summary of
     :meth:`LiveServer.finish`.
     """
     predictor = load_predictor(model, vae, ingest)
@@ -195,7 +223,8 @@ def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None
         for sink in (recorder, view):
             if sink is not None:
                 stack.callback(sink.close)  # also when the node stops on an error
-        server = LiveServer(predictor, ingest, Bus(domain_id), record=recorder, view=view)
+        server = LiveServer(predictor, ingest, Bus(domain_id), plan=plan, record=recorder,
+                            view=view)
         print(f"serving {predictor.config['modality']} on DDS domain {domain_id}: "
               f"{sorted(server.stream_of)} -> {sorted(TOPICS)}"
               + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
