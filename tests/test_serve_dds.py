@@ -1,0 +1,263 @@
+"""``hapticguide serve`` and ``play`` over DDS on the loopback interface.
+
+A tiny simulated session is played faster than real time into the node; what it publishes
+must be what ``hapticguide predict`` writes for the same session and model. Every test
+uses its own DDS domain (from the process id), so parallel runs do not hear each other.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from hapticguide.config import Params
+from hapticguide.data.ros2msgs import schema_text
+from hapticguide.geometry import wrap_angle
+from hapticguide.serving import dds
+from hapticguide.serving.dds import Bus
+from hapticguide.serving.live_decode import WireTypeError
+from hapticguide.serving.play import run_play
+from hapticguide.serving.replay import (
+    TOPICS,
+    load_predictor,
+    run_predict,
+    synced_ticks,
+    ticks_of,
+    topic_encoders,
+)
+from hapticguide.serving.robot_plan import hold_plan
+from hapticguide.serving.serve import LiveServer, run_serve
+from hapticguide.serving.ticks import Tick
+
+DOMAIN = 100 + os.getpid() % 100
+
+
+def mcap_messages(path: Path, topics) -> dict[str, list[tuple[int, bytes]]]:
+    """Topic -> ``(log time, CDR bytes)`` of ``topics`` in ``path``, in file order."""
+    out: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
+    with path.open("rb") as fh:
+        for _, channel, message in make_reader(fh).iter_messages(topics=list(topics)):
+            out[channel.topic].append((message.log_time, message.data))
+    return out
+
+
+def wait_for(condition, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def session(tiny_run) -> tuple[Params, Path]:
+    params, results = tiny_run
+    return params, Path(results[0].path)
+
+
+@pytest.fixture(scope="module")
+def offline(session, tiny_rh_model: Path, tmp_path_factory) -> tuple[dict, dict]:
+    """``hapticguide predict`` of the session: its summary and its messages per topic."""
+    params, path = session
+    out = tmp_path_factory.mktemp("offline") / "offline.mcap"
+    summary = run_predict(path, tiny_rh_model, out, params.ingest)
+    assert summary["predicted"] > 5
+    return summary, mcap_messages(out, TOPICS)
+
+
+def predictions_reader(domain: int):
+    """A robot-side reader of the predictions, on its own participant."""
+    ros_type = TOPICS["/hapticguide/prediction"]
+    return Bus(domain).reader("/hapticguide/prediction", ros_type, schema_text(ros_type))
+
+
+def play_mapped(params: Params, path: Path, domain: int) -> dict:
+    """Play the session's mapped topics at 4x real time, once serve's readers matched."""
+    mapped = [t for t in params.ingest.topics.model_dump().values() if t]
+    played = run_play(path, rate=4.0, topics=mapped, wait_s=60.0, domain_id=domain)
+    assert played["acknowledged"] and sorted(played["matched"]) == sorted(mapped)
+    return played
+
+
+def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, offline,
+                                                tmp_path: Path) -> None:
+    """serve in a thread of this process; every tick accounted for as predict does."""
+    (params, path), (summary, expected) = session, offline
+    stop, result = threading.Event(), {}
+    node = threading.Thread(target=lambda: result.update(run_serve(
+        tiny_rh_model, params.ingest, domain_id=DOMAIN, stop=stop)))
+    node.start()
+    try:
+        wire = predictions_reader(DOMAIN)
+        start = time.monotonic()
+        played = play_mapped(params, path, DOMAIN)
+        play_s = time.monotonic() - start
+    finally:
+        stop.set()
+        node.join(60)
+    for key in ("ticks", "predicted", "filling_history", "no_recorded_future", "rejected",
+                "stream_breaks"):
+        assert result[key] == summary[key], key
+    assert result["ticks"] == result["predicted"] + result["filling_history"] + \
+        result["no_recorded_future"] + sum(result["rejected"].values())
+    assert result["received"] == played["published"] and not result["malformed"]
+    assert not result["dropped_samples"] and result["clock_jumps"] == 0
+    # the predictions on the wire are the offline messages, byte for byte
+    assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
+    print(f"played {sum(played['published'].values())} samples in {play_s:.2f} s; "
+          f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
+
+
+def test_cli_serve_in_another_process_records_and_stops_on_sigint(
+        session, tiny_rh_model: Path, offline, tmp_path: Path) -> None:
+    """The command, across processes over loopback: its recording and what it published
+    are predict's messages; SIGINT ends it with the summary."""
+    (params, path), (summary, expected) = session, offline
+    cfg = tmp_path / "params.yaml"
+    cfg.write_text(yaml.safe_dump(params.model_dump(mode="json")))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hapticguide.cli", "--params", str(cfg), "serve", "--model",
+         str(tiny_rh_model), "--record", str(tmp_path / "r.mcap"), "--foxglove",
+         "--foxglove-port", "0", "--domain", str(DOMAIN + 1)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert "serving RH on DDS domain" in line, proc.stderr.read() if proc.poll() else line
+        port = int(line.rsplit(":", 1)[1])  # "...; Foxglove on ws://127.0.0.1:<port>"
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+        wire = predictions_reader(DOMAIN + 1)
+        played = play_mapped(params, path, DOMAIN + 1)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert f"{summary['ticks']} ticks: {summary['predicted']} predicted" in out
+    with (tmp_path / "r.mcap").open("rb") as fh:  # a complete file, with the summary
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    assert json.loads(meta["hapticguide_serve"]["received"]) == played["published"]
+    recorded = mcap_messages(tmp_path / "r.mcap", TOPICS)
+    for topic in TOPICS:
+        assert recorded[topic] == expected[topic], topic
+    assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
+
+
+def test_a_wrong_type_on_the_wire_is_refused(session, tiny_rh_model: Path) -> None:
+    params, _ = session
+    predictor = load_predictor(tiny_rh_model, None, params.ingest)
+    server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 2))
+    robot = Bus(DOMAIN + 2)
+    topic, ros_type = params.ingest.topics.robot_cmd, "geometry_msgs/msg/PoseStamped"
+    robot.writer(topic, ros_type, schema_text(ros_type))
+    with pytest.raises(WireTypeError, match=f"topic {topic} \\(robot_cmd\\) has type "
+                                            f"'{ros_type}' on the wire; supported"):
+        for _ in range(100):
+            server.poll(0.05)
+
+
+def test_malformed_samples_are_counted(session, tiny_rh_model: Path) -> None:
+    """Depth images DDS delivers (they fit the type) but the ingest cannot read: counted
+    per topic, the node keeps running. (Bytes that do not fit the type at all are refused
+    by Cyclone DDS itself, on writing and on receipt.)"""
+    params, _ = session
+    predictor = load_predictor(tiny_rh_model, None, params.ingest)
+    server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 3))
+    robot = Bus(DOMAIN + 3)
+    topic, ros_type = params.ingest.topics.depth, "sensor_msgs/msg/Image"
+    writer = robot.writer(topic, ros_type, schema_text(ros_type))
+    encode = topic_encoders({topic: ros_type})[topic]
+    wait_for(lambda: (server.poll(0.02), writer.matched)[1])
+    header = {"stamp": {"sec": 1, "nanosec": 0}, "frame_id": "camera"}
+    for encoding, data in (("bgr8", bytes(48)), ("16UC1", bytes(10))):  # 4 x 4 pixels
+        writer.write(encode({"header": header, "height": 4, "width": 4, "encoding": encoding,
+                             "is_bigendian": 0, "step": 8, "data": data}))
+    assert writer.wait_for_acks(5.0)
+    server.poll(0)
+    assert server.malformed == {topic: 2} and server.received == {topic: 2}
+    assert server.finish()["ticks"] == 0
+
+
+def test_the_loopback_configuration_is_set_unless_given(monkeypatch) -> None:
+    monkeypatch.delenv("CYCLONEDDS_URI", raising=False)
+    assert dds.configure() == dds.LOOPBACK_CONFIG == os.environ["CYCLONEDDS_URI"]
+    monkeypatch.setenv("CYCLONEDDS_URI", "file:///etc/robot.xml")
+    assert dds.configure() == "file:///etc/robot.xml"
+    assert 'NetworkInterface name="lo"' in dds.LOOPBACK_CONFIG
+    assert "<AllowMulticast>false</AllowMulticast>" in dds.LOOPBACK_CONFIG
+
+
+def test_a_configuration_cyclone_refuses_is_reported(monkeypatch) -> None:
+    monkeypatch.setenv("CYCLONEDDS_URI", "<CycloneDDS><Domain><NoSuchSetting/></Domain>"
+                                         "</CycloneDDS>")
+    with pytest.raises(dds.DdsError, match=r"cannot join DDS domain .* CYCLONEDDS_URI="):
+        Bus(DOMAIN + 4)
+
+
+def test_a_taken_foxglove_port_is_reported() -> None:
+    from hapticguide.serving.live_sinks import FoxgloveView
+
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        with pytest.raises(ValueError, match=rf"Foxglove server on 127\.0\.0\.1:{port}: .*"
+                                             "--foxglove-port"):
+            FoxgloveView(TOPICS, port=port)
+
+
+def test_hold_plan_follows_the_differential_drive() -> None:
+    k = np.arange(1, 13) * 0.25
+    start = np.array([1.0, 2.0, np.pi / 2])
+    straight = hold_plan(Tick(0, start, np.zeros(3), np.array([0.4, 0.4])), 12, 0.25, 0.3)
+    np.testing.assert_allclose(straight.robot, np.column_stack(
+        [np.ones(12), 2 + 0.4 * k, np.full(12, np.pi / 2)]), atol=1e-12)
+    spin = hold_plan(Tick(0, start, np.zeros(3), np.array([-0.15, 0.15])), 12, 0.25, 0.3)
+    np.testing.assert_allclose(spin.robot[:, :2], np.tile(start[:2], (12, 1)), atol=1e-12)
+    np.testing.assert_allclose(spin.robot[:, 2], wrap_angle(np.pi / 2 + k))  # omega 1 rad/s
+    arc = hold_plan(Tick(0, start, np.zeros(3), np.array([0.3, 0.6])), 12, 0.25, 0.3)
+    r, centre = 0.45, start[:2] + 0.45 * np.array([-1.0, 0.0])  # v 0.45 m/s, omega 1 rad/s
+    np.testing.assert_allclose(np.hypot(*(arc.robot[:, :2] - centre).T), r)
+    np.testing.assert_allclose(arc.robot[:, 2], wrap_angle(np.pi / 2 + k))
+    np.testing.assert_array_equal(arc.wheels, np.tile([0.3, 0.6], (12, 1)))
+
+
+def test_hold_plan_predicts_at_the_tick(session, tiny_rh_model: Path, offline,
+                                        tmp_path: Path) -> None:
+    """--plan hold: every ready tick is predicted at once, with the held command as plan;
+    no recorded future is waited for or published."""
+    (params, path), (summary, _) = session, offline
+    stop, result = threading.Event(), {}
+    node = threading.Thread(target=lambda: result.update(run_serve(
+        tiny_rh_model, params.ingest, plan="hold", record=tmp_path / "hold.mcap",
+        domain_id=DOMAIN + 5, stop=stop)))
+    node.start()
+    try:
+        play_mapped(params, path, DOMAIN + 5)
+    finally:
+        stop.set()
+        node.join(60)
+    assert result["no_recorded_future"] == 0
+    assert result["predicted"] == summary["predicted"] + summary["no_recorded_future"]
+    predictor, expected = load_predictor(tiny_rh_model, None, params.ingest), []
+    for tick in ticks_of(synced_ticks(path, params.ingest)[1]):
+        if predictor.push(tick):
+            plan = hold_plan(tick, 12, 0.25, params.ingest.wheel_base_m)
+            expected.append(predictor.predict(plan).world)
+    with (tmp_path / "hold.mcap").open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        paths = [m.decoded_message for m in reader.iter_decoded_messages(
+            topics=["/hapticguide/prediction"])]
+    assert len(paths) == len(expected) == result["predicted"]
+    got = [[(p.pose.position.x, p.pose.position.y) for p in msg.poses] for msg in paths]
+    np.testing.assert_allclose(got, np.stack(expected)[:, :, :2], rtol=0, atol=1e-12)
+    assert not mcap_messages(tmp_path / "hold.mcap", ["/hapticguide/actual"])
