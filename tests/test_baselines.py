@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -251,3 +252,24 @@ def test_evaluation_windows_is_the_test_sessions_mask() -> None:
     assert mask.dtype == bool and mask.all()
     assert len(test_windows(wa, fold)) == len(wa)
     assert not evaluation_windows(wa, {"test": ["p/other"]}).any()
+
+
+def test_evaluate_accounts_for_files_no_current_run_wrote(stage_params: Params,
+                                                          tmp_path: Path) -> None:
+    """A file whose run is absent (written untracked) or stale (the stage's params changed
+    since) is listed with the reason, never scored onto a wrong run or dropped silently."""
+    run_baselines(stage_params, "seen", methods=["const_relative"], track=False)
+    report = tmp_path / "evaluation.json"
+    account = run_evaluate(stage_params, report, progress=False)
+    assert account["files"] == 2 and account["runs_updated"] == 0
+    assert sorted(account["without_run"]) == sorted(
+        str(prediction_path(stage_params.train.predictions_dir, "seen", "const_relative", k))
+        for k in (0, 1))
+    assert all("no fold run" in why for why in account["without_run"].values())
+    assert json.loads(report.read_text()) == account
+    run_baselines(stage_params, "seen", methods=["const_relative"])
+    assert run_evaluate(stage_params, report, progress=False)["runs_updated"] == 2
+    # another delay range: the stage's identity changes, so its earlier runs are not current
+    changed = stage_params.model_copy(update={"baselines": stage_params.baselines.model_copy(
+        update={"max_delay_steps": stage_params.baselines.max_delay_steps - 1})})
+    assert run_evaluate(changed, report, progress=False)["runs_updated"] == 0

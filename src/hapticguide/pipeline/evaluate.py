@@ -11,9 +11,9 @@ and the report, never a training.
 
 Which run wrote a file: the newest fold run tagged with the file's path whose stage's
 ``content_key`` is the stage's now (its params and inputs: the execution that made the
-file on disk). A file whose
-run is not found (the tracking store was reset, or another store is configured) is
-listed with the reason in ``reports/evaluation.json``; nothing is dropped silently.
+file on disk). A file whose run is not found (the tracking store was reset, or another
+store is configured) is listed with the reason in ``reports/evaluation.json``; nothing is
+dropped silently.
 """
 
 from __future__ import annotations
@@ -56,8 +56,11 @@ def current_runs(params: Params, root: Path | str) -> dict[str, Any]:
         if path in out:
             continue
         if stage not in keys:
-            keys[stage] = tracking.identity(stage, params).content_key
-        if tags.get("content_key") == keys[stage]:
+            try:
+                keys[stage] = tracking.identity(stage, params).content_key
+            except ValueError:  # a stage dvc.yaml no longer declares: never current
+                keys[stage] = ""
+        if keys[stage] and tags.get("content_key") == keys[stage]:
             out[path] = run
     return out
 
