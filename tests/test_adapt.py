@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from figures import assert_drawn
 from synthetic_sessions import HIDDEN, build_dataset
 
 from hapticguide.config import Params
@@ -208,7 +209,7 @@ def test_report_rows_and_mlflow(stage):
     reports = Path(stage["params"].adapt.report_dir)
     assert json.loads((reports / "R.json").read_text()) == stage["out"]["summary"]
     assert "| fine-tune head | 1 |" in (reports / "R.md").read_text()
-    assert (reports / "R.png").stat().st_size > 10_000
+    assert_drawn(reports / "R.png", hues=3)  # the methods' error bars
     parents = stage["parents"]
     assert sorted(p.data.tags["modality"] for p in parents) == sorted(
         f"R-{m}-k1" for m in stage["params"].adapt.methods)

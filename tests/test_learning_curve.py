@@ -8,6 +8,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 from conftest import tiny_profile
+from figures import assert_drawn
 
 from hapticguide.config import Params, parse_params
 from hapticguide.pipeline import learning_curve as lc
@@ -58,7 +59,7 @@ def test_every_size_is_a_pipeline_of_its_own(curve: dict, base: Params) -> None:
     assert (root / "work" / "mlflow.db").is_file()  # the curve's runs stay apart
     text = (root / "out" / "learning_curve.md").read_text()
     assert "| 2 | R+D vs R |" in text and "learning_curve.png" in text
-    assert (root / "out" / "learning_curve.png").stat().st_size > 10_000
+    assert_drawn(root / "out" / "learning_curve.png", hues=2)
     assert set(s["ranking"]) == {2, 3}
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from figures import assert_drawn
 from test_windows import OBS, PRED, synced_table, write_session
 
 from hapticguide.config import Params
@@ -310,9 +311,8 @@ def test_format_table_ties_and_partial_folds() -> None:
 
 def test_horizon_plots_and_csv(world: dict) -> None:
     plots = world["out"] / "plots"
-    for name in ("horizon_seen.png", "trajectories_seen.png"):
-        data = (plots / name).read_bytes()
-        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    assert_drawn(plots / "horizon_seen.png", hues=len(NOISE))  # one curve per method
+    assert_drawn(plots / "trajectories_seen.png", hues=2)
     long = pd.read_csv(plots / "horizon_seen.csv")
     assert list(long.columns[:4]) == ["method", "step", "DE_m", "AE_deg"]
     assert long.groupby("method")["step"].apply(sorted).to_dict() == {

@@ -15,6 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from figures import assert_drawn
 from synthetic_sessions import (
     EPOCHS,
     GAP,
@@ -287,7 +288,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
         [r["best_val_loss"] for r in out.values()]))
     assert set(summary["shorter_patience"]) == {str(p) for p in range(1, EPOCHS)}
     assert not any("test" in k for k in json.dumps(summary).split('"'))
-    assert (Path(params.train.report_dir) / "unseen.png").stat().st_size > 10_000
+    assert_drawn(Path(params.train.report_dir) / "unseen.png", hues=1)  # R+H's curves
 
     fold = get_fold(folds, "unseen", 0)
     # prediction file: the fold's evaluation windows, metrics as logged
