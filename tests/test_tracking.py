@@ -82,3 +82,25 @@ def test_two_writers_at_once_lose_no_run(tmp_path: Path) -> None:
     runs = client.search_runs([exp.experiment_id], "tags.role = 'fold'")
     assert sorted(r.data.tags["modality"] for r in runs) == ["a"] * 6 + ["b"] * 6
     assert all(len(client.get_metric_history(r.info.run_id, "loss")) == 200 for r in runs)
+
+
+def test_a_server_that_does_not_answer_stops_the_stage_before_training(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """``MLFLOW_TRACKING_URI`` naming a server that is down: the training stages fail at
+    once with one line naming it, before reading or training anything (no model file)."""
+    from team_server import free_port
+
+    from hapticguide import cli
+
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    monkeypatch.chdir(tmp_path)
+    uri = f"http://127.0.0.1:{free_port()}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    params = Path(__file__).parents[1] / "params.yaml"
+    for command in (["train", "seen"], ["vae", "seen"], ["adapt", "R"]):
+        assert cli.main(["--params", str(params), *command]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: MLflow tracking server {uri} does not answer ("), err
+        assert "unset MLFLOW_TRACKING_URI" in err and err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == [tmp_path / "dvc.yaml"]

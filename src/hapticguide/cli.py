@@ -210,13 +210,19 @@ def _ui(args: argparse.Namespace) -> int:
                             "--port", str(args.port)])
 
 
-def _predict(args: argparse.Namespace) -> int:
-    from hapticguide.serving.replay import run_predict
-
-    if any(":/" in str(m) for m in (args.model, args.vae) if m):  # an MLflow model URI
+def _open_store_for(*models: str | None) -> None:
+    """Point MLflow at the project's store when a model is an MLflow URI (``runs:/``,
+    ``models:/<name>@champion``)."""
+    if any(":/" in str(m) for m in models if m):
         from hapticguide.pipeline import tracking
 
         tracking.setup()
+
+
+def _predict(args: argparse.Namespace) -> int:
+    from hapticguide.serving.replay import run_predict
+
+    _open_store_for(args.model, args.vae)
     out = Path(args.out)
     png = None if args.no_png else Path(args.png or out.with_suffix(".png"))
     video = None if args.no_video else Path(args.video or out.with_suffix(".mp4"))
@@ -237,7 +243,19 @@ def _predict(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from hapticguide.serving.export import export_checkpoint
 
+    _open_store_for(args.checkpoint)
     print(f"wrote {export_checkpoint(args.checkpoint, args.out)}")
+    return 0
+
+
+def _register(args: argparse.Namespace) -> int:
+    from hapticguide.pipeline.registry import register_champions
+
+    for r in register_champions(load_params(args.params), args.protocol,
+                                args.modality or None):
+        change = "new version" if r.new else "already registered"
+        print(f"{r.uri} -> version {r.version} ({change}): run {r.run_id}, validation loss "
+              f"{r.best_val_loss:.5f}")
     return 0
 
 
@@ -314,6 +332,14 @@ def build_parser() -> argparse.ArgumentParser:
     ui.add_argument("--host", default="127.0.0.1", help="bind address (default: localhost)")
     ui.add_argument("--port", type=int, default=5000)
     ui.set_defaults(func=_ui)
+    reg = sub.add_parser("register", help="register each variant's model of the current "
+                                          "training run as models:/hapticguide-<variant>"
+                                          "@champion (the robot loads it)")
+    reg.add_argument("--protocol", choices=["seen", "unseen"], default="seen",
+                     help="the training stage whose models to register (default: seen)")
+    reg.add_argument("modality", nargs="*", metavar="{R,RH,RD,RHD}",
+                     help="variants (default: all of train.modalities)")
+    reg.set_defaults(func=_register)
     ins = sub.add_parser("inspect", help="streams of MCAP files and what the topic map makes "
                                          "of them (params: ingest.topics)")
     ins.add_argument("files", nargs="+", help="MCAP files")
@@ -322,7 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
                                          "with predicted paths (Foxglove), PNG, MP4")
     pre.add_argument("recording", help="session MCAP (synchronized with params: ingest)")
     pre.add_argument("--model", required=True,
-                     help="GRU checkpoint (models/gru/...pt) or MLflow artifact URI of one")
+                     help="GRU checkpoint (models/gru/...pt) or MLflow URI of one "
+                          "(runs:/<id>/model, models:/hapticguide-R@champion)")
     pre.add_argument("--vae", help="the fold's VAE checkpoint (depth variants only)")
     pre.add_argument("--out", required=True, help="output MCAP")
     pre.add_argument("--png", help="figure (default: OUT with .png)")
@@ -332,7 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
     pre.set_defaults(func=_predict)
     exp = sub.add_parser("export", help="GRU checkpoint -> self-contained torch.export "
                                         "program (.pt2), normalization included")
-    exp.add_argument("checkpoint", help="GRU checkpoint (models/gru/...pt)")
+    exp.add_argument("checkpoint", help="GRU checkpoint (models/gru/...pt) or MLflow URI "
+                                         "(models:/hapticguide-R@champion)")
     exp.add_argument("--out", required=True, help="output file (e.g. model.pt2)")
     exp.set_defaults(func=_export)
     return parser

@@ -314,6 +314,9 @@ def run_adapt_stage(params: Params, variant: str, *, track: bool = True,
     ap = params.adapt
     if variant not in ap.modalities:
         raise ValueError(f"variant {variant!r} is not in adapt.modalities {ap.modalities}")
+    if track:
+        from hapticguide.pipeline import tracking
+        tracking.setup()  # an unreachable store fails now, not after the adaptation
     torch.set_num_threads(params.train.threads)
     deterministic_kernels(CPU)  # adaptation runs on the CPU
     folds = list(iter_folds(load_folds(params.folds.out), PROTOCOL))

@@ -373,6 +373,8 @@ def run_vae_stage(params: Params, protocol: str | None = None, *,
     """
     from tqdm import tqdm
 
+    from hapticguide.pipeline import tracking
+    tracking.setup()  # an unreachable store fails now, not after the training
     protocols = _protocols(protocol)
     folds = load_folds(params.folds.out)
     jobs = [(p, f["fold"]) for p in protocols for f in folds["protocols"][p]]

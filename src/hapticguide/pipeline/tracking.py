@@ -5,6 +5,10 @@
   experiments in ``<repo>/.dvc/tmp/exps/...``; the root is taken from above that folder so
   their runs land in the same database. SQLite gets a busy timeout and a new store is
   created under a file lock, so two stages can write at once.
+* Artifacts: a local store keeps them in ``<root>/mlruns``; a tracking server
+  (``http(s)://``) keeps them in its own artifact store (``mlflow-artifacts:``), so that a
+  colleague can download every model (docs/team.md). A server that does not answer, or whose
+  experiment keeps its artifacts on one machine's disk, stops the stage before it trains.
 * Telemetry is off (``MLFLOW_DISABLE_TELEMETRY``), nothing reaches the network.
 * Experiment ``hapticguide``, tagged as model training (``mlflow.experimentKind``), which the
   UI reads to show the model-training pages (the README gives the link that opens on the
@@ -25,6 +29,8 @@ import json
 import os
 import subprocess
 import time
+import urllib.error
+import urllib.request
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
@@ -40,7 +46,8 @@ os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
 
 import mlflow  # imported after the telemetry switch above
-from mlflow.entities import Dataset, DatasetInput, InputTag, Param
+from mlflow.entities import Dataset, DatasetInput, Experiment, InputTag, Param
+from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 EXPERIMENT = "hapticguide"
@@ -52,6 +59,8 @@ SQLITE_TIMEOUT_S = 60
 MAX_PARAM_CHARS = 6000  # MLflow's limit on a param value
 MAX_INPUT_TAG_CHARS = 500  # MLflow's limit on a dataset input's tag value
 SPLIT_CONTEXTS = {"train": "training", "val": "validation", "test": "testing"}
+#: seconds a tracking server has to answer its health check before a stage gives up
+HEALTH_TIMEOUT_S = 10
 
 
 def workspace(start: Path | None = None) -> Path:
@@ -91,31 +100,87 @@ def _sqlite_path(uri: str) -> Path | None:
     return Path(uri.removeprefix("sqlite:///").split("?", 1)[0])
 
 
+class TrackingStoreError(ValueError):
+    """The tracking store cannot take this stage's runs. A ``ValueError`` so the CLI reports
+    it in one line, like a wrong parameter, instead of a traceback."""
+
+
+def is_server(uri: str) -> bool:
+    """Whether ``uri`` is a tracking server (which then also serves the artifacts)."""
+    return uri.startswith(("http://", "https://"))
+
+
+def check_server(uri: str) -> None:
+    """Fail at once, naming ``uri``, when the tracking server does not answer.
+
+    MLflow's client retries a refused connection for minutes; a stage should rather stop
+    before it trains than lose its runs after. Any HTTP answer counts as alive (a proxy may
+    guard ``/health``); only a connection that fails does not.
+    """
+    try:
+        with urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=HEALTH_TIMEOUT_S):
+            pass
+    except urllib.error.HTTPError:
+        return
+    except OSError as err:  # refused, unknown host, timed out
+        reason = getattr(err, "reason", err)
+        raise TrackingStoreError(
+            f"MLflow tracking server {uri} does not answer ({reason}): start it "
+            "(docs/team.md) or unset MLFLOW_TRACKING_URI to use the embedded store") from err
+
+
+def _create_experiment(client: MlflowClient, served: bool) -> Experiment:
+    """The project's experiment, created now: with the server's artifact root when
+    ``served``, else ``<root>/mlruns``. Two workstations creating it at once race on the
+    unique name (MLflow answers ``RESOURCE_ALREADY_EXISTS`` to the second): the loser
+    takes the winner's."""
+    location = None if served else (repo_root() / "mlruns").as_uri()
+    try:
+        exp_id = client.create_experiment(EXPERIMENT, tags=EXPERIMENT_KIND,
+                                          artifact_location=location)
+    except MlflowException as err:
+        if err.error_code != "RESOURCE_ALREADY_EXISTS":
+            raise
+        return client.get_experiment_by_name(EXPERIMENT)
+    return client.get_experiment(exp_id)
+
+
+def _check_artifact_location(exp: Experiment, uri: str) -> None:
+    """An experiment on a server whose artifacts go to a client's disk (made by an older
+    version of this project) would hide every model from the colleagues: refuse it."""
+    if exp.artifact_location.startswith(("file:", "/")):
+        raise TrackingStoreError(
+            f"experiment {EXPERIMENT!r} on {uri} keeps its artifacts at "
+            f"{exp.artifact_location}, on one machine's disk: rename it on the server "
+            f"(MlflowClient().rename_experiment({exp.experiment_id!r}, "
+            f"'{EXPERIMENT}-local')) and rerun, which creates it with the server's store")
+
+
 def setup() -> str:
     """Point MLflow at the project's store and experiment; returns the experiment id.
 
-    The experiment is created with an absolute artifact location (``<root>/mlruns``) so
-    models and plots from any working directory land next to the database. A new SQLite
-    store is created under a file lock: two processes creating its tables at once would
-    collide in MLflow's schema migrations.
+    A local store's experiment is created with an absolute artifact location
+    (``<root>/mlruns``) so models and plots from any working directory land next to the
+    database; a server's takes the server's artifact root. A new SQLite store is created
+    under a file lock: two processes creating its tables at once would collide in MLflow's
+    schema migrations.
     """
     uri = tracking_uri()
+    served = is_server(uri)
+    if served:
+        check_server(uri)
     db = _sqlite_path(uri)
     lock = FileLock(f"{db}.lock") if db is not None else nullcontext()
     with lock:
         mlflow.set_tracking_uri(uri)
         client = MlflowClient()
-        exp = client.get_experiment_by_name(EXPERIMENT)
-        if exp is None:
-            exp_id = client.create_experiment(
-                EXPERIMENT, tags=EXPERIMENT_KIND,
-                artifact_location=(repo_root() / "mlruns").as_uri())
-        else:
-            exp_id = exp.experiment_id
-            for key, value in EXPERIMENT_KIND.items():  # an experiment made before the tag
-                if exp.tags.get(key) != value:
-                    client.set_experiment_tag(exp_id, key, value)
-    return mlflow.set_experiment(experiment_id=exp_id).experiment_id
+        exp = client.get_experiment_by_name(EXPERIMENT) or _create_experiment(client, served)
+        if served:
+            _check_artifact_location(exp, uri)
+        for key, value in EXPERIMENT_KIND.items():  # an experiment made before the tag
+            if exp.tags.get(key) != value:
+                client.set_experiment_tag(exp.experiment_id, key, value)
+    return mlflow.set_experiment(experiment_id=exp.experiment_id).experiment_id
 
 
 def git_commit() -> str:

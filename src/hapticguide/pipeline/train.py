@@ -346,6 +346,7 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     the test metrics, best and stop epoch of each model, keyed ``(modality, fold, seed)``.
     """
     from hapticguide.pipeline import tracking
+    tracking.setup()  # an unreachable store fails now, not after the training
     tp = params.train
     variants = list(tp.modalities if modalities is None else modalities)
     for modality in variants:

@@ -35,6 +35,7 @@ from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.io import atomic_path
 from hapticguide.models.checkpoints import load_gru
 from hapticguide.models.gru import ResidualGRU
+from hapticguide.serving.predictor import local_checkpoint
 
 EXTRA_FILE = "hapticguide.json"
 
@@ -76,8 +77,12 @@ class DeployedGRU(nn.Module):
 
 
 def export_checkpoint(checkpoint: Path | str, out: Path | str) -> Path:
-    """Write the ``torch.export`` program of ``checkpoint`` to ``out`` (atomically)."""
-    model, config, norm = load_gru(checkpoint)
+    """Write the ``torch.export`` program of ``checkpoint`` to ``out`` (atomically).
+
+    ``checkpoint``: a file or an MLflow model URI (``models:/<name>@champion``), as
+    :meth:`~hapticguide.serving.predictor.Predictor.load` takes.
+    """
+    model, config, norm = load_gru(local_checkpoint(checkpoint))
     obs, pred = int(config["obs_steps"]), int(config["pred_steps"])
     deployed = DeployedGRU(model, norm, tuple(config["groups"]), pred).eval()
     batch = torch.export.Dim("batch")

@@ -103,10 +103,13 @@ class Predictor:
     def load(cls, model: Path | str, vae: Path | str | None = None) -> Predictor:
         """From a GRU checkpoint (``models/gru/...pt``) or the MLflow model a fold run logged.
 
-        ``runs:/<run_id>/model`` works as well as a local path (see :func:`_local`).
+        ``runs:/<run_id>/model`` and ``models:/<name>@champion`` (the registry,
+        :mod:`hapticguide.pipeline.registry`) work as well as a local path (see
+        :func:`local_checkpoint`).
         """
 
-        model_path, vae_path = _local(model), (_local(vae) if vae is not None else None)
+        model_path = local_checkpoint(model)
+        vae_path = local_checkpoint(vae) if vae is not None else None
         net, config, norm = load_gru(model_path)
         vae_model = load_vae(vae_path)[0] if vae_path is not None else None
         return cls(net, config, norm, vae_model)
@@ -302,7 +305,7 @@ class Adaptation:
     rejected: dict[str, int]
 
 
-def _local(source: Path | str) -> Path:
+def local_checkpoint(source: Path | str) -> Path:
     """A local checkpoint file for ``source``: a path, or an MLflow URI downloaded first.
 
     An MLflow model logged by the train stage (``runs:/<run_id>/model``, ``models:/...``)
