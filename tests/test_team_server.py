@@ -82,6 +82,17 @@ def load(uri: str) -> str:
     return config["modality"]
 
 
+def predict(clone: Path, model: str, out_dir: Path, env: dict[str, str]) -> str:
+    """``hapticguide predict`` of the clone's first recording with ``model``; its output."""
+    recording = sorted((clone / "data" / "raw" / "sim").rglob("*.mcap"))[0]
+    out = out_dir / "replay.mcap"
+    stdout = sh([str(BIN / "hapticguide"), "predict", str(recording), "--model", model,
+                 "--out", str(out), "--no-png", "--no-video"], clone, env).stdout
+    assert out.stat().st_size > 0
+    out.unlink()
+    return stdout
+
+
 class Lab:
     """The shared services and the lab's repository."""
 
@@ -128,6 +139,7 @@ def lab(tmp_path_factory: pytest.TempPathFactory, monkeypatch_module: pytest.Mon
     mlflow.set_tracking_uri(lab.server.uri)  # this process's loads (another test set one)
     yield lab
     lab.close()
+    mlflow.set_tracking_uri(None)  # not a dead server for the modules after this one
 
 
 @pytest.fixture(scope="module")
@@ -167,9 +179,11 @@ def workstations(lab: Lab) -> dict[str, Path]:
 def test_two_workstations_log_to_one_server(lab: Lab, workstations: dict[str, Path]) -> None:
     """From a third clone: one parent per experiment and variant, with its params and DVC
     experiment name; every fold run finished once, its model in the server's store."""
-    lab.clone("carol")  # a third machine: nothing of the others' disks
+    carol = lab.clone("carol")  # a third machine: nothing of the others' disks
     exp = lab.client().get_experiment_by_name(tracking.EXPERIMENT)
     assert exp.artifact_location.startswith("mlflow-artifacts:"), exp.artifact_location
+    ui = sh([str(BIN / "hapticguide"), "ui"], carol, lab.env).stdout
+    assert f"open {lab.server.uri}/#/experiments/{exp.experiment_id}?workflowType=" in ui
     parents = lab.runs("tags.role = 'parent' and tags.kind = 'gru'")
     assert sorted((p.data.tags["dvc_exp_name"], p.data.tags["modality"]) for p in parents) \
         == sorted((name, v) for name in EXPERIMENTS for v in VARIANTS)
@@ -193,10 +207,11 @@ def test_two_workstations_log_to_one_server(lab: Lab, workstations: dict[str, Pa
         assert not (clone / "mlruns").exists()  # not on a workstation's disk
 
 
-def test_registry_alias_moves_and_keeps_history(lab: Lab,
-                                                workstations: dict[str, Path]) -> None:
+def test_registry_alias_moves_and_keeps_history(lab: Lab, workstations: dict[str, Path],
+                                                tmp_path: Path) -> None:
     """Each workstation registers its experiment's models; the alias follows the newest
-    registration, the older version stays, and registering again adds nothing."""
+    registration, the older version stays, and registering again adds nothing. The
+    champion predicts and exports by its ``models:/`` URI."""
     names = {v: registry.model_name(v) for v in ("R", "RH", "RD", "RHD")}
     outputs = {}
     for ws in ("alice-lr2", "bob-lr4", "bob-lr4"):
@@ -216,30 +231,26 @@ def test_registry_alias_moves_and_keeps_history(lab: Lab,
         assert run.data.metrics["best_val_loss"] == \
             min(s.data.metrics["best_val_loss"] for s in siblings)  # validation chooses
         assert load(f"models:/{name}@{registry.ALIAS}") == variant
+    champion = f"models:/{registry.model_name('RH')}@{registry.ALIAS}"
+    assert "predicted" in predict(workstations["alice-lr2"], champion, tmp_path, lab.env)
+    sh([str(BIN / "hapticguide"), "export", champion, "--out", str(tmp_path / "rh.pt2")],
+       workstations["alice-lr2"], lab.env)
+    assert (tmp_path / "rh.pt2").stat().st_size > 0
 
 
 def test_a_fresh_clone_pulls_instead_of_retraining(lab: Lab, workstations: dict[str, Path],
                                                    tmp_path: Path) -> None:
     """``dvc pull`` brings the first workstation's data and models: the pipeline is up to
-    date, ``dvc repro`` runs nothing, and the pulled model and the registry's predict."""
+    date, ``dvc repro`` runs nothing, and the pulled model predicts."""
     dave = lab.clone("dave")
     lab.dvc(dave, "pull", TARGET, "--with-deps")
     status = lab.dvc(dave, "status", TARGET)
     assert "up to date" in status.stdout, status.stdout
     repro = lab.dvc(dave, "repro", TARGET)
     assert "Running stage" not in repro.stdout, repro.stdout
-    recording = sorted((dave / "data" / "raw" / "sim").rglob("*.mcap"))[0]
-    for model in ("models/gru/seen-RH/fold-0-seed-1.pt",
-                  f"models:/{registry.model_name('RH')}@{registry.ALIAS}"):
-        out = sh([str(BIN / "hapticguide"), "predict", str(recording), "--model", model,
-                  "--out", str(tmp_path / "replay.mcap"), "--no-png", "--no-video"],
-                 dave, lab.env)
-        assert "predicted" in out.stdout and (tmp_path / "replay.mcap").stat().st_size > 0
-        (tmp_path / "replay.mcap").unlink()
-    export = sh([str(BIN / "hapticguide"), "export",
-                 f"models:/{registry.model_name('R')}@{registry.ALIAS}", "--out",
-                 str(tmp_path / "r.pt2")], dave, lab.env)
-    assert (tmp_path / "r.pt2").is_file(), export.stdout
+    assert f"Stage '{TARGET}' didn't change" in repro.stdout, repro.stdout
+    out = predict(dave, "models/gru/seen-RH/fold-0-seed-1.pt", tmp_path, lab.env)
+    assert "predicted" in out
 
 
 def test_an_old_client_local_experiment_is_refused(lab: Lab,

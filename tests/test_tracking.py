@@ -104,3 +104,26 @@ def test_a_server_that_does_not_answer_stops_the_stage_before_training(
         assert err.startswith(f"error: MLflow tracking server {uri} does not answer ("), err
         assert "unset MLFLOW_TRACKING_URI" in err and err.count("\n") == 1
     assert list(tmp_path.iterdir()) == [tmp_path / "dvc.yaml"]
+
+
+def test_the_loser_of_the_experiment_name_race_takes_the_winners(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two workstations starting at once both find no experiment and both create it; the
+    store refuses the second name (MLflow's unique-name race), which then takes the first's
+    experiment instead of failing its stage."""
+    from mlflow.tracking import MlflowClient
+
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path}/m.db")
+    exp_id = tracking.setup()  # the winner
+    lookups: list[str] = []
+    original = MlflowClient.get_experiment_by_name
+
+    def before_the_winner(self, name):  # the loser looked before the winner created it
+        lookups.append(name)
+        return None if len(lookups) == 1 else original(self, name)
+
+    monkeypatch.setattr(MlflowClient, "get_experiment_by_name", before_the_winner)
+    assert tracking.setup() == exp_id
+    assert lookups == [tracking.EXPERIMENT, tracking.EXPERIMENT]

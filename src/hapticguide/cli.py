@@ -202,8 +202,12 @@ def _ui(args: argparse.Namespace) -> int:
     from hapticguide.pipeline import tracking
     exp_id = tracking.setup()
     # MLflow 3's UI opens new browsers on its GenAI pages; the workflow type shows the runs
-    print(f"MLflow UI for {tracking.tracking_uri()}: open "
-          f"http://{args.host}:{args.port}/#/experiments/{exp_id}?workflowType=machine_learning",
+    page = f"/#/experiments/{exp_id}?workflowType=machine_learning"
+    if tracking.is_server(tracking.tracking_uri()):  # a team server is its own UI
+        print(f"MLflow UI of the tracking server: open {tracking.tracking_uri().rstrip('/')}"
+              f"{page}")
+        return 0
+    print(f"MLflow UI for {tracking.tracking_uri()}: open http://{args.host}:{args.port}{page}",
           flush=True)
     return subprocess.call([sys.executable, "-m", "mlflow", "ui", "--backend-store-uri",
                             tracking.tracking_uri(), "--host", args.host,
