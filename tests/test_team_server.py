@@ -1,16 +1,18 @@
 """A lab's shared setup (docs/team.md): two workstations, one MLflow server on PostgreSQL
 with served artifacts, one DVC remote, a registry the robot loads from.
 
-The lab's repository is this project with a tiny profile in ``params.yaml``; each
-workstation is a ``git clone`` of it with a cache of its own, and runs a DVC experiment of
-``train@seen`` (simulation to training, one seed, two folds, two epochs) at the same time
-as the other. A third clone checks what arrived; a fourth pulls the data and models.
+The lab's repository is this project with a tiny profile in ``params.yaml``. Its data, up
+to the depth latents, is made once and pushed to the DVC remote; each workstation is a
+``git clone`` with a cache of its own, pulls that data and runs a DVC experiment of
+``train@seen`` (one seed, two folds, two epochs) at the same time as the other. A third
+clone checks what arrived; a fourth pulls the first workstation's models and predicts.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -94,26 +96,29 @@ def predict(clone: Path, model: str, out_dir: Path, env: dict[str, str]) -> str:
 
 
 class Lab:
-    """The shared services and the lab's repository."""
+    """The shared services; ``origin``: the lab's repository (:func:`lab_repository`)."""
+
+    origin: Path
 
     def __init__(self, root: Path) -> None:
         self.root = root
         self.pg = Postgres()
-        self.server = MlflowServer(self.pg.url, root / "artifacts", root / "mlflow.log")
-        self.remote = root / "dvc-remote"
+        try:
+            self.server = MlflowServer(self.pg.url, root / "artifacts", root / "mlflow.log")
+        except BaseException:  # pytest.fail too: no PostgreSQL left running
+            self.pg.close()
+            raise
         self.env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}",
                     "MLFLOW_TRACKING_URI": self.server.uri, "MLFLOW_DISABLE_TELEMETRY": "true",
                     "GIT_AUTHOR_NAME": "lab", "GIT_AUTHOR_EMAIL": "lab@127.0.0.1",
                     "GIT_COMMITTER_NAME": "lab", "GIT_COMMITTER_EMAIL": "lab@127.0.0.1"}
-        self.origin = lab_repository(root, self.remote, self.env)
 
     def clone(self, name: str) -> Path:
         sh(["git", "clone", "-q", str(self.origin), name], self.root, self.env)
         return self.root / name
 
-    def dvc(self, clone: Path, *args: str, check: bool = True,
-            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-        return sh([str(BIN / "dvc"), *args], clone, env or self.env, check=check)
+    def dvc(self, clone: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+        return sh([str(BIN / "dvc"), *args], clone, self.env, check=check)
 
     def client(self):
         from mlflow.tracking import MlflowClient
@@ -135,10 +140,13 @@ def lab(tmp_path_factory: pytest.TempPathFactory, monkeypatch_module: pytest.Mon
     import mlflow
 
     lab = Lab(tmp_path_factory.mktemp("lab"))
-    monkeypatch_module.setenv("MLFLOW_TRACKING_URI", lab.server.uri)
-    mlflow.set_tracking_uri(lab.server.uri)  # this process's loads (another test set one)
-    yield lab
-    lab.close()
+    try:
+        lab.origin = lab_repository(lab.root, lab.root / "dvc-remote", lab.env)
+        monkeypatch_module.setenv("MLFLOW_TRACKING_URI", lab.server.uri)
+        mlflow.set_tracking_uri(lab.server.uri)  # this process's loads (another test set one)
+        yield lab
+    finally:
+        lab.close()
     mlflow.set_tracking_uri(None)  # not a dead server for the modules after this one
 
 
@@ -150,9 +158,16 @@ def monkeypatch_module():
 
 @pytest.fixture(scope="module")
 def workstations(lab: Lab) -> dict[str, Path]:
-    """Both workstations' experiments run at once, neither having created the experiment;
-    the first then commits its result and pushes it (git and ``dvc push``)."""
+    """The lab's data, made once up to the depth latents and pushed (git and ``dvc push``);
+    both workstations pull it and run their experiment at once, which retrains only
+    ``train@seen``; the first then commits its result and pushes it."""
+    upstream = "latents@seen"
+    admin = lab.clone("admin")
+    lab.dvc(admin, "repro", upstream)
+    publish(lab, admin, upstream, "the lab's data")
     clones = {name: lab.clone(name) for name in EXPERIMENTS}
+    for clone in clones.values():
+        lab.dvc(clone, "pull", upstream, "--with-deps")
     results: dict[str, subprocess.CompletedProcess] = {}
 
     def run(name: str) -> None:
@@ -168,12 +183,19 @@ def workstations(lab: Lab) -> dict[str, Path]:
     print(f"two workstations' experiments at once: {time.monotonic() - start:.0f} s")
     for name, out in results.items():
         assert out.returncode == 0, f"{name}:\n{out.stdout[-3000:]}\n{out.stderr[-5000:]}"
-    first = clones["alice-lr2"]
-    sh(["git", "add", "-A"], first, lab.env)
-    sh(["git", "commit", "-q", "-m", "alice-lr2"], first, lab.env)
-    lab.dvc(first, "push", TARGET, "--with-deps")
-    sh(["git", "push", "-q", "origin", "HEAD:main"], first, lab.env)
+        assert "Running stage 'train@seen'" in out.stdout
+        assert "Running stage 'simulate'" not in out.stdout  # pulled, not rerun
+    publish(lab, clones["alice-lr2"], TARGET, "alice-lr2")
     return clones
+
+
+def publish(lab: Lab, clone: Path, target: str, message: str) -> None:
+    """Commit the clone's results, push their data to the DVC remote and the commit."""
+    sh(["git", "add", "-A"], clone, lab.env)
+    sh(["git", "commit", "-q", "-m", message], clone, lab.env)
+    lab.dvc(clone, "push", target, "--with-deps")
+    sh(["git", "pull", "-q", "--rebase", "origin", "main"], clone, lab.env)
+    sh(["git", "push", "-q", "origin", "HEAD:main"], clone, lab.env)
 
 
 def test_two_workstations_log_to_one_server(lab: Lab, workstations: dict[str, Path]) -> None:
@@ -281,12 +303,17 @@ def test_server_lost_mid_stage_and_postgres_restart(lab: Lab,
            "MLFLOW_HTTP_REQUEST_TIMEOUT": "5"}
     args = ["exp", "run", "-n", "alice-lr3", "-S", "train.lr=0.003", TARGET]
     proc = subprocess.Popen([str(BIN / "dvc"), *args], cwd=ws, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
     where = "tags.role = 'fold' and tags.dvc_exp_name = 'alice-lr3'"
-    wait_until(lambda: proc.poll() is not None or bool(lab.runs(where)), 300,
-               "the first fold run of alice-lr3")
-    lab.server.stop()
-    out = proc.communicate(timeout=600)[0]
+    try:
+        wait_until(lambda: proc.poll() is not None or bool(lab.runs(where)), 300,
+                   "the first fold run of alice-lr3")
+        lab.server.stop()
+        out = proc.communicate(timeout=600)[0]
+    finally:
+        if proc.poll() is None:  # the test failed first: no stage left training
+            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode != 0, out[-3000:]
     assert f"127.0.0.1:{lab.server.port}" in out, out[-3000:]
     assert (ws / "dvc.lock").read_text() == lock  # nothing of the failed stage committed

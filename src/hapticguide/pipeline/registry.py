@@ -75,11 +75,16 @@ def register_champions(params: Params, protocol: str = "seen",
     """Register each variant's selected model and point its ``champion`` alias at it."""
     import mlflow
 
+    variants = list(modalities or params.train.modalities)
+    unknown = [m for m in variants if m not in params.train.modalities]
+    if unknown:
+        raise ValueError(f"variants {unknown} are not in train.modalities "
+                         f"{params.train.modalities}")
     exp_id = tracking.setup()
     client = tracking.MlflowClient()
     content_key = tracking.identity(f"train@{protocol}", params).content_key
     out = []
-    for modality in modalities or params.train.modalities:
+    for modality in variants:
         run = _selected_run(client, exp_id, protocol, modality, content_key)
         name = model_name(modality)
         known = client.search_model_versions(f"name = '{name}' and run_id = "
