@@ -26,7 +26,7 @@ from team_server import MlflowServer, Postgres, wait_until
 
 from hapticguide.data.features import DISPLAY
 from hapticguide.models.checkpoints import load_gru
-from hapticguide.pipeline import registry, tracking
+from hapticguide.pipeline import model_registry, tracking
 from hapticguide.serving.predictor import Predictor, local_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -234,7 +234,7 @@ def test_registry_alias_moves_and_keeps_history(lab: Lab, workstations: dict[str
     """Each workstation registers its experiment's models; the alias follows the newest
     registration, the older version stays, and registering again adds nothing. The
     champion predicts and exports by its ``models:/`` URI."""
-    names = {v: registry.model_name(v) for v in ("R", "RH", "RD", "RHD")}
+    names = {v: model_registry.model_name(v) for v in ("R", "RH", "RD", "RHD")}
     outputs = {}
     for ws in ("alice-lr2", "bob-lr4", "bob-lr4"):
         outputs.setdefault(ws, []).append(
@@ -244,7 +244,7 @@ def test_registry_alias_moves_and_keeps_history(lab: Lab, workstations: dict[str
     for variant, name in names.items():
         versions = client.search_model_versions(f"name = '{name}'")
         assert sorted(int(v.version) for v in versions) == [1, 2]
-        champion = client.get_model_version_by_alias(name, registry.ALIAS)
+        champion = client.get_model_version_by_alias(name, model_registry.ALIAS)
         assert champion.version == "2" and champion.tags["dvc_exp_name"] == "bob-lr4"
         assert {v.tags["dvc_exp_name"] for v in versions} == set(EXPERIMENTS)
         assert champion.tags["modality"] in VARIANTS and champion.tags["protocol"] == "seen"
@@ -252,8 +252,8 @@ def test_registry_alias_moves_and_keeps_history(lab: Lab, workstations: dict[str
         siblings = lab.runs(f"tags.mlflow.parentRunId = '{run.data.tags['mlflow.parentRunId']}'")
         assert run.data.metrics["best_val_loss"] == \
             min(s.data.metrics["best_val_loss"] for s in siblings)  # validation chooses
-        assert load(f"models:/{name}@{registry.ALIAS}") == variant
-    champion = f"models:/{registry.model_name('RH')}@{registry.ALIAS}"
+        assert load(f"models:/{name}@{model_registry.ALIAS}") == variant
+    champion = f"models:/{model_registry.model_name('RH')}@{model_registry.ALIAS}"
     assert "predicted" in predict(workstations["alice-lr2"], champion, tmp_path, lab.env)
     sh([str(BIN / "hapticguide"), "export", champion, "--out", str(tmp_path / "rh.pt2")],
        workstations["alice-lr2"], lab.env)

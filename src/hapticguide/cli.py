@@ -253,7 +253,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _register(args: argparse.Namespace) -> int:
-    from hapticguide.pipeline.registry import register_champions
+    from hapticguide.pipeline.model_registry import register_champions
 
     for r in register_champions(load_params(args.params), args.protocol,
                                 args.modality or None):

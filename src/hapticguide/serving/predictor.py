@@ -104,7 +104,7 @@ class Predictor:
         """From a GRU checkpoint (``models/gru/...pt``) or the MLflow model a fold run logged.
 
         ``runs:/<run_id>/model`` and ``models:/<name>@champion`` (the registry,
-        :mod:`hapticguide.pipeline.registry`) work as well as a local path (see
+        :mod:`hapticguide.pipeline.model_registry`) work as well as a local path (see
         :func:`local_checkpoint`).
         """
 
