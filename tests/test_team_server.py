@@ -21,6 +21,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+import team_server
 import yaml
 from team_server import MlflowServer, Postgres, wait_until
 
@@ -196,6 +197,21 @@ def publish(lab: Lab, clone: Path, target: str, message: str) -> None:
     lab.dvc(clone, "push", target, "--with-deps")
     sh(["git", "pull", "-q", "--rebase", "origin", "main"], clone, lab.env)
     sh(["git", "push", "-q", "origin", "HEAD:main"], clone, lab.env)
+
+
+def test_without_postgresql_ci_fails_and_a_workstation_skips(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """CI must run the team tests: there a missing PostgreSQL fails them, with the command
+    that installs it; on a developer's machine they skip with the same reason."""
+    monkeypatch.setattr(team_server.shutil, "which", lambda name: None)
+    monkeypatch.setattr(team_server.glob, "glob", lambda pattern: [])
+    reason = "PostgreSQL is not installed: apt-get install -y postgresql"
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match=reason):
+        team_server.postgres_bindir()
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception, match=reason):
+        team_server.postgres_bindir()
 
 
 def test_two_workstations_log_to_one_server(lab: Lab, workstations: dict[str, Path]) -> None:
