@@ -197,6 +197,7 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     ``(modality, fold, seed)``.
     """
     from hapticguide.pipeline import tracking
+    tracking.setup()  # an unreachable store fails now, not after the training
     tp = params.train
     variants = list(tp.modalities if modalities is None else modalities)
     for modality in variants:
