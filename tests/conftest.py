@@ -86,3 +86,37 @@ def tiny_rh_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("model") / "rh.pt"
     save_gru(out, ResidualGRU(5, 5, 16), config, norm, {})
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_rd_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A randomly initialised R+D model and its VAE (latent size 5, at ``ingest.depth_size``):
+    ``(checkpoint, vae)``; the D range is fitted on the VAE's latents of the first tiny
+    session's frames."""
+    import torch
+
+    from hapticguide.data.features import FEATURE_GROUPS
+    from hapticguide.data.normalize import MinMaxNormalizer
+    from hapticguide.data.windows import session_windows
+    from hapticguide.io import list_column
+    from hapticguide.models.checkpoints import save_checkpoint
+    from hapticguide.models.gru import ResidualGRU, save_gru
+    from hapticguide.models.vae import DepthVAE, encode_frames
+    from hapticguide.serving.replay import synced_ticks
+
+    params, results = tiny_run
+    out = tmp_path_factory.mktemp("rd-model")
+    w, h = params.ingest.depth_size
+    torch.manual_seed(0)
+    vae = DepthVAE(h, w, 5).eval()
+    vae_path = save_checkpoint({"state_dict": vae.state_dict(), "config": vae.config()},
+                               out / "vae.pt")
+    _, table = synced_ticks(Path(results[0].path), params.ingest)
+    frames, ok = list_column(table, "depth", (h, w), fill=0)
+    sw = session_windows(table, 8, 12, 4)
+    norm = MinMaxNormalizer({**FEATURE_GROUPS, "D": tuple(f"z{i}" for i in range(5))})
+    norm.fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8], "D": encode_frames(vae, frames[ok])})
+    config = {"modality": "RD", "n_robot": 5, "n_state": 8, "hidden": 16, "obs_steps": 8,
+              "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "D"]}
+    save_gru(out / "rd.pt", ResidualGRU(5, 8, 16), config, norm, {})
+    return out / "rd.pt", vae_path

@@ -12,16 +12,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import torch
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from hapticguide import cli
 from hapticguide.config import Params
-from hapticguide.data.normalize import MinMaxNormalizer
-from hapticguide.data.windows import session_windows
-from hapticguide.models.gru import ResidualGRU, save_gru
-from hapticguide.serving.replay import TOPICS, ReplayError, run_predict, synced_ticks
+from hapticguide.serving.replay import TOPICS, ReplayError, run_predict
 
 
 @pytest.fixture(scope="module")
@@ -124,28 +120,10 @@ def test_cli_predict_and_export(recording, model: Path, tmp_path: Path,
     assert (tmp_path / "m.pt2").exists()
 
 
-def test_depth_variant_encodes_each_tick_with_the_vae(recording, tmp_path: Path) -> None:
+def test_depth_variant_encodes_each_tick_with_the_vae(recording, tiny_rd_model,
+                                                     tmp_path: Path) -> None:
     """R+D: the tick's frame goes through the fold's VAE; refused without one."""
-    from hapticguide.data.features import FEATURE_GROUPS
-    from hapticguide.io import list_column
-    from hapticguide.models.checkpoints import save_checkpoint
-    from hapticguide.models.vae import DepthVAE, encode_frames
-
-    params, path = recording
-    w, h = params.ingest.depth_size
-    torch.manual_seed(0)
-    vae = DepthVAE(h, w, 5).eval()
-    vae_path = save_checkpoint({"state_dict": vae.state_dict(), "config": vae.config()},
-                               tmp_path / "vae.pt")
-    _, table = synced_ticks(path, params.ingest)
-    frames, ok = list_column(table, "depth", (h, w), fill=0)
-    sw = session_windows(table, 8, 12, 4)
-    norm = MinMaxNormalizer({**FEATURE_GROUPS, "D": tuple(f"z{i}" for i in range(5))})
-    norm.fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8], "D": encode_frames(vae, frames[ok])})
-    config = {"modality": "RD", "n_robot": 5, "n_state": 8, "hidden": 16, "obs_steps": 8,
-              "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "D"]}
-    ckpt = tmp_path / "rd.pt"
-    save_gru(ckpt, ResidualGRU(5, 8, 16), config, norm, {})
+    (params, path), (ckpt, vae_path) = recording, tiny_rd_model
     with pytest.raises(ValueError, match="VAE checkpoint"):
         run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest)
     s = run_predict(path, ckpt, tmp_path / "o.mcap", params.ingest, vae=vae_path)

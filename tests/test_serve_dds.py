@@ -68,14 +68,19 @@ def session(tiny_run) -> tuple[Params, Path]:
     return params, Path(results[0].path)
 
 
-@pytest.fixture(scope="module")
-def offline(session, tiny_rh_model: Path, tmp_path_factory) -> tuple[dict, dict]:
+def predict_offline(session, model: Path, out: Path, vae: Path | None = None
+                    ) -> tuple[dict, dict]:
     """``hapticguide predict`` of the session: its summary and its messages per topic."""
     params, path = session
-    out = tmp_path_factory.mktemp("offline") / "offline.mcap"
-    summary = run_predict(path, tiny_rh_model, out, params.ingest)
+    summary = run_predict(path, model, out, params.ingest, vae=vae)
     assert summary["predicted"] > 5
     return summary, mcap_messages(out, TOPICS)
+
+
+@pytest.fixture(scope="module")
+def offline(session, tiny_rh_model: Path, tmp_path_factory) -> tuple[dict, dict]:
+    return predict_offline(session, tiny_rh_model,
+                           tmp_path_factory.mktemp("offline") / "offline.mcap")
 
 
 def predictions_reader(domain: int):
@@ -92,22 +97,32 @@ def play_mapped(params: Params, path: Path, domain: int) -> dict:
     return played
 
 
-def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, offline,
-                                                tmp_path: Path) -> None:
-    """serve in a thread of this process; every tick accounted for as predict does."""
-    (params, path), (summary, expected) = session, offline
+def serve_played(session, model: Path, domain: int, vae: Path | None = None
+                 ) -> tuple[dict, dict, list[bytes]]:
+    """serve in a thread of this process, the session played into it: serve's summary,
+    what was played, and the predictions a robot-side reader received."""
+    params, path = session
     stop, result = threading.Event(), {}
     node = threading.Thread(target=lambda: result.update(run_serve(
-        tiny_rh_model, params.ingest, domain_id=DOMAIN, stop=stop)))
+        model, params.ingest, vae=vae, domain_id=domain, stop=stop)))
     node.start()
     try:
-        wire = predictions_reader(DOMAIN)
+        wire = predictions_reader(domain)
         start = time.monotonic()
-        played = play_mapped(params, path, DOMAIN)
-        play_s = time.monotonic() - start
+        played = play_mapped(params, path, domain)
+        print(f"played {sum(played['published'].values())} samples in "
+              f"{time.monotonic() - start:.2f} s")
     finally:
         stop.set()
         node.join(60)
+    return result, played, [d for _, d in wire.take()]
+
+
+def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path,
+                                                offline) -> None:
+    """Every tick accounted for as predict does; the same predictions, byte for byte."""
+    summary, expected = offline
+    result, played, wire = serve_played(session, tiny_rh_model, DOMAIN)
     for key in ("ticks", "predicted", "filling_history", "no_recorded_future", "rejected",
                 "stream_breaks"):
         assert result[key] == summary[key], key
@@ -116,9 +131,23 @@ def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, of
     assert result["received"] == played["published"] and not result["malformed"]
     assert not result["dropped_samples"] and result["clock_jumps"] == 0
     # the predictions on the wire are the offline messages, byte for byte
-    assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
-    print(f"played {sum(played['published'].values())} samples in {play_s:.2f} s; "
-          f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
+    assert wire == [d for _, d in expected["/hapticguide/prediction"]]
+    print(f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
+
+
+def test_a_depth_model_gets_the_offline_answer(session, tiny_rd_model, tmp_path: Path) -> None:
+    """R+D live: depth images decoded off the wire and encoded by the VAE tick by tick give
+    predict's predictions; without the VAE the model is refused."""
+    model, vae = tiny_rd_model
+    summary, expected = predict_offline(session, model, tmp_path / "rd.mcap", vae)
+    with pytest.raises(ValueError, match="VAE checkpoint"):
+        run_serve(model, session[0].ingest, domain_id=DOMAIN + 6, stop=threading.Event())
+    result, played, wire = serve_played(session, model, DOMAIN + 6, vae)
+    for key in ("ticks", "predicted", "rejected", "stream_breaks"):
+        assert result[key] == summary[key], key
+    assert result["received"] == played["published"] and not result["malformed"]
+    assert played["published"][session[0].ingest.topics.depth] > 0
+    assert wire == [d for _, d in expected["/hapticguide/prediction"]]
 
 
 def test_cli_serve_in_another_process_records_and_stops_on_sigint(
