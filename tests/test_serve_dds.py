@@ -11,6 +11,7 @@ import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -23,6 +24,8 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
 
 from hapticguide.config import Params
 from hapticguide.data.ros2msgs import schema_text
@@ -44,6 +47,8 @@ from hapticguide.serving.serve import LiveServer, run_serve
 from hapticguide.serving.ticks import Tick
 
 DOMAIN = 100 + os.getpid() % 100
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+UNKNOWN_CHANNEL = "Unknown channel ID: "
 
 
 def mcap_messages(path: Path, topics) -> dict[str, list[tuple[int, bytes]]]:
@@ -81,6 +86,56 @@ def predict_offline(session, model: Path, out: Path, vae: Path | None = None
 def offline(session, tiny_rh_model: Path, tmp_path_factory) -> tuple[dict, dict]:
     return predict_offline(session, tiny_rh_model,
                            tmp_path_factory.mktemp("offline") / "offline.mcap")
+
+
+class FoxgloveSubscriber(threading.Thread):
+    """A Foxglove WebSocket client on 127.0.0.1 that, as the Foxglove app does, subscribes
+    to every channel the server advertises, and keeps each message's payload per topic,
+    until the server closes the connection. It offers the SDK's subprotocol
+    ``foxglove.sdk.v1`` (the only one foxglove-sdk 0.30's server accepts) and its
+    predecessor ``foxglove.websocket.v1``: the same advertise/subscribe and message frames."""
+
+    def __init__(self, port: int):
+        super().__init__(daemon=True)
+        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS,
+                          proxy=None, max_size=None, open_timeout=10)
+        assert self.ws.subprotocol in SUBPROTOCOLS
+        self.channels: dict[str, dict] = {}  # topic -> advertised channel
+        self.messages: dict[str, list[bytes]] = defaultdict(list)
+        self._topic_of: dict[int, str] = {}  # subscription id -> topic
+        self._sub_of: dict[int, int] = {}  # channel id -> subscription id
+
+    def run(self) -> None:
+        with self.ws:
+            try:
+                for frame in self.ws:
+                    if isinstance(frame, str):
+                        self._control(json.loads(frame))
+                    elif frame[0] == 1:  # message data: opcode, subscription, time, payload
+                        (sub,) = struct.unpack_from("<I", frame, 1)
+                        self.messages[self._topic_of[sub]].append(frame[13:])
+            except ConnectionClosed:
+                pass
+
+    def _control(self, msg: dict) -> None:
+        """Subscribe to what is advertised; again to a channel the server said it did not
+        know yet (foxglove-sdk 0.30 sometimes advertises a channel to a connected client
+        before it accepts subscriptions to it: ``Unknown channel ID``)."""
+        if msg["op"] == "advertise":
+            subscriptions = []
+            for channel in msg["channels"]:
+                sub = len(self._topic_of) + 1
+                self._topic_of[sub] = channel["topic"]
+                self.channels[channel["topic"]] = channel
+                self._sub_of[channel["id"]] = sub
+                subscriptions.append({"id": sub, "channelId": channel["id"]})
+        elif msg["op"] == "status" and msg["message"].startswith(UNKNOWN_CHANNEL):
+            channel = int(msg["message"][len(UNKNOWN_CHANNEL):])
+            time.sleep(0.01)
+            subscriptions = [{"id": self._sub_of[channel], "channelId": channel}]
+        else:
+            return
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
 
 
 def predictions_reader(domain: int):
@@ -166,13 +221,27 @@ def test_cli_serve_in_another_process_records_and_stops_on_sigint(
         line = proc.stdout.readline()
         assert "serving RH on DDS domain" in line, proc.stderr.read() if proc.poll() else line
         port = int(line.rsplit(":", 1)[1])  # "...; Foxglove on ws://127.0.0.1:<port>"
-        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+        view = FoxgloveSubscriber(port)
+        view.start()
+        wait_for(lambda: set(TOPICS) <= set(view.channels), 10)
         wire = predictions_reader(DOMAIN + 1)
         played = play_mapped(params, path, DOMAIN + 1)
     finally:
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
+    view.join(10)
+    # Foxglove shows the predictions and the inputs (from when its subscription began)
+    mapped = mcap_messages(path, played["published"])
+    assert set(view.channels) == set(TOPICS) | set(mapped)
+    for topic, channel in view.channels.items():
+        assert (channel["encoding"], channel["schemaEncoding"]) == ("cdr", "ros2msg"), topic
+        assert channel["schema"] == schema_text(channel["schemaName"]), topic
+    for topic, recorded in mapped.items():
+        got = view.messages[topic]
+        assert got and got == [d for _, d in recorded[len(recorded) - len(got):]], topic
+    for topic in TOPICS:
+        assert view.messages[topic] == [d for _, d in expected[topic]], topic
     assert f"{summary['ticks']} ticks: {summary['predicted']} predicted" in out
     with (tmp_path / "r.mcap").open("rb") as fh:  # a complete file, with the summary
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
