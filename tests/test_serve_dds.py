@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import struct
@@ -32,7 +33,6 @@ from hapticguide.data.ros2msgs import schema_text
 from hapticguide.geometry import wrap_angle
 from hapticguide.serving import dds
 from hapticguide.serving.dds import Bus
-from hapticguide.serving.live_decode import WireTypeError
 from hapticguide.serving.play import run_play
 from hapticguide.serving.replay import (
     TOPICS,
@@ -138,6 +138,34 @@ class FoxgloveSubscriber(threading.Thread):
         self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
 
 
+class Robot:
+    """The robot side of the session, in step with a :class:`LiveServer` polled in this
+    thread: a writer per mapped topic with the recording's types; each sample sent is
+    waited for until the node has received it, so a test decides what the node has seen."""
+
+    def __init__(self, session, server: LiveServer, domain: int):
+        params, path = session
+        mapped = [t for t in params.ingest.topics.model_dump().values() if t]
+        with path.open("rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            #: (log time, topic, CDR bytes) in log-time order, as ``play`` writes them
+            self.messages = [(m.log_time, c.topic, m.data) for _, c, m in
+                             reader.iter_messages(topics=mapped, log_time_order=True)]
+        bus, self.server = Bus(domain), server
+        self.writers = {c.topic: bus.writer(c.topic, summary.schemas[c.schema_id].name,
+                                            summary.schemas[c.schema_id].data.decode())
+                        for c in summary.channels.values() if c.topic in mapped}
+        wait_for(lambda: (server.poll(0.02), all(w.matched for w in self.writers.values()))[1])
+
+    def send(self, messages) -> None:
+        for t, topic, data in messages:
+            before = sum(self.server.received.values())
+            self.writers[topic].write(data, t)
+            wait_for(lambda n=before: (self.server.poll(0.01),
+                                       sum(self.server.received.values()) > n)[1], 10)
+
+
 def predictions_reader(domain: int):
     """A robot-side reader of the predictions, on its own participant."""
     ros_type = TOPICS["/hapticguide/prediction"]
@@ -159,7 +187,7 @@ def serve_played(session, model: Path, domain: int, vae: Path | None = None
     params, path = session
     stop, result = threading.Event(), {}
     node = threading.Thread(target=lambda: result.update(run_serve(
-        model, params.ingest, vae=vae, domain_id=domain, stop=stop)))
+        model, params.ingest, vae=vae, domain_id=domain, stop=stop, status_every_s=0.5)))
     node.start()
     try:
         wire = predictions_reader(domain)
@@ -173,11 +201,14 @@ def serve_played(session, model: Path, domain: int, vae: Path | None = None
     return result, played, [d for _, d in wire.take()]
 
 
-def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path,
-                                                offline) -> None:
-    """Every tick accounted for as predict does; the same predictions, byte for byte."""
+def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, offline,
+                                                capsys) -> None:
+    """Every tick accounted for as predict does; the same predictions, byte for byte; a
+    status line every ``status_every_s``."""
     summary, expected = offline
     result, played, wire = serve_played(session, tiny_rh_model, DOMAIN)
+    assert re.search(r"^status: \d+ samples, \d+ ticks, [1-9]\d* predicted; drops: .+; "
+                     r"last tick \d+\.\d\d ms$", capsys.readouterr().out, re.MULTILINE)
     for key in ("ticks", "predicted", "filling_history", "no_recorded_future", "rejected",
                 "stream_breaks"):
         assert result[key] == summary[key], key
@@ -252,17 +283,20 @@ def test_cli_serve_in_another_process_records_and_stops_on_sigint(
     assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
 
 
-def test_a_wrong_type_on_the_wire_is_refused(session, tiny_rh_model: Path) -> None:
+def test_a_wrong_type_on_the_wire_is_counted_not_read(session, tiny_rh_model: Path,
+                                                       capsys) -> None:
     params, _ = session
     predictor = load_predictor(tiny_rh_model, None, params.ingest)
     server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 2))
     robot = Bus(DOMAIN + 2)
     topic, ros_type = params.ingest.topics.robot_cmd, "geometry_msgs/msg/PoseStamped"
     robot.writer(topic, ros_type, schema_text(ros_type))
-    with pytest.raises(WireTypeError, match=f"topic {topic} \\(robot_cmd\\) has type "
-                                            f"'{ros_type}' on the wire; supported"):
-        for _ in range(100):
-            server.poll(0.05)
+    wait_for(lambda: (server.poll(0.02), server.unexpected)[1], 10)
+    assert server.unexpected == {f"{topic} {ros_type}": 1} and topic not in server.readers
+    assert f"topic {topic} (robot_cmd) has type '{ros_type}' on the wire; supported" in \
+        capsys.readouterr().err
+    assert f"unexpected type {topic} {ros_type} 1" in server.status()
+    assert server.finish()["unexpected_types"] == {f"{topic} {ros_type}": 1}
 
 
 def test_malformed_samples_are_counted(session, tiny_rh_model: Path) -> None:
@@ -359,3 +393,57 @@ def test_hold_plan_predicts_at_the_tick(session, tiny_rh_model: Path, offline,
     got = [[(p.pose.position.x, p.pose.position.y) for p in msg.poses] for msg in paths]
     np.testing.assert_allclose(got, np.stack(expected)[:, :, :2], rtol=0, atol=1e-12)
     assert not mcap_messages(tmp_path / "hold.mcap", ["/hapticguide/actual"])
+
+
+def rh_server(session, model: Path, domain: int) -> tuple[LiveServer, Robot]:
+    server = LiveServer(load_predictor(model, None, session[0].ingest), session[0].ingest,
+                        Bus(domain))
+    return server, Robot(session, server, domain)
+
+
+def test_a_stream_that_stops_is_degraded_mode_and_counted(session, tiny_rh_model) -> None:
+    """The haptic stream stops halfway: ticks go on without it, the R+H model rejects
+    them (``missing haptic``: no prediction until a full history), and the status line
+    says so."""
+    server, robot = rh_server(session, tiny_rh_model, DOMAIN + 7)
+    haptic = session[0].ingest.topics.haptic
+    stop = robot.messages[len(robot.messages) // 2][0]
+    robot.send(m for m in robot.messages if m[1] != haptic or m[0] < stop)
+    s = server.finish()  # the last 12 ticks are handled (and the stop seen) only now
+    assert "missing haptic" in server.status()
+    assert s["predicted"] > 0 and s["rejected"]["missing haptic"] > 4
+    assert s["ticks"] == s["predicted"] + s["filling_history"] + s["no_recorded_future"] + \
+        sum(s["rejected"].values())
+
+
+def test_a_clock_jump_restarts_the_history(session, tiny_rh_model, offline) -> None:
+    """The robot's clock goes back to the session's start two thirds in: the live sync
+    starts again, the predictor counts a clock jump, and the session sent again from its
+    start gets all of predict's predictions."""
+    server, robot = rh_server(session, tiny_rh_model, DOMAIN + 8)
+    robot.send(robot.messages[: 2 * len(robot.messages) // 3])
+    before = server.outcomes["predicted"]
+    robot.send(robot.messages)
+    s = server.finish()
+    assert s["clock_jumps"] == 1 and s["stream_breaks"] == {"clock jump": 1}
+    assert s["predicted"] == before + offline[0]["predicted"]
+    assert "clock jump (sync) 1" in server.status()
+
+
+def test_a_late_subscriber_gets_the_predictions_from_then_on(session, tiny_rh_model,
+                                                             offline) -> None:
+    """A reader that joins once two predictions were published gets every later one."""
+    server, robot = rh_server(session, tiny_rh_model, DOMAIN + 9)
+    sent = 0
+    while server.outcomes["predicted"] < 2:
+        assert sent < len(robot.messages), "no prediction before the session's end"
+        robot.send(robot.messages[sent: sent + 10])
+        sent += 10
+    published = server.outcomes["predicted"]
+    late = predictions_reader(DOMAIN + 9)
+    wait_for(lambda: (server.poll(0.02), server.writers["/hapticguide/prediction"].matched)[1])
+    robot.send(robot.messages[sent:])
+    server.finish()
+    want = [d for _, d in offline[1]["/hapticguide/prediction"]]
+    assert 0 < published < len(want)
+    assert [d for _, d in late.take()] == want[published:]

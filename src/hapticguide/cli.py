@@ -268,7 +268,8 @@ def _serve(args: argparse.Namespace) -> int:
     print(f"{s['ticks']} ticks: {s['predicted']} predicted, {s['filling_history']} filling "
           f"the history, {s['no_recorded_future']} without a recorded future, rejected "
           f"{s['rejected'] or 'none'}; stream breaks {s['stream_breaks'] or 'none'}; samples "
-          f"{s['received']}, malformed {s['malformed'] or 'none'}, dropped "
+          f"{s['received']}, malformed {s['malformed'] or 'none'}, unexpected types "
+          f"{s['unexpected_types'] or 'none'}, dropped "
           f"{s['dropped_samples'] or 'none'}; {s['tick_ms_median']} ms per tick (median)")
     return 0
 

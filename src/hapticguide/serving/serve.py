@@ -18,9 +18,12 @@ have arrived, 3 s late, and ``/hapticguide/actual`` carries the recorded future.
 and there is no ``actual`` path to publish.
 
 A reader is created for a mapped topic once a writer on it is discovered, with the type
-that writer announces; a type the ingest cannot read for that stream stops the node with
-an error naming the topic. Samples are handled in the order they were published (their
-source timestamps), batch by batch; malformed ones are counted per topic, not fatal.
+that writer announces. A writer of a type the ingest cannot read for that stream, or of a
+second type on a topic already read, gets no reader: it is counted per topic and type and
+named in a warning, and the node keeps serving the other topics. Samples are handled in
+the order they were published (their source timestamps), batch by batch; malformed ones
+are counted per topic, not fatal. Every ``status_every_s`` the node prints one status
+line (:meth:`LiveServer.status`).
 Stamps are the header stamps, as in the sync stage; unstamped types (``Twist``) and
 ``time_source: log`` use the DDS source timestamp, the writer's clock (``hapticguide play``
 sets it to the recording's log time).
@@ -93,6 +96,7 @@ class LiveServer:
         self.outcomes: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.malformed: Counter[str] = Counter()
+        self.unexpected: Counter[str] = Counter()  # "topic type" -> writers not read
         self.tick_seconds: list[float] = []  # handling and publishing, per tick
 
     def poll(self, timeout_s: float) -> None:
@@ -109,17 +113,24 @@ class LiveServer:
     def _discovered(self, pub: Publication) -> None:
         if pub.topic not in self.stream_of:
             return
-        for stream in self.streams[pub.topic]:
-            check_type(stream, pub.topic, pub.ros_type)
         reader = self.readers.get(pub.topic)
+        try:
+            for stream in self.streams[pub.topic]:
+                check_type(stream, pub.topic, pub.ros_type)
+            if reader is not None and reader.ros_type != pub.ros_type:
+                raise WireTypeError(f"topic {pub.topic} has writers of two types: "
+                                    f"{reader.ros_type!r} (read) and {pub.ros_type!r}")
+        except WireTypeError as err:
+            key = f"{pub.topic} {pub.ros_type}"
+            if not self.unexpected[key]:
+                print(f"warning: {err}; its writers are counted, not read", file=sys.stderr)
+            self.unexpected[key] += 1
+            return
         if reader is None:
             self.readers[pub.topic] = self.bus.reader(pub.topic, pub.ros_type,
                                                       schema_text(pub.ros_type))
             if self.view is not None:
                 self.view.add_topic(pub.topic, pub.ros_type)
-        elif reader.ros_type != pub.ros_type:
-            raise WireTypeError(f"topic {pub.topic} has writers of two types: "
-                                f"{reader.ros_type!r} and {pub.ros_type!r}")
 
     def _sample(self, topic: str, source_ns: int, data: bytes) -> None:
         self.received[topic] += 1
@@ -180,6 +191,19 @@ class LiveServer:
             if sink is not None:
                 sink.log(topic, t_ns, data)
 
+    def status(self) -> str:
+        """One line for the operator: ticks, predictions, drops by reason, last latency."""
+        drops = {**self.live.dropped, **self.predictor.rejected, **self.predictor.breaks,
+                 **{f"malformed {t}": n for t, n in self.malformed.items()},
+                 **{f"unexpected type {k}": n for k, n in self.unexpected.items()},
+                 **({"clock jump (sync)": self.live.clock_jumps} if self.live.clock_jumps
+                    else {})}
+        last = f"{self.tick_seconds[-1] * 1e3:.2f} ms" if self.tick_seconds else "none"
+        return (f"status: {sum(self.received.values())} samples, "
+                f"{sum(self.outcomes.values())} ticks, {self.outcomes['predicted']} predicted; "
+                f"drops: {', '.join(f'{k} {n}' for k, n in drops.items()) or 'none'}; "
+                f"last tick {last}")
+
     def finish(self) -> dict[str, Any]:
         """End of the session: take what is still queued, emit and handle the last ticks.
 
@@ -195,6 +219,7 @@ class LiveServer:
         ms = np.array(self.tick_seconds) * 1e3
         return {**accounting(self.outcomes, self.predictor),
                 "received": dict(self.received), "malformed": dict(self.malformed),
+                "unexpected_types": dict(self.unexpected),
                 "dropped_samples": dict(self.live.dropped), "clock_jumps": self.live.clock_jumps,
                 "types": {t: r.ros_type for t, r in self.readers.items()},
                 "tick_ms_median": round(float(np.median(ms)), 3) if ms.size else None,
@@ -204,13 +229,14 @@ class LiveServer:
 def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None = None,
               plan: str = "recorded", record: Path | None = None,
               foxglove_port: int | None = None, domain_id: int = 0,
-              stop: threading.Event | None = None) -> dict[str, Any]:
+              stop: threading.Event | None = None,
+              status_every_s: float = 5.0) -> dict[str, Any]:
     """Serve ``model`` until ``stop`` is set, or SIGINT/SIGTERM (in the main thread).
 
     ``plan``: one of :data:`PLANS`; ``record``: an MCAP of everything published;
     ``foxglove_port``: a Foxglove WebSocket server on 127.0.0.1 with the inputs and the
-    predictions. Returns the summary of
-    :meth:`LiveServer.finish`.
+    predictions; ``status_every_s``: how often the status line is printed. Returns the
+    summary of :meth:`LiveServer.finish`.
     """
     predictor = load_predictor(model, vae, ingest)
     stop = stop or threading.Event()
@@ -228,8 +254,12 @@ def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None
         print(f"serving {predictor.config['modality']} on DDS domain {domain_id}: "
               f"{sorted(server.stream_of)} -> {sorted(TOPICS)}"
               + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
+        next_status = time.monotonic() + status_every_s
         while not stop.is_set():
             server.poll(0.1)
+            if time.monotonic() >= next_status:
+                print(server.status(), flush=True)
+                next_status += status_every_s
         summary = server.finish()
         if recorder is not None:
             recorder.metadata = {k: v if isinstance(v, str) else json.dumps(v)
