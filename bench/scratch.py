@@ -81,14 +81,21 @@ def random_gru(params: Params, protocol: str, modality: str, fold: int, seed: in
                     norm, {"protocol": protocol, "fold": fold, "seed": seed, "untrained": True})
 
 
-def random_vae(params: Params, protocol: str, fold: int) -> Path:
-    """An untrained VAE for the tiny workspace's frames at the ``vae`` stage's path."""
+def random_vae(params: Params, protocol: str, fold: int, *, full_size: bool = False) -> Path:
+    """An untrained VAE at the ``vae`` stage's path: for the tiny workspace's frames, or
+    (``full_size``) the stage's own network at ``ingest.depth_size``, the frames a recorded
+    session's depth images are downsampled to."""
     from hapticguide.pipeline.depth_latents import vae_path
 
     ss = _synthetic_sessions()
     torch.manual_seed(fold)
-    model = DepthVAE(ss.DH, ss.DW, params.vae.latent_dim, TINY_VAE_CHANNELS,
-                     params.vae.max_depth_mm)
+    if full_size:
+        width, height = params.ingest.depth_size
+        model = DepthVAE(height, width, params.vae.latent_dim,
+                         max_depth_mm=params.vae.max_depth_mm)
+    else:
+        model = DepthVAE(ss.DH, ss.DW, params.vae.latent_dim, TINY_VAE_CHANNELS,
+                         params.vae.max_depth_mm)
     return save_checkpoint({"state_dict": model.state_dict(), "config": model.config()},
                            vae_path(params.vae.models_dir, protocol, fold))
 

@@ -45,6 +45,8 @@ FIGURES: dict[str, tuple[str, ...]] = {
                                "sizes.*.vae_epoch_s_64_frames"),
     "bench_predict": ("variants.*.ticks_timed", "variants.*.median_us", "variants.*.p99_us",
                       "variants.*.gru_kernel_median_us"),
+    "bench_serve": ("variants.*.*.predictions_timed", "variants.*.*.p50_ms",
+                    "variants.*.*.p99_ms"),
     "bench_simulate": ("depth_frames_per_s_one_core", "timed_sessions", "sessions_per_minute",
                        "mean_session_mib", "default_profile.projected_wall_s"),
     "bench_sync": ("messages", "depth_frames", "raw_read.mb_per_s", "sync_1_worker.mb_per_s",
@@ -140,6 +142,8 @@ def test_smoke_run_measures(script: str, smoke_runs: dict[str, Future[Run]]) -> 
             assert isinstance(value, int | float) and value > 0, (where, value)
     if script == "bench_predict":
         assert set(figures["variants"]) == PREDICT_VARIANTS
+    if script == "bench_serve":
+        assert set(figures["variants"]) == {"R", "R+D"}
 
 
 @pytest.fixture

@@ -29,12 +29,13 @@ class PlayError(ValueError):
 
 
 def run_play(path: Path, rate: float = 1.0, *, topics: list[str] | None = None,
-             wait_s: float = 5.0, domain_id: int = 0, bus: Bus | None = None
-             ) -> dict[str, Any]:
+             wait_s: float = 5.0, domain_id: int = 0, bus: Bus | None = None,
+             written: dict[tuple[str, int], int] | None = None) -> dict[str, Any]:
     """Play ``path`` at ``rate`` times real time; returns what was published.
 
     ``topics``: only these (default: every CDR channel); channels in another encoding are
-    skipped and listed.
+    skipped and listed. ``written``: filled with ``time.monotonic_ns()`` just before each
+    write, keyed by topic and log time (the latency benchmark's start of a sample).
     """
     if not rate > 0:
         raise PlayError(f"{path}: the rate must be positive, got {rate}")
@@ -77,6 +78,8 @@ def run_play(path: Path, rate: float = 1.0, *, topics: list[str] | None = None,
                 time.sleep(due - now)
             else:
                 behind = max(behind, now - due)
+            if written is not None:
+                written[writer.topic, message.log_time] = time.monotonic_ns()
             writer.write(message.data, message.log_time)
             counts[writer.topic] += 1
     acked = all(w.wait_for_acks(10.0) for w in writers.values())

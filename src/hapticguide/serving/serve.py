@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from hapticguide.config import IngestParams
 from hapticguide.data.ros2msgs import schema_text
@@ -98,6 +99,10 @@ class LiveServer:
         self.malformed: Counter[str] = Counter()
         self.unexpected: Counter[str] = Counter()  # "topic type" -> writers not read
         self.tick_seconds: list[float] = []  # handling and publishing, per tick
+        # per published prediction: the sample that completed its tick (topic, source
+        # timestamp) and time.monotonic_ns() once published, for the latency benchmark
+        self.answered: list[tuple[str, int, int]] = []
+        self._trigger: tuple[str, int] | None = None  # the sample being handled
 
     def poll(self, timeout_s: float) -> None:
         """Wait for data (at most ``timeout_s``), then handle everything that arrived."""
@@ -148,6 +153,7 @@ class LiveServer:
                 return
             t = stamp if stamp is not None and self.ingest.time_source == "header" \
                 else source_ns
+            self._trigger = (topic, source_ns)
             for tick in self.live.add(stream, t, value):
                 self._tick(tick)
 
@@ -166,6 +172,8 @@ class LiveServer:
                                                     self.predictor.tick_ns):
                 self._publish(topic, t_ns, self.encoders[topic](msg))
             self.tick_seconds.append(time.perf_counter() - start)
+            if outcome == "predicted" and self._trigger is not None:
+                self.answered.append((*self._trigger, time.monotonic_ns()))
             self.cursor += 1
             while self.cursor > self.predictor.obs:
                 self.window.pop(0)
@@ -191,6 +199,21 @@ class LiveServer:
             if sink is not None:
                 sink.log(topic, t_ns, data)
 
+    def serve_until(self, stop: threading.Event, status_every_s: float) -> None:
+        """Poll until ``stop`` is set, printing :meth:`status` every ``status_every_s``.
+
+        Torch runs one thread here: a tick is one frame and one sequence, too little work
+        to share, and a new thread's default team (one per core) costs tens of ms per VAE
+        encoding whenever the cores are busy (measured: 1.9 ms with one thread, 126 ms
+        with the default, on 2 loaded cores)."""
+        torch.set_num_threads(1)
+        next_status = time.monotonic() + status_every_s
+        while not stop.is_set():
+            self.poll(0.1)
+            if time.monotonic() >= next_status:
+                print(self.status(), flush=True)
+                next_status += status_every_s
+
     def status(self) -> str:
         """One line for the operator: ticks, predictions, drops by reason, last latency."""
         drops = {**self.live.dropped, **self.predictor.rejected, **self.predictor.breaks,
@@ -211,6 +234,7 @@ class LiveServer:
         malformed, dropped by the live sync and why) and the handling time per tick.
         """
         self.poll(0)
+        self._trigger = None  # what is left is answered because the session ended
         for tick in self.live.finish():
             self._tick(tick)
         self._tick(None)
@@ -254,12 +278,7 @@ def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None
         print(f"serving {predictor.config['modality']} on DDS domain {domain_id}: "
               f"{sorted(server.stream_of)} -> {sorted(TOPICS)}"
               + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
-        next_status = time.monotonic() + status_every_s
-        while not stop.is_set():
-            server.poll(0.1)
-            if time.monotonic() >= next_status:
-                print(server.status(), flush=True)
-                next_status += status_every_s
+        server.serve_until(stop, status_every_s)
         summary = server.finish()
         if recorder is not None:
             recorder.metadata = {k: v if isinstance(v, str) else json.dumps(v)
