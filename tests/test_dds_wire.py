@@ -18,11 +18,13 @@ from mcap_ros2.decoder import DecoderFactory
 from real_fixtures import NAV2_MAP, fixture
 
 from hapticguide.data.ingest.streams import pose_xyyaw, read_streams
-from hapticguide.serving.dds import Bus
+from hapticguide.serving.dds import LOOPBACK_CONFIG, Bus
 from hapticguide.serving.dds_types import dds_topic, dds_type_name, idl_type, ros_type_name
 from hapticguide.serving.live_decode import decode
 from hapticguide.serving.play import run_play
 
+# DDS on the loopback configuration only, whatever the shell sets (a robot's, say)
+os.environ["CYCLONEDDS_URI"] = LOOPBACK_CONFIG
 DOMAIN = 100 + (os.getpid() + 50) % 100
 FILES = ("real_nav2_turtlebot.mcap", "real_rosbag2_talker.mcap",
          "real_rosbag2_wrong_encoding.mcap")

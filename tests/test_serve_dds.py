@@ -46,6 +46,8 @@ from hapticguide.serving.robot_plan import hold_plan
 from hapticguide.serving.serve import LiveServer, run_serve
 from hapticguide.serving.ticks import Tick
 
+# DDS on the loopback configuration only, whatever the shell sets (a robot's, say)
+os.environ["CYCLONEDDS_URI"] = dds.LOOPBACK_CONFIG
 DOMAIN = 100 + os.getpid() % 100
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 UNKNOWN_CHANNEL = "Unknown channel ID: "
@@ -326,8 +328,28 @@ def test_the_loopback_configuration_is_set_unless_given(monkeypatch) -> None:
     assert dds.configure() == dds.LOOPBACK_CONFIG == os.environ["CYCLONEDDS_URI"]
     monkeypatch.setenv("CYCLONEDDS_URI", "file:///etc/robot.xml")
     assert dds.configure() == "file:///etc/robot.xml"
-    assert 'NetworkInterface name="lo"' in dds.LOOPBACK_CONFIG
-    assert "<AllowMulticast>false</AllowMulticast>" in dds.LOOPBACK_CONFIG
+
+
+def test_the_loopback_configuration_is_the_one_in_force(tmp_path: Path, monkeypatch) -> None:
+    """What Cyclone DDS itself reports for a domain these tests join: its configuration
+    trace (a second source, appended, that only adds tracing) and the interface it chose."""
+    assert os.environ["CYCLONEDDS_URI"] == dds.LOOPBACK_CONFIG
+    trace = tmp_path / "cyclonedds.log"
+    monkeypatch.setenv("CYCLONEDDS_URI", f"{dds.LOOPBACK_CONFIG},<CycloneDDS><Domain><Tracing>"
+                       f"<Verbosity>config</Verbosity><OutputFile>{trace}</OutputFile>"
+                       "</Tracing></Domain></CycloneDDS>")
+    Bus(DOMAIN + 10)
+    lines = trace.read_text().splitlines()
+    config = {m[1]: m[2] for m in (re.search(r"config: Domain/(\S+): (.*) \{0\}$", line)
+                                   for line in lines) if m}  # {0}: set by the first source
+    assert config == {"General/Interfaces/NetworkInterface[@address]": "127.0.0.1",
+                      "General/AllowMulticast/#text": "false",
+                      "Discovery/Peers/Peer[@Address]": "127.0.0.1",
+                      "Discovery/ParticipantIndex/#text": "auto"}
+    (chosen,) = [m[1] for m in map(re.compile(r"selected interfaces: (\S+) ").search, lines)
+                 if m]
+    (listed,) = [line for line in lines if "python: interfaces: " in line]
+    assert re.search(rf"\b{re.escape(chosen)} udp/127\.0\.0\.1\(", listed), listed
 
 
 def test_a_configuration_cyclone_refuses_is_reported(monkeypatch) -> None:

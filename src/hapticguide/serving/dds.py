@@ -16,8 +16,9 @@ samples overwritten before a busy reader took them; the node's own outputs keep 
 part of DDS QoS matching: ROS 2's keep-last endpoints match both.)
 
 Network: unless ``CYCLONEDDS_URI`` is set, :func:`configure` points Cyclone DDS at
-:data:`LOOPBACK_CONFIG` (loopback interface only, no multicast, unicast discovery of
-127.0.0.1), so tests and examples never reach the network. To talk to a robot, set
+:data:`LOOPBACK_CONFIG` (the interface of 127.0.0.1 only, no multicast, unicast discovery
+of 127.0.0.1, automatic participant index), so examples never reach the network; tests and
+benchmarks set it whatever the environment says. To talk to a robot, set
 ``CYCLONEDDS_URI`` to that robot graph's configuration before starting.
 """
 
@@ -47,8 +48,8 @@ from cyclonedds.util import duration
 from hapticguide.serving.dds_types import dds_topic, idl_type, ros_type_name
 
 LOOPBACK_CONFIG = (
-    "<CycloneDDS><Domain><General><Interfaces><NetworkInterface name=\"lo\"/></Interfaces>"
-    "<AllowMulticast>false</AllowMulticast></General><Discovery><Peers>"
+    "<CycloneDDS><Domain><General><Interfaces><NetworkInterface address=\"127.0.0.1\"/>"
+    "</Interfaces><AllowMulticast>false</AllowMulticast></General><Discovery><Peers>"
     "<Peer address=\"127.0.0.1\"/></Peers><ParticipantIndex>auto</ParticipantIndex>"
     "</Discovery></Domain></CycloneDDS>"
 )
