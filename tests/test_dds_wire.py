@@ -8,20 +8,29 @@ arrive unchanged and decode to what the MCAP ingest reads from the file.
 
 from __future__ import annotations
 
+import itertools
 import os
+from collections.abc import Iterator
+from typing import Annotated, Any, get_args, get_origin, get_type_hints
 
 import numpy as np
 import pytest
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl import types as idl
 from mcap.reader import make_reader
+from mcap.records import Schema
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from real_fixtures import NAV2_MAP, fixture
 
-from hapticguide.data.ingest.streams import pose_xyyaw, read_streams
+from hapticguide.data.ingest.streams import pose_xyyaw, read_streams, supported_types
+from hapticguide.data.ros2msgs import schema_text
 from hapticguide.serving.dds import LOOPBACK_CONFIG, Bus
 from hapticguide.serving.dds_types import dds_topic, dds_type_name, idl_type, ros_type_name
 from hapticguide.serving.live_decode import decode
+from hapticguide.serving.live_sync import STREAMS
 from hapticguide.serving.play import run_play
+from hapticguide.serving.replay import TOPICS
 
 # DDS on the loopback configuration only, whatever the shell sets (a robot's, say)
 os.environ["CYCLONEDDS_URI"] = LOOPBACK_CONFIG
@@ -30,6 +39,60 @@ FILES = ("real_nav2_turtlebot.mcap", "real_rosbag2_talker.mcap",
          "real_rosbag2_wrong_encoding.mcap")
 #: the standard ROS 2 types the pure-Python mcap_ros2 encoder also handles
 MCAP_ROS2_ENCODES = ("nav_msgs/", "tf2_msgs/", "geometry_msgs/", "std_msgs/", "rcl_interfaces/")
+
+
+#: every type serve reads (any the ingest supports for a stream) or writes
+WIRE_TYPES = sorted({t for s in STREAMS for t in supported_types(s)} | set(TOPICS.values()))
+
+
+def filled(hint: Any, counter: Iterator[int]) -> Any:
+    """A value of the IDL type ``hint`` with every member set and no two numbers alike
+    (sequences of 3 items): a message no default-valued field can hide a mismatch in."""
+    if isinstance(hint, type) and issubclass(hint, IdlStruct):
+        return hint(**{k: filled(h, counter)
+                       for k, h in get_type_hints(hint, include_extras=True).items()})
+    if get_origin(hint) is Annotated:
+        base, holder = get_args(hint)[:2]
+        if isinstance(holder, idl.array | idl.sequence):
+            n = holder.length if isinstance(holder, idl.array) else 3
+            return [filled(holder.subtype, counter) for _ in range(n)]
+        hint = base  # a primitive of a given width: uint32, float32, ...
+    if hint is str:
+        return f"frame_{next(counter)}"
+    if hint is bool:
+        return True
+    value = next(counter) % 100  # fits int8 and uint8
+    return value + 0.25 if hint is float else value  # x.25: exact in float32 too
+
+
+@pytest.mark.parametrize("ros_type", WIRE_TYPES)
+def test_dds_bytes_are_the_mcap_ros2_writers(ros_type: str) -> None:
+    """A message of each type, serialized by Cyclone DDS with the type made from the
+    ``ros2msg`` text, has exactly the bytes the MCAP ROS 2 writer (mcap_ros2, the encoder
+    of ``predict`` and ``--record``) produces for the same message, and reads back as it."""
+    text = schema_text(ros_type)
+    kind = idl_type(ros_type, text)
+    sample = filled(kind, itertools.count(1))
+    ours = sample.serialize()
+    schema = Schema(id=1, name=ros_type, encoding="ros2msg", data=text.encode())
+    as_read = DecoderFactory().decoder_for("cdr", schema)(ours)
+    assert serialize_dynamic(ros_type, text)[ros_type](as_read) == ours
+    assert kind.deserialize(ours) == sample
+
+
+def test_every_wire_type_crosses_dds_unchanged() -> None:
+    """The same messages written and taken over loopback DDS, one topic per type."""
+    bus, sent, readers, writers = Bus(DOMAIN + 2), {}, {}, {}
+    for i, ros_type in enumerate(WIRE_TYPES):
+        topic, text = f"/wire/t{i}", schema_text(ros_type)
+        readers[topic] = bus.reader(topic, ros_type, text)
+        writers[topic] = bus.writer(topic, ros_type, text)
+        sent[topic] = filled(idl_type(ros_type, text), itertools.count(i)).serialize()
+    for topic, data in sent.items():
+        writers[topic].write(data)
+        assert writers[topic].wait_for_acks(5.0), topic
+    assert {t: [d for _, d in r.take()] for t, r in readers.items()} == \
+        {t: [d] for t, d in sent.items()}
 
 
 def test_ros2_dds_names() -> None:
