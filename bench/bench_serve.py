@@ -70,7 +70,7 @@ def serve_latency(params: Params, session: Path, model: Path, vae: Path | None, 
     thread.start()
     written: dict[tuple[str, int], int] = {}
     try:
-        mapped = [t for t in params.ingest.topics.model_dump().values() if t]
+        mapped = [t for t in server.ingest.topics.model_dump().values() if t]
         played = run_play(session, rate=rate, topics=mapped, wait_s=30.0, domain_id=DOMAIN,
                           written=written)
     finally:

@@ -43,7 +43,7 @@ from hapticguide.serving.replay import (
     topic_encoders,
 )
 from hapticguide.serving.robot_plan import hold_plan
-from hapticguide.serving.serve import LiveServer, run_serve
+from hapticguide.serving.serve import LiveServer, model_ingest, run_serve
 from hapticguide.serving.ticks import Tick
 
 # DDS on the loopback configuration only, whatever the shell sets (a robot's, say)
@@ -145,9 +145,8 @@ class Robot:
     thread: a writer per mapped topic with the recording's types; each sample sent is
     waited for until the node has received it, so a test decides what the node has seen."""
 
-    def __init__(self, session, server: LiveServer, domain: int):
-        params, path = session
-        mapped = [t for t in params.ingest.topics.model_dump().values() if t]
+    def __init__(self, path: Path, server: LiveServer, domain: int):
+        mapped = [t for t in server.ingest.topics.model_dump().values() if t]
         with path.open("rb") as fh:
             reader = make_reader(fh)
             summary = reader.get_summary()
@@ -174,11 +173,14 @@ def predictions_reader(domain: int):
     return Bus(domain).reader("/hapticguide/prediction", ros_type, schema_text(ros_type))
 
 
-def play_mapped(params: Params, path: Path, domain: int) -> dict:
-    """Play the session's mapped topics at 4x real time, once serve's readers matched."""
-    mapped = [t for t in params.ingest.topics.model_dump().values() if t]
-    played = run_play(path, rate=4.0, topics=mapped, wait_s=60.0, domain_id=domain)
-    assert played["acknowledged"] and sorted(played["matched"]) == sorted(mapped)
+def play_read(params: Params, path: Path, domain: int, model: Path,
+              vae: Path | None = None) -> dict:
+    """Play the session's topics that a node of ``model`` reads at 4x real time, once its
+    readers matched."""
+    ingest = model_ingest(params.ingest, load_predictor(model, vae, params.ingest))
+    read = [t for t in ingest.topics.model_dump().values() if t]
+    played = run_play(path, rate=4.0, topics=read, wait_s=60.0, domain_id=domain)
+    assert played["acknowledged"] and sorted(played["matched"]) == sorted(read)
     return played
 
 
@@ -194,7 +196,7 @@ def serve_played(session, model: Path, domain: int, vae: Path | None = None
     try:
         wire = predictions_reader(domain)
         start = time.monotonic()
-        played = play_mapped(params, path, domain)
+        played = play_read(params, path, domain, model, vae)
         print(f"played {sum(played['published'].values())} samples in "
               f"{time.monotonic() - start:.2f} s")
     finally:
@@ -218,6 +220,9 @@ def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, of
         result["no_recorded_future"] + sum(result["rejected"].values())
     assert result["received"] == played["published"] and not result["malformed"]
     assert not result["dropped_samples"] and result["clock_jumps"] == 0
+    params = session[0]  # R+H reads no depth: the camera's topic is not subscribed
+    assert set(result["types"]) == set(played["published"]) and \
+        params.ingest.topics.depth not in played["published"]
     # the predictions on the wire are the offline messages, byte for byte
     assert wire == [d for _, d in expected["/hapticguide/prediction"]]
     print(f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
@@ -258,13 +263,13 @@ def test_cli_serve_in_another_process_records_and_stops_on_sigint(
         view.start()
         wait_for(lambda: set(TOPICS) <= set(view.channels), 10)
         wire = predictions_reader(DOMAIN + 1)
-        played = play_mapped(params, path, DOMAIN + 1)
+        played = play_read(params, path, DOMAIN + 1, tiny_rh_model)
     finally:
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     view.join(10)
-    # Foxglove shows the predictions and the inputs (from when its subscription began)
+    # Foxglove shows the predictions and the inputs read (from when it subscribed)
     mapped = mcap_messages(path, played["published"])
     assert set(view.channels) == set(TOPICS) | set(mapped)
     for topic, channel in view.channels.items():
@@ -301,12 +306,12 @@ def test_a_wrong_type_on_the_wire_is_counted_not_read(session, tiny_rh_model: Pa
     assert server.finish()["unexpected_types"] == {f"{topic} {ros_type}": 1}
 
 
-def test_malformed_samples_are_counted(session, tiny_rh_model: Path) -> None:
+def test_malformed_samples_are_counted(session, tiny_rd_model) -> None:
     """Depth images DDS delivers (they fit the type) but the ingest cannot read: counted
     per topic, the node keeps running. (Bytes that do not fit the type at all are refused
     by Cyclone DDS itself, on writing and on receipt.)"""
     params, _ = session
-    predictor = load_predictor(tiny_rh_model, None, params.ingest)
+    predictor = load_predictor(*tiny_rd_model, params.ingest)
     server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 3))
     robot = Bus(DOMAIN + 3)
     topic, ros_type = params.ingest.topics.depth, "sensor_msgs/msg/Image"
@@ -396,7 +401,7 @@ def test_hold_plan_predicts_at_the_tick(session, tiny_rh_model: Path, offline,
         domain_id=DOMAIN + 5, stop=stop)))
     node.start()
     try:
-        play_mapped(params, path, DOMAIN + 5)
+        play_read(params, path, DOMAIN + 5, tiny_rh_model)
     finally:
         stop.set()
         node.join(60)
@@ -420,7 +425,7 @@ def test_hold_plan_predicts_at_the_tick(session, tiny_rh_model: Path, offline,
 def rh_server(session, model: Path, domain: int) -> tuple[LiveServer, Robot]:
     server = LiveServer(load_predictor(model, None, session[0].ingest), session[0].ingest,
                         Bus(domain))
-    return server, Robot(session, server, domain)
+    return server, Robot(session[1], server, domain)
 
 
 def test_a_stream_that_stops_is_degraded_mode_and_counted(session, tiny_rh_model) -> None:

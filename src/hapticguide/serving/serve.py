@@ -9,6 +9,8 @@ ticks with :class:`~hapticguide.serving.live_sync.LiveSync`, and handles every t
 (:data:`hapticguide.serving.replay.TOPICS`). A recording played into it
 (``hapticguide play``) therefore gets the answer ``predict`` gives offline.
 
+Only the optional streams the model reads are subscribed (:func:`model_ingest`).
+
 The robot's plan: the model decodes with the robot's motion over the next 3 s. No planner
 topic is read yet. With ``plan="recorded"`` (the default), as in ``predict``, the robot's
 actual motion stands in for it: a tick is predicted once the ``pred_steps`` ticks after it
@@ -67,6 +69,27 @@ from hapticguide.serving.ticks import Tick
 PLANS = ("recorded", "hold")
 
 
+#: the optional streams, and the feature group of a model that reads each
+OPTIONAL = {"haptic": "H", "depth": "D"}
+
+
+def model_ingest(ingest: IngestParams, predictor: Predictor) -> IngestParams:
+    """``ingest`` without the topics of the optional streams the model does not read.
+
+    The node then neither decodes them (a depth image costs milliseconds) nor holds a tick
+    back until they settle; the ticks' poses and command, and the streams the model reads,
+    are the same. A model that reads a stream the topic map lacks is refused."""
+    unread = {}
+    for stream, group in OPTIONAL.items():
+        reads = group in predictor.groups
+        if reads and getattr(ingest.topics, stream) is None:
+            raise ValueError(f"model {predictor.config['modality']} reads {stream}, but "
+                             f"the topic map (ingest.topics) has no {stream} topic")
+        if not reads:
+            unread[stream] = None
+    return ingest.model_copy(update={"topics": ingest.topics.model_copy(update=unread)})
+
+
 class LiveServer:
     """Readers, tick synchronisation, prediction and publication of one session."""
 
@@ -75,13 +98,10 @@ class LiveServer:
                  view: FoxgloveView | None = None):
         if plan not in PLANS:
             raise ValueError(f"unknown robot plan {plan!r}; plans: {PLANS}")
+        ingest = model_ingest(ingest, predictor)
         self.predictor, self.ingest, self.bus, self.plan = predictor, ingest, bus, plan
         self.record, self.view = record, view
         topics = {s: t for s, t in ingest.topics.model_dump().items() if t}
-        for group, name in (("H", "haptic"), ("D", "depth")):
-            if group in predictor.groups and name not in topics:
-                raise ValueError(f"model {predictor.config['modality']} reads {name}, but "
-                                 f"the topic map (ingest.topics) has no {name} topic")
         self.stream_of: dict[str, str] = {}
         for stream, topic in topics.items():  # one topic may carry two streams (odometry)
             self.stream_of.setdefault(topic, stream)
