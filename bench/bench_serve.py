@@ -1,16 +1,18 @@
 """Benchmark ``hapticguide serve``: latency from the last message a tick needs to its
 published prediction, over DDS on the loopback interface.
 
-Usage: ``python bench/bench_serve.py [--rate 2] [--out bench/results/serve.json]``;
-``--smoke``: a 10 s session at 8x, the tiny workspace's models.
+Usage: ``python bench/bench_serve.py [--rate 2] [--sessions 3] [--out ...]``;
+``--smoke``: one 10 s session at 8x, the tiny workspace's models.
 
-A simulated session of the default profile is played (``hapticguide play``'s code, at
-``--rate`` times real time) into a :class:`~hapticguide.serving.serve.LiveServer` polling in
-a thread of the same process, for R and R+D and for both robot plans. The models are
-untrained, at the ``train`` stage's size (and, for R+D, the ``vae`` stage's network at
-``ingest.depth_size``), written by ``bench/scratch.py``: the time does not depend on the
-weights. A prediction's latency runs from just before the player wrote the sample that
-completed its tick (with ``--plan hold`` the tick itself, with ``--plan recorded`` the
+``--sessions`` simulated sessions of the default profile are played, each into a fresh
+:class:`~hapticguide.serving.serve.LiveServer` polling in a thread of the same process
+(``hapticguide play``'s code, at ``--rate`` times real time), for R and R+D and for both
+robot plans. The models are untrained, at the ``train`` stage's size (and, for R+D, the
+``vae`` stage's network at ``ingest.depth_size``), written by ``bench/scratch.py``: the
+time does not depend on the weights.
+
+A prediction's latency runs from just before the player wrote the sample that completed
+its tick (with ``--plan hold`` the tick itself, with ``--plan recorded`` the
 tick 3 s later whose arrival closes the recorded future) to the moment the node had
 published all of that tick's messages: DDS transport, take, decode, live sync, VAE
 encoding (R+D), the network and the writes. Player and node share one interpreter, so the
@@ -32,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import scratch
-from results_file import bench_parser, nothing_measured, parse, write_results
+from results_file import bench_parser, nothing_measured, parse, positive_int, write_results
 
 from hapticguide.config import Params, load_params
 from hapticguide.data.features import DISPLAY, GROUPS
@@ -56,8 +58,9 @@ WARMUP_TICKS = 24
 
 
 def serve_latency(params: Params, session: Path, model: Path, vae: Path | None, plan: str,
-                  rate: float) -> dict:
-    """Play ``session`` into a node of ``model``; its predictions' latencies (ms).
+                  rate: float) -> tuple[list[float], float]:
+    """Play ``session`` into a fresh node of ``model``: its predictions' latencies (ms), and
+    how far the player fell behind its schedule (s).
 
     A replay of the session's first ticks beforehand compiles or loads the network's
     kernel, which the first prediction of a process would otherwise pay."""
@@ -79,15 +82,21 @@ def serve_latency(params: Params, session: Path, model: Path, vae: Path | None, 
     if sorted(played["matched"]) != sorted(mapped):
         nothing_measured(f"the node's readers did not match the player's writers: "
                          f"{played['matched']} of {mapped}")
-    ms = np.array([(done - written[topic, t]) / 1e6 for topic, t, done in server.answered])
+    return ([(done - written[topic, t]) / 1e6 for topic, t, done in server.answered],
+            played["max_behind_s"])
+
+
+def latency_figures(runs: list[tuple[list[float], float]], what: str) -> dict:
+    """p50, p99, max and the share over the target of the latencies of ``runs``."""
+    ms = np.array([x for latencies, _ in runs for x in latencies])
     if not ms.size:
-        nothing_measured(f"no prediction for {model.name} ({plan}) from {session}")
+        nothing_measured(f"no prediction timed for {what}")
     return {"predictions_timed": int(ms.size),
             "p50_ms": round(float(np.percentile(ms, 50)), 3),
             "p99_ms": round(float(np.percentile(ms, 99)), 3),
             "max_ms": round(float(ms.max()), 3),
             "share_over_target": round(float((ms > TARGET_P99_MS).mean()), 4),
-            "player_max_behind_s": played["max_behind_s"]}
+            "player_max_behind_s": max(behind for _, behind in runs)}
 
 
 def bench_models(params: Params, root: Path, smoke: bool) -> tuple[Params, dict[str, tuple]]:
@@ -106,6 +115,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap = bench_parser(__doc__)
     ap.add_argument("--rate", type=float, default=2.0,
                     help="playback speed-up (default: 2, twice the robot's message rate)")
+    ap.add_argument("--sessions", type=positive_int, default=3,
+                    help="simulated sessions played per variant and plan (default: 3)")
     args = parse(ap, argv, "serve")
     params = load_params(args.params)
     load_before = os.getloadavg()[0]
@@ -114,16 +125,18 @@ def main(argv: Sequence[str] | None = None) -> None:
         tmp = Path(tmp_s)
         duration = SMOKE_SESSION_S if args.smoke else params.sim.duration_s
         rate = SMOKE_RATE if args.smoke else args.rate
+        n = 1 if args.smoke else args.sessions
         sim = scratch.sim_profile(params, tmp, duration_s=duration)
-        session = Path(simulate_session(sim, "p01", 0, 0).path)
+        sessions = [Path(simulate_session(sim, "p01", i, i).path) for i in range(n)]
         ws, models = bench_models(params, tmp, args.smoke)
-        variants = {DISPLAY[m]: {plan: serve_latency(ws, session, gru, vae, plan, rate)
-                                 for plan in PLANS}
-                    for m, (gru, vae) in models.items()}
+        variants = {DISPLAY[m]: {plan: latency_figures(
+            [serve_latency(ws, f, gru, vae, plan, rate) for f in sessions],
+            f"{DISPLAY[m]} ({plan})") for plan in PLANS}
+            for m, (gru, vae) in models.items()}
     figures = {"machine": {"cpu_count": os.cpu_count(), "load_1min_before": load_before,
                            "load_1min_after": os.getloadavg()[0]}, "threads": 1, "rate": rate,
-               "session_s": duration, "hidden": ws.train.hidden, "variants": variants,
-               "target_p99_ms": TARGET_P99_MS}
+               "sessions": n, "session_s": duration, "hidden": ws.train.hidden,
+               "variants": variants, "target_p99_ms": TARGET_P99_MS}
     write_results(figures, args.out, args.smoke)
 
 
