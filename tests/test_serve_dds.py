@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -23,13 +25,14 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
 
 from hapticguide.config import Params
 from hapticguide.data.ros2msgs import schema_text
 from hapticguide.geometry import wrap_angle
 from hapticguide.serving import dds
 from hapticguide.serving.dds import Bus
-from hapticguide.serving.live_decode import WireTypeError
 from hapticguide.serving.play import run_play
 from hapticguide.serving.replay import (
     TOPICS,
@@ -40,10 +43,14 @@ from hapticguide.serving.replay import (
     topic_encoders,
 )
 from hapticguide.serving.robot_plan import hold_plan
-from hapticguide.serving.serve import LiveServer, run_serve
+from hapticguide.serving.serve import LiveServer, model_ingest, run_serve
 from hapticguide.serving.ticks import Tick
 
+# DDS on the loopback configuration only, whatever the shell sets (a robot's, say)
+os.environ["CYCLONEDDS_URI"] = dds.LOOPBACK_CONFIG
 DOMAIN = 100 + os.getpid() % 100
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+UNKNOWN_CHANNEL = "Unknown channel ID: "
 
 
 def mcap_messages(path: Path, topics) -> dict[str, list[tuple[int, bytes]]]:
@@ -68,14 +75,96 @@ def session(tiny_run) -> tuple[Params, Path]:
     return params, Path(results[0].path)
 
 
-@pytest.fixture(scope="module")
-def offline(session, tiny_rh_model: Path, tmp_path_factory) -> tuple[dict, dict]:
+def predict_offline(session, model: Path, out: Path, vae: Path | None = None
+                    ) -> tuple[dict, dict]:
     """``hapticguide predict`` of the session: its summary and its messages per topic."""
     params, path = session
-    out = tmp_path_factory.mktemp("offline") / "offline.mcap"
-    summary = run_predict(path, tiny_rh_model, out, params.ingest)
+    summary = run_predict(path, model, out, params.ingest, vae=vae)
     assert summary["predicted"] > 5
     return summary, mcap_messages(out, TOPICS)
+
+
+@pytest.fixture(scope="module")
+def offline(session, tiny_rh_model: Path, tmp_path_factory) -> tuple[dict, dict]:
+    return predict_offline(session, tiny_rh_model,
+                           tmp_path_factory.mktemp("offline") / "offline.mcap")
+
+
+class FoxgloveSubscriber(threading.Thread):
+    """A Foxglove WebSocket client on 127.0.0.1 that, as the Foxglove app does, subscribes
+    to every channel the server advertises, and keeps each message's payload per topic,
+    until the server closes the connection. It offers the SDK's subprotocol
+    ``foxglove.sdk.v1`` (the only one foxglove-sdk 0.30's server accepts) and its
+    predecessor ``foxglove.websocket.v1``: the same advertise/subscribe and message frames."""
+
+    def __init__(self, port: int):
+        super().__init__(daemon=True)
+        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS,
+                          proxy=None, max_size=None, open_timeout=10)
+        assert self.ws.subprotocol in SUBPROTOCOLS
+        self.channels: dict[str, dict] = {}  # topic -> advertised channel
+        self.messages: dict[str, list[bytes]] = defaultdict(list)
+        self._topic_of: dict[int, str] = {}  # subscription id -> topic
+        self._sub_of: dict[int, int] = {}  # channel id -> subscription id
+
+    def run(self) -> None:
+        with self.ws:
+            try:
+                for frame in self.ws:
+                    if isinstance(frame, str):
+                        self._control(json.loads(frame))
+                    elif frame[0] == 1:  # message data: opcode, subscription, time, payload
+                        (sub,) = struct.unpack_from("<I", frame, 1)
+                        self.messages[self._topic_of[sub]].append(frame[13:])
+            except ConnectionClosed:
+                pass
+
+    def _control(self, msg: dict) -> None:
+        """Subscribe to what is advertised; again to a channel the server said it did not
+        know yet (foxglove-sdk 0.30 sometimes advertises a channel to a connected client
+        before it accepts subscriptions to it: ``Unknown channel ID``)."""
+        if msg["op"] == "advertise":
+            subscriptions = []
+            for channel in msg["channels"]:
+                sub = len(self._topic_of) + 1
+                self._topic_of[sub] = channel["topic"]
+                self.channels[channel["topic"]] = channel
+                self._sub_of[channel["id"]] = sub
+                subscriptions.append({"id": sub, "channelId": channel["id"]})
+        elif msg["op"] == "status" and msg["message"].startswith(UNKNOWN_CHANNEL):
+            channel = int(msg["message"][len(UNKNOWN_CHANNEL):])
+            time.sleep(0.01)
+            subscriptions = [{"id": self._sub_of[channel], "channelId": channel}]
+        else:
+            return
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+
+
+class Robot:
+    """The robot side of the session, in step with a :class:`LiveServer` polled in this
+    thread: a writer per mapped topic with the recording's types; each sample sent is
+    waited for until the node has received it, so a test decides what the node has seen."""
+
+    def __init__(self, path: Path, server: LiveServer, domain: int):
+        mapped = [t for t in server.ingest.topics.model_dump().values() if t]
+        with path.open("rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            #: (log time, topic, CDR bytes) in log-time order, as ``play`` writes them
+            self.messages = [(m.log_time, c.topic, m.data) for _, c, m in
+                             reader.iter_messages(topics=mapped, log_time_order=True)]
+        bus, self.server = Bus(domain), server
+        self.writers = {c.topic: bus.writer(c.topic, summary.schemas[c.schema_id].name,
+                                            summary.schemas[c.schema_id].data.decode())
+                        for c in summary.channels.values() if c.topic in mapped}
+        wait_for(lambda: (server.poll(0.02), all(w.matched for w in self.writers.values()))[1])
+
+    def send(self, messages) -> None:
+        for t, topic, data in messages:
+            before = sum(self.server.received.values())
+            self.writers[topic].write(data, t)
+            wait_for(lambda n=before: (self.server.poll(0.01),
+                                       sum(self.server.received.values()) > n)[1], 10)
 
 
 def predictions_reader(domain: int):
@@ -84,30 +173,46 @@ def predictions_reader(domain: int):
     return Bus(domain).reader("/hapticguide/prediction", ros_type, schema_text(ros_type))
 
 
-def play_mapped(params: Params, path: Path, domain: int) -> dict:
-    """Play the session's mapped topics at 4x real time, once serve's readers matched."""
-    mapped = [t for t in params.ingest.topics.model_dump().values() if t]
-    played = run_play(path, rate=4.0, topics=mapped, wait_s=60.0, domain_id=domain)
-    assert played["acknowledged"] and sorted(played["matched"]) == sorted(mapped)
+def play_read(params: Params, path: Path, domain: int, model: Path,
+              vae: Path | None = None) -> dict:
+    """Play the session's topics that a node of ``model`` reads at 4x real time, once its
+    readers matched."""
+    ingest = model_ingest(params.ingest, load_predictor(model, vae, params.ingest))
+    read = [t for t in ingest.topics.model_dump().values() if t]
+    played = run_play(path, rate=4.0, topics=read, wait_s=60.0, domain_id=domain)
+    assert played["acknowledged"] and sorted(played["matched"]) == sorted(read)
     return played
 
 
-def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, offline,
-                                                tmp_path: Path) -> None:
-    """serve in a thread of this process; every tick accounted for as predict does."""
-    (params, path), (summary, expected) = session, offline
+def serve_played(session, model: Path, domain: int, vae: Path | None = None
+                 ) -> tuple[dict, dict, list[bytes]]:
+    """serve in a thread of this process, the session played into it: serve's summary,
+    what was played, and the predictions a robot-side reader received."""
+    params, path = session
     stop, result = threading.Event(), {}
     node = threading.Thread(target=lambda: result.update(run_serve(
-        tiny_rh_model, params.ingest, domain_id=DOMAIN, stop=stop)))
+        model, params.ingest, vae=vae, domain_id=domain, stop=stop, status_every_s=0.5)))
     node.start()
     try:
-        wire = predictions_reader(DOMAIN)
+        wire = predictions_reader(domain)
         start = time.monotonic()
-        played = play_mapped(params, path, DOMAIN)
-        play_s = time.monotonic() - start
+        played = play_read(params, path, domain, model, vae)
+        print(f"played {sum(played['published'].values())} samples in "
+              f"{time.monotonic() - start:.2f} s")
     finally:
         stop.set()
         node.join(60)
+    return result, played, [d for _, d in wire.take()]
+
+
+def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, offline,
+                                                capsys) -> None:
+    """Every tick accounted for as predict does; the same predictions, byte for byte; a
+    status line every ``status_every_s``."""
+    summary, expected = offline
+    result, played, wire = serve_played(session, tiny_rh_model, DOMAIN)
+    assert re.search(r"^status: \d+ samples, \d+ ticks, [1-9]\d* predicted; drops: .+; "
+                     r"last tick \d+\.\d\d ms$", capsys.readouterr().out, re.MULTILINE)
     for key in ("ticks", "predicted", "filling_history", "no_recorded_future", "rejected",
                 "stream_breaks"):
         assert result[key] == summary[key], key
@@ -115,10 +220,27 @@ def test_played_session_gets_the_offline_answer(session, tiny_rh_model: Path, of
         result["no_recorded_future"] + sum(result["rejected"].values())
     assert result["received"] == played["published"] and not result["malformed"]
     assert not result["dropped_samples"] and result["clock_jumps"] == 0
+    params = session[0]  # R+H reads no depth: the camera's topic is not subscribed
+    assert set(result["types"]) == set(played["published"]) and \
+        params.ingest.topics.depth not in played["published"]
     # the predictions on the wire are the offline messages, byte for byte
-    assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
-    print(f"played {sum(played['published'].values())} samples in {play_s:.2f} s; "
-          f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
+    assert wire == [d for _, d in expected["/hapticguide/prediction"]]
+    print(f"{result['tick_ms_median']} ms per tick (median), {result['tick_ms_max']} ms max")
+
+
+def test_a_depth_model_gets_the_offline_answer(session, tiny_rd_model, tmp_path: Path) -> None:
+    """R+D live: depth images decoded off the wire and encoded by the VAE tick by tick give
+    predict's predictions; without the VAE the model is refused."""
+    model, vae = tiny_rd_model
+    summary, expected = predict_offline(session, model, tmp_path / "rd.mcap", vae)
+    with pytest.raises(ValueError, match="VAE checkpoint"):
+        run_serve(model, session[0].ingest, domain_id=DOMAIN + 6, stop=threading.Event())
+    result, played, wire = serve_played(session, model, DOMAIN + 6, vae)
+    for key in ("ticks", "predicted", "rejected", "stream_breaks"):
+        assert result[key] == summary[key], key
+    assert result["received"] == played["published"] and not result["malformed"]
+    assert played["published"][session[0].ingest.topics.depth] > 0
+    assert wire == [d for _, d in expected["/hapticguide/prediction"]]
 
 
 def test_cli_serve_in_another_process_records_and_stops_on_sigint(
@@ -137,13 +259,27 @@ def test_cli_serve_in_another_process_records_and_stops_on_sigint(
         line = proc.stdout.readline()
         assert "serving RH on DDS domain" in line, proc.stderr.read() if proc.poll() else line
         port = int(line.rsplit(":", 1)[1])  # "...; Foxglove on ws://127.0.0.1:<port>"
-        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+        view = FoxgloveSubscriber(port)
+        view.start()
+        wait_for(lambda: set(TOPICS) <= set(view.channels), 10)
         wire = predictions_reader(DOMAIN + 1)
-        played = play_mapped(params, path, DOMAIN + 1)
+        played = play_read(params, path, DOMAIN + 1, tiny_rh_model)
     finally:
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
+    view.join(10)
+    # Foxglove shows the predictions and the inputs read (from when it subscribed)
+    mapped = mcap_messages(path, played["published"])
+    assert set(view.channels) == set(TOPICS) | set(mapped)
+    for topic, channel in view.channels.items():
+        assert (channel["encoding"], channel["schemaEncoding"]) == ("cdr", "ros2msg"), topic
+        assert channel["schema"] == schema_text(channel["schemaName"]), topic
+    for topic, recorded in mapped.items():
+        got = view.messages[topic]
+        assert got and got == [d for _, d in recorded[len(recorded) - len(got):]], topic
+    for topic in TOPICS:
+        assert view.messages[topic] == [d for _, d in expected[topic]], topic
     assert f"{summary['ticks']} ticks: {summary['predicted']} predicted" in out
     with (tmp_path / "r.mcap").open("rb") as fh:  # a complete file, with the summary
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
@@ -154,25 +290,28 @@ def test_cli_serve_in_another_process_records_and_stops_on_sigint(
     assert [d for _, d in wire.take()] == [d for _, d in expected["/hapticguide/prediction"]]
 
 
-def test_a_wrong_type_on_the_wire_is_refused(session, tiny_rh_model: Path) -> None:
+def test_a_wrong_type_on_the_wire_is_counted_not_read(session, tiny_rh_model: Path,
+                                                       capsys) -> None:
     params, _ = session
     predictor = load_predictor(tiny_rh_model, None, params.ingest)
     server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 2))
     robot = Bus(DOMAIN + 2)
     topic, ros_type = params.ingest.topics.robot_cmd, "geometry_msgs/msg/PoseStamped"
     robot.writer(topic, ros_type, schema_text(ros_type))
-    with pytest.raises(WireTypeError, match=f"topic {topic} \\(robot_cmd\\) has type "
-                                            f"'{ros_type}' on the wire; supported"):
-        for _ in range(100):
-            server.poll(0.05)
+    wait_for(lambda: (server.poll(0.02), server.unexpected)[1], 10)
+    assert server.unexpected == {f"{topic} {ros_type}": 1} and topic not in server.readers
+    assert f"topic {topic} (robot_cmd) has type '{ros_type}' on the wire; supported" in \
+        capsys.readouterr().err
+    assert f"unexpected type {topic} {ros_type} 1" in server.status()
+    assert server.finish()["unexpected_types"] == {f"{topic} {ros_type}": 1}
 
 
-def test_malformed_samples_are_counted(session, tiny_rh_model: Path) -> None:
+def test_malformed_samples_are_counted(session, tiny_rd_model) -> None:
     """Depth images DDS delivers (they fit the type) but the ingest cannot read: counted
     per topic, the node keeps running. (Bytes that do not fit the type at all are refused
     by Cyclone DDS itself, on writing and on receipt.)"""
     params, _ = session
-    predictor = load_predictor(tiny_rh_model, None, params.ingest)
+    predictor = load_predictor(*tiny_rd_model, params.ingest)
     server = LiveServer(predictor, params.ingest, Bus(DOMAIN + 3))
     robot = Bus(DOMAIN + 3)
     topic, ros_type = params.ingest.topics.depth, "sensor_msgs/msg/Image"
@@ -194,8 +333,28 @@ def test_the_loopback_configuration_is_set_unless_given(monkeypatch) -> None:
     assert dds.configure() == dds.LOOPBACK_CONFIG == os.environ["CYCLONEDDS_URI"]
     monkeypatch.setenv("CYCLONEDDS_URI", "file:///etc/robot.xml")
     assert dds.configure() == "file:///etc/robot.xml"
-    assert 'NetworkInterface name="lo"' in dds.LOOPBACK_CONFIG
-    assert "<AllowMulticast>false</AllowMulticast>" in dds.LOOPBACK_CONFIG
+
+
+def test_the_loopback_configuration_is_the_one_in_force(tmp_path: Path, monkeypatch) -> None:
+    """What Cyclone DDS itself reports for a domain these tests join: its configuration
+    trace (a second source, appended, that only adds tracing) and the interface it chose."""
+    assert os.environ["CYCLONEDDS_URI"] == dds.LOOPBACK_CONFIG
+    trace = tmp_path / "cyclonedds.log"
+    monkeypatch.setenv("CYCLONEDDS_URI", f"{dds.LOOPBACK_CONFIG},<CycloneDDS><Domain><Tracing>"
+                       f"<Verbosity>config</Verbosity><OutputFile>{trace}</OutputFile>"
+                       "</Tracing></Domain></CycloneDDS>")
+    Bus(DOMAIN + 10)
+    lines = trace.read_text().splitlines()
+    config = {m[1]: m[2] for m in (re.search(r"config: Domain/(\S+): (.*) \{0\}$", line)
+                                   for line in lines) if m}  # {0}: set by the first source
+    assert config == {"General/Interfaces/NetworkInterface[@address]": "127.0.0.1",
+                      "General/AllowMulticast/#text": "false",
+                      "Discovery/Peers/Peer[@Address]": "127.0.0.1",
+                      "Discovery/ParticipantIndex/#text": "auto"}
+    (chosen,) = [m[1] for m in map(re.compile(r"selected interfaces: (\S+) ").search, lines)
+                 if m]
+    (listed,) = [line for line in lines if "python: interfaces: " in line]
+    assert re.search(rf"\b{re.escape(chosen)} udp/127\.0\.0\.1\(", listed), listed
 
 
 def test_a_configuration_cyclone_refuses_is_reported(monkeypatch) -> None:
@@ -242,7 +401,7 @@ def test_hold_plan_predicts_at_the_tick(session, tiny_rh_model: Path, offline,
         domain_id=DOMAIN + 5, stop=stop)))
     node.start()
     try:
-        play_mapped(params, path, DOMAIN + 5)
+        play_read(params, path, DOMAIN + 5, tiny_rh_model)
     finally:
         stop.set()
         node.join(60)
@@ -261,3 +420,57 @@ def test_hold_plan_predicts_at_the_tick(session, tiny_rh_model: Path, offline,
     got = [[(p.pose.position.x, p.pose.position.y) for p in msg.poses] for msg in paths]
     np.testing.assert_allclose(got, np.stack(expected)[:, :, :2], rtol=0, atol=1e-12)
     assert not mcap_messages(tmp_path / "hold.mcap", ["/hapticguide/actual"])
+
+
+def rh_server(session, model: Path, domain: int) -> tuple[LiveServer, Robot]:
+    server = LiveServer(load_predictor(model, None, session[0].ingest), session[0].ingest,
+                        Bus(domain))
+    return server, Robot(session[1], server, domain)
+
+
+def test_a_stream_that_stops_is_degraded_mode_and_counted(session, tiny_rh_model) -> None:
+    """The haptic stream stops halfway: ticks go on without it, the R+H model rejects
+    them (``missing haptic``: no prediction until a full history), and the status line
+    says so."""
+    server, robot = rh_server(session, tiny_rh_model, DOMAIN + 7)
+    haptic = session[0].ingest.topics.haptic
+    stop = robot.messages[len(robot.messages) // 2][0]
+    robot.send(m for m in robot.messages if m[1] != haptic or m[0] < stop)
+    s = server.finish()  # the last 12 ticks are handled (and the stop seen) only now
+    assert "missing haptic" in server.status()
+    assert s["predicted"] > 0 and s["rejected"]["missing haptic"] > 4
+    assert s["ticks"] == s["predicted"] + s["filling_history"] + s["no_recorded_future"] + \
+        sum(s["rejected"].values())
+
+
+def test_a_clock_jump_restarts_the_history(session, tiny_rh_model, offline) -> None:
+    """The robot's clock goes back to the session's start two thirds in: the live sync
+    starts again, the predictor counts a clock jump, and the session sent again from its
+    start gets all of predict's predictions."""
+    server, robot = rh_server(session, tiny_rh_model, DOMAIN + 8)
+    robot.send(robot.messages[: 2 * len(robot.messages) // 3])
+    before = server.outcomes["predicted"]
+    robot.send(robot.messages)
+    s = server.finish()
+    assert s["clock_jumps"] == 1 and s["stream_breaks"] == {"clock jump": 1}
+    assert s["predicted"] == before + offline[0]["predicted"]
+    assert "clock jump (sync) 1" in server.status()
+
+
+def test_a_late_subscriber_gets_the_predictions_from_then_on(session, tiny_rh_model,
+                                                             offline) -> None:
+    """A reader that joins once two predictions were published gets every later one."""
+    server, robot = rh_server(session, tiny_rh_model, DOMAIN + 9)
+    sent = 0
+    while server.outcomes["predicted"] < 2:
+        assert sent < len(robot.messages), "no prediction before the session's end"
+        robot.send(robot.messages[sent: sent + 10])
+        sent += 10
+    published = server.outcomes["predicted"]
+    late = predictions_reader(DOMAIN + 9)
+    wait_for(lambda: (server.poll(0.02), server.writers["/hapticguide/prediction"].matched)[1])
+    robot.send(robot.messages[sent:])
+    server.finish()
+    want = [d for _, d in offline[1]["/hapticguide/prediction"]]
+    assert 0 < published < len(want)
+    assert [d for _, d in late.take()] == want[published:]

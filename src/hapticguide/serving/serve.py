@@ -9,6 +9,8 @@ ticks with :class:`~hapticguide.serving.live_sync.LiveSync`, and handles every t
 (:data:`hapticguide.serving.replay.TOPICS`). A recording played into it
 (``hapticguide play``) therefore gets the answer ``predict`` gives offline.
 
+Only the optional streams the model reads are subscribed (:func:`model_ingest`).
+
 The robot's plan: the model decodes with the robot's motion over the next 3 s. No planner
 topic is read yet. With ``plan="recorded"`` (the default), as in ``predict``, the robot's
 actual motion stands in for it: a tick is predicted once the ``pred_steps`` ticks after it
@@ -18,9 +20,12 @@ have arrived, 3 s late, and ``/hapticguide/actual`` carries the recorded future.
 and there is no ``actual`` path to publish.
 
 A reader is created for a mapped topic once a writer on it is discovered, with the type
-that writer announces; a type the ingest cannot read for that stream stops the node with
-an error naming the topic. Samples are handled in the order they were published (their
-source timestamps), batch by batch; malformed ones are counted per topic, not fatal.
+that writer announces. A writer of a type the ingest cannot read for that stream, or of a
+second type on a topic already read, gets no reader: it is counted per topic and type and
+named in a warning, and the node keeps serving the other topics. Samples are handled in
+the order they were published (their source timestamps), batch by batch; malformed ones
+are counted per topic, not fatal. Every ``status_every_s`` the node prints one status
+line (:meth:`LiveServer.status`).
 Stamps are the header stamps, as in the sync stage; unstamped types (``Twist``) and
 ``time_source: log`` use the DDS source timestamp, the writer's clock (``hapticguide play``
 sets it to the recording's log time).
@@ -39,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from hapticguide.config import IngestParams
 from hapticguide.data.ros2msgs import schema_text
@@ -63,6 +69,27 @@ from hapticguide.serving.ticks import Tick
 PLANS = ("recorded", "hold")
 
 
+#: the optional streams, and the feature group of a model that reads each
+OPTIONAL = {"haptic": "H", "depth": "D"}
+
+
+def model_ingest(ingest: IngestParams, predictor: Predictor) -> IngestParams:
+    """``ingest`` without the topics of the optional streams the model does not read.
+
+    The node then neither decodes them (a depth image costs milliseconds) nor holds a tick
+    back until they settle; the ticks' poses and command, and the streams the model reads,
+    are the same. A model that reads a stream the topic map lacks is refused."""
+    unread = {}
+    for stream, group in OPTIONAL.items():
+        reads = group in predictor.groups
+        if reads and getattr(ingest.topics, stream) is None:
+            raise ValueError(f"model {predictor.config['modality']} reads {stream}, but "
+                             f"the topic map (ingest.topics) has no {stream} topic")
+        if not reads:
+            unread[stream] = None
+    return ingest.model_copy(update={"topics": ingest.topics.model_copy(update=unread)})
+
+
 class LiveServer:
     """Readers, tick synchronisation, prediction and publication of one session."""
 
@@ -71,13 +98,10 @@ class LiveServer:
                  view: FoxgloveView | None = None):
         if plan not in PLANS:
             raise ValueError(f"unknown robot plan {plan!r}; plans: {PLANS}")
+        ingest = model_ingest(ingest, predictor)
         self.predictor, self.ingest, self.bus, self.plan = predictor, ingest, bus, plan
         self.record, self.view = record, view
         topics = {s: t for s, t in ingest.topics.model_dump().items() if t}
-        for group, name in (("H", "haptic"), ("D", "depth")):
-            if group in predictor.groups and name not in topics:
-                raise ValueError(f"model {predictor.config['modality']} reads {name}, but "
-                                 f"the topic map (ingest.topics) has no {name} topic")
         self.stream_of: dict[str, str] = {}
         for stream, topic in topics.items():  # one topic may carry two streams (odometry)
             self.stream_of.setdefault(topic, stream)
@@ -93,7 +117,12 @@ class LiveServer:
         self.outcomes: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.malformed: Counter[str] = Counter()
+        self.unexpected: Counter[str] = Counter()  # "topic type" -> writers not read
         self.tick_seconds: list[float] = []  # handling and publishing, per tick
+        # per published prediction: the sample that completed its tick (topic, source
+        # timestamp) and time.monotonic_ns() once published, for the latency benchmark
+        self.answered: list[tuple[str, int, int]] = []
+        self._trigger: tuple[str, int] | None = None  # the sample being handled
 
     def poll(self, timeout_s: float) -> None:
         """Wait for data (at most ``timeout_s``), then handle everything that arrived."""
@@ -109,17 +138,24 @@ class LiveServer:
     def _discovered(self, pub: Publication) -> None:
         if pub.topic not in self.stream_of:
             return
-        for stream in self.streams[pub.topic]:
-            check_type(stream, pub.topic, pub.ros_type)
         reader = self.readers.get(pub.topic)
+        try:
+            for stream in self.streams[pub.topic]:
+                check_type(stream, pub.topic, pub.ros_type)
+            if reader is not None and reader.ros_type != pub.ros_type:
+                raise WireTypeError(f"topic {pub.topic} has writers of two types: "
+                                    f"{reader.ros_type!r} (read) and {pub.ros_type!r}")
+        except WireTypeError as err:
+            key = f"{pub.topic} {pub.ros_type}"
+            if not self.unexpected[key]:
+                print(f"warning: {err}; its writers are counted, not read", file=sys.stderr)
+            self.unexpected[key] += 1
+            return
         if reader is None:
             self.readers[pub.topic] = self.bus.reader(pub.topic, pub.ros_type,
                                                       schema_text(pub.ros_type))
             if self.view is not None:
                 self.view.add_topic(pub.topic, pub.ros_type)
-        elif reader.ros_type != pub.ros_type:
-            raise WireTypeError(f"topic {pub.topic} has writers of two types: "
-                                f"{reader.ros_type!r} and {pub.ros_type!r}")
 
     def _sample(self, topic: str, source_ns: int, data: bytes) -> None:
         self.received[topic] += 1
@@ -137,6 +173,7 @@ class LiveServer:
                 return
             t = stamp if stamp is not None and self.ingest.time_source == "header" \
                 else source_ns
+            self._trigger = (topic, source_ns)
             for tick in self.live.add(stream, t, value):
                 self._tick(tick)
 
@@ -155,6 +192,8 @@ class LiveServer:
                                                     self.predictor.tick_ns):
                 self._publish(topic, t_ns, self.encoders[topic](msg))
             self.tick_seconds.append(time.perf_counter() - start)
+            if outcome == "predicted" and self._trigger is not None:
+                self.answered.append((*self._trigger, time.monotonic_ns()))
             self.cursor += 1
             while self.cursor > self.predictor.obs:
                 self.window.pop(0)
@@ -180,6 +219,34 @@ class LiveServer:
             if sink is not None:
                 sink.log(topic, t_ns, data)
 
+    def serve_until(self, stop: threading.Event, status_every_s: float) -> None:
+        """Poll until ``stop`` is set, printing :meth:`status` every ``status_every_s``.
+
+        Torch runs one thread here: a tick is one frame and one sequence, too little work
+        to share, and a new thread's default team (one per core) costs tens of ms per VAE
+        encoding whenever the cores are busy (measured: 1.9 ms with one thread, 126 ms
+        with the default, on 2 loaded cores)."""
+        torch.set_num_threads(1)
+        next_status = time.monotonic() + status_every_s
+        while not stop.is_set():
+            self.poll(0.1)
+            if time.monotonic() >= next_status:
+                print(self.status(), flush=True)
+                next_status += status_every_s
+
+    def status(self) -> str:
+        """One line for the operator: ticks, predictions, drops by reason, last latency."""
+        drops = {**self.live.dropped, **self.predictor.rejected, **self.predictor.breaks,
+                 **{f"malformed {t}": n for t, n in self.malformed.items()},
+                 **{f"unexpected type {k}": n for k, n in self.unexpected.items()},
+                 **({"clock jump (sync)": self.live.clock_jumps} if self.live.clock_jumps
+                    else {})}
+        last = f"{self.tick_seconds[-1] * 1e3:.2f} ms" if self.tick_seconds else "none"
+        return (f"status: {sum(self.received.values())} samples, "
+                f"{sum(self.outcomes.values())} ticks, {self.outcomes['predicted']} predicted; "
+                f"drops: {', '.join(f'{k} {n}' for k, n in drops.items()) or 'none'}; "
+                f"last tick {last}")
+
     def finish(self) -> dict[str, Any]:
         """End of the session: take what is still queued, emit and handle the last ticks.
 
@@ -187,6 +254,7 @@ class LiveServer:
         malformed, dropped by the live sync and why) and the handling time per tick.
         """
         self.poll(0)
+        self._trigger = None  # what is left is answered because the session ended
         for tick in self.live.finish():
             self._tick(tick)
         self._tick(None)
@@ -195,6 +263,7 @@ class LiveServer:
         ms = np.array(self.tick_seconds) * 1e3
         return {**accounting(self.outcomes, self.predictor),
                 "received": dict(self.received), "malformed": dict(self.malformed),
+                "unexpected_types": dict(self.unexpected),
                 "dropped_samples": dict(self.live.dropped), "clock_jumps": self.live.clock_jumps,
                 "types": {t: r.ros_type for t, r in self.readers.items()},
                 "tick_ms_median": round(float(np.median(ms)), 3) if ms.size else None,
@@ -204,13 +273,14 @@ class LiveServer:
 def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None = None,
               plan: str = "recorded", record: Path | None = None,
               foxglove_port: int | None = None, domain_id: int = 0,
-              stop: threading.Event | None = None) -> dict[str, Any]:
+              stop: threading.Event | None = None,
+              status_every_s: float = 5.0) -> dict[str, Any]:
     """Serve ``model`` until ``stop`` is set, or SIGINT/SIGTERM (in the main thread).
 
     ``plan``: one of :data:`PLANS`; ``record``: an MCAP of everything published;
     ``foxglove_port``: a Foxglove WebSocket server on 127.0.0.1 with the inputs and the
-    predictions. Returns the summary of
-    :meth:`LiveServer.finish`.
+    predictions; ``status_every_s``: how often the status line is printed. Returns the
+    summary of :meth:`LiveServer.finish`.
     """
     predictor = load_predictor(model, vae, ingest)
     stop = stop or threading.Event()
@@ -228,8 +298,7 @@ def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None
         print(f"serving {predictor.config['modality']} on DDS domain {domain_id}: "
               f"{sorted(server.stream_of)} -> {sorted(TOPICS)}"
               + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
-        while not stop.is_set():
-            server.poll(0.1)
+        server.serve_until(stop, status_every_s)
         summary = server.finish()
         if recorder is not None:
             recorder.metadata = {k: v if isinstance(v, str) else json.dumps(v)
