@@ -48,19 +48,14 @@ def current_runs(params: Params, root: Path | str) -> dict[str, Any]:
         [exp], filter_string=(f"tags.role = 'fold' and tags.{tracking.PREDICTIONS_TAG} LIKE "
                               f"'{Path(root).as_posix()}/%'"),
         order_by=["attributes.start_time DESC"], max_results=50_000)
-    keys: dict[str, str] = {}  # stage -> its content key now
+    current = tracking.current_content_keys(params, (r.data.tags.get("stage", "")
+                                                      for r in runs))
     out: dict[str, Any] = {}
     for run in runs:
         tags = run.data.tags
-        path, stage = tags[tracking.PREDICTIONS_TAG], tags.get("stage", "")
-        if path in out:
-            continue
-        if stage not in keys:
-            try:
-                keys[stage] = tracking.identity(stage, params).content_key
-            except ValueError:  # a stage dvc.yaml no longer declares: never current
-                keys[stage] = ""
-        if keys[stage] and tags.get("content_key") == keys[stage]:
+        path, key = tags[tracking.PREDICTIONS_TAG], current.get(tags.get("stage", ""))
+        # a stage dvc.yaml no longer declares has no current key: never current
+        if path not in out and key is not None and tags.get("content_key") == key:
             out[path] = run
     return out
 

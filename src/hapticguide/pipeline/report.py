@@ -95,20 +95,6 @@ def _method_of_parent(kind: str, modality: str) -> str:
     return modality
 
 
-def current_content_keys(params: Params, stages: Iterable[str]) -> dict[str, str]:
-    """``{stage: content_key}`` of the stages as their params and inputs are now (stages
-    that ``dvc.yaml`` does not declare are left out)."""
-    from hapticguide.pipeline.tracking import identity
-
-    keys = {}
-    for stage in set(stages):
-        try:
-            keys[stage] = identity(stage, params).content_key
-        except ValueError:
-            continue
-    return keys
-
-
 def check_parents(metrics: Mapping[str, Any], params: Params,
                   rel_tol: float = 1e-6) -> dict[str, Any]:
     """Compare the MLflow parent runs' fold means with the files' (needs MLflow set up).
@@ -122,15 +108,15 @@ def check_parents(metrics: Mapping[str, Any], params: Params,
     """
     from mlflow.tracking import MlflowClient
 
-    from hapticguide.pipeline.tracking import EXPERIMENT
+    from hapticguide.pipeline import tracking
 
     client = MlflowClient()
-    exp = client.get_experiment_by_name(EXPERIMENT)
+    exp = client.get_experiment_by_name(tracking.EXPERIMENT)
     if exp is None:
         return {}
     runs = client.search_runs([exp.experiment_id], "tags.role = 'parent'",
                               order_by=["attributes.start_time DESC"])
-    current = current_content_keys(params, (r.data.tags.get("stage", "") for r in runs))
+    current = tracking.current_content_keys(params, (r.data.tags.get("stage", "") for r in runs))
     out: dict[str, Any] = {}
     for run in runs:
         t = run.data.tags

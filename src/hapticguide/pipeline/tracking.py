@@ -202,6 +202,18 @@ def identity(stage: str, params: Params) -> StageIdentity:
     return stage_identity(stage, params, workspace(), git_commit())
 
 
+def current_content_keys(params: Params, stages: Iterable[str]) -> dict[str, str]:
+    """``{stage: content_key}`` of the stages as their params and inputs are now (stages
+    that ``dvc.yaml`` does not declare are left out)."""
+    keys = {}
+    for stage in set(stages):
+        try:
+            keys[stage] = identity(stage, params).content_key
+        except ValueError:
+            continue
+    return keys
+
+
 def parent_run(kind: str, protocol: str, modality: str, ident: StageIdentity) -> str:
     """Id of the parent run of (kind, protocol, modality) for this execution's identity.
 
