@@ -264,13 +264,17 @@ def test_cli_serve_in_another_process_records_and_stops_on_sigint(
         wait_for(lambda: set(TOPICS) <= set(view.channels), 10)
         wire = predictions_reader(DOMAIN + 1)
         played = play_read(params, path, DOMAIN + 1, tiny_rh_model)
+        mapped = mcap_messages(path, played["published"])
+        # the WebSocket delivers after DDS: wait for what the node published while playing
+        wait_for(lambda: all(view.messages[t][-1:] == [m[-1][1]] for t, m in mapped.items())
+                 and all(len(view.messages[t]) == len(expected[t])
+                         for t in TOPICS if t != "/hapticguide/tf"), 30)
     finally:
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     view.join(10)
     # Foxglove shows the predictions and the inputs read (from when it subscribed)
-    mapped = mcap_messages(path, played["published"])
     assert set(view.channels) == set(TOPICS) | set(mapped)
     for topic, channel in view.channels.items():
         assert (channel["encoding"], channel["schemaEncoding"]) == ("cdr", "ros2msg"), topic
@@ -279,7 +283,10 @@ def test_cli_serve_in_another_process_records_and_stops_on_sigint(
         got = view.messages[topic]
         assert got and got == [d for _, d in recorded[len(recorded) - len(got):]], topic
     for topic in TOPICS:
-        assert view.messages[topic] == [d for _, d in expected[topic]], topic
+        want = [d for _, d in expected[topic]]
+        if topic == "/hapticguide/tf":  # the last ticks' (no future came) are sent on SIGINT,
+            want = want[:max(len(view.messages[topic]), len(want) - params.windows.pred_steps)]
+        assert view.messages[topic] == want, topic
     assert f"{summary['ticks']} ticks: {summary['predicted']} predicted" in out
     with (tmp_path / "r.mcap").open("rb") as fh:  # a complete file, with the summary
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
