@@ -79,7 +79,7 @@ def tiny_rh_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
     _, table = synced_ticks(Path(results[0].path), params.ingest)
     sw = session_windows(table, 8, 12, 4)
     assert sw.t_ns.shape[0] > 0
-    norm = MinMaxNormalizer().fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8]})
+    norm = MinMaxNormalizer().fit({"R": sw.R, "P": sw.P, "H": sw.vectors["H"][:, :8]})
     torch.manual_seed(0)
     config = {"modality": "RH", "n_robot": 5, "n_state": 5, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "H"]}
@@ -95,7 +95,7 @@ def tiny_rd_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> tuple[P
     session's frames."""
     import torch
 
-    from hapticguide.data.features import FEATURE_GROUPS
+    from hapticguide.data.features import feature_groups
     from hapticguide.data.normalize import MinMaxNormalizer
     from hapticguide.data.windows import session_windows
     from hapticguide.io import list_column
@@ -114,8 +114,9 @@ def tiny_rd_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> tuple[P
     _, table = synced_ticks(Path(results[0].path), params.ingest)
     frames, ok = list_column(table, "depth", (h, w), fill=0)
     sw = session_windows(table, 8, 12, 4)
-    norm = MinMaxNormalizer({**FEATURE_GROUPS, "D": tuple(f"z{i}" for i in range(5))})
-    norm.fit({"R": sw.R, "P": sw.P, "H": sw.H[:, :8], "D": encode_frames(vae, frames[ok])})
+    norm = MinMaxNormalizer({**feature_groups(), "D": tuple(f"z{i}" for i in range(5))})
+    norm.fit({"R": sw.R, "P": sw.P, "H": sw.vectors["H"][:, :8],
+              "D": encode_frames(vae, frames[ok])})
     config = {"modality": "RD", "n_robot": 5, "n_state": 8, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "D"]}
     save_gru(out / "rd.pt", ResidualGRU(5, 8, 16), config, norm, {})

@@ -203,9 +203,9 @@ def test_packed_gru_equals_residual_gru_on_split_inputs() -> None:
 
 def test_usable_and_fold_inputs_normalized_to_unit_range(dataset: Params) -> None:
     wa, folds = load(dataset)
-    assert 0 < wa.has_haptic.sum() < len(wa)  # the haptic gaps cost some windows
+    assert 0 < wa.present["H"].sum() < len(wa)  # the haptic gaps cost some windows
     assert usable(wa, "R", None).all()
-    np.testing.assert_array_equal(usable(wa, "RH", None), wa.has_haptic)
+    np.testing.assert_array_equal(usable(wa, "RH", None), wa.present["H"])
     for fold in [*folds["protocols"]["seen"], *folds["protocols"]["unseen"]]:
         k = fold["fold"]
         norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold["protocol"], k))
@@ -224,7 +224,7 @@ def test_usable_and_fold_inputs_normalized_to_unit_range(dataset: Params) -> Non
             np.testing.assert_allclose(d.target, norm.transform(wa.P[mask][:, OBS:], "P"))
             if modality == "RH":
                 np.testing.assert_allclose(d.state[..., 3:],
-                                           norm.transform(wa.H[mask][:, :OBS], "H"))
+                                           norm.transform(wa.vectors["H"][mask][:, :OBS], "H"))
 
 
 def test_haptic_normalizer_is_fitted_on_real_haptic_values_only(dataset: Params) -> None:
@@ -277,7 +277,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
         assert ids(job.val.windows) <= set(fold["val"])
         assert not (ids(job.train.windows) | ids(job.val.windows)) & set(fold["test"])
         assert len(job.train.target) == int(
-            (wa.in_sessions(fold["train"]) & wa.has_haptic).sum())
+            (wa.in_sessions(fold["train"]) & wa.present["H"]).sum())
         assert not np.isnan(job.train.state).any()
 
     # the stage's DVC metric: validation figures only, and what a shorter patience gives
@@ -421,12 +421,9 @@ def test_variants_share_one_stack_and_train_as_they_would_alone(
 
 def test_regularization_params_reach_each_variants_columns(params: Params) -> None:
     zeros = {"P": 0.0, "H": 0.0, "D": 0.0}
-    no_drop = params.train.input_dropout.model_copy(update=zeros)
-    no_noise = params.train.input_noise.model_copy(update=zeros)
     tp = params.train.model_copy(update={
-        "weight_decay": 0.01, "dropout": 0.2,
-        "input_dropout": no_drop.model_copy(update={"D": 0.3}),
-        "input_noise": no_noise.model_copy(update={"H": 0.05})})
+        "weight_decay": 0.01, "dropout": 0.2, "input_dropout": {**zeros, "D": 0.3},
+        "input_noise": {**zeros, "H": 0.05}})
     widths = {"P": 3, "H": 2, "D": 5}
     assert train.state_columns(["R", "RD"], widths) == {"R": (0, 1, 2),
                                                        "RD": (0, 1, 2, 3, 4, 5, 6, 7)}
@@ -436,7 +433,7 @@ def test_regularization_params_reach_each_variants_columns(params: Params) -> No
     assert reg.state_dropout == (0.0,) * 5 + (0.3,) * 5
     assert reg.state_noise == (0.0,) * 3 + (0.05,) * 2 + (0.0,) * 5
     none = tp.model_copy(update={"weight_decay": 0.0, "dropout": 0.0,
-                                 "input_dropout": no_drop, "input_noise": no_noise})
+                                 "input_dropout": zeros, "input_noise": zeros})
     assert not train.regularization(none, "RHD", widths).stochastic
 
 
@@ -512,13 +509,13 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     rd = usable(wa, "RD", lat)
     lost = wa.in_sessions([gap_session]) & ~rd
     assert lost.any() and rd[~wa.in_sessions([gap_session])].all()
-    np.testing.assert_array_equal(usable(wa, "RHD", lat), rd & wa.has_haptic)
+    np.testing.assert_array_equal(usable(wa, "RHD", lat), rd & wa.present["H"])
 
     write_latents(params, "unseen", 1, get_fold(folds, "unseen", 1), wa, set())
     train.run_train_stage(params, "unseen", ["RHD"], progress=False)
     d = spy_jobs[0].train
     assert d.state.shape[-1] == 3 + 2 + 5
-    assert len(d.target) == int((wa.in_sessions(fold["train"]) & rd & wa.has_haptic).sum())
+    assert len(d.target) == int((wa.in_sessions(fold["train"]) & rd & wa.present["H"]).sum())
     assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
     _, cfg, norm = load_gru(checkpoint_path(params, "unseen", "RHD", 0, 1))
     assert cfg["groups"] == ["P", "H", "D"] and cfg["n_state"] == 10

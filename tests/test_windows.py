@@ -205,21 +205,21 @@ def test_haptic_and_depth_null_when_a_tick_lacks_them() -> None:
         return (sw.t_ns == T0 + row * TICK_NS).any(axis=1)
 
     # only the observed ticks must have H / D (the model reads them there only)
-    np.testing.assert_array_equal(sw.has_haptic, ~observes(20))
-    np.testing.assert_array_equal(sw.has_depth, ~observes(10))
-    assert (covers(20) & sw.has_haptic).any()  # a gap in the future keeps the window
-    assert 0 < sw.has_haptic.sum() < len(sw.has_haptic)
-    obs_h = sw.H[:, :OBS]
-    assert np.isnan(obs_h[~sw.has_haptic]).all() and np.isfinite(obs_h[sw.has_haptic]).all()
+    np.testing.assert_array_equal(sw.present["H"], ~observes(20))
+    np.testing.assert_array_equal(sw.present["D"], ~observes(10))
+    assert (covers(20) & sw.present["H"]).any()  # a gap in the future keeps the window
+    assert 0 < sw.present["H"].sum() < len(sw.present["H"])
+    obs_h = sw.vectors["H"][:, :OBS]
+    assert np.isnan(obs_h[~sw.present["H"]]).all() and np.isfinite(obs_h[sw.present["H"]]).all()
     wa = window_arrays(windows_table([sw], OBS, PRED, HIST, 4.0))
-    assert np.isnan(wa.H[~wa.has_haptic]).all()
-    np.testing.assert_allclose(wa.H[wa.has_haptic][:, :OBS], 0.01)
-    assert (wa.depth_t_ns[~wa.has_depth] == -1).all()
-    ok = wa.depth_t_ns[wa.has_depth][:, :OBS]
-    np.testing.assert_array_equal(ok, wa.t_ns[wa.has_depth][:, :OBS] - 30_000_000)
+    assert np.isnan(wa.vectors["H"][~wa.present["H"]]).all()
+    np.testing.assert_allclose(wa.vectors["H"][wa.present["H"]][:, :OBS], 0.01)
+    assert (wa.frame_t_ns[~wa.present["D"]] == -1).all()
+    ok = wa.frame_t_ns[wa.present["D"]][:, :OBS]
+    np.testing.assert_array_equal(ok, wa.t_ns[wa.present["D"]][:, :OBS] - 30_000_000)
     # no haptic device at all: every window's H is null, the windows still exist
     none = session_windows(synced_table("p", "s", robot, human), OBS, PRED, HIST)
-    assert len(none.t_ns) == n - 23 and not none.has_haptic.any()
+    assert len(none.t_ns) == n - 23 and not none.present["H"].any()
 
 
 # --- shards ------------------------------------------------------------------------------
@@ -250,8 +250,11 @@ def test_shards_round_trip_split_and_stale(tmp_path: Path) -> None:
     direct = session_windows(pq.read_table(tmp_path / "synced/p01/s001.parquet"),
                              OBS, PRED, HIST)
     assert len(wa) == 17 and set(wa.session_id) == {"p01/s001"}
-    for name in ("t_ns", "R", "P", "H", "depth_t_ns", "robot_world", "human_world"):
+    for name in ("t_ns", "R", "P", "frame_t_ns", "robot_world", "human_world"):
         np.testing.assert_array_equal(getattr(wa, name), getattr(direct, name), err_msg=name)
+    np.testing.assert_array_equal(wa.vectors["H"], direct.vectors["H"])
+    for letter in ("H", "D"):
+        np.testing.assert_array_equal(wa.present[letter], direct.present[letter])
     with pytest.raises(ValueError, match="p02/s001"):
         load_windows(out, sessions=["p02/s001"])  # a session without windows
     # rerun with a bigger shard limit: the split shards of the earlier run disappear

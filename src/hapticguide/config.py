@@ -21,6 +21,8 @@ from pydantic import (
     model_validator,
 )
 
+from hapticguide import registry
+
 
 class ParamsError(ValueError):
     """A parameter file that cannot be used; the message names the file and the key."""
@@ -173,13 +175,31 @@ class SimParams(_Strict):
 
 
 class TopicMap(_Strict):
-    """Which topic carries each logical stream; ``null`` for a modality the robot lacks."""
+    """Which topic carries each logical stream: the three required ones, and one key per
+    declared modality (:mod:`hapticguide.registry`), ``null`` where the robot lacks it."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
 
     robot_pose: str
     human_pose: str
     robot_cmd: str
-    haptic: str | None
-    depth: str | None
+
+    @model_validator(mode="after")
+    def _modality_keys(self) -> TopicMap:
+        given = dict(self.__pydantic_extra__ or {})
+        declared = [m.key for m in registry.modalities()]
+        unknown = sorted(set(given) - set(declared))
+        if unknown:
+            raise ValueError(f"unknown streams {unknown}; streams: robot_pose, human_pose, "
+                             f"robot_cmd and the declared modalities {declared}")
+        missing = [k for k in declared if k not in given]
+        if missing:
+            raise ValueError(f"no entry for the declared modalities {missing} (a topic, or "
+                             "null where the robot does not record it)")
+        bad = {k: v for k, v in given.items() if v is not None and not isinstance(v, str)}
+        if bad:
+            raise ValueError(f"topics must be strings or null, got {bad}")
+        return self
 
 
 class IngestParams(_Strict):
@@ -236,32 +256,34 @@ class VaeParams(_Strict):
     latents_dir: str
 
 
-Modality = Literal["R", "RH", "RD", "RHD"]
+def _variant(name: str) -> str:
+    registry.variant(name)  # raises with the valid names
+    return name
+
+
+#: a variant name: ``R`` plus modality letters (:func:`hapticguide.registry.variants`)
+VariantName = Annotated[str, AfterValidator(_variant)]
 
 
 Probability = Annotated[float, Field(ge=0, lt=1)]
 
 
-class GroupProbabilities(_Strict):
-    """A dropout probability per state group of the observed inputs."""
+def _per_group(values: dict[str, float]) -> dict[str, float]:
+    want = registry.groups()
+    if set(values) != set(want):
+        raise ValueError(f"give one value per state group {list(want)}, got {sorted(values)}")
+    return {g: values[g] for g in want}
 
-    P: Probability
-    H: Probability
-    D: Probability
 
-
-class GroupScales(_Strict):
-    """A noise standard deviation (normalized units) per state group of the observed inputs."""
-
-    P: NonNeg
-    H: NonNeg
-    D: NonNeg
+#: a value per state group of the observed inputs (``P`` and each modality's letter)
+GroupProbabilities = Annotated[dict[str, Probability], AfterValidator(_per_group)]
+GroupScales = Annotated[dict[str, NonNeg], AfterValidator(_per_group)]  # normalized units
 
 
 class TrainParams(_Strict):
     """The ``train`` section: the paper's residual GRU, one model per fold and seed."""
 
-    modalities: Annotated[list[Modality], Field(min_length=1)]
+    modalities: Annotated[list[VariantName], Field(min_length=1)]
     max_epochs: Annotated[int, Field(ge=1)]
     patience: Annotated[int, Field(ge=1)]
     batch_size: Annotated[int, Field(ge=1)]
@@ -323,7 +345,7 @@ class ReptileParams(_Strict):
 class AdaptParams(_Strict):
     """The ``adapt`` section: few-shot adaptation to a held-out participant (``unseen``)."""
 
-    modalities: Annotated[list[Modality], Field(min_length=1)]
+    modalities: Annotated[list[VariantName], Field(min_length=1)]
     shots: Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1)]
     methods: Annotated[list[Literal["finetune_head", "finetune_last", "finetune_all",
                                     "reptile"]], Field(min_length=1)]

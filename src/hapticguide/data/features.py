@@ -12,8 +12,10 @@ same numbers whichever way it is fed. Feature groups (paper Section III):
 * H, the haptic device: ``r_x, r_y`` [m] in the device frame;
 * D, depth: the VAE latent mean of the tick's frame.
 
-A variant (``R``, ``RH``, ``RD``, ``RHD``) reads R on every tick and the state groups of
-:data:`GROUPS` on the observed ticks, concatenated in that order.
+The modalities (H, D, and any other declared stream) and the variants made of them are
+declared in :mod:`hapticguide.registry`: a variant reads R on every tick and its state
+groups (:attr:`~hapticguide.registry.Variant.groups`: P first) on the observed ticks,
+concatenated in that order.
 """
 
 from __future__ import annotations
@@ -24,15 +26,18 @@ from typing import Protocol
 
 import numpy as np
 
+from hapticguide import registry
 from hapticguide.geometry import relative_pose
 
 R_FEATURES = ("v_l", "v_r", "dx_R", "dy_R", "dth_R")  # m/s, m/s, m, m, rad
 P_FEATURES = ("x_HR", "y_HR", "th_HR")  # m, m, rad
-H_FEATURES = ("r_x", "r_y")  # m
-FEATURE_GROUPS: dict[str, tuple[str, ...]] = {"R": R_FEATURES, "P": P_FEATURES, "H": H_FEATURES}
-#: the state groups each variant reads on the observed ticks, in input order
-GROUPS = {"R": ("P",), "RH": ("P", "H"), "RD": ("P", "D"), "RHD": ("P", "H", "D")}
-DISPLAY = {"R": "R", "RH": "R+H", "RD": "R+D", "RHD": "R+H+D"}
+
+
+def feature_groups() -> dict[str, tuple[str, ...]]:
+    """The groups a normalizer fits on the window shards: R, P and each vector modality
+    (a depth latent's group is fitted per fold, on the fold VAE's latents)."""
+    return {registry.BASE: R_FEATURES, registry.PERSON: P_FEATURES,
+            **{m.letter: m.features for m in registry.vector_modalities()}}
 
 
 class Normalizer(Protocol):

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.features import DISPLAY, GROUPS, ModelData, model_state
+from hapticguide.data.features import ModelData, model_state
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import WindowArrays, evaluation_windows
 from hapticguide.io import latents_path, load_latents
@@ -29,7 +30,7 @@ def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
     """The data folders a variant's models read, as ``dvc.yaml`` names them (MLflow
     dataset inputs): the window shards, and the protocol's latents for depth variants."""
     inputs = [params.windows.out_dir]
-    if "D" in GROUPS[modality]:
+    if registry.variant(modality).frames:
         inputs.append(f"{params.vae.latents_dir}/{protocol}")
     return inputs
 
@@ -67,38 +68,42 @@ class FoldData(ModelData):
 def usable(wa: WindowArrays, modality: str, latents: np.ndarray | None) -> np.ndarray:
     """Windows that have every modality the variant reads (on the observed ticks)."""
     ok = np.ones(len(wa), bool)
-    if "H" in GROUPS[modality]:
-        ok &= wa.has_haptic
-    if "D" in GROUPS[modality]:
-        ok &= np.isfinite(latents[:, : wa.obs_steps]).all(axis=(1, 2))
+    for m in registry.variant(modality).modalities:
+        ok &= (np.isfinite(latents[:, : wa.obs_steps]).all(axis=(1, 2)) if m.frames
+               else wa.present[m.letter])
     return ok
 
 
 def fold_inputs(wa: WindowArrays, modality: str, norm: MinMaxNormalizer,
                 latents: np.ndarray | None) -> FoldData:
     """Normalized inputs and targets of windows ``wa`` (which must all be usable)."""
-    obs = wa.obs_steps
-    groups = GROUPS[modality]
-    parts = {g: {"P": wa.P, "H": wa.H, "D": latents}[g][:, :obs] for g in groups}
-    return FoldData(robot=norm.transform(wa.R, "R"), state=model_state(parts, groups, norm),
-                    target=norm.transform(wa.P[:, obs:], "P"), windows=wa)
+    obs, variant = wa.obs_steps, registry.variant(modality)
+    values = {registry.PERSON: wa.P, **wa.vectors}
+    if variant.frames:
+        values[variant.frames.letter] = latents
+    parts = {g: values[g][:, :obs] for g in variant.groups}
+    return FoldData(robot=norm.transform(wa.R, registry.BASE),
+                    state=model_state(parts, variant.groups, norm),
+                    target=norm.transform(wa.P[:, obs:], registry.PERSON), windows=wa)
 
 
 def merge_normalizers(a: MinMaxNormalizer, b: MinMaxNormalizer) -> MinMaxNormalizer:
-    """One normalizer holding the groups of both (R, P, H and the latent D)."""
+    """One normalizer holding the groups of both (the shards' groups and the latents')."""
     da, db = a.to_dict(), b.to_dict()
     return MinMaxNormalizer.from_dict({**da, "groups": {**da["groups"], **db["groups"]}})
 
 
 def fold_normalizer(params: Params, protocol: str, k: int, fold: dict, wa: WindowArrays,
                     latents: np.ndarray | None) -> MinMaxNormalizer:
-    """The fold's R/P/H normalizer plus, for depth variants, D fitted on training latents."""
+    """The fold's normalizer of the shards' groups plus, for depth variants, the latent's
+    group fitted on the training windows' latents."""
     norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, protocol, k))
-    if latents is None:
+    frames = registry.frame_modality()
+    if latents is None or frames is None:
         return norm
     train = wa.in_sessions(fold["train"])
-    lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(latents.shape[-1]))})
-    lat.fit({"D": latents[train][:, : wa.obs_steps]}, sessions=fold["train"],
+    lat = MinMaxNormalizer({frames.letter: tuple(f"z{i}" for i in range(latents.shape[-1]))})
+    lat.fit({frames.letter: latents[train][:, : wa.obs_steps]}, sessions=fold["train"],
             protocol=protocol, fold=k)
     return merge_normalizers(norm, lat)
 
@@ -121,7 +126,7 @@ def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
     """Inputs of one fold; only its training sessions reach its normalizers."""
     k = int(fold["fold"])
     latents = (window_latents(wa, latents_path(params.vae.latents_dir, protocol, k))
-               if "D" in GROUPS[modality] else None)
+               if registry.variant(modality).frames else None)
     norm = fold_normalizer(params, protocol, k, fold, wa, latents)
     ok = usable(wa, modality, latents)
 
@@ -132,11 +137,11 @@ def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
     test_mask = evaluation_windows(wa, fold)
     if not ok[test_mask].all():
         raise ValueError(f"{protocol}-{k}: {int((~ok[test_mask]).sum())} evaluation windows "
-                         f"lack a modality {DISPLAY[modality]} needs")
+                         f"lack a modality {registry.label(modality)} needs")
     setup = FoldSetup(k, norm, subset(wa.in_sessions(fold["train"]) & ok),
                       subset(wa.in_sessions(fold["val"]) & ok), subset(test_mask),
                       int((wa.in_sessions(fold["test"]) & ~test_mask).sum()), fold)
     if len(setup.train.target) == 0 or len(setup.val.target) == 0:
         raise ValueError(f"{protocol}-{k}: no training or validation windows with "
-                         f"{DISPLAY[modality]}'s modalities")
+                         f"{registry.label(modality)}'s modalities")
     return setup

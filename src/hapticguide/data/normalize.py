@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from hapticguide.data.features import FEATURE_GROUPS
+from hapticguide.data.features import feature_groups
 from hapticguide.io import atomic_write_json
 
 FORMAT_VERSION = 1
@@ -49,7 +49,7 @@ class MinMaxNormalizer:
 
     def __init__(self, groups: Mapping[str, Sequence[str]] | None = None) -> None:
         self.features: dict[str, tuple[str, ...]] = {
-            g: tuple(names) for g, names in (groups or FEATURE_GROUPS).items()}
+            g: tuple(names) for g, names in (groups or feature_groups()).items()}
         self.min: dict[str, np.ndarray | None] = dict.fromkeys(self.features)
         self.max: dict[str, np.ndarray | None] = dict.fromkeys(self.features)
         self.counts: dict[str, dict[str, int]] = {

@@ -11,29 +11,38 @@ from typing import Any
 
 import pyarrow as pa
 
+from hapticguide import registry
+
 # --- synced session: data/synced/<participant>/<session>.parquet -------------------------
 # One row per valid 250 ms tick; ticks inside gaps are absent, and ``segment`` changes
 # across every gap, so consecutive rows of one segment are exactly one tick apart.
 POSE_COLUMNS = ("robot_x", "robot_y", "robot_yaw", "human_x", "human_y", "human_yaw")
-SYNCED_FIELDS = [
+REQUIRED_FIELDS = [
     pa.field("t_ns", pa.int64(), nullable=False),  # tick time on the session clock, ns
     pa.field("segment", pa.int32(), nullable=False),  # contiguous run id, 0, 1, ...
     *(pa.field(c, pa.float64(), nullable=False) for c in POSE_COLUMNS),  # world, m / rad
     pa.field("v_l", pa.float64(), nullable=False),  # left wheel speed from the command, m/s
     pa.field("v_r", pa.float64(), nullable=False),  # right wheel speed, m/s
-    pa.field("r_x", pa.float64()),  # haptic end effector, device frame, m (null: no haptic)
-    pa.field("r_y", pa.float64()),
-    pa.field("depth_t_ns", pa.int64()),  # stamp of the depth frame used (null: none near)
 ]
 SYNCED_META_KEYS = ("participant", "session", "source", "raw_file", "tick_hz",
                     "depth_width", "depth_height")
 
 
 def synced_schema(depth_width: int, depth_height: int, metadata: dict[str, str]) -> pa.Schema:
-    """Synced-session schema; ``depth`` is a row-major (height x width) uint16 mm frame."""
-    depth = pa.field("depth", pa.list_(pa.uint16(), depth_width * depth_height))
-    return pa.schema([*SYNCED_FIELDS, depth], metadata={k.encode(): str(v).encode()
-                                                         for k, v in metadata.items()})
+    """Synced-session schema: the required columns, then per declared modality
+    (:mod:`hapticguide.registry`) its features (vector streams: nullable float64, null
+    where the tick has no sample; the haptic end effector ``r_x, r_y`` in the device frame,
+    m), then the frame stream's ``<key>_t_ns`` (the stamp of the frame used, null: none
+    near) and ``<key>``, a row-major (height x width) uint16 mm frame (depth)."""
+    fields = list(REQUIRED_FIELDS)
+    fields += [pa.field(c, pa.float64()) for m in registry.vector_modalities()
+               for c in m.features]
+    frames = registry.frame_modality()
+    if frames is not None:
+        fields += [pa.field(frames.window_column, pa.int64()),
+                   pa.field(frames.key, pa.list_(pa.uint16(), depth_width * depth_height))]
+    return pa.schema(fields, metadata={k.encode(): str(v).encode()
+                                       for k, v in metadata.items()})
 
 
 # --- predictions: data/predictions/<protocol>/<method>/fold-<k>.parquet -----------------

@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -54,9 +54,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from hapticguide import registry
 from hapticguide.config import Params, WindowParams
 from hapticguide.data.features import (
-    H_FEATURES,
     P_FEATURES,
     R_FEATURES,
     person_features,
@@ -68,9 +68,13 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 
 
-# Columns read from a synced session (the depth frames themselves are not needed here).
-_SYNCED_COLUMNS = ["t_ns", "segment", "robot_x", "robot_y", "robot_yaw",
-                   "human_x", "human_y", "human_yaw", "v_l", "v_r", "r_x", "r_y", "depth_t_ns"]
+def _synced_columns() -> list[str]:
+    """Columns read from a synced session (the depth frames themselves are not needed)."""
+    frames = registry.frame_modality()
+    return ["t_ns", "segment", "robot_x", "robot_y", "robot_yaw", "human_x", "human_y",
+            "human_yaw", "v_l", "v_r",
+            *(c for m in registry.vector_modalities() for c in m.features),
+            *([frames.window_column] if frames else [])]
 
 
 def window_schema(steps: int = 20, history: int = 4,
@@ -83,6 +87,7 @@ def window_schema(steps: int = 20, history: int = 4,
     shards stay small (zstd) at the paper's ~56k windows.
     """
     f64, i64 = pa.float64(), pa.int64()
+    frames = registry.frame_modality()
     return pa.schema(
         [
             pa.field("participant", pa.string(), nullable=False),
@@ -91,13 +96,17 @@ def window_schema(steps: int = 20, history: int = 4,
             pa.field("start_t_ns", i64, nullable=False),  # t_ns of the window's first tick
             pa.field("t_ns", pa.list_(i64, steps), nullable=False),  # tick times, ns
             # R per tick: v_l, v_r [m/s], dx_R, dy_R [m], dth_R [rad]   (steps x 5)
-            pa.field("R", pa.list_(f64, steps * len(R_FEATURES)), nullable=False),
+            pa.field(registry.BASE, pa.list_(f64, steps * len(R_FEATURES)), nullable=False),
             # P per tick: x_H/R, y_H/R [m], th_H/R [rad]                   (steps x 3)
-            pa.field("P", pa.list_(f64, steps * len(P_FEATURES)), nullable=False),
-            # H per tick: r_x, r_y [m]; null if any tick lacks haptic     (steps x 2)
-            pa.field("H", pa.list_(f64, steps * len(H_FEATURES)), nullable=True),
-            # stamp of each tick's depth frame; null if any tick lacks depth (steps)
-            pa.field("depth_t_ns", pa.list_(i64, steps), nullable=True),
+            pa.field(registry.PERSON, pa.list_(f64, steps * len(P_FEATURES)),
+                     nullable=False),
+            # per vector modality, its features per tick (the haptic H: r_x, r_y [m]);
+            # null if an observed tick lacks it                   (steps x features)
+            *(pa.field(m.letter, pa.list_(f64, steps * len(m.features)), nullable=True)
+              for m in registry.vector_modalities()),
+            # stamp of each tick's depth frame; null if an observed tick lacks one (steps)
+            *([pa.field(frames.window_column, pa.list_(i64, steps), nullable=True)]
+              if frames else []),
             # robot world x, y, yaw from `history` ticks before the window to its end
             pa.field("robot_world", pa.list_(f64, (history + steps) * 3), nullable=False),
             # human world x, y, yaw over the window                      (steps x 3)
@@ -134,10 +143,9 @@ class SessionWindows:
     t_ns: np.ndarray  # (n, steps) int64
     R: np.ndarray  # (n, steps, 5)
     P: np.ndarray  # (n, steps, 3)
-    H: np.ndarray  # (n, steps, 2), NaN where the window lacks haptic
-    has_haptic: np.ndarray  # (n,) bool
-    depth_t_ns: np.ndarray  # (n, steps) int64, -1 where the window lacks depth
-    has_depth: np.ndarray  # (n,) bool
+    vectors: dict[str, np.ndarray]  # letter -> (n, steps, k), NaN where the window lacks it
+    present: dict[str, np.ndarray]  # letter -> (n,) bool, every modality (frames too)
+    frame_t_ns: np.ndarray  # (n, steps) int64, -1 where the window lacks depth
     robot_world: np.ndarray  # (n, history + steps, 3)
     human_world: np.ndarray  # (n, steps, 3)
     stats: dict[str, Any]  # ticks, segments, longest run, irregular steps, reason
@@ -179,7 +187,7 @@ def session_windows(table: pa.Table, obs_steps: int, pred_steps: int, history: i
     if "tick_hz" not in meta:
         raise ValueError(f"{sid}: synced table has no tick_hz metadata")
     tick_hz = float(meta["tick_hz"])
-    missing = [c for c in _SYNCED_COLUMNS if c not in table.column_names]
+    missing = [c for c in _synced_columns() if c not in table.column_names]
     if missing:
         raise ValueError(f"{sid}: synced table lacks columns {missing}")
     steps = obs_steps + pred_steps
@@ -191,9 +199,18 @@ def session_windows(table: pa.Table, obs_steps: int, pred_steps: int, history: i
     robot = np.stack([table[c].to_numpy() for c in ("robot_x", "robot_y", "robot_yaw")], -1)
     human = np.stack([table[c].to_numpy() for c in ("human_x", "human_y", "human_yaw")], -1)
     wheels = np.stack([table["v_l"].to_numpy(), table["v_r"].to_numpy()], -1)
-    rx, rx_ok = _filled(table["r_x"], 0.0)
-    ry, ry_ok = _filled(table["r_y"], 0.0)
-    d_t, d_ok = _filled(table["depth_t_ns"], -1)
+    frames = registry.frame_modality()
+    # per modality: values at each tick (NaN / -1 where absent) and whether it has one
+    tick_values: dict[str, np.ndarray] = {}
+    tick_ok: dict[str, np.ndarray] = {}
+    for m in registry.vector_modalities():
+        cols = [_filled(table[c], 0.0) for c in m.features]
+        tick_ok[m.letter] = np.logical_and.reduce([ok for _, ok in cols])
+        tick_values[m.letter] = np.where(tick_ok[m.letter][:, None],
+                                         np.stack([v for v, _ in cols], -1), np.nan)
+    if frames is not None:
+        tick_values[frames.letter], tick_ok[frames.letter] = _filled(
+            table[frames.window_column], -1)
     for name, a in (("robot pose", robot), ("human pose", human), ("v_l/v_r", wheels)):
         if not np.isfinite(a).all():
             raise ValueError(f"{sid}: non-finite {name} values in the synced session")
@@ -212,16 +229,14 @@ def session_windows(table: pa.Table, obs_steps: int, pred_steps: int, history: i
     # never inside a window because every window has >= 1 history tick of its run
     r_feat, p_feat = robot_features(robot, wheels), person_features(robot, human)
     r_feat[1:, 2:][breaks] = np.nan
-    h_ok = rx_ok & ry_ok
-    h_feat = np.where(h_ok[:, None], np.stack([rx, ry], -1), np.nan)
 
     stats: dict[str, Any] = {
         "ticks": int(n_rows),
         "segments": int(np.unique(seg).size),
         "longest_run": int(run_len.max()) if n_rows else 0,
         "irregular_steps": int(irregular.sum()),
-        "ticks_with_haptic": int(h_ok.sum()),
-        "ticks_with_depth": int(d_ok.sum()),
+        **{f"ticks_with_{m.key}": int(tick_ok[m.letter].sum())
+           for m in registry.modalities()},
     }
     if n_rows >= length:
         starts = np.flatnonzero(_slide(run, length)[:, 0] == run[length - 1:])
@@ -234,17 +249,16 @@ def session_windows(table: pa.Table, obs_steps: int, pred_steps: int, history: i
             return np.zeros((0, length - lo, *a.shape[1:]), a.dtype)
         return np.ascontiguousarray(_slide(a, length)[starts][:, lo:])
 
-    # H and D feed the model on observed ticks only (paper §III-B): only those must exist
-    win_h_ok = cut(h_ok, history)[:, :obs_steps].all(axis=1)
-    win_d_ok = cut(d_ok, history)[:, :obs_steps].all(axis=1)
-    H = cut(h_feat, history)
-    H[~win_h_ok] = np.nan
-    depth = cut(d_t, history)
-    depth[~win_d_ok] = -1
+    # modalities feed the model on observed ticks only (paper §III-B): only those must exist
+    present, values = {}, {}
+    for m in registry.modalities():
+        present[m.letter] = cut(tick_ok[m.letter], history)[:, :obs_steps].all(axis=1)
+        values[m.letter] = cut(tick_values[m.letter], history)
+        values[m.letter][~present[m.letter]] = -1 if m.frames else np.nan
     n = int(starts.size)
     stats["windows"] = n
-    stats["windows_with_haptic"] = int(win_h_ok.sum())
-    stats["windows_with_depth"] = int(win_d_ok.sum())
+    for m in registry.modalities():
+        stats[f"windows_with_{m.key}"] = int(present[m.letter].sum())
     if n == 0:
         stats["reason"] = (
             "no rows" if n_rows == 0 else
@@ -256,9 +270,16 @@ def session_windows(table: pa.Table, obs_steps: int, pred_steps: int, history: i
         participant=participant, session=session, tick_hz=tick_hz,
         segment=cut(seg, history)[:, 0] if n else np.zeros(0, np.int32),
         t_ns=cut(t_ns, history), R=cut(r_feat, history), P=cut(p_feat, history),
-        H=H, has_haptic=win_h_ok, depth_t_ns=depth, has_depth=win_d_ok,
+        vectors={m.letter: values[m.letter] for m in registry.vector_modalities()},
+        present=present, frame_t_ns=_frame_stamps(values, frames, n, obs_steps + pred_steps),
         robot_world=cut(robot, 0), human_world=cut(human, history), stats=stats,
     )
+
+
+def _frame_stamps(values: Mapping[str, np.ndarray], frames: registry.Modality | None,
+                  n: int, steps: int) -> np.ndarray:
+    """Each window tick's frame stamp (-1 where none, or when no frame stream is declared)."""
+    return values[frames.letter] if frames else np.full((n, steps), -1, np.int64)
 
 
 # --------------------------------------------------------------------------------------
@@ -281,10 +302,12 @@ class WindowArrays:
     t_ns: np.ndarray  # (n, steps) int64
     R: np.ndarray  # (n, steps, 5)   v_l, v_r, dx_R, dy_R, dth_R
     P: np.ndarray  # (n, steps, 3)   x_H/R, y_H/R, th_H/R
-    H: np.ndarray  # (n, steps, 2)   r_x, r_y; NaN rows where not has_haptic
-    has_haptic: np.ndarray  # (n,) bool
-    depth_t_ns: np.ndarray  # (n, steps) int64; -1 rows where not has_depth
-    has_depth: np.ndarray  # (n,) bool
+    #: vector modality letter -> (n, steps, k) features (H: r_x, r_y); NaN rows where the
+    #: window lacks it
+    vectors: dict[str, np.ndarray]
+    #: modality letter -> (n,) bool: every observed tick has it (frames included)
+    present: dict[str, np.ndarray]
+    frame_t_ns: np.ndarray  # (n, steps) int64 depth frame stamps; -1 rows where absent
     robot_world: np.ndarray  # (n, history + steps, 3) world x, y, yaw
     human_world: np.ndarray  # (n, steps, 3) world x, y, yaw
     obs_steps: int
@@ -310,17 +333,23 @@ class WindowArrays:
         return self.robot_world[:, self.history:]
 
     def features(self) -> dict[str, np.ndarray]:
-        """``{"R", "P", "H"}`` arrays, the groups a :class:`MinMaxNormalizer` is fitted on.
+        """R, P and each vector modality: the groups a :class:`MinMaxNormalizer` is fitted on.
 
-        H is taken on the observed ticks only: that is where the model reads it, and a
-        predicted tick may lack haptic (NaN) without making the window unusable.
+        Modalities are taken on the observed ticks only: that is where the model reads
+        them, and a predicted tick may lack one (NaN) without making the window unusable.
         """
-        return {"R": self.R, "P": self.P, "H": self.H[:, : self.obs_steps]}
+        return {registry.BASE: self.R, registry.PERSON: self.P,
+                **{k: v[:, : self.obs_steps] for k, v in self.vectors.items()}}
 
     def select(self, mask: np.ndarray) -> WindowArrays:
         """The windows where ``mask`` (bool ``(n,)`` or an index array) selects."""
-        per_window = {f.name: getattr(self, f.name)[mask] for f in fields(self)
-                      if isinstance(getattr(self, f.name), np.ndarray)}
+        per_window = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                per_window[f.name] = value[mask]
+            elif isinstance(value, dict):
+                per_window[f.name] = {k: v[mask] for k, v in value.items()}
         return replace(self, **per_window)
 
     def in_sessions(self, sessions: Iterable[str]) -> np.ndarray:
@@ -357,10 +386,18 @@ def window_arrays(table: pa.Table) -> WindowArrays:
         raise ValueError("window table has no obs_steps/pred_steps metadata; load it with "
                          "load_windows or keep the shard's schema metadata")
     t_ns, _ = list_column(table, "t_ns", (steps,), fill=-1)
-    R, _ = list_column(table, "R", (steps, len(R_FEATURES)))
-    P, _ = list_column(table, "P", (steps, len(P_FEATURES)))
-    H, has_haptic = list_column(table, "H", (steps, len(H_FEATURES)))
-    depth, has_depth = list_column(table, "depth_t_ns", (steps,), fill=-1)
+    R, _ = list_column(table, registry.BASE, (steps, len(R_FEATURES)))
+    P, _ = list_column(table, registry.PERSON, (steps, len(P_FEATURES)))
+    vectors, present = {}, {}
+    for m in registry.vector_modalities():
+        vectors[m.letter], present[m.letter] = list_column(table, m.letter,
+                                                           (steps, len(m.features)))
+    frames = registry.frame_modality()
+    if frames is not None:
+        depth, present[frames.letter] = list_column(table, frames.window_column, (steps,),
+                                                    fill=-1)
+    else:
+        depth = np.full((table.num_rows, steps), -1, np.int64)
     robot, _ = list_column(table, "robot_world", (history + steps, 3))
     human, _ = list_column(table, "human_world", (steps, 3))
     return WindowArrays(
@@ -368,9 +405,8 @@ def window_arrays(table: pa.Table) -> WindowArrays:
         session=np.asarray(table["session"].to_pylist(), dtype=str),
         segment=table["segment"].to_numpy().astype(np.int32),
         start_t_ns=table["start_t_ns"].to_numpy().astype(np.int64),
-        t_ns=t_ns.astype(np.int64), R=R, P=P, H=H, has_haptic=has_haptic,
-        depth_t_ns=depth.astype(np.int64), has_depth=has_depth,
-        robot_world=robot, human_world=human,
+        t_ns=t_ns.astype(np.int64), R=R, P=P, vectors=vectors, present=present,
+        frame_t_ns=depth.astype(np.int64), robot_world=robot, human_world=human,
         obs_steps=obs, pred_steps=pred, history=history,
     )
 
@@ -382,40 +418,49 @@ def windows_table(parts: Sequence[SessionWindows], obs_steps: int, pred_steps: i
     meta = {
         "format_version": FORMAT_VERSION, "obs_steps": obs_steps, "pred_steps": pred_steps,
         "robot_history_steps": history, "tick_hz": tick_hz,
-        "R_features": ",".join(R_FEATURES), "P_features": ",".join(P_FEATURES),
-        "H_features": ",".join(H_FEATURES),
+        f"{registry.BASE}_features": ",".join(R_FEATURES),
+        f"{registry.PERSON}_features": ",".join(P_FEATURES),
+        **{f"{m.letter}_features": ",".join(m.features) for m in registry.vector_modalities()},
     }
     schema = window_schema(steps, history, meta)
     parts = sorted((p for p in parts if p.t_ns.shape[0]),
                    key=lambda p: (p.participant, p.session))
 
-    def cat(name: str, empty: tuple[int, ...], dtype: type) -> np.ndarray:
-        arrs = [getattr(p, name) for p in parts]
+    def cat(get: Callable[[SessionWindows], np.ndarray], empty: tuple[int, ...],
+            dtype: type) -> np.ndarray:
+        arrs = [get(p) for p in parts]
         return np.concatenate(arrs) if arrs else np.zeros((0, *empty), dtype)
 
-    t_ns = cat("t_ns", (steps,), np.int64)
+    t_ns = cat(lambda p: p.t_ns, (steps,), np.int64)
     order = np.arange(t_ns.shape[0])
     if parts:  # sessions are already sorted; sort each session's windows by start time
         sess_idx = np.repeat(np.arange(len(parts)), [p.t_ns.shape[0] for p in parts])
         order = np.lexsort((t_ns[:, 0], sess_idx))
+
+    def column(get: Callable[[SessionWindows], np.ndarray], width: tuple[int, ...],
+               dtype: type, letter: str | None = None) -> pa.Array:
+        """A fixed-size list column in row order; null where modality ``letter`` is absent."""
+        valid = None if letter is None else cat(lambda p: p.present[letter], (), bool)[order]
+        return fixed_list(cat(get, width, dtype)[order], pa.from_numpy_dtype(dtype), valid)
+
+    frames = registry.frame_modality()
     counts = [p.t_ns.shape[0] for p in parts]
     arrays = [
         pa.array(np.repeat([p.participant for p in parts], counts)[order]
                  if parts else [], pa.string()),
         pa.array(np.repeat([p.session for p in parts], counts)[order]
                  if parts else [], pa.string()),
-        pa.array(cat("segment", (), np.int32)[order], pa.int32()),
+        pa.array(cat(lambda p: p.segment, (), np.int32)[order], pa.int32()),
         pa.array(t_ns[order, 0] if len(order) else np.zeros(0, np.int64), pa.int64()),
         fixed_list(t_ns[order], pa.int64()),
-        fixed_list(cat("R", (steps, 5), np.float64)[order], pa.float64()),
-        fixed_list(cat("P", (steps, 3), np.float64)[order], pa.float64()),
-        fixed_list(cat("H", (steps, 2), np.float64)[order], pa.float64(),
-                    cat("has_haptic", (), bool)[order]),
-        fixed_list(cat("depth_t_ns", (steps,), np.int64)[order], pa.int64(),
-                    cat("has_depth", (), bool)[order]),
-        fixed_list(cat("robot_world", (history + steps, 3), np.float64)[order],
-                    pa.float64()),
-        fixed_list(cat("human_world", (steps, 3), np.float64)[order], pa.float64()),
+        column(lambda p: p.R, (steps, len(R_FEATURES)), np.float64),
+        column(lambda p: p.P, (steps, len(P_FEATURES)), np.float64),
+        *(column(lambda p, k=m.letter: p.vectors[k], (steps, len(m.features)), np.float64,
+                 m.letter) for m in registry.vector_modalities()),
+        *([column(lambda p: p.frame_t_ns, (steps,), np.int64, frames.letter)]
+          if frames else []),
+        column(lambda p: p.robot_world, (history + steps, 3), np.float64),
+        column(lambda p: p.human_world, (steps, 3), np.float64),
     ]
     return pa.Table.from_arrays(arrays, schema=schema)
 
@@ -461,7 +506,7 @@ def build_windows(params: Params | WindowParams) -> dict[str, Any]:
     no_windows: dict[str, str] = {}
     tick_rates: dict[float, str] = {}
     for f in files:
-        table = pq.read_table(f, columns=_SYNCED_COLUMNS)
+        table = pq.read_table(f, columns=_synced_columns())
         meta = _meta(table.schema)  # ids from the file's metadata, else from its path
         sw = session_windows(table, wp.obs_steps, wp.pred_steps, wp.robot_history_steps,
                              participant=meta.get("participant", f.parent.name),
@@ -588,16 +633,15 @@ def evaluation_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> np.ndarray:
 
     Baselines and GRU variants alike score exactly these windows: the windows of the
     fold's ``test`` sessions that have every modality the data set offers on their
-    observed ticks (haptic if any window has haptic, depth if any has depth). A variant
+    observed ticks (each declared modality that any window has). A variant
     that reads a modality cannot predict a window without it, and comparing methods on
     different windows would not be an ablation. Windows left out (e.g. around a dropped
     depth frame) are counted in each run's ``test_windows_excluded``.
     """
     mask = wa.in_sessions(fold["test"])
-    if wa.has_haptic.any():
-        mask &= wa.has_haptic
-    if wa.has_depth.any():
-        mask &= wa.has_depth
+    for present in wa.present.values():
+        if present.any():
+            mask &= present
     return mask
 
 

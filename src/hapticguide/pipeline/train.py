@@ -38,8 +38,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.features import DISPLAY, GROUPS
 from hapticguide.data.fold_inputs import FoldSetup, data_inputs, prepare_fold
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.predictions import prediction_path, predictions_of, write_predictions
@@ -119,12 +119,12 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
     d_train, d_test = setup.train, setup.test
     run_params = {**tp.model_dump(exclude={"modalities", "seeds"}), "seed": seed,
                   "model_seed": model_seed(seed, k), "protocol": protocol,
-                  "modality": DISPLAY[modality], "fold": k,
+                  "modality": registry.label(modality), "fold": k,
                   "train_windows": len(d_train.target), "val_windows": len(setup.val.target),
                   "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
                   "device": str(dev)}
     path = prediction_path(tp.predictions_dir, protocol, modality, k, seed)
-    with tracking.fold_run(parent_id, "gru", protocol, DISPLAY[modality], k, ident, run_params,
+    with tracking.fold_run(parent_id, "gru", protocol, registry.label(modality), k, ident, run_params,
                            seed=seed, predictions=path) as run:
         _log_history(run.info.run_id, trained)
         tracking.log_datasets(run.info.run_id, ident, data_inputs(params, protocol, modality),
@@ -142,7 +142,7 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
         config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
                   "n_state": d_train.state.shape[-1], "hidden": tp.hidden,
                   "obs_steps": obs, "pred_steps": d_test.windows.pred_steps,
-                  "tick_hz": params.ingest.tick_hz, "groups": list(GROUPS[modality])}
+                  "tick_hz": params.ingest.tick_hz, "groups": list(registry.variant(modality).groups)}
         ckpt = checkpoint_path(params, protocol, modality, k, seed)
         save_gru(ckpt, model, config, setup.norm,
                  {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
@@ -167,12 +167,13 @@ def _remove_stale(params: Params, protocol: str, modality: str, keep: set[Path])
 def state_columns(variants: Sequence[str], widths: Mapping[str, int]
                   ) -> dict[str, tuple[int, ...]]:
     """Where each variant's state features sit in the state input of one stack of
-    ``variants``: the groups any of them reads, in :data:`GROUPS` order (P first), each
+    ``variants``: the groups any of them reads, in :func:`hapticguide.registry.groups` order (P first), each
     ``widths[group]`` columns wide."""
-    used = [g for g in GROUPS["RHD"] if any(g in GROUPS[v] for v in variants)]
+    groups = {v: registry.variant(v).groups for v in variants}
+    used = [g for g in registry.groups() if any(g in groups[v] for v in variants)]
     offsets = dict(zip(used, np.cumsum([0] + [widths[g] for g in used]).tolist(),
                        strict=False))
-    return {v: tuple(c for g in GROUPS[v] for c in range(offsets[g], offsets[g] + widths[g]))
+    return {v: tuple(c for g in groups[v] for c in range(offsets[g], offsets[g] + widths[g]))
             for v in variants}
 
 
@@ -180,7 +181,7 @@ def regularization(tp, modality: str, widths: Mapping[str, int]) -> Regularizati
     """A variant's :class:`Regularization` from the ``train`` params: the per-group input
     dropout and noise spread over the group's state columns."""
     def per_column(values) -> tuple[float, ...]:
-        return tuple(float(getattr(values, g)) for g in GROUPS[modality]
+        return tuple(float(values[g]) for g in registry.variant(modality).groups
                      for _ in range(widths[g]))
 
     return Regularization(weight_decay=tp.weight_decay, dropout=tp.dropout,
@@ -213,14 +214,15 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
         raise ValueError(f"protocol {protocol!r} has no folds in {params.folds.out}")
     wa = window_arrays(load_windows(params.windows.out_dir))
     for modality in variants:
-        for group, have, what in (("H", wa.has_haptic, "haptic"), ("D", wa.has_depth, "depth")):
-            if group in GROUPS[modality] and not have.any():
-                raise ValueError(f"variant {DISPLAY[modality]} needs {what} data, but no "
-                                 "window has it (sessions without that modality serve R only)")
+        for m in registry.variant(modality).modalities:
+            if not wa.present[m.letter].any():
+                raise ValueError(f"variant {registry.label(modality)} needs {m.label} data, "
+                                 "but no window has it (sessions without that modality serve "
+                                 f"{registry.BASE} only)")
     stage = f"train@{protocol}"
     setups = {v: [prepare_fold(params, protocol, v, f, wa) for f in fold_list]
               for v in variants}
-    widths = {g: len(setups[v][0].norm.features[g]) for v in variants for g in GROUPS[v]}
+    widths = {g: len(setups[v][0].norm.features[g]) for v in variants for g in registry.variant(v).groups}
     columns = state_columns(variants, widths)
     models = [(v, setup, seed) for v in variants for setup in setups[v]
               for seed in tp.seed_list]
@@ -236,7 +238,7 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
                           notify=bar.write)
     bar.close()
     ident = tracking.identity(stage, params)
-    parents = {v: tracking.parent_run("gru", protocol, DISPLAY[v], ident) for v in variants}
+    parents = {v: tracking.parent_run("gru", protocol, registry.label(v), ident) for v in variants}
     for v in variants:
         _remove_stale(params, protocol, v, {p for setup in setups[v] for seed in tp.seed_list
                                             for p in _outputs(params, protocol, v, setup.fold,
@@ -253,7 +255,7 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
                       Path(tp.report_dir) / f"{protocol}.json")
     plot_training_curves(f"{protocol}: every model's training and validation loss (bold: mean "
                          "over the models still training)",
-                         {DISPLAY[v]: [(t.train_loss, t.val_loss) for (m, _, _), t in
+                         {registry.label(v): [(t.train_loss, t.val_loss) for (m, _, _), t in
                                        zip(models, trained, strict=True) if m == v]
                           for v in variants}, Path(tp.report_dir) / f"{protocol}.png")
     return results
@@ -271,15 +273,15 @@ def training_summary(protocol: str, tp, results: Mapping[tuple[str, int, int], d
     stay in the prediction files and the report."""
     out: dict = {"protocol": protocol, "regularization": {
         "weight_decay": tp.weight_decay, "dropout": tp.dropout,
-        "input_dropout": tp.input_dropout.model_dump(),
-        "input_noise": tp.input_noise.model_dump()}, "variants": {}}
+        "input_dropout": dict(tp.input_dropout),
+        "input_noise": dict(tp.input_noise)}, "variants": {}}
     for v in dict.fromkeys(m for m, _, _ in results):
         runs = {key: r for key, r in results.items() if key[0] == v}
         folds = sorted({k for _, k, _ in runs})
         per_fold = [[r["best_val_loss"] for (_, k, _), r in runs.items() if k == fold]
                     for fold in folds]
         means = [float(np.mean(x)) for x in per_fold]
-        out["variants"][DISPLAY[v]] = {
+        out["variants"][registry.label(v)] = {
             "best_val_loss_mean": float(np.mean(means)),
             "best_val_loss_std": float(np.std(means)),
             "best_val_loss_seed_sd": float(np.mean([np.std(x, ddof=1) if len(x) > 1 else 0.0

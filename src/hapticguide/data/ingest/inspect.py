@@ -12,7 +12,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from hapticguide.config import TopicMap
-from hapticguide.data.ingest.streams import STREAMS, channel_types, supported_types
+from hapticguide.data.ingest.streams import channel_types, stream_names, supported_types
 
 
 def channel_timing(path: Path) -> dict[str, np.ndarray]:
@@ -39,7 +39,7 @@ def inspect_file(path: Path, topics: TopicMap, gap_s: float = 0.5) -> str:
                      f"{(dt.max() if dt.size else 0):9.3f} {int((dt > gap_s).sum()):7d}")
     lines += ["", "topic map:"]
     mapping = topics.model_dump()
-    for name in STREAMS:
+    for name in stream_names():
         topic = mapping[name]
         if not topic:
             verdict = "not mapped (modality absent)"

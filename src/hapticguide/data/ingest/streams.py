@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
+from hapticguide import registry
 from hapticguide.data.ingest import cdr
 from hapticguide.data.ingest.depth import DepthFormatError, Downsampler, parse_depth_cdr, to_mm
 from hapticguide.data.ingest.mcap_scan import Damage, NotMcapError, scan
@@ -38,25 +39,36 @@ class IngestError(ValueError):
         self.path, self.problem = str(path), problem
 
 
-# stream -> {message type: columns of cdr.decode_fixed's output to keep}
+# required stream -> {message type: columns of cdr.decode_fixed's output to keep}
 _POSE = (0, 1, 2, 3, 4, 5)  # x, y, qx, qy, qz, qw
-COLUMNS: dict[str, dict[str, tuple[int, ...]]] = {
-    "robot_pose": {t: _POSE for t in (
-        "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
-        "nav_msgs/msg/Odometry", "geometry_msgs/msg/TransformStamped")},
+_POSE_TYPES = {t: _POSE for t in (
+    "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "nav_msgs/msg/Odometry", "geometry_msgs/msg/TransformStamped")}
+REQUIRED_COLUMNS: dict[str, dict[str, tuple[int, ...]]] = {
+    "robot_pose": _POSE_TYPES, "human_pose": _POSE_TYPES,
     "robot_cmd": {"geometry_msgs/msg/Twist": (0, 1), "geometry_msgs/msg/TwistStamped": (0, 1),
                   "nav_msgs/msg/Odometry": (6, 7)},  # v, omega
-    "haptic": {"geometry_msgs/msg/PointStamped": (0, 1), "geometry_msgs/msg/PoseStamped": (0, 1),
-               "geometry_msgs/msg/Vector3Stamped": (0, 1)},  # x, y
 }
-COLUMNS["human_pose"] = COLUMNS["robot_pose"]
-DEPTH_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
-STREAMS = ("robot_pose", "human_pose", "robot_cmd", "haptic", "depth")
-REQUIRED = ("robot_pose", "human_pose", "robot_cmd")
+REQUIRED = tuple(REQUIRED_COLUMNS)
+
+
+def columns(stream: str) -> dict[str, tuple[int, ...]]:
+    """Message type -> decoded columns kept, of a required stream or a declared modality."""
+    return REQUIRED_COLUMNS.get(stream) or dict(registry.by_key(stream).message_types)
+
+
+def stream_names() -> tuple[str, ...]:
+    """The required streams, then every declared modality's."""
+    return (*REQUIRED, *(m.key for m in registry.modalities()))
 
 
 def supported_types(stream: str) -> list[str]:
-    return list(DEPTH_TYPES) if stream == "depth" else sorted(COLUMNS[stream])
+    return sorted(columns(stream))
+
+
+def is_frames(stream: str) -> bool:
+    """Whether ``stream`` carries images (decoded as depth frames, not fixed layouts)."""
+    return stream not in REQUIRED_COLUMNS and registry.by_key(stream).frames
 
 
 @dataclass
@@ -123,7 +135,7 @@ def channel_types(path: Path) -> dict[str, tuple[str, str]]:
 def _check_mapping(path: Path, present: dict[str, tuple[str, str]],
                    topics: dict[str, str | None]) -> dict[str, str]:
     wanted: dict[str, str] = {}
-    for name in STREAMS:
+    for name in stream_names():
         topic = topics.get(name)
         if not topic or topic not in present:
             if name in REQUIRED:
@@ -169,10 +181,11 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
     wanted = _check_mapping(path, present, topics)
     # per topic of the small messages: file positions, log times, payloads
     raw: dict[str, tuple[list[int], list[int], list[bytes]]] = {
-        t: ([], [], []) for n, t in wanted.items() if n != "depth"}
+        t: ([], [], []) for n, t in wanted.items() if not is_frames(n)}
     depth_t: list[int] = []
     depth_seq: list[int] = []
-    depth_topic = wanted.get("depth")
+    depth_name = next((n for n in wanted if is_frames(n)), None)
+    depth_topic = wanted.get(depth_name) if depth_name else None
     depth_type = present[depth_topic][0] if depth_topic else ""
     depth_frames = Downsampler(depth_size)
 
@@ -191,7 +204,7 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
             msg = parse_depth_cdr(depth_type, data)
             mm = to_mm(depth_type, msg)
         except (DepthFormatError, ValueError, struct.error) as err:
-            raise IngestError(path, f"topic {depth_topic} (depth): {err}") from None
+            raise IngestError(path, f"topic {depth_topic} ({depth_name}): {err}") from None
         depth_t.append(msg.stamp_ns if time_source == "header" else log_time)
         depth_seq.append(seq)
         depth_frames.add(mm)
@@ -206,7 +219,7 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
     streams: dict[str, Stream] = {}
     for name, topic in wanted.items():
         msg_type = present[topic][0]
-        if name == "depth":
+        if name == depth_name:
             streams[name] = _finish(name, topic, msg_type, np.asarray(depth_t, np.int64),
                                     depth_frames.frames(), np.asarray(depth_seq, np.int64))
             continue
@@ -217,7 +230,7 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
             raise IngestError(path, f"topic {topic} ({name}, {msg_type}): {err}") from None
         log_t, seq = np.array(logs, np.int64), np.array(seqs, np.int64)
         t = stamps if (stamps is not None and time_source == "header") else log_t
-        streams[name] = _finish(name, topic, msg_type, t, vals[:, COLUMNS[name][msg_type]], seq)
+        streams[name] = _finish(name, topic, msg_type, t, vals[:, columns(name)[msg_type]], seq)
     return SessionStreams(path, streams, result.metadata, result.damage)
 
 

@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ingest import resample
 from hapticguide.data.ingest.streams import (
@@ -26,6 +27,7 @@ from hapticguide.data.ingest.streams import (
     IngestError,
     SessionStreams,
     Stream,
+    is_frames,
     pose_xyyaw,
 )
 from hapticguide.data.ingest.streams import read_streams as _read
@@ -70,7 +72,7 @@ def _epoch(s: Stream, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
     """
     idx = np.flatnonzero((s.seq >= lo) & (s.seq < hi))
     idx = idx[np.argsort(s.t_ns[idx], kind="stable")]
-    return s.t_ns[idx], (s.values[idx] if s.name != "depth" else np.zeros((idx.size, 0)))
+    return s.t_ns[idx], (s.values[idx] if not is_frames(s.name) else np.zeros((idx.size, 0)))
 
 
 def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
@@ -80,8 +82,11 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
     st = ss.streams
     cuts = clock_epochs({k: st[k] for k in REQUIRED}, gap_ns)
     bounds = [0, *cuts, np.iinfo(np.int64).max]
-    cols: dict[str, list] = {k: [] for k in ("t_ns", "segment", "robot", "human", "cmd",
-                                             "haptic", "haptic_ok", "depth_idx", "depth_ok")}
+    vectors, frames = registry.vector_modalities(), registry.frame_modality()
+    cols: dict[str, list] = {k: [] for k in (
+        "t_ns", "segment", "robot", "human", "cmd",
+        *(f"{m.key}{x}" for m in vectors for x in ("", "_ok")),
+        *((f"{frames.key}_idx", f"{frames.key}_ok") if frames else ()))}
     grid_ticks, seg_offset = 0, 0
     lost: list[str] = []  # epochs that yield no tick, and why (reported, never silent)
     for epoch, (lo, hi) in enumerate(itertools.pairwise(bounds)):
@@ -108,19 +113,22 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
         cmd, ok_c = resample.hold(*parts["robot_cmd"], ticks, gap_ns)
         valid = ok_r & ok_h & ok_c
         seg = resample.segments(valid)
-        if "haptic" in parts:
-            hap, ok_hap = resample.interp_linear(*parts["haptic"], ticks, gap_ns)
-        else:
-            hap, ok_hap = np.full((ticks.size, 2), np.nan), np.zeros(ticks.size, bool)
-        if "depth" in parts:
-            didx, ok_d = resample.latest(parts["depth"][0], ticks,
-                                         round(p.depth_tolerance_s * 1e9))
-            didx = _global_index(st["depth"], parts["depth"][0], didx, ok_d)
-        else:
-            didx, ok_d = np.full(ticks.size, -1), np.zeros(ticks.size, bool)
-        for key, arr in (("t_ns", ticks), ("segment", seg + seg_offset), ("robot", robot),
-                         ("human", human), ("cmd", cmd), ("haptic", hap), ("haptic_ok", ok_hap),
-                         ("depth_idx", didx), ("depth_ok", ok_d)):
+        ticked = {"t_ns": ticks, "segment": seg + seg_offset, "robot": robot, "human": human,
+                  "cmd": cmd}
+        for m in vectors:  # linear between samples, never across a gap
+            ticked[m.key], ticked[f"{m.key}_ok"] = (
+                resample.interp_linear(*parts[m.key], ticks, gap_ns) if m.key in parts else
+                (np.full((ticks.size, len(m.features)), np.nan), np.zeros(ticks.size, bool)))
+        if frames is not None:  # the newest frame at or before the tick
+            key = frames.key
+            if key in parts:
+                didx, ok_d = resample.latest(parts[key][0], ticks,
+                                             round(p.depth_tolerance_s * 1e9))
+                didx = _global_index(st[key], parts[key][0], didx, ok_d)
+            else:
+                didx, ok_d = np.full(ticks.size, -1), np.zeros(ticks.size, bool)
+            ticked[f"{key}_idx"], ticked[f"{key}_ok"] = didx, ok_d
+        for key, arr in ticked.items():
             cols[key].append(arr[valid])
         seg_offset += int(seg.max()) + 1 if valid.any() else 0
     out = {k: (np.concatenate(v) if v else None) for k, v in cols.items()}
@@ -173,17 +181,6 @@ def to_table(cols: dict, ss: SessionStreams, p: IngestParams, ident: tuple) -> p
     participant, session, source = ident
     w, h = p.depth_size
     wheels = wheel_speeds(cols["cmd"], p.wheel_base_m)
-    hap_ok = cols["haptic_ok"]
-    depth = ss.streams.get("depth")
-    d_ok = cols["depth_ok"]
-    flat = np.zeros((d_ok.size, w * h), np.uint16)
-    if depth is not None and d_ok.any():
-        flat[d_ok] = depth.values[cols["depth_idx"][d_ok]].reshape(-1, w * h)
-    depth_arr = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), pa.uint16()), w * h,
-                                                  mask=pa.array(~d_ok))
-    depth_t = np.zeros(d_ok.size, np.int64)
-    if depth is not None and d_ok.any():
-        depth_t[d_ok] = depth.t_ns[cols["depth_idx"][d_ok]]
     meta = {"participant": participant, "session": session, "source": source,
             "raw_file": str(ss.path), "tick_hz": p.tick_hz, "depth_width": w, "depth_height": h}
     schema = synced_schema(w, h, meta)
@@ -195,10 +192,28 @@ def to_table(cols: dict, ss: SessionStreams, p: IngestParams, ident: tuple) -> p
         "v_l": wheels[:, 0], "v_r": wheels[:, 1],
     }
     arrays = [pa.array(data[f.name], f.type) for f in schema if f.name in data]
-    arrays += [pa.array(cols["haptic"][:, 0], pa.float64(), mask=~hap_ok),
-               pa.array(cols["haptic"][:, 1], pa.float64(), mask=~hap_ok),
-               pa.array(depth_t, pa.int64(), mask=~d_ok), depth_arr]
+    for m in registry.vector_modalities():
+        ok = cols[f"{m.key}_ok"]
+        arrays += [pa.array(cols[m.key][:, i], pa.float64(), mask=~ok)
+                   for i in range(len(m.features))]
+    frames = registry.frame_modality()
+    if frames is not None:
+        arrays += _frame_columns(ss.streams.get(frames.key), cols[f"{frames.key}_idx"],
+                                 cols[f"{frames.key}_ok"], w * h)
     return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _frame_columns(stream: Stream | None, idx: np.ndarray, ok: np.ndarray,
+                   size: int) -> list[pa.Array]:
+    """The frame stamp and the frame of each tick (null where none is near)."""
+    flat = np.zeros((ok.size, size), np.uint16)
+    stamps = np.zeros(ok.size, np.int64)
+    if stream is not None and ok.any():
+        flat[ok] = stream.values[idx[ok]].reshape(-1, size)
+        stamps[ok] = stream.t_ns[idx[ok]]
+    return [pa.array(stamps, pa.int64(), mask=~ok),
+            pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel(), pa.uint16()), size,
+                                              mask=pa.array(~ok))]
 
 
 def sync_file(path: Path, raw_dir: Path, p: IngestParams, finalize: bool = True) -> dict:
@@ -232,9 +247,12 @@ def _sync_file(path: Path, raw_dir: Path, p: IngestParams, finalize: bool) -> di
                 "reason": f"empty: no usable samples of {empty}"}
     cols, stats = resample_session(ss, p)
     entry.update(stats)
-    entry["depth"] = _depth_stats(ss.streams.get("depth"), cols["depth_idx"],
-                                  entry.pop("epoch_cuts"))
-    entry["modalities"] = {"haptic": "haptic" in ss.streams, "depth": "depth" in ss.streams}
+    cuts = entry.pop("epoch_cuts")
+    frames = registry.frame_modality()
+    if frames is not None:
+        entry[frames.key] = _depth_stats(ss.streams.get(frames.key), cols[f"{frames.key}_idx"],
+                                         cuts)
+    entry["modalities"] = {m.key: m.key in ss.streams for m in registry.modalities()}
     if stats["ticks"] < p.min_ticks:
         return {**entry, "status": "skipped",
                 "reason": f"too short: {stats['ticks']} valid ticks < ingest.min_ticks "
