@@ -1,9 +1,9 @@
 """The package layers import only downward, without cycles, and serving runs without the
 pipeline's tools (docs/architecture.md).
 
-Layers, bottom to top: the modality registry (``registry``), the foundation modules (``config``, ``geometry``, ``io``), ``data``,
-``models``, ``evaluation``, then ``sim`` and ``serving`` (side by side, neither imports
-the other), ``pipeline``, and ``cli`` on top. Every import counts, including those inside
+Layers, bottom to top: the modality registry (``registry``), the foundation modules
+(``config``, ``geometry``, ``io``), ``data``, ``models``, ``evaluation``, then ``sim`` and
+``serving`` (side by side, neither imports the other), ``pipeline``, and ``cli`` on top. Every import counts, including those inside
 functions: a lazy import of a higher layer is still a dependency on it.
 """
 
@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 SRC = Path(__file__).parents[1] / "src"
-RANK = {"registry": -1, "config": 0, "geometry": 0, "io": 0, "data": 1, "models": 2, "evaluation": 3,
-        "sim": 4, "serving": 4, "pipeline": 5, "cli": 6}
+RANK = {"registry": -1, "config": 0, "geometry": 0, "io": 0, "data": 1, "models": 2,
+        "evaluation": 3, "sim": 4, "serving": 4, "pipeline": 5, "cli": 6}
 
 
 def module_name(path: Path) -> str:

@@ -124,8 +124,8 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                   "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
                   "device": str(dev)}
     path = prediction_path(tp.predictions_dir, protocol, modality, k, seed)
-    with tracking.fold_run(parent_id, "gru", protocol, registry.label(modality), k, ident, run_params,
-                           seed=seed, predictions=path) as run:
+    with tracking.fold_run(parent_id, "gru", protocol, registry.label(modality), k, ident,
+                           run_params, seed=seed, predictions=path) as run:
         _log_history(run.info.run_id, trained)
         tracking.log_datasets(run.info.run_id, ident, data_inputs(params, protocol, modality),
                               setup.entry)
@@ -142,7 +142,8 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
         config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
                   "n_state": d_train.state.shape[-1], "hidden": tp.hidden,
                   "obs_steps": obs, "pred_steps": d_test.windows.pred_steps,
-                  "tick_hz": params.ingest.tick_hz, "groups": list(registry.variant(modality).groups)}
+                  "tick_hz": params.ingest.tick_hz,
+                  "groups": list(registry.variant(modality).groups)}
         ckpt = checkpoint_path(params, protocol, modality, k, seed)
         save_gru(ckpt, model, config, setup.norm,
                  {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
@@ -167,8 +168,8 @@ def _remove_stale(params: Params, protocol: str, modality: str, keep: set[Path])
 def state_columns(variants: Sequence[str], widths: Mapping[str, int]
                   ) -> dict[str, tuple[int, ...]]:
     """Where each variant's state features sit in the state input of one stack of
-    ``variants``: the groups any of them reads, in :func:`hapticguide.registry.groups` order (P first), each
-    ``widths[group]`` columns wide."""
+    ``variants``: the groups any of them reads, in :func:`hapticguide.registry.groups`
+    order (P first), each ``widths[group]`` columns wide."""
     groups = {v: registry.variant(v).groups for v in variants}
     used = [g for g in registry.groups() if any(g in groups[v] for v in variants)]
     offsets = dict(zip(used, np.cumsum([0] + [widths[g] for g in used]).tolist(),
@@ -222,7 +223,8 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     stage = f"train@{protocol}"
     setups = {v: [prepare_fold(params, protocol, v, f, wa) for f in fold_list]
               for v in variants}
-    widths = {g: len(setups[v][0].norm.features[g]) for v in variants for g in registry.variant(v).groups}
+    widths = {g: len(setups[v][0].norm.features[g]) for v in variants
+              for g in registry.variant(v).groups}
     columns = state_columns(variants, widths)
     models = [(v, setup, seed) for v in variants for setup in setups[v]
               for seed in tp.seed_list]

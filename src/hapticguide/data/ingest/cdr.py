@@ -16,8 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Field layout of each type: "H" = std_msgs/Header, "S" = string, ("d", n) = n float64.
+# Field layout of each type: HEADER = std_msgs/Header, STRING = a string, ("d", n) = n
+# float64.
 # ``take`` lists the float64 indices (counting all float64 fields in order) to return.
+HEADER, STRING = "header", "string"
 _POSE7 = ("d", 7)
 
 
@@ -30,18 +32,20 @@ class Layout:
 
 LAYOUTS: dict[str, Layout] = {
     # x, y, qx, qy, qz, qw
-    "geometry_msgs/msg/PoseStamped": Layout(("H", _POSE7), (0, 1, 3, 4, 5, 6), True),
+    "geometry_msgs/msg/PoseStamped": Layout((HEADER, _POSE7), (0, 1, 3, 4, 5, 6), True),
     "geometry_msgs/msg/PoseWithCovarianceStamped": Layout(
-        ("H", _POSE7, ("d", 36)), (0, 1, 3, 4, 5, 6), True),
+        (HEADER, _POSE7, ("d", 36)), (0, 1, 3, 4, 5, 6), True),
     "nav_msgs/msg/Odometry": Layout(
-        ("H", "S", _POSE7, ("d", 36), ("d", 6), ("d", 36)), (0, 1, 3, 4, 5, 6, 43, 48), True),
-    "geometry_msgs/msg/TransformStamped": Layout(("H", "S", _POSE7), (0, 1, 3, 4, 5, 6), True),
+        (HEADER, STRING, _POSE7, ("d", 36), ("d", 6), ("d", 36)), (0, 1, 3, 4, 5, 6, 43, 48),
+        True),
+    "geometry_msgs/msg/TransformStamped": Layout((HEADER, STRING, _POSE7),
+                                                 (0, 1, 3, 4, 5, 6), True),
     # v, omega
     "geometry_msgs/msg/Twist": Layout((("d", 6),), (0, 5), False),
-    "geometry_msgs/msg/TwistStamped": Layout(("H", ("d", 6)), (0, 5), True),
+    "geometry_msgs/msg/TwistStamped": Layout((HEADER, ("d", 6)), (0, 5), True),
     # x, y
-    "geometry_msgs/msg/PointStamped": Layout(("H", ("d", 3)), (0, 1), True),
-    "geometry_msgs/msg/Vector3Stamped": Layout(("H", ("d", 3)), (0, 1), True),
+    "geometry_msgs/msg/PointStamped": Layout((HEADER, ("d", 3)), (0, 1), True),
+    "geometry_msgs/msg/Vector3Stamped": Layout((HEADER, ("d", 3)), (0, 1), True),
 }
 # Odometry serves both as a pose (first six) and as a command (last two: twist linear.x,
 # angular.z); callers slice what they need.
@@ -69,9 +73,9 @@ def _offsets(layout: Layout, msg: bytes) -> tuple[list[int], list[int], int]:
         return p + 4 + n
 
     for f in layout.fields:
-        if f == "H":
+        if f == HEADER:
             pos = string(pos + 8)  # sec, nanosec, frame_id
-        elif f == "S":
+        elif f == STRING:
             pos = string(pos)
         else:
             pos = _align(pos, 8)
