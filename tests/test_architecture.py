@@ -3,8 +3,9 @@ pipeline's tools (docs/architecture.md).
 
 Layers, bottom to top: the modality registry (``registry``), the foundation modules
 (``config``, ``geometry``, ``io``), ``data``, ``models``, ``evaluation``, then ``sim`` and
-``serving`` (side by side, neither imports the other), ``pipeline``, and ``cli`` on top. Every import counts, including those inside
-functions: a lazy import of a higher layer is still a dependency on it.
+``serving`` (side by side, neither imports the other), ``pipeline``, and ``cli`` on top.
+Every import counts, including those inside functions: a lazy import of a higher layer is
+still a dependency on it.
 """
 
 from __future__ import annotations
