@@ -23,12 +23,16 @@ from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from real_fixtures import NAV2_MAP, fixture
 
-from hapticguide.data.ingest.streams import pose_xyyaw, read_streams, supported_types
+from hapticguide.data.ingest.streams import (
+    pose_xyyaw,
+    read_streams,
+    stream_names,
+    supported_types,
+)
 from hapticguide.data.ros2msgs import schema_text
 from hapticguide.serving.dds import LOOPBACK_CONFIG, Bus
 from hapticguide.serving.dds_types import dds_topic, dds_type_name, idl_type, ros_type_name
 from hapticguide.serving.live_decode import decode
-from hapticguide.serving.live_sync import STREAMS
 from hapticguide.serving.play import run_play
 from hapticguide.serving.replay import TOPICS
 
@@ -42,7 +46,8 @@ MCAP_ROS2_ENCODES = ("nav_msgs/", "tf2_msgs/", "geometry_msgs/", "std_msgs/", "r
 
 
 #: every type serve reads (any the ingest supports for a stream) or writes
-WIRE_TYPES = sorted({t for s in STREAMS for t in supported_types(s)} | set(TOPICS.values()))
+WIRE_TYPES = sorted({t for s in stream_names() for t in supported_types(s)}
+                    | set(TOPICS.values()))
 
 
 def filled(hint: Any, counter: Iterator[int]) -> Any:

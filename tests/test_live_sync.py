@@ -11,6 +11,7 @@ from hapticguide.config import Params
 from hapticguide.data.ingest.streams import pose_xyyaw, read_streams
 from hapticguide.serving.live_sync import LiveSync
 from hapticguide.serving.replay import synced_ticks, ticks_of
+from hapticguide.serving.ticks import Tick
 from hapticguide.sim.simulate import simulate_session
 
 
@@ -23,6 +24,17 @@ def messages(path: Path, params: Params) -> list[tuple[int, str, int, np.ndarray
         values = pose_xyyaw(s) if name in ("robot_pose", "human_pose") else s.values
         out += [(int(q), name, int(t), v) for q, t, v in zip(s.seq, s.t_ns, values, strict=True)]
     return sorted(out, key=lambda m: m[0])
+
+
+def assert_same_tick(a: Tick, b: Tick) -> None:
+    assert a.t_ns == b.t_ns
+    assert a.vectors.keys() == b.vectors.keys()
+    for f, x, y in [*((f, getattr(a, f), getattr(b, f)) for f in ("robot", "human", "wheels",
+                                                                  "frame")),
+                    *((k, a.vectors[k], b.vectors[k]) for k in a.vectors)]:
+        assert (x is None) == (y is None), f
+        if x is not None:
+            np.testing.assert_array_equal(x, y, err_msg=f)
 
 
 @pytest.fixture(scope="module")
@@ -50,16 +62,11 @@ def test_message_by_message_equals_the_sync_stage(camera, request) -> None:
     ref = ticks_of(synced_ticks(path, params.ingest)[1])
     # the last ticks of the recording may be final only once later samples would arrive ...
     assert len(ref) - 3 <= len(got) <= len(ref)
-    assert sum(t.depth is not None for t in ref) > 0.9 * len(ref)
+    assert sum(t.frame is not None for t in ref) > 0.9 * len(ref)
     got += live.finish()  # ... or the stream is declared over
     assert len(got) == len(ref)
     for a, b in zip(got, ref, strict=True):
-        assert a.t_ns == b.t_ns
-        for f in ("robot", "human", "wheels", "haptic", "depth"):
-            x, y = getattr(a, f), getattr(b, f)
-            assert (x is None) == (y is None), f
-            if x is not None:
-                np.testing.assert_array_equal(x, y, err_msg=f)
+        assert_same_tick(a, b)
     assert not live.dropped and live.clock_jumps == 0
 
 
@@ -76,7 +83,7 @@ def test_a_tick_never_waits_for_a_later_depth_frame(recording) -> None:
         for tick in live.add(name, t_ns, v):
             emitted += 1
             assert newest_depth <= tick.t_ns, "a frame stamped after the tick was waited for"
-            assert tick.depth is not None
+            assert tick.frame is not None
     assert emitted > 10
 
 
@@ -102,5 +109,5 @@ def test_a_stalled_optional_stream_does_not_block_ticks(recording) -> None:
     got = [t for _, name, t_ns, v in msgs if not (name == "haptic" and t_ns > stop)
            for t in live.add(name, t_ns, v)]
     late = [t for t in got if t.t_ns > stop + round(params.ingest.max_gap_s * 1e9)]
-    assert late and all(t.haptic is None for t in late)
+    assert late and all(t.vectors["H"] is None for t in late)
     assert got[-1].t_ns >= msgs[-1][2] - 2 * round(params.ingest.max_gap_s * 1e9)

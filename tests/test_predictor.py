@@ -18,8 +18,8 @@ import torch
 from synthetic_sessions import OBS, PRED, TICK_NS, build_dataset
 
 from hapticguide.cli import main
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.features import GROUPS
 from hapticguide.data.fold_inputs import fold_inputs, merge_normalizers, usable
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import load_windows, window_arrays
@@ -44,16 +44,17 @@ def dataset(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> Pa
 def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path:
     """A randomly initialised model of ``modality`` with fold seen-0's normalizer."""
     norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", 0))
-    if "D" in GROUPS[modality]:
+    groups = registry.variant(modality).groups
+    if "D" in groups:
         lat = MinMaxNormalizer({"D": tuple(f"z{i}" for i in range(5))})
         lat.fit({"D": np.random.default_rng(0).normal(size=(10, 8, 5))})
         norm = merge_normalizers(norm, lat)
-    n_state = sum(len(norm.features[g]) for g in GROUPS[modality])
+    n_state = sum(len(norm.features[g]) for g in groups)
     torch.manual_seed(seed)
     model = ResidualGRU(5, n_state, 8)
     config = {"modality": modality, "n_robot": 5, "n_state": n_state, "hidden": 8,
               "obs_steps": OBS, "pred_steps": PRED, "tick_hz": 4.0,
-              "groups": list(GROUPS[modality])}
+              "groups": list(groups)}
     save_gru(path, model, config, norm, {})
     return path
 
@@ -155,7 +156,7 @@ def test_a_broken_stream_restarts_the_history(dataset: Params, rh_model: Path,
     elif problem == "non-finite":
         ticks[k] = _with(ticks[k], human=np.array([np.nan, 0.0, 0.0]))
     else:
-        ticks[k] = _with(ticks[k], haptic=None)
+        ticks[k] = _with(ticks[k], vectors={**ticks[k].vectors, "H": None})
     restarted = k if problem in ("gap", "clock jump") else k + 1  # first tick of the new history
     pr = Predictor.load(rh_model)
     states = [pr.push(t) for t in ticks[: restarted + OBS + 1]]
@@ -215,8 +216,8 @@ def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modalit
     out = export_checkpoint(ckpt, tmp_path / f"{modality}.pt2")
     wa = window_arrays(load_windows(dataset.windows.out_dir))
     wa = wa.select(usable(wa, modality, None))
-    parts = {"P": wa.P[:, :OBS], "H": wa.H[:, :OBS]}
-    state = np.concatenate([parts[g] for g in GROUPS[modality]], axis=-1)
+    parts = {"P": wa.P[:, :OBS], "H": wa.vectors["H"][:, :OBS]}
+    state = np.concatenate([parts[g] for g in registry.variant(modality).groups], axis=-1)
     assert check_export(out, ckpt, wa.R, state) < TOL
     extra = {EXTRA_FILE: ""}
     torch.export.load(out, extra_files=extra)

@@ -11,8 +11,8 @@ Interface of the exported module (``forward(robot, state)``):
 * ``robot``: float32 ``(B, obs + pred, 5)``, R per tick (v_l, v_r [m/s], dx_R, dy_R [m],
   dth_R [rad]; :func:`hapticguide.data.features.robot_features`), the last tick unused;
 * ``state``: float32 ``(B, obs, k)``, the observed P (x, y, yaw of the person in the robot
-  frame [m, rad]) followed by H (r_x, r_y [m]) and/or the depth latent D, as the variant
-  reads them (``groups`` in the embedded JSON);
+  frame [m, rad]) followed by each modality's group the variant reads (H: r_x, r_y [m];
+  D: the depth latent), in the order of ``groups`` in the embedded JSON;
 * returns float32 ``(B, pred, 3)``: the person's pose in the robot frame of each future tick
   (compose with the robot's planned world pose to get world coordinates).
 
@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hapticguide import registry
 from hapticguide.data.features import model_state
 from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.io import atomic_path
@@ -62,9 +63,9 @@ class DeployedGRU(nn.Module):
                  pred: int):
         super().__init__()
         self.model, self.pred = model, pred
-        r_scale, r_shift = _affine(norm, ("R",))
+        r_scale, r_shift = _affine(norm, (registry.BASE,))
         s_scale, s_shift = _affine(norm, groups)
-        p_scale, p_shift = _affine(norm, ("P",), inverse=True)
+        p_scale, p_shift = _affine(norm, (registry.PERSON,), inverse=True)
         for name, t in (("r_scale", r_scale), ("r_shift", r_shift), ("s_scale", s_scale),
                         ("s_shift", s_shift), ("p_scale", p_scale), ("p_shift", p_shift)):
             self.register_buffer(name, t)
@@ -110,9 +111,10 @@ def check_export(exported: Path | str, checkpoint: Path | str, robot: np.ndarray
     parts = {g: state[..., a:b] for g, a, b in zip(groups, sizes[:-1], sizes[1:], strict=True)}
     state_n = model_state(parts, tuple(groups), norm)
     with torch.inference_mode():
-        eager = model(torch.as_tensor(norm.transform(robot, "R"), dtype=torch.float32),
+        robot_n = norm.transform(robot, registry.BASE)
+        eager = model(torch.as_tensor(robot_n, dtype=torch.float32),
                       torch.as_tensor(state_n, dtype=torch.float32), int(config["pred_steps"]))
-        ref = norm.inverse_transform(eager[..., :3].double().numpy(), "P")
+        ref = norm.inverse_transform(eager[..., :3].double().numpy(), registry.PERSON)
         got = torch.export.load(exported).module()(torch.as_tensor(robot, dtype=torch.float32),
                                                    torch.as_tensor(state, dtype=torch.float32))
     return float(np.abs(got.double().numpy() - ref).max())

@@ -1,7 +1,7 @@
 """One CDR sample of a logical stream -> the stamp and value :class:`LiveSync` takes.
 
 The decoding is the MCAP ingest's own (:func:`hapticguide.data.ingest.cdr.decode_fixed`
-with the columns of :data:`hapticguide.data.ingest.streams.COLUMNS`,
+with the columns of :func:`hapticguide.data.ingest.streams.columns`,
 :func:`~hapticguide.data.ingest.depth.parse_depth_cdr`, :func:`~hapticguide.data.ingest.depth.to_mm`
 and :func:`~hapticguide.data.ingest.depth.downsample`), applied to one message instead of a
 channel, so a sample received over DDS becomes exactly the value the sync stage reads from
@@ -14,9 +14,10 @@ import struct
 
 import numpy as np
 
+from hapticguide import registry
 from hapticguide.data.ingest import cdr
 from hapticguide.data.ingest.depth import DepthFormatError, downsample, parse_depth_cdr, to_mm
-from hapticguide.data.ingest.streams import COLUMNS, DEPTH_TYPES, supported_types
+from hapticguide.data.ingest.streams import columns, supported_types
 from hapticguide.geometry import quaternion_to_yaw
 
 _POSES = ("robot_pose", "human_pose")
@@ -42,16 +43,18 @@ def decode(stream: str, ros_type: str, data: bytes, depth_size: tuple[int, int]
     """``(header stamp ns or None for unstamped types, value)`` of one sample.
 
     Values are in the synced table's units: poses ``(x, y, yaw)``, the command
-    ``(v, omega)``, haptic ``(r_x, r_y)``, depth ``depth_size`` (width, height) uint16 mm.
+    ``(v, omega)``, a vector modality its features (haptic ``(r_x, r_y)``), the frame
+    modality (depth) ``depth_size`` (width, height) uint16 mm.
     """
+    frames = registry.frame_modality()
     try:
-        if ros_type in DEPTH_TYPES:
+        if frames is not None and ros_type in frames.message_types:
             msg = parse_depth_cdr(ros_type, data)
             return msg.stamp_ns, downsample(to_mm(ros_type, msg), depth_size)
         stamps, values = cdr.decode_fixed(ros_type, [data])
     except (cdr.CdrLayoutError, DepthFormatError, ValueError, struct.error) as err:
         raise SampleError(f"{ros_type}: {err}") from None
-    v = values[0, list(COLUMNS[stream][ros_type])]
+    v = values[0, list(columns(stream)[ros_type])]
     if stream in _POSES:
         v = np.array([v[0], v[1], quaternion_to_yaw(v[None, 2:6])[0]])
     return (None if stamps is None else int(stamps[0])), v

@@ -8,11 +8,15 @@ it message by message, then :meth:`LiveSync.finish`, gives the same ticks as
 ``hapticguide sync`` (tested).
 
 Samples are given already decoded, in the units of the synced table: poses ``(x, y, yaw)``,
-the command ``(v, omega)``, haptic ``(r_x, r_y)``, depth a frame at the VAE's input size.
+the command ``(v, omega)``, a vector modality its features (haptic ``(r_x, r_y)``), depth a
+frame at the VAE's input size. The streams are the required ones and every modality of
+:mod:`hapticguide.registry`: vector streams are interpolated linearly (haptic), the frame
+stream (depth) gives the newest frame at or before the tick.
 
 When is tick ``T`` final? When every required stream (robot pose, human pose, command)
-and the haptic stream, if the topic map names it, have a sample at or after ``T``, and the
-depth stream, if named, can no longer deliver a frame stamped at or before ``T``. A tick
+and each vector stream (haptic), if the topic map names it, have a sample at or after
+``T``, and the depth stream, if named, can no longer deliver a frame stamped at or before
+``T``. A tick
 uses the newest frame stamped at or before it (never a later one), so depth waits for no
 later frame: it is settled once the newest frame is within three quarters of the camera's
 frame period before ``T`` (the next frame, a period later, is stamped after ``T``), or
@@ -36,13 +40,13 @@ from collections import Counter
 
 import numpy as np
 
+from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ingest import resample
-from hapticguide.data.ingest.streams import REQUIRED
+from hapticguide.data.ingest.streams import REQUIRED, stream_names
 from hapticguide.data.ingest.sync import wheel_speeds
 from hapticguide.serving.ticks import Tick
 
-STREAMS = (*REQUIRED, "haptic", "depth")
 _POSES = ("robot_pose", "human_pose")
 
 
@@ -54,23 +58,32 @@ class LiveSync:
         self.tick_ns = round(1e9 / ingest.tick_hz)
         self.gap_ns = round(ingest.max_gap_s * 1e9)
         self.tol_ns = round(ingest.depth_tolerance_s * 1e9)
-        self.optional = tuple(s for s in ("haptic", "depth")
-                              if getattr(ingest.topics, s) is not None)
+        self.streams = stream_names()  # the required ones, then each declared modality's
+        mapped = {s for s, topic in ingest.topics.model_dump().items() if topic is not None}
+        self._declared = registry.vector_modalities()  # a tick's vectors: each, or None
+        #: the vector modalities the topic map names (interpolated onto the ticks)
+        self.vectors = tuple(m for m in self._declared if m.key in mapped)
+        frames = registry.frame_modality()
+        #: the frame modality (depth), if the topic map names it
+        self.frames = frames if frames is not None and frames.key in mapped else None
+        #: the value width of each stream but the frames (whose values are not checked)
+        self._width = {**{s: 3 for s in _POSES}, "robot_cmd": 2,
+                       **{m.key: len(m.features) for m in self._declared}}
         self.dropped: Counter[str] = Counter()
         self.clock_jumps = 0
         self._restart()
 
     def _restart(self) -> None:
-        self._t: dict[str, list[int]] = {s: [] for s in STREAMS}
-        self._v: dict[str, list[np.ndarray]] = {s: [] for s in STREAMS}
+        self._t: dict[str, list[int]] = {s: [] for s in self.streams}
+        self._v: dict[str, list[np.ndarray]] = {s: [] for s in self.streams}
         self._next: int | None = None  # the next tick to emit
 
     def add(self, stream: str, t_ns: int, value: np.ndarray) -> list[Tick]:
         """Add one sample of ``stream``; returns the ticks that became final (oldest first)."""
-        if stream not in STREAMS:
-            raise ValueError(f"unknown stream {stream!r}; streams: {STREAMS}")
+        if stream not in self.streams:
+            raise ValueError(f"unknown stream {stream!r}; streams: {self.streams}")
         value = np.asarray(value)
-        if stream != "depth" and not np.isfinite(value).all():
+        if stream in self._width and not np.isfinite(value).all():
             self.dropped["non-finite"] += 1
             return []
         ts = self._t[stream]
@@ -121,19 +134,19 @@ class LiveSync:
         return out
 
     def _final(self, t: int) -> bool:
-        newest = {s: (self._t[s][-1] if self._t[s] else None) for s in STREAMS}
+        newest = {s: (self._t[s][-1] if self._t[s] else None) for s in self.streams}
         if any(newest[s] is None or newest[s] < t for s in _POSES):
             return False
         if min(newest[s] for s in _POSES) >= t + self.gap_ns:
             return True  # poses are far past the tick: do not wait for a stalled stream
-        streams = ("robot_cmd", *(s for s in self.optional if s != "depth"))
+        streams = ("robot_cmd", *(m.key for m in self.vectors))
         if any(newest[s] is None or newest[s] < t for s in streams):
             return False
-        return "depth" not in self.optional or self._depth_settled(t)
+        return self.frames is None or self._frames_settled(t)
 
-    def _depth_settled(self, t: int) -> bool:
+    def _frames_settled(self, t: int) -> bool:
         """No frame stamped at or before ``t`` is still to come (module docstring)."""
-        ts = self._t["depth"]
+        ts = self._t[self.frames.key]
         if not ts:
             return False
         if ts[-1] > t:
@@ -141,11 +154,10 @@ class LiveSync:
         return len(ts) >= 2 and ts[-1] + 0.75 * (ts[-1] - ts[-2]) > t
 
     def _arrays(self, s: str) -> tuple[np.ndarray, np.ndarray]:
-        """Stamps and values of a pose, command or haptic buffer (depth: see _compute)."""
+        """Stamps and values of a pose, command or vector buffer (frames: see _compute)."""
         t = np.asarray(self._t[s], np.int64)
-        width = 3 if s in _POSES else 2
         return t, (np.stack(self._v[s]).astype(np.float64) if self._v[s]
-                   else np.zeros((0, width)))
+                   else np.zeros((0, self._width[s])))
 
     def _compute(self, t: int) -> Tick | None:
         at = np.array([t], np.int64)
@@ -154,20 +166,22 @@ class LiveSync:
         cmd, ok_c = resample.hold(*self._arrays("robot_cmd"), at, self.gap_ns)
         if not (ok_r[0] and ok_h[0] and ok_c[0]):
             return None
-        haptic = depth = None
-        if "haptic" in self.optional:
-            hap, ok = resample.interp_linear(*self._arrays("haptic"), at, self.gap_ns)
-            haptic = hap[0] if ok[0] else None
-        if "depth" in self.optional:
+        vectors: dict[str, np.ndarray | None] = {m.letter: None for m in self._declared}
+        for m in self.vectors:
+            v, ok = resample.interp_linear(*self._arrays(m.key), at, self.gap_ns)
+            vectors[m.letter] = v[0] if ok[0] else None
+        frame = None
+        if self.frames is not None:
             # the newest frame at or before the tick, by stamp alone (frames are not stacked)
-            j, ok = resample.latest(np.asarray(self._t["depth"], np.int64), at, self.tol_ns)
-            depth = self._v["depth"][j[0]] if ok[0] else None
+            key = self.frames.key
+            j, ok = resample.latest(np.asarray(self._t[key], np.int64), at, self.tol_ns)
+            frame = self._v[key][j[0]] if ok[0] else None
         wheels = wheel_speeds(cmd, self.p.wheel_base_m)[0]
-        return Tick(t, robot[0], human[0], wheels, haptic, depth)
+        return Tick(t, robot[0], human[0], wheels, vectors, frame)
 
     def _prune(self, before: int) -> None:
         """Drop samples no later tick can use (keep one before ``before`` for hold/bracket)."""
-        for s in STREAMS:
+        for s in self.streams:
             ts = self._t[s]
             k = max(int(np.searchsorted(ts, before)) - 1, 0)
             if k:

@@ -30,8 +30,14 @@ arrived. A stream *break* keeps the tick as the first of a new history
 
 A *rejected* tick is dropped as well (:attr:`Predictor.rejected`):
 
-* ``non-finite``: a NaN/inf pose, wheel speed or haptic value;
-* ``missing haptic`` / ``missing depth``: the model reads a modality the tick lacks.
+* ``non-finite``: a NaN/inf pose, wheel speed or value of a vector modality (haptic);
+* ``missing <label>`` (``missing haptic`` / ``missing depth``): the model reads a modality
+  the tick lacks.
+
+The modalities a model reads are its checkpoint's state groups after ``P``
+(``config["groups"]``), looked up in :mod:`hapticguide.registry`: a vector modality's
+values (:attr:`Tick.vectors`) are its group's features, the frame modality's image
+(:attr:`Tick.frame`) is encoded by the VAE into its group's latents.
 
 A model that needs depth latents without a VAE to compute them is refused when the
 predictor is built, and a robot plan of the wrong length or with NaN raises ``ValueError``.
@@ -47,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hapticguide import registry
 from hapticguide.data.features import ModelData, model_state, person_features, robot_features
 from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.geometry import compose
@@ -90,10 +97,15 @@ class Predictor:
         self.obs, self.pred = int(config["obs_steps"]), int(config["pred_steps"])
         self.tick_hz = float(config["tick_hz"])
         self.tick_ns = round(1e9 / self.tick_hz)
-        if "D" in self.groups and vae is None:
-            raise ValueError(f"model {config['modality']} reads depth latents: pass the "
-                             "fold's VAE checkpoint (models/vae/<protocol>/fold-<k>.pt)")
-        self.vae = vae if "D" in self.groups else None
+        #: the vector modalities the model reads (haptic), in state-input order
+        self.vectors = tuple(m for m in registry.vector_modalities() if m.letter in self.groups)
+        frames = registry.frame_modality()
+        #: the frame modality the model reads (depth), if any
+        self.frames = frames if frames is not None and frames.letter in self.groups else None
+        if self.frames is not None and vae is None:
+            raise ValueError(f"model {config['modality']} reads {self.frames.label} latents: "
+                             "pass the fold's VAE checkpoint (models/vae/<protocol>/fold-<k>.pt)")
+        self.vae = vae if self.frames is not None else None
         self._ticks: deque[tuple[Tick, np.ndarray | None]] = deque(maxlen=self.obs + 1)
         self.breaks: Counter[str] = Counter()  # gap / clock jump -> count (history restarted)
         self.rejected: Counter[str] = Counter()  # unusable ticks by reason (dropped)
@@ -129,18 +141,19 @@ class Predictor:
             self.breaks[problem] += 1  # the tick itself is good: it starts the new history
         latent = None
         if self.vae is not None:
-            latent = encode_frames(self.vae, tick.depth[None])[0].astype(np.float64)
+            latent = encode_frames(self.vae, tick.frame[None])[0].astype(np.float64)
         self._ticks.append((tick, latent))
         return self.ready
 
     def _problem(self, tick: Tick, previous: Tick | None) -> str | None:
         values = [tick.robot, tick.human, tick.wheels]
-        if "H" in self.groups:
-            if tick.haptic is None:
-                return "missing haptic"
-            values.append(tick.haptic)
-        if "D" in self.groups and tick.depth is None:
-            return "missing depth"
+        for m in self.vectors:
+            v = tick.vectors.get(m.letter)
+            if v is None:
+                return f"missing {m.label}"
+            values.append(v)
+        if self.frames is not None and tick.frame is None:
+            return f"missing {self.frames.label}"
         if not all(np.isfinite(v).all() for v in values):
             return "non-finite"
         if previous is not None:
@@ -170,7 +183,7 @@ class Predictor:
         wheels = np.concatenate([np.stack([t.wheels for t in ticks]), wheels_plan])
         r_norm, state, _ = self._inputs(robot, wheels, ticks, [z for _, z in self._ticks])
         out = self.kernel(r_norm, state, self.pred)
-        rel = self.norm.inverse_transform(out[:, :3].astype(np.float64), "P")
+        rel = self.norm.inverse_transform(out[:, :3].astype(np.float64), registry.PERSON)
         t_last = ticks[-1].t_ns
         return Prediction(t_last, t_last + self.tick_ns * np.arange(1, self.pred + 1),
                           rel, compose(robot_plan, rel))
@@ -189,12 +202,13 @@ class Predictor:
         """
         r_feat = robot_features(robot, wheels)[1:]  # ticks 0 .. obs + pred - 1 of the window
         p_all = person_features(robot[1:len(ticks)], np.stack([t.human for t in ticks[1:]]))
-        parts = {"P": p_all[:self.obs]}
-        if "H" in self.groups:
-            parts["H"] = np.stack([t.haptic for t in ticks[1:self.obs + 1]])
-        if "D" in self.groups:
-            parts["D"] = np.stack(latents[1:self.obs + 1])
-        return self.norm.transform(r_feat, "R"), model_state(parts, self.groups, self.norm), p_all
+        parts = {registry.PERSON: p_all[:self.obs]}
+        for m in self.vectors:
+            parts[m.letter] = np.stack([t.vectors[m.letter] for t in ticks[1:self.obs + 1]])
+        if self.frames is not None:
+            parts[self.frames.letter] = np.stack(latents[1:self.obs + 1])
+        return (self.norm.transform(r_feat, registry.BASE),
+                model_state(parts, self.groups, self.norm), p_all)
 
     def _runs(self, ticks: Iterable[Tick]) -> tuple[list[list[Tick]], Counter, Counter]:
         """``ticks`` cut into contiguous runs by the streaming rules (module docstring):
@@ -259,7 +273,7 @@ class Predictor:
         n = self.obs + self.pred + 1
         robot_in, state_in, target, t_ns = [], [], [], []
         for run in runs:
-            lat = (list(encode_frames(self.vae, np.stack([t.depth for t in run]))
+            lat = (list(encode_frames(self.vae, np.stack([t.frame for t in run]))
                         .astype(np.float64)) if self.vae is not None else [None] * len(run))
             robot = np.stack([t.robot for t in run])
             wheels = np.stack([t.wheels for t in run])
@@ -268,7 +282,7 @@ class Predictor:
                                        lat[i:i + n])
                 robot_in.append(r)
                 state_in.append(s)
-                target.append(self.norm.transform(p[self.obs:], "P"))
+                target.append(self.norm.transform(p[self.obs:], registry.PERSON))
                 t_ns.append([t.t_ns for t in run[i + 1:i + n]])
         width = sum(len(self.norm.features[g]) for g in self.groups)
         return (AdaptationWindows(

@@ -38,6 +38,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ros2msgs import schema_text, stamp
 from hapticguide.evaluation.metrics import summarize
@@ -74,18 +75,24 @@ def synced_ticks(path: Path, ingest: IngestParams) -> tuple[dict, Any]:
 
 
 def ticks_of(table: Any) -> list[Tick]:
-    """One :class:`Tick` per row of a synced table (null haptic / depth -> ``None``)."""
-    meta = table.schema.metadata
-    depth_shape = (int(meta[b"depth_height"]), int(meta[b"depth_width"]))
+    """One :class:`Tick` per row of a synced table: each vector modality of
+    :mod:`hapticguide.registry` (haptic) from its feature columns, the frame modality's
+    image (depth) from its column; null -> ``None``."""
     col = {c: table[c].to_numpy() for c in ("t_ns", "robot_x", "robot_y", "robot_yaw",
                                              "human_x", "human_y", "human_yaw", "v_l", "v_r")}
-    haptic, hap_ok = list_column_2d(table, ("r_x", "r_y"))
-    frames, d_ok = list_column(table, "depth", depth_shape, fill=0)
+    vectors = {m.letter: list_column_2d(table, m.features)
+               for m in registry.vector_modalities()}
+    frames, f_ok = None, np.zeros(table.num_rows, bool)
+    if (m := registry.frame_modality()) is not None:
+        meta = table.schema.metadata
+        shape = (int(meta[b"depth_height"]), int(meta[b"depth_width"]))
+        frames, f_ok = list_column(table, m.key, shape, fill=0)
     robot = np.stack([col["robot_x"], col["robot_y"], col["robot_yaw"]], -1)
     human = np.stack([col["human_x"], col["human_y"], col["human_yaw"]], -1)
     wheels = np.stack([col["v_l"], col["v_r"]], -1)
     return [Tick(int(col["t_ns"][i]), robot[i], human[i], wheels[i],
-                 haptic[i] if hap_ok[i] else None, frames[i] if d_ok[i] else None)
+                 {k: v[i] if ok[i] else None for k, (v, ok) in vectors.items()},
+                 frames[i] if f_ok[i] else None)
             for i in range(table.num_rows)]
 
 
@@ -298,11 +305,12 @@ def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestPar
 
     predictor = load_predictor(model, vae, ingest)
     entry, table = synced_ticks(recording, ingest)
-    for group, name in (("H", "haptic"), ("D", "depth")):
-        if group in predictor.groups and not entry["modalities"][name]:
+    topics = ingest.topics.model_dump()
+    for m in registry.modalities():
+        if m.letter in predictor.groups and not entry["modalities"][m.key]:
             raise ReplayError(f"{recording}: model {predictor.config['modality']} reads "
-                              f"{name}, but the recording has no {name} stream (topic map: "
-                              f"{getattr(ingest.topics, name)})")
+                              f"{m.key}, but the recording has no {m.key} stream (topic map: "
+                              f"{topics.get(m.key)})")
     ticks = ticks_of(table)
     records, accounting = replay(predictor, ticks)
     metrics = (summarize(np.stack([r["prediction"].world for r in records]),

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ros2msgs import schema_text
 from hapticguide.serving.dds import Bus, Publication, RawReader, RawWriter
@@ -69,20 +70,19 @@ from hapticguide.serving.ticks import Tick
 PLANS = ("recorded", "hold")
 
 
-#: the optional streams, and the feature group of a model that reads each
-OPTIONAL = {"haptic": "H", "depth": "D"}
-
-
 def model_ingest(ingest: IngestParams, predictor: Predictor) -> IngestParams:
     """``ingest`` without the topics of the optional streams the model does not read.
 
     The node then neither decodes them (a depth image costs milliseconds) nor holds a tick
     back until they settle; the ticks' poses and command, and the streams the model reads,
-    are the same. A model that reads a stream the topic map lacks is refused."""
+    are the same. A model that reads a stream the topic map lacks is refused. The optional
+    streams are the modalities of :mod:`hapticguide.registry`; a model reads those whose
+    letter is one of its state groups."""
     unread = {}
-    for stream, group in OPTIONAL.items():
-        reads = group in predictor.groups
-        if reads and getattr(ingest.topics, stream) is None:
+    topics = ingest.topics.model_dump()
+    for m in registry.modalities():
+        stream, reads = m.key, m.letter in predictor.groups
+        if reads and topics.get(stream) is None:
             raise ValueError(f"model {predictor.config['modality']} reads {stream}, but "
                              f"the topic map (ingest.topics) has no {stream} topic")
         if not reads:
