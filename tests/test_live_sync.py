@@ -7,10 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hapticguide.config import Params
+from hapticguide import registry
+from hapticguide.config import Params, TopicMap
 from hapticguide.data.ingest.streams import pose_xyyaw, read_streams
+from hapticguide.data.normalize import MinMaxNormalizer
+from hapticguide.models.gru import load_gru, save_gru
+from hapticguide.registry import Modality
 from hapticguide.serving.live_sync import LiveSync
-from hapticguide.serving.replay import synced_ticks, ticks_of
+from hapticguide.serving.predictor import Predictor
+from hapticguide.serving.replay import replay, synced_ticks, ticks_of
 from hapticguide.serving.ticks import Tick
 from hapticguide.sim.simulate import simulate_session
 
@@ -111,3 +116,49 @@ def test_a_stalled_optional_stream_does_not_block_ticks(recording) -> None:
     late = [t for t in got if t.t_ns > stop + round(params.ingest.max_gap_s * 1e9)]
     assert late and all(t.vectors["H"] is None for t in late)
     assert got[-1].t_ns >= msgs[-1][2] - 2 * round(params.ingest.max_gap_s * 1e9)
+
+
+# --- a modality declared at runtime ----------------------------------------------------------
+
+IMU = Modality(letter="X", key="imu", label="imu",
+               message_types={"geometry_msgs/msg/Vector3Stamped": (0, 1)},
+               features=("w_x", "w_y"))
+
+
+def test_a_registered_vector_modality_flows_through_live_sync_and_the_predictor(
+        recording, tiny_rh_model: Path, tmp_path: Path) -> None:
+    """A toy vector stream declared with ``registry.registered``, fed the haptic samples
+    under its own topic (haptic unmapped), gives the ticks haptic gives, its values where
+    haptic's were; a model reading ``("P", "X")`` then predicts what the same weights
+    reading ``("P", "H")`` predict from haptic, and names the toy when a tick lacks it."""
+    params, path = recording
+    msgs = messages(path, params)
+    live_h = LiveSync(params.ingest)
+    ref = [t for _, name, t_ns, v in msgs for t in live_h.add(name, t_ns, v)] + live_h.finish()
+    with registry.registered(IMU):
+        topics = {**params.ingest.topics.model_dump(), "imu": "/imu", "haptic": None}
+        ingest = params.ingest.model_copy(update={"topics": TopicMap.model_validate(topics)})
+        live = LiveSync(ingest)
+        got = [t for _, name, t_ns, v in msgs
+               for t in live.add("imu" if name == "haptic" else name, t_ns, v)]
+        got += live.finish()
+        assert len(got) == len(ref) > 20
+        assert sum(t.vectors["X"] is not None for t in got) > 0.9 * len(got)
+        for a, b in zip(got, ref, strict=True):
+            assert a.vectors["H"] is None
+            assert_same_tick(Tick(**{**a.__dict__, "vectors": {"H": a.vectors["X"]}}), b)
+
+        net, config, norm = load_gru(tiny_rh_model)  # the same weights, X scaled as H
+        spec = norm.to_dict()
+        spec["groups"]["X"] = {**spec["groups"]["H"], "features": list(IMU.features)}
+        rx = save_gru(tmp_path / "rx.pt", net, {**config, "modality": "RX", "groups": ["P", "X"]},
+                      MinMaxNormalizer.from_dict(spec), {})
+        pr_x, pr_h = Predictor.load(rx), Predictor.load(tiny_rh_model)
+        rec_x, acc_x = replay(pr_x, got)
+        rec_h, acc_h = replay(pr_h, ref)
+        assert acc_x == acc_h and len(rec_x) == len(rec_h) > 0
+        for a, b in zip(rec_x, rec_h, strict=True):
+            assert a["index"] == b["index"]
+            np.testing.assert_array_equal(a["prediction"].world, b["prediction"].world)
+        pr_x.push(Tick(**{**got[-1].__dict__, "vectors": {"H": None, "X": None}}))
+        assert pr_x.rejected["missing imu"] == 1

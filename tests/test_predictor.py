@@ -17,8 +17,8 @@ import pytest
 import torch
 from synthetic_sessions import OBS, PRED, TICK_NS, build_dataset
 
-from hapticguide.cli import main
 from hapticguide import registry
+from hapticguide.cli import main
 from hapticguide.config import Params
 from hapticguide.data.fold_inputs import fold_inputs, merge_normalizers, usable
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
