@@ -31,8 +31,8 @@ import scratch
 import torch
 from results_file import bench_parser, nothing_measured, parse, write_results
 
+from hapticguide import registry
 from hapticguide.config import Params, load_params
-from hapticguide.data.features import DISPLAY, GROUPS
 from hapticguide.models.fold_model import checkpoint_path
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.pipeline.depth_latents import vae_path
@@ -55,7 +55,8 @@ def session_ticks(params: Params, n: int) -> tuple[list[Tick], str]:
     xy = np.cumsum(np.stack([np.cos(yaw), np.sin(yaw)], -1) * 0.1, axis=0)
     ticks = [Tick(int(i * 250_000_000), np.array([*xy[i], yaw[i]]),
                   np.array([*(xy[i] - 0.7), yaw[i]]), np.array([0.38, 0.42]),
-                  np.array([0.02, 0.01]), np.full((height, width), 2000, np.uint16))
+                  {registry.HAPTIC.letter: np.array([0.02, 0.01])},
+                  np.full((height, width), 2000, np.uint16))
              for i in range(n)]
     return ticks, "synthetic walk"
 
@@ -113,15 +114,16 @@ def bench_variants(params: Params, protocol: str, reps: int, warmup: int) -> dic
     variants: dict[str, dict] = {}
     for modality in params.train.modalities:
         ckpt = checkpoint_path(params, protocol, modality, 0, seed)
-        vae = vae_path(params.vae.models_dir, protocol, 0) if "D" in GROUPS[modality] else None
+        vae = (vae_path(params.vae.models_dir, protocol, 0)
+               if registry.variant(modality).frames else None)
         missing = [p for p in (ckpt, vae) if p is not None and not p.is_file()]
         if missing:
-            variants[DISPLAY[modality]] = {"skipped": f"no checkpoint {missing[0]} "
+            variants[registry.label(modality)] = {"skipped": f"no checkpoint {missing[0]} "
                                                       "(run dvc repro)"}
             continue
         pr = Predictor.load(ckpt, vae)
         bench_variant(pr, ticks, warmup)  # warm-up: compiles or loads the kernel cache
-        variants[DISPLAY[modality]] = bench_variant(pr, ticks, reps)
+        variants[registry.label(modality)] = bench_variant(pr, ticks, reps)
     if all("skipped" in v for v in variants.values()):
         nothing_measured("no variant has its checkpoints: " + "; ".join(
             f"{name}: {v['skipped']}" for name, v in variants.items()))

@@ -36,8 +36,8 @@ import numpy as np
 import scratch
 from results_file import bench_parser, nothing_measured, parse, positive_int, write_results
 
+from hapticguide import registry
 from hapticguide.config import Params, load_params
-from hapticguide.data.features import DISPLAY, GROUPS
 from hapticguide.serving.dds import LOOPBACK_CONFIG, Bus
 from hapticguide.serving.play import run_play
 from hapticguide.serving.replay import load_predictor, replay, synced_ticks, ticks_of
@@ -108,7 +108,7 @@ def bench_models(params: Params, root: Path, smoke: bool) -> tuple[Params, dict[
     seed = ws.train.seed_list[0]
     vae = scratch.random_vae(ws, "seen", 0, full_size=True)
     return ws, {m: (scratch.random_gru(ws, "seen", m, 0, seed),
-                    vae if "D" in GROUPS[m] else None) for m in MODALITIES}
+                    vae if registry.variant(m).frames else None) for m in MODALITIES}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -129,9 +129,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         sim = scratch.sim_profile(params, tmp, duration_s=duration)
         sessions = [Path(simulate_session(sim, "p01", i, i).path) for i in range(n)]
         ws, models = bench_models(params, tmp, args.smoke)
-        variants = {DISPLAY[m]: {plan: latency_figures(
+        variants = {registry.label(m): {plan: latency_figures(
             [serve_latency(ws, f, gru, vae, plan, rate) for f in sessions],
-            f"{DISPLAY[m]} ({plan})") for plan in PLANS}
+            f"{registry.label(m)} ({plan})") for plan in PLANS}
             for m, (gru, vae) in models.items()}
     figures = {"machine": {"cpu_count": os.cpu_count(), "load_1min_before": load_before,
                            "load_1min_after": os.getloadavg()[0]}, "threads": 1, "rate": rate,

@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.features import GROUPS
 from hapticguide.data.fold_inputs import fold_normalizer
 from hapticguide.data.folds import get_fold, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
@@ -64,19 +64,19 @@ def random_gru(params: Params, protocol: str, modality: str, fold: int, seed: in
 
     wa = window_arrays(load_windows(params.windows.out_dir))
     latents = None
-    if "D" in GROUPS[modality]:
+    if registry.variant(modality).frames:
         rng = np.random.default_rng(fold)
         latents = rng.normal(size=(len(wa), wa.obs_steps, params.vae.latent_dim))
     entry = get_fold(load_folds(params.folds.out), protocol, fold)
     norm = fold_normalizer(params, protocol, fold, entry, wa, latents)
     n_robot, n_state = len(norm.features["R"]), sum(len(norm.features[g])
-                                                   for g in GROUPS[modality])
+                                                   for g in registry.variant(modality).groups)
     torch.manual_seed(model_seed(seed, fold))
     model = ResidualGRU(n_robot, n_state, params.train.hidden)
     config = {"modality": modality, "n_robot": n_robot, "n_state": n_state,
               "hidden": params.train.hidden, "obs_steps": wa.obs_steps,
               "pred_steps": wa.pred_steps, "tick_hz": params.ingest.tick_hz,
-              "groups": list(GROUPS[modality])}
+              "groups": list(registry.variant(modality).groups)}
     return save_gru(checkpoint_path(params, protocol, modality, fold, seed), model, config,
                     norm, {"protocol": protocol, "fold": fold, "seed": seed, "untrained": True})
 
