@@ -33,7 +33,7 @@ from hapticguide.data.folds import get_fold, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.models.checkpoints import save_checkpoint
 from hapticguide.models.fold_model import checkpoint_path, model_seed
-from hapticguide.models.gru import ResidualGRU, save_gru
+from hapticguide.models.gru import GRUConfig, ResidualGRU, save_gru
 from hapticguide.models.vae import DepthVAE
 
 TESTS_DIR = Path(__file__).resolve().parents[1] / "tests"
@@ -73,10 +73,10 @@ def random_gru(params: Params, protocol: str, modality: str, fold: int, seed: in
                                                    for g in registry.variant(modality).groups)
     torch.manual_seed(model_seed(seed, fold))
     model = ResidualGRU(n_robot, n_state, params.train.hidden)
-    config = {"modality": modality, "n_robot": n_robot, "n_state": n_state,
-              "hidden": params.train.hidden, "obs_steps": wa.obs_steps,
-              "pred_steps": wa.pred_steps, "tick_hz": params.ingest.tick_hz,
-              "groups": list(registry.variant(modality).groups)}
+    config = GRUConfig(modality=modality, n_robot=n_robot, n_state=n_state,
+                       hidden=params.train.hidden, obs_steps=wa.obs_steps,
+                       pred_steps=wa.pred_steps, tick_hz=params.ingest.tick_hz,
+                       groups=registry.variant(modality).groups)
     return save_gru(checkpoint_path(params, protocol, modality, fold, seed), model, config,
                     norm, {"protocol": protocol, "fold": fold, "seed": seed, "untrained": True})
 

@@ -72,7 +72,7 @@ def tiny_rh_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     from hapticguide.data.normalize import MinMaxNormalizer
     from hapticguide.data.windows import session_windows
-    from hapticguide.models.gru import ResidualGRU, save_gru
+    from hapticguide.models.gru import GRUConfig, ResidualGRU, save_gru
     from hapticguide.serving.replay import synced_ticks
 
     params, results = tiny_run
@@ -84,7 +84,7 @@ def tiny_rh_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> Path:
     config = {"modality": "RH", "n_robot": 5, "n_state": 5, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "H"]}
     out = tmp_path_factory.mktemp("model") / "rh.pt"
-    save_gru(out, ResidualGRU(5, 5, 16), config, norm, {})
+    save_gru(out, ResidualGRU(5, 5, 16), GRUConfig.from_dict(config), norm, {})
     return out
 
 
@@ -100,7 +100,7 @@ def tiny_rd_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> tuple[P
     from hapticguide.data.windows import session_windows
     from hapticguide.io import list_column
     from hapticguide.models.checkpoints import save_checkpoint
-    from hapticguide.models.gru import ResidualGRU, save_gru
+    from hapticguide.models.gru import GRUConfig, ResidualGRU, save_gru
     from hapticguide.models.vae import DepthVAE, encode_frames
     from hapticguide.serving.replay import synced_ticks
 
@@ -119,5 +119,5 @@ def tiny_rd_model(tiny_run, tmp_path_factory: pytest.TempPathFactory) -> tuple[P
               "D": encode_frames(vae, frames[ok])})
     config = {"modality": "RD", "n_robot": 5, "n_state": 8, "hidden": 16, "obs_steps": 8,
               "pred_steps": 12, "tick_hz": params.ingest.tick_hz, "groups": ["P", "D"]}
-    save_gru(out / "rd.pt", ResidualGRU(5, 8, 16), config, norm, {})
+    save_gru(out / "rd.pt", ResidualGRU(5, 8, 16), GRUConfig.from_dict(config), norm, {})
     return out / "rd.pt", vae_path

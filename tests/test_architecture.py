@@ -90,7 +90,7 @@ sys.modules.update(dict.fromkeys(BLOCKED))  # None: import fails, find_spec find
 from pathlib import Path
 import numpy as np
 from hapticguide.data.normalize import MinMaxNormalizer
-from hapticguide.models.gru import ResidualGRU, save_gru
+from hapticguide.models.gru import GRUConfig, ResidualGRU, save_gru
 from hapticguide.serving.export import check_export, export_checkpoint
 from hapticguide.serving.predictor import Predictor, RobotPlan
 from hapticguide.serving.ticks import Tick
@@ -101,7 +101,7 @@ norm = MinMaxNormalizer({"R": "abcde", "P": "xyz"}).fit(
     {"R": rng.normal(size=(50, 5)), "P": rng.normal(size=(50, 3))})
 config = {"modality": "R", "n_robot": 5, "n_state": 3, "hidden": 8, "obs_steps": 8,
           "pred_steps": 12, "tick_hz": 4.0, "groups": ["P"]}
-save_gru(out / "m.pt", ResidualGRU(5, 3, 8), config, norm, {})
+save_gru(out / "m.pt", ResidualGRU(5, 3, 8), GRUConfig.from_dict(config), norm, {})
 p = Predictor.load(out / "m.pt")
 for i in range(9):
     p.push(Tick(i * 250_000_000, np.array([0.1 * i, 0, 0]), np.array([0.1 * i - 0.8, 0, 0]),

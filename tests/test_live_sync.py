@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -151,7 +152,7 @@ def test_a_registered_vector_modality_flows_through_live_sync_and_the_predictor(
         net, config, norm = load_gru(tiny_rh_model)  # the same weights, X scaled as H
         spec = norm.to_dict()
         spec["groups"]["X"] = {**spec["groups"]["H"], "features": list(IMU.features)}
-        rx = save_gru(tmp_path / "rx.pt", net, {**config, "modality": "RX", "groups": ["P", "X"]},
+        rx = save_gru(tmp_path / "rx.pt", net, replace(config, modality="RX", groups=("P", "X")),
                       MinMaxNormalizer.from_dict(spec), {})
         pr_x, pr_h = Predictor.load(rx), Predictor.load(tiny_rh_model)
         rec_x, acc_x = replay(pr_x, got)

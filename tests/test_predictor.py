@@ -25,7 +25,7 @@ from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.models.checkpoints import CheckpointError
 from hapticguide.models.fold_model import predict_world
-from hapticguide.models.gru import ResidualGRU, load_gru, save_gru
+from hapticguide.models.gru import GRUConfig, ResidualGRU, load_gru, save_gru
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.pipeline import tracking
 from hapticguide.serving.export import EXTRA_FILE, check_export, export_checkpoint
@@ -55,7 +55,7 @@ def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path
     config = {"modality": modality, "n_robot": 5, "n_state": n_state, "hidden": 8,
               "obs_steps": OBS, "pred_steps": PRED, "tick_hz": 4.0,
               "groups": list(groups)}
-    save_gru(path, model, config, norm, {})
+    save_gru(path, model, GRUConfig.from_dict(config), norm, {})
     return path
 
 

@@ -150,7 +150,7 @@ def test_a_toy_modality_flows_from_mcap_to_a_report_row(
     out = run_train_stage(params, "seen", progress=False)
     assert {v for v, _, _ in out} == {"R", "RX"}
     _, config, _ = load_gru(Path(params.train.models_dir) / "seen-RX" / "fold-0-seed-1.pt")
-    assert config["groups"] == ["P", "X"] and config["n_state"] == 5
+    assert config.groups == ("P", "X") and config.n_state == 5
 
     # the report scores it beside the baseline
     run_baselines(params, "seen", methods=["delayed_robot"], track=False)

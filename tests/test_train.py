@@ -350,8 +350,9 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     assert set(raw) == {"state_dict", "config", "normalizer", "info"}
     assert raw["info"]["seed"] == 1 and raw["info"]["best_epoch"] == out[("RH", 0, 1)]["best_epoch"]
     model, cfg, norm = load_gru(path)
-    assert (cfg["n_robot"], cfg["n_state"], cfg["hidden"]) == (5, 5, HIDDEN)
-    assert (cfg["obs_steps"], cfg["pred_steps"], cfg["groups"]) == (OBS, PRED, ["P", "H"])
+    assert (cfg.n_robot, cfg.n_state, cfg.hidden) == (5, 5, HIDDEN)
+    assert (cfg.obs_steps, cfg.pred_steps, cfg.groups) == (OBS, PRED, ("P", "H"))
+    assert raw["config"] == {**cfg.to_dict(), "modality": "RH", "groups": ["P", "H"]}
     assert norm.to_dict() == MinMaxNormalizer.load(
         norm_path(params.folds.norm_dir, "unseen", 0)).to_dict()
     d = fold_inputs(test, "RH", norm, None)
@@ -518,7 +519,7 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     assert len(d.target) == int((wa.in_sessions(fold["train"]) & rd & wa.present["H"]).sum())
     assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
     _, cfg, norm = load_gru(checkpoint_path(params, "unseen", "RHD", 0, 1))
-    assert cfg["groups"] == ["P", "H", "D"] and cfg["n_state"] == 10
+    assert cfg.groups == ("P", "H", "D") and cfg.n_state == 10
     # val/test latents are offset by 100: a D range fitted on them would show it
     assert norm.is_fitted("D") and float(norm.max["D"].max()) < 50
     assert norm.min["D"][0] == pytest.approx(0.01 * tick[wa.in_sessions(fold["train"])][

@@ -15,7 +15,10 @@ sizes used here (per-call overhead of single-step decoding dominates); see
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -81,22 +84,48 @@ class PackedGRU(nn.Module):
         return self.model(x[..., :n], x[:, : self.obs, n:], self.pred)
 
 
-def save_gru(path: Path | str, model: ResidualGRU, config: dict, norm: MinMaxNormalizer,
+@dataclass(frozen=True)
+class GRUConfig:
+    """What a GRU checkpoint says of its network and its inputs: the one record training
+    writes and the predictor, the export and the MLflow model read."""
+
+    modality: str  #: the variant (:func:`hapticguide.registry.variant`)
+    n_robot: int  #: robot features per tick
+    n_state: int  #: state features per observed tick (its groups, concatenated)
+    hidden: int
+    obs_steps: int
+    pred_steps: int
+    tick_hz: float
+    groups: tuple[str, ...]  #: the state groups in input order (P first)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The checkpoint's ``config`` (plain types: a checkpoint loads without code)."""
+        return {**asdict(self), "groups": list(self.groups)}
+
+    @classmethod
+    def from_dict(cls, config: Mapping[str, Any]) -> GRUConfig:
+        """Raises ``KeyError`` / ``TypeError`` naming what is missing or extra."""
+        return cls(**{**config, "groups": tuple(config["groups"])})
+
+
+def save_gru(path: Path | str, model: ResidualGRU, config: GRUConfig, norm: MinMaxNormalizer,
              info: dict) -> Path:
     """A GRU checkpoint: weights, model config, its fold's normalizer, training info."""
     return save_checkpoint({"state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
-                            "config": config, "normalizer": norm.to_dict(), "info": info}, path)
+                            "config": config.to_dict(), "normalizer": norm.to_dict(),
+                            "info": info}, path)
 
 
-def load_gru(path: Path | str) -> tuple[ResidualGRU, dict, MinMaxNormalizer]:
+def load_gru(path: Path | str) -> tuple[ResidualGRU, GRUConfig, MinMaxNormalizer]:
     """Model (eval mode), config and normalizer of a GRU checkpoint.
 
     Raises :class:`CheckpointError` (one line naming the file) for a file that is not one."""
     ckpt = read_checkpoint(path, "hapticguide GRU", ("config", "state_dict", "normalizer"))
-    cfg = ckpt["config"]
     try:
-        model = ResidualGRU(cfg["n_robot"], cfg["n_state"], cfg["hidden"])
+        cfg = GRUConfig.from_dict(ckpt["config"])
     except (KeyError, TypeError) as err:
-        raise CheckpointError(f"{path}: the GRU checkpoint's config lacks {err}") from None
+        raise CheckpointError(f"{path}: the GRU checkpoint's config does not fit: {err}"
+                              ) from None
+    model = ResidualGRU(cfg.n_robot, cfg.n_state, cfg.hidden)
     load_weights(model, ckpt, path, "GRU")
     return model.eval(), cfg, MinMaxNormalizer.from_dict(ckpt["normalizer"])

@@ -36,7 +36,7 @@ class GRUCheckpointModel(mlflow.pyfunc.PythonModel):
         from hapticguide.models.gru import PackedGRU, load_gru
 
         net, config, _ = load_gru(context.artifacts[ARTIFACT])
-        self.packed = PackedGRU(net, config["obs_steps"], config["pred_steps"]).eval()
+        self.packed = PackedGRU(net, config.obs_steps, config.pred_steps).eval()
 
     def predict(self, context, model_input, params=None):
         import torch

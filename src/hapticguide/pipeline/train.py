@@ -47,7 +47,7 @@ from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.evaluation.training_curves import plot_training_curves
 from hapticguide.io import atomic_write_json, remove_stale
 from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
-from hapticguide.models.gru import PackedGRU, ResidualGRU, save_gru
+from hapticguide.models.gru import GRUConfig, PackedGRU, ResidualGRU, save_gru
 from hapticguide.models.regularization import Regularization
 from hapticguide.models.stacked_training import (
     Job,
@@ -91,9 +91,9 @@ def log_gru_model(model, config: dict, checkpoint: Path) -> None:
     from mlflow.models import infer_signature
 
     from hapticguide.pipeline import gru_pyfunc
-    obs, pred = config["obs_steps"], config["pred_steps"]
+    obs, pred = config.obs_steps, config.pred_steps
     packed = PackedGRU(model.cpu().eval(), obs, pred)
-    example = np.zeros((1, obs + pred, config["n_robot"] + config["n_state"]), np.float32)
+    example = np.zeros((1, obs + pred, config.n_robot + config.n_state), np.float32)
     with torch.inference_mode():
         out = packed(torch.from_numpy(example)).numpy()
     # the signature is given, so MLflow's advice to add an input example (which costs a
@@ -139,11 +139,10 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                 "best_val_loss": trained.best_val_loss}
         mlflow.log_metrics(info)
         mlflow.set_tag("stopped_by", trained.stopped_by)
-        config = {"modality": modality, "n_robot": d_train.robot.shape[-1],
-                  "n_state": d_train.state.shape[-1], "hidden": tp.hidden,
-                  "obs_steps": obs, "pred_steps": d_test.windows.pred_steps,
-                  "tick_hz": params.ingest.tick_hz,
-                  "groups": list(registry.variant(modality).groups)}
+        config = GRUConfig(modality=modality, n_robot=d_train.robot.shape[-1],
+                           n_state=d_train.state.shape[-1], hidden=tp.hidden, obs_steps=obs,
+                           pred_steps=d_test.windows.pred_steps, tick_hz=params.ingest.tick_hz,
+                           groups=registry.variant(modality).groups)
         ckpt = checkpoint_path(params, protocol, modality, k, seed)
         save_gru(ckpt, model, config, setup.norm,
                  {**info, "stopped_by": trained.stopped_by, "protocol": protocol,

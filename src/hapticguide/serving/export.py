@@ -83,15 +83,14 @@ def export_checkpoint(checkpoint: Path | str, out: Path | str) -> Path:
     :meth:`~hapticguide.serving.predictor.Predictor.load` takes.
     """
     model, config, norm = load_gru(local_checkpoint(checkpoint))
-    obs, pred = int(config["obs_steps"]), int(config["pred_steps"])
-    deployed = DeployedGRU(model, norm, tuple(config["groups"]), pred).eval()
+    obs, pred = config.obs_steps, config.pred_steps
+    deployed = DeployedGRU(model, norm, config.groups, pred).eval()
     batch = torch.export.Dim("batch")
-    example = (torch.zeros(2, obs + pred, config["n_robot"]),
-               torch.zeros(2, obs, config["n_state"]))
+    example = (torch.zeros(2, obs + pred, config.n_robot), torch.zeros(2, obs, config.n_state))
     program = torch.export.export(deployed, example,
                                   dynamic_shapes=({0: batch}, {0: batch}))
     out = Path(out)
-    extra = json.dumps({"config": config, "normalizer": norm.to_dict(),
+    extra = json.dumps({"config": config.to_dict(), "normalizer": norm.to_dict(),
                         "checkpoint": str(checkpoint)})
     with atomic_path(out) as tmp:
         torch.export.save(program, tmp, extra_files={EXTRA_FILE: extra})
@@ -106,14 +105,14 @@ def check_export(exported: Path | str, checkpoint: Path | str, robot: np.ndarray
     side is the training code's path (normalizer, :class:`ResidualGRU`, inverse).
     """
     model, config, norm = load_gru(checkpoint)
-    groups = config["groups"]
+    groups = config.groups
     sizes = np.cumsum([0, *(len(norm.features[g]) for g in groups)])
     parts = {g: state[..., a:b] for g, a, b in zip(groups, sizes[:-1], sizes[1:], strict=True)}
-    state_n = model_state(parts, tuple(groups), norm)
+    state_n = model_state(parts, groups, norm)
     with torch.inference_mode():
         robot_n = norm.transform(robot, registry.BASE)
         eager = model(torch.as_tensor(robot_n, dtype=torch.float32),
-                      torch.as_tensor(state_n, dtype=torch.float32), int(config["pred_steps"]))
+                      torch.as_tensor(state_n, dtype=torch.float32), config.pred_steps)
         ref = norm.inverse_transform(eager[..., :3].double().numpy(), registry.PERSON)
         got = torch.export.load(exported).module()(torch.as_tensor(robot, dtype=torch.float32),
                                                    torch.as_tensor(state, dtype=torch.float32))

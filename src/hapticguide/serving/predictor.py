@@ -35,7 +35,7 @@ A *rejected* tick is dropped as well (:attr:`Predictor.rejected`):
   the tick lacks.
 
 The modalities a model reads are its checkpoint's state groups after ``P``
-(``config["groups"]``), looked up in :mod:`hapticguide.registry`: a vector modality's
+(``config.groups``), looked up in :mod:`hapticguide.registry`: a vector modality's
 values (:attr:`Tick.vectors`) are its group's features, the frame modality's image
 (:attr:`Tick.frame`) is encoded by the VAE into its group's latents.
 
@@ -57,7 +57,7 @@ from hapticguide import registry
 from hapticguide.data.features import ModelData, model_state, person_features, robot_features
 from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.geometry import compose
-from hapticguide.models.gru import ResidualGRU, load_gru
+from hapticguide.models.gru import GRUConfig, ResidualGRU, load_gru
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.models.vae import encode_frames, load_vae
 from hapticguide.serving.ticks import Tick
@@ -89,13 +89,13 @@ class Prediction:
 class Predictor:
     """A trained residual GRU served on a stream of ticks (module docstring)."""
 
-    def __init__(self, net: ResidualGRU, config: dict, normalizer: MinMaxNormalizer,
+    def __init__(self, net: ResidualGRU, config: GRUConfig, normalizer: MinMaxNormalizer,
                  vae=None):
         self.net, self.config, self.norm = net.eval(), config, normalizer
         self.kernel = GRUKernel.from_model(net)
-        self.groups: tuple[str, ...] = tuple(config["groups"])
-        self.obs, self.pred = int(config["obs_steps"]), int(config["pred_steps"])
-        self.tick_hz = float(config["tick_hz"])
+        self.groups: tuple[str, ...] = config.groups
+        self.obs, self.pred = config.obs_steps, config.pred_steps
+        self.tick_hz = float(config.tick_hz)
         self.tick_ns = round(1e9 / self.tick_hz)
         #: the vector modalities the model reads (haptic), in state-input order
         self.vectors = tuple(m for m in registry.vector_modalities() if m.letter in self.groups)
@@ -103,7 +103,7 @@ class Predictor:
         #: the frame modality the model reads (depth), if any
         self.frames = frames if frames is not None and frames.letter in self.groups else None
         if self.frames is not None and vae is None:
-            raise ValueError(f"model {config['modality']} reads {self.frames.label} latents: "
+            raise ValueError(f"model {config.modality} reads {self.frames.label} latents: "
                              "pass the fold's VAE checkpoint (models/vae/<protocol>/fold-<k>.pt)")
         self.vae = vae if self.frames is not None else None
         self._ticks: deque[tuple[Tick, np.ndarray | None]] = deque(maxlen=self.obs + 1)

@@ -308,7 +308,7 @@ def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestPar
     topics = ingest.topics.model_dump()
     for m in registry.modalities():
         if m.letter in predictor.groups and not entry["modalities"][m.key]:
-            raise ReplayError(f"{recording}: model {predictor.config['modality']} reads "
+            raise ReplayError(f"{recording}: model {predictor.config.modality} reads "
                               f"{m.key}, but the recording has no {m.key} stream (topic map: "
                               f"{topics.get(m.key)})")
     ticks = ticks_of(table)

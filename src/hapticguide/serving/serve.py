@@ -83,7 +83,7 @@ def model_ingest(ingest: IngestParams, predictor: Predictor) -> IngestParams:
     for m in registry.modalities():
         stream, reads = m.key, m.letter in predictor.groups
         if reads and topics.get(stream) is None:
-            raise ValueError(f"model {predictor.config['modality']} reads {stream}, but "
+            raise ValueError(f"model {predictor.config.modality} reads {stream}, but "
                              f"the topic map (ingest.topics) has no {stream} topic")
         if not reads:
             unread[stream] = None
@@ -295,7 +295,7 @@ def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None
                 stack.callback(sink.close)  # also when the node stops on an error
         server = LiveServer(predictor, ingest, Bus(domain_id), plan=plan, record=recorder,
                             view=view)
-        print(f"serving {predictor.config['modality']} on DDS domain {domain_id}: "
+        print(f"serving {predictor.config.modality} on DDS domain {domain_id}: "
               f"{sorted(server.stream_of)} -> {sorted(TOPICS)}"
               + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
         server.serve_until(stop, status_every_s)
