@@ -9,6 +9,7 @@ import os
 import sys
 from pathlib import Path
 
+from hapticguide import registry
 from hapticguide.config import Params, load_params, parse_params
 
 
@@ -77,8 +78,9 @@ def _sync(args: argparse.Namespace) -> int:
     if report["ticks_without_depth"]:
         print(f"warning: {report['ticks_without_depth']} of {report['ticks']} ticks have no depth "
               f"frame at most ingest.depth_tolerance_s = {params.ingest.depth_tolerance_s} s old "
-              "(null depth: a window that observes such a tick has no D); a free-running camera "
-              "needs a tolerance of at least one frame period", file=sys.stderr)
+              f"(null depth: a window that observes such a tick has no {registry.DEPTH.letter}); "
+              "a free-running camera needs a tolerance of at least one frame period",
+              file=sys.stderr)
     return 0
 
 
@@ -112,12 +114,11 @@ def _protocol_stage(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from hapticguide.data.features import DISPLAY
     from hapticguide.pipeline.train import run_train_stage
 
     results = run_train_stage(load_params(args.params), args.protocol, args.modality or None)
     for (modality, fold, seed), m in results.items():
-        print(f"{args.protocol} {DISPLAY[modality]} fold {fold} seed {seed}: val loss "
+        print(f"{args.protocol} {registry.label(modality)} fold {fold} seed {seed}: val loss "
               f"{m['best_val_loss']:.5f} (best epoch {m['best_epoch']}, stopped at "
               f"{m['stop_epoch']} by {m['stopped_by']}) -> {m['predictions']}")
     print("test metrics: hapticguide evaluate (then hapticguide report)")
@@ -316,6 +317,9 @@ def _register(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapticguide", description=__doc__)
+    variant_names = [v.name for v in registry.variants()]  # of the declared modalities
+    variants_metavar = "{" + ",".join(variant_names) + "}"
+    champion = f"models:/hapticguide-{registry.Variant(()).name}@champion"  # an example URI
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
                         help="parameter file (default: params.yaml)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -347,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("protocol", choices=["seen", "unseen"])
     # no argparse choices: with nargs="*" they reject the empty default (bpo-9625); the
     # stage checks each variant against train.modalities
-    tr.add_argument("modality", nargs="*", metavar="{R,RH,RD,RHD}",
+    tr.add_argument("modality", nargs="*", metavar=variants_metavar,
                     help="variants to train (default: all of train.modalities)")
     tr.set_defaults(func=_train)
     ev = sub.add_parser("evaluate", help="test metrics of every prediction file, logged on "
@@ -357,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=_evaluate)
     ada = sub.add_parser("adapt", help="few-shot adaptation of a variant's unseen models to "
                                        "each held-out participant (params: adapt)")
-    ada.add_argument("modality", choices=["R", "RH", "RD", "RHD"])
+    ada.add_argument("modality", choices=variant_names)
     ada.set_defaults(func=_adapt)
     rep = sub.add_parser("report", help="tables, modality ablation, horizon curves and "
                                          "trajectory figures from every prediction file")
@@ -400,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
                                           "@champion (the robot loads it)")
     reg.add_argument("--protocol", choices=["seen", "unseen"], default="seen",
                      help="the training stage whose models to register (default: seen)")
-    reg.add_argument("modality", nargs="*", metavar="{R,RH,RD,RHD}",
+    reg.add_argument("modality", nargs="*", metavar=variants_metavar,
                      help="variants (default: all of train.modalities)")
     reg.set_defaults(func=_register)
     ins = sub.add_parser("inspect", help="streams of MCAP files and what the topic map makes "
@@ -412,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("recording", help="session MCAP (synchronized with params: ingest)")
     pre.add_argument("--model", required=True,
                      help="GRU checkpoint (models/gru/...pt) or MLflow URI of one "
-                          "(runs:/<id>/model, models:/hapticguide-R@champion)")
+                          f"(runs:/<id>/model, {champion})")
     pre.add_argument("--vae", help="the fold's VAE checkpoint (depth variants only)")
     pre.add_argument("--out", required=True, help="output MCAP")
     pre.add_argument("--png", help="figure (default: OUT with .png)")
@@ -446,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp = sub.add_parser("export", help="GRU checkpoint -> self-contained torch.export "
                                         "program (.pt2), normalization included")
     exp.add_argument("checkpoint", help="GRU checkpoint (models/gru/...pt) or MLflow URI "
-                                         "(models:/hapticguide-R@champion)")
+                                         f"({champion})")
     exp.add_argument("--out", required=True, help="output file (e.g. model.pt2)")
     exp.set_defaults(func=_export)
     return parser

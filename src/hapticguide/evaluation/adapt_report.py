@@ -27,10 +27,10 @@ import numpy as np
 from hapticguide.evaluation.metrics import bootstrap_mean_ci
 from hapticguide.evaluation.plots import log2_axis, paired_errorbar
 from hapticguide.evaluation.report import (
-    COLORS,
     N_BOOT,
     SEED,
     FoldEval,
+    colors,
     compare_methods,
     evaluate_predictions,
 )
@@ -181,12 +181,13 @@ def plot_adaptation(summary: Mapping[str, Any], shots: list[int], path: Path) ->
     variants = list(summary)
     fig = Figure(figsize=(11, 4 * len(variants)), layout="constrained")
     axes = np.atleast_2d(fig.subplots(len(variants), 2))
+    variant_colors = colors()
     palette = {"finetune_head": "tab:orange", "finetune_last": "tab:purple",
                "finetune_all": "tab:green", "reptile": "tab:brown"}
     for (ax, dax), v in zip(axes, variants, strict=True):
         rows = summary[v]
         ref = {r["method"]: r for r in rows if r["k"] is None}
-        color = COLORS.get(v, "tab:blue")
+        color = variant_colors.get(v, "tab:blue")
         for name, style in (("none", "--"), ("seen", ":")):
             ax.axhline(ref[name]["MDE"] * 1000, ls=style, color=color,
                        label=METHOD_LABELS[name])

@@ -13,22 +13,30 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from hapticguide.evaluation.report import BASELINE, R, label, variants
+
 #: (quantity, numerator, denominator), each a (protocol, method, metric) of the tables.
-RATIOS: tuple[tuple[str, tuple[str, str, str], tuple[str, str, str]], ...] = (
-    ("R / baseline, MDE", ("seen", "R", "MDE"), ("seen", "delayed_robot", "MDE")),
-    ("R / baseline, FDE", ("seen", "R", "FDE"), ("seen", "delayed_robot", "FDE")),
-    ("R+H / R, MDE", ("seen", "RH", "MDE"), ("seen", "R", "MDE")),
-    ("R+D / R, MDE", ("seen", "RD", "MDE"), ("seen", "R", "MDE")),
-    ("R+H+D / R, MDE", ("seen", "RHD", "MDE"), ("seen", "R", "MDE")),
-    ("FDE / MDE of R", ("seen", "R", "FDE"), ("seen", "R", "MDE")),
-    ("FDE / MDE of the baseline", ("seen", "delayed_robot", "FDE"),
-     ("seen", "delayed_robot", "MDE")),
-    ("unseen / seen, R MDE", ("unseen", "R", "MDE"), ("seen", "R", "MDE")),
-    ("unseen: R / baseline, MDE", ("unseen", "R", "MDE"), ("unseen", "delayed_robot", "MDE")),
-    ("unseen: R+H / R, MDE", ("unseen", "RH", "MDE"), ("unseen", "R", "MDE")),
-    ("unseen: R+D / R, MDE", ("unseen", "RD", "MDE"), ("unseen", "R", "MDE")),
-    ("unseen: R+H+D / R, MDE", ("unseen", "RHD", "MDE"), ("unseen", "R", "MDE")),
-)
+Ratio = tuple[str, tuple[str, str, str], tuple[str, str, str]]
+
+
+def ratio_definitions() -> tuple[Ratio, ...]:
+    """The quantities: R against the baseline, each further variant (registry order: the
+    paper's R+H, R+D, R+H+D, then any other) against R, the FDE / MDE ratios, and the same
+    on unseen participants."""
+    r = label(R)
+    others = [v for v in variants() if v != R]
+    out: list[Ratio] = [
+        (f"{r} / baseline, MDE", ("seen", R, "MDE"), ("seen", BASELINE, "MDE")),
+        (f"{r} / baseline, FDE", ("seen", R, "FDE"), ("seen", BASELINE, "FDE")),
+        *((f"{label(v)} / {r}, MDE", ("seen", v, "MDE"), ("seen", R, "MDE")) for v in others),
+        (f"FDE / MDE of {r}", ("seen", R, "FDE"), ("seen", R, "MDE")),
+        ("FDE / MDE of the baseline", ("seen", BASELINE, "FDE"), ("seen", BASELINE, "MDE")),
+        (f"unseen / seen, {r} MDE", ("unseen", R, "MDE"), ("seen", R, "MDE")),
+        (f"unseen: {r} / baseline, MDE", ("unseen", R, "MDE"), ("unseen", BASELINE, "MDE")),
+        *((f"unseen: {label(v)} / {r}, MDE", ("unseen", v, "MDE"), ("unseen", R, "MDE"))
+          for v in others),
+    ]
+    return tuple(out)
 
 
 def _ratio(values: Mapping[str, Mapping[str, Any]], num: tuple[str, str, str],
@@ -45,10 +53,11 @@ def _ratio(values: Mapping[str, Mapping[str, Any]], num: tuple[str, str, str],
 
 
 def ratios(metrics: Mapping[str, Any], paper: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """One row per :data:`RATIOS` quantity: ours (ratio of fold means, from
+    """One row per :func:`ratio_definitions` quantity: ours (ratio of fold means, from
     :func:`hapticguide.evaluation.report.aggregate`) and the paper's (from its tables)."""
     return [{"quantity": q, "ours": _ratio(metrics, num, den, mean=True),
-             "paper": _ratio(paper, num, den, mean=False)} for q, num, den in RATIOS]
+             "paper": _ratio(paper, num, den, mean=False)}
+            for q, num, den in ratio_definitions()]
 
 
 def ratios_markdown(rows: list[dict[str, Any]], source_note: str) -> str:

@@ -49,9 +49,9 @@ Outputs (``out_dir``, default ``reports/``):
     error; the mean of a method's ``DE_m`` over steps is its MDE in the table, the last step
     its FDE; ``DE_m_seed_sd``: see :func:`horizon_frame`).
 ``plots/horizon_<protocol>_DE_m.csv`` / ``plots/horizon_<protocol>_AE_deg.csv``
-    The same curves wide (``step`` plus one column per method, named by :data:`PLOT_NAMES`),
+    The same curves wide (``step`` plus one column per method, named by :func:`plot_names`),
     which DVC's stock ``linear`` template draws as one line per method. Every method of
-    :data:`METHOD_ORDER` has a column; one that was not run is empty.
+    :func:`method_order` has a column; one that was not run is empty.
 ``plots/horizon_<protocol>.png``, ``plots/trajectories_<protocol>.png``
     Per-horizon error curves; Fig. 5 analogue (a few seeded test windows, world frame; a
     method with several seeds is drawn with its first seed's predictions).
@@ -75,6 +75,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from hapticguide import registry
 from hapticguide.data.predictions import prediction_files, prediction_path, read_predictions
 from hapticguide.evaluation.metrics import (
     DE,
@@ -91,48 +92,120 @@ from hapticguide.evaluation.metrics import (
 )
 
 __all__ = [
-    "METHOD_ORDER",
     "PAPER_TABLES",
     "FoldEval",
     "ablation",
     "aggregate",
     "choose_windows",
+    "colors",
     "compare_methods",
+    "comparisons",
     "evaluate_predictions",
     "format_table",
     "horizon_frame",
     "label",
+    "labels",
+    "method_order",
+    "plot_names",
     "seed_sd",
+    "variants",
 ]
 
-VARIANTS = ("R", "RH", "RD", "RHD")
-VARIANT_LABELS = {"R": "R", "RH": "R+H", "RD": "R+D", "RHD": "R+H+D"}
-#: Rows of the tables, in the paper's order, then our references: the ridge of each
-#: variant's inputs and the extra baselines.
-METHOD_ORDER = ("delayed_robot", *VARIANTS, *(f"ridge_{v}" for v in VARIANTS),
-                "const_velocity", "const_relative")
-LABELS = {"delayed_robot": "Baseline (delayed robot)", **VARIANT_LABELS,
-          **{f"ridge_{v}": f"Ridge ({VARIANT_LABELS[v]} inputs)" for v in VARIANTS},
-          "const_velocity": "Constant velocity",
-          "const_relative": "Constant robot-relative pose"}
-#: Column names of the wide horizon CSVs (short, no spaces: they are DVC plot fields).
-PLOT_NAMES = {"delayed_robot": "Baseline", **VARIANT_LABELS,
-              **{f"ridge_{v}": f"ridge_{VARIANT_LABELS[v]}" for v in VARIANTS},
-              "const_velocity": "const_velocity", "const_relative": "const_relative"}
+#: The paper's four variants (Moon & Seo's Tables I and II, Fig. 5), named by the registry.
+R, RH, RD, RHD = (registry.Variant(m).name for m in (
+    (), (registry.HAPTIC,), (registry.DEPTH,), (registry.HAPTIC, registry.DEPTH)))
+BASELINE = "delayed_robot"  #: the paper's baseline
+EXTRA_BASELINES = ("const_velocity", "const_relative")  #: our extra baselines
+RIDGE = "ridge_"  #: prefix of the ridge of a variant's inputs (``ridge_<variant>``)
+
+
+def ridge(variant: str) -> str:
+    """The method id of the ridge on ``variant``'s inputs."""
+    return f"{RIDGE}{variant}"
+
+
+def variants() -> tuple[str, ...]:
+    """The variants of the declared modalities (:func:`hapticguide.registry.variants`),
+    in registry order: the paper's R, R+H, R+D, R+H+D, then any further modality's."""
+    return tuple(v.name for v in registry.variants())
+
+
+def method_order() -> tuple[str, ...]:
+    """Rows of the tables, in the paper's order, then our references: the ridge of each
+    variant's inputs and the extra baselines."""
+    vs = variants()
+    return (BASELINE, *vs, *(ridge(v) for v in vs), *EXTRA_BASELINES)
+
+
+def labels() -> dict[str, str]:
+    """Display name of every method of :func:`method_order`."""
+    vs = registry.variants()
+    return {BASELINE: "Baseline (delayed robot)", **{v.name: v.label for v in vs},
+            **{ridge(v.name): f"Ridge ({v.label} inputs)" for v in vs},
+            "const_velocity": "Constant velocity",
+            "const_relative": "Constant robot-relative pose"}
+
+
+def plot_names() -> dict[str, str]:
+    """Column names of the wide horizon CSVs (short, no spaces: they are DVC plot fields)."""
+    vs = registry.variants()
+    return {BASELINE: "Baseline", **{v.name: v.label for v in vs},
+            **{ridge(v.name): f"{RIDGE}{v.label}" for v in vs},
+            **{m: m for m in EXTRA_BASELINES}}
+
+
 #: One colour per method in every figure (a ridge: its variant's colour, drawn dashed).
-COLORS = {"delayed_robot": "tab:red", "R": "tab:blue", "RH": "tab:orange", "RD": "tab:purple",
-          "RHD": "tab:green", "const_velocity": "tab:brown", "const_relative": "tab:gray"}
-COLORS.update({f"ridge_{v}": COLORS[v] for v in VARIANTS})
+PAPER_COLORS = {BASELINE: "tab:red", R: "tab:blue", RH: "tab:orange", RD: "tab:purple",
+                RHD: "tab:green", "const_velocity": "tab:brown", "const_relative": "tab:gray"}
+#: Colours of the variants the paper does not have, in registry order (cycled).
+FALLBACK_COLORS = ("tab:pink", "tab:olive", "tab:cyan", "navy", "gold", "teal", "maroon",
+                   "lime")
+
+
+def colors() -> dict[str, str]:
+    """:data:`PAPER_COLORS`, a :data:`FALLBACK_COLORS` colour for each further variant, and
+    each variant's colour for its ridge."""
+    out = dict(PAPER_COLORS)
+    others = [v for v in variants() if v not in out]
+    out.update({v: FALLBACK_COLORS[i % len(FALLBACK_COLORS)] for i, v in enumerate(others)})
+    out.update({ridge(v): out[v] for v in variants()})
+    return out
+
+
 #: The paper's Fig. 5 shows its baseline, R and R+H+D.
-TRAJECTORY_METHODS = ("delayed_robot", "R", "RHD")
-#: (B, A) pairs of the ablation: each variant against R, depth on top of haptics (R+H+D
-#: against R+H: does D help when H is there?), R against the paper's baseline, and each
-#: GRU variant against the ridge of the same inputs.
-COMPARISONS = (("RH", "R"), ("RD", "R"), ("RHD", "R"), ("RHD", "RH"), ("R", "delayed_robot"),
-               *((v, f"ridge_{v}") for v in VARIANTS),
-               # linear probes of the data: does a modality help a linear model?
-               *((f"ridge_{v}", "ridge_R") for v in VARIANTS[1:]),
-               ("ridge_RHD", "ridge_RH"))
+TRAJECTORY_METHODS = (BASELINE, R, RHD)
+
+
+def comparisons() -> tuple[tuple[str, str], ...]:
+    """(B, A) pairs of the ablation: each variant against R, depth on top of haptics (R+H+D
+    against R+H: does D help when H is there?), R against the paper's baseline, and each
+    GRU variant against the ridge of the same inputs; then the linear probes of the data
+    (does a modality help a linear model?): each variant's ridge against R's, and R+H+D's
+    against R+H's."""
+    vs = variants()
+    return (*((v, R) for v in vs if v != R), (RHD, RH), (R, BASELINE),
+            *((v, ridge(v)) for v in vs),
+            *((ridge(v), ridge(R)) for v in vs if v != R),
+            (ridge(RHD), ridge(RH)))
+
+
+def _variant_labels() -> dict[str, str]:
+    return {v.name: v.label for v in registry.variants()}
+
+
+#: The former constants, now computed from the registry on each access (a modality
+#: registered at run time is in them): ``METHOD_ORDER`` is :func:`method_order`, etc.
+_COMPUTED: dict[str, Callable[[], Any]] = {
+    "VARIANTS": variants, "VARIANT_LABELS": _variant_labels, "METHOD_ORDER": method_order,
+    "LABELS": labels, "PLOT_NAMES": plot_names, "COLORS": colors, "COMPARISONS": comparisons}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _COMPUTED:
+        return _COMPUTED[name]()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by session"),
           "unseen": ("table2.md", "Table II",
                      "unseen participants: leave one participant out")}
@@ -140,18 +213,18 @@ TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by se
 #: The paper's Tables I and II (Moon & Seo), measured on its private recordings.
 PAPER_TABLES: dict[str, dict[str, dict[str, float]]] = {
     "seen": {
-        "delayed_robot": {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978},
-        "R": {"MDE": 0.0434, "FDE": 0.0599, "MAE": 4.282, "FAE": 5.977},
-        "RH": {"MDE": 0.0423, "FDE": 0.0584, "MAE": 4.123, "FAE": 5.719},
-        "RD": {"MDE": 0.0420, "FDE": 0.0574, "MAE": 4.112, "FAE": 5.685},
-        "RHD": {"MDE": 0.0418, "FDE": 0.0578, "MAE": 4.099, "FAE": 5.714},
+        BASELINE: {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978},
+        R: {"MDE": 0.0434, "FDE": 0.0599, "MAE": 4.282, "FAE": 5.977},
+        RH: {"MDE": 0.0423, "FDE": 0.0584, "MAE": 4.123, "FAE": 5.719},
+        RD: {"MDE": 0.0420, "FDE": 0.0574, "MAE": 4.112, "FAE": 5.685},
+        RHD: {"MDE": 0.0418, "FDE": 0.0578, "MAE": 4.099, "FAE": 5.714},
     },
     "unseen": {
-        "delayed_robot": {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978},
-        "R": {"MDE": 0.0498, "FDE": 0.0698, "MAE": 4.908, "FAE": 6.855},
-        "RH": {"MDE": 0.0493, "FDE": 0.0700, "MAE": 4.936, "FAE": 7.054},
-        "RD": {"MDE": 0.0508, "FDE": 0.0720, "MAE": 4.989, "FAE": 6.999},
-        "RHD": {"MDE": 0.0506, "FDE": 0.0721, "MAE": 4.907, "FAE": 6.999},
+        BASELINE: {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978},
+        R: {"MDE": 0.0498, "FDE": 0.0698, "MAE": 4.908, "FAE": 6.855},
+        RH: {"MDE": 0.0493, "FDE": 0.0700, "MAE": 4.936, "FAE": 7.054},
+        RD: {"MDE": 0.0508, "FDE": 0.0720, "MAE": 4.989, "FAE": 6.999},
+        RHD: {"MDE": 0.0506, "FDE": 0.0721, "MAE": 4.907, "FAE": 6.999},
     },
 }
 
@@ -211,12 +284,12 @@ class FoldEval:
 
 def method_rank(method: str) -> tuple[int, str]:
     """Sort key: the paper's order, then any other method alphabetically."""
-    return (METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER),
-            method)
+    order = method_order()
+    return (order.index(method) if method in order else len(order), method)
 
 
 def label(method: str) -> str:
-    return LABELS.get(method, method)
+    return labels().get(method, method)
 
 
 def evaluate_file(path: Path) -> FoldEval:
@@ -460,7 +533,7 @@ def ablation(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]],
     for protocol in sorted(evals):
         have = evals[protocol]
         out[protocol] = {f"{b}_vs_{a}": compare_methods(have[b], have[a], **kwargs)
-                         for b, a in COMPARISONS
+                         for b, a in comparisons()
                          if b in have and a in have and set(have[b]) & set(have[a])}
     return out
 
@@ -496,13 +569,15 @@ def _bold(text: str, on: bool) -> str:
 
 
 def format_table(protocol_metrics: Mapping[str, Mapping[str, Any]],
-                 methods: Sequence[str] = METHOD_ORDER) -> str:
+                 methods: Sequence[str] | None = None) -> str:
     """Markdown table of ``mean ± std`` per method (rows) and metric; best mean in bold.
 
     ``protocol_metrics`` is one protocol of :func:`aggregate`; methods it lacks show "—".
-    Methods not in ``methods`` but present are appended. A method with fewer folds than the
-    others is marked with † (its mean is over fewer folds).
+    Methods not in ``methods`` (default :func:`method_order`) but present are appended. A
+    method with fewer folds than the others is marked with † (its mean is over fewer
+    folds).
     """
+    methods = method_order() if methods is None else methods
     rows = [*methods, *sorted((m for m in protocol_metrics if m not in methods),
                               key=method_rank)]
     most = max((e["folds"] for e in protocol_metrics.values()), default=0)
@@ -531,14 +606,14 @@ def format_table(protocol_metrics: Mapping[str, Mapping[str, Any]],
 
 def format_paper_table(protocol: str) -> str:
     paper = PAPER_TABLES[protocol]
-    rows = [m for m in METHOD_ORDER if m in paper]
+    rows = [m for m in method_order() if m in paper]
     shown = [m for m in METRICS if m.in_paper]
     best = {m.name: _best({r: paper[r][m.name] for r in rows}) for m in shown}
     lines = [_header(shown), _rule(len(shown) + 1)]
     for r in rows:
         cells = [_bold(f"{paper[r][m.name]:.{m.decimals}f}", r in best[m.name])
                  for m in shown]
-        lines.append(f"| {'Baseline' if r == 'delayed_robot' else label(r)} | "
+        lines.append(f"| {'Baseline' if r == BASELINE else label(r)} | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -633,7 +708,8 @@ def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
     for protocol, rows in abl.items():
         parts += [f"## {protocol}", ""]
         if not rows:
-            parts += ["No pair of methods to compare (R or the variants were not run).", ""]
+            parts += [f"No pair of methods to compare ({label(R)} or the variants were not "
+                      "run).", ""]
             continue
         parts += ["| B vs A | Folds | Windows (sessions) | ΔMDE [m] per fold | "
                   "ΔFDE [m] per fold | ΔMDE [m] per window (95 % CI) | p (sign-flip, "
@@ -656,8 +732,11 @@ def ablation_markdown(abl: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(parts)
 
 
-#: (modality, GRU with, GRU without): the additions a linear probe can vouch for
-PROBED = (("H", "RH", "R"), ("D", "RD", "R"), ("D given H", "RHD", "RH"))
+def probed() -> tuple[tuple[str, str, str], ...]:
+    """(modality, GRU with, GRU without): the additions a linear probe can vouch for, each
+    declared modality on top of R, then depth given haptics (R+H+D against R+H)."""
+    return (*((m.letter, registry.Variant((m,)).name, R) for m in registry.modalities()),
+            (f"{registry.DEPTH.letter} given {registry.HAPTIC.letter}", RHD, RH))
 
 
 def informed_modalities_markdown(rows: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -666,9 +745,9 @@ def informed_modalities_markdown(rows: Mapping[str, Mapping[str, Any]]) -> list[
     seed SD worse than the GRU without: a model that cannot use an informative input
     should at least not be hurt by it."""
     out = []
-    for name, with_, without in PROBED:
+    for name, with_, without in probed():
         gru, probe = (rows.get(f"{b}_vs_{a}") for b, a in (
-            (with_, without), (f"ridge_{with_}", f"ridge_{without}")))
+            (with_, without), (ridge(with_), ridge(without))))
         if gru is None or probe is None or probe["verdict"] != "better":
             continue
         sd = gru["seed_sd_dMDE_m"]
@@ -719,13 +798,15 @@ def horizon_frame(protocol_evals: Mapping[str, Mapping[int, FoldEval]]) -> pd.Da
 
 
 def horizon_wide(long: pd.DataFrame, value: str) -> pd.DataFrame:
-    """``step`` + one column per method (every :data:`METHOD_ORDER` method, empty if not run)."""
+    """``step`` + one column per method (every :func:`method_order` method, empty if not
+    run), named by :func:`plot_names`."""
     steps = sorted(long["step"].unique())
     out = pd.DataFrame({"step": steps})
-    methods = [*METHOD_ORDER, *sorted(set(long["method"]) - set(METHOD_ORDER))]
+    order, names = method_order(), plot_names()
+    methods = [*order, *sorted(set(long["method"]) - set(order))]
     for m in methods:
         sel = long[long["method"] == m].set_index("step")[value]
-        out[PLOT_NAMES.get(m, m)] = [sel.get(s, np.nan) for s in steps]
+        out[names.get(m, m)] = [sel.get(s, np.nan) for s in steps]
     return out
 
 
@@ -738,12 +819,13 @@ def _figure(**kwargs: Any):
 def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -> None:
     fig = _figure(figsize=(10, 4), layout="constrained")
     axes = fig.subplots(1, 2)
+    palette = colors()
     for method in sorted(long["method"].unique(), key=method_rank):
         d = long[long["method"] == method]
         for ax, col in ((axes[0], "DE_m"), (axes[1], "AE_deg")):
             (line,) = ax.plot(d["step"], d[col], marker="o", ms=3, label=label(method),
-                              color=COLORS.get(method),
-                              ls="--" if method.startswith("ridge_") else "-")
+                              color=palette.get(method),
+                              ls="--" if method.startswith(RIDGE) else "-")
             ax.fill_between(d["step"], d[col] - d[f"{col}_std"], d[col] + d[f"{col}_std"],
                             color=line.get_color(), alpha=0.15, lw=0)
             if col == "DE_m" and (d["DE_m_seed_sd"] > 0).any():  # seed band: retraining
@@ -855,7 +937,7 @@ def plot_trajectories(protocol: str, protocol_evals: Mapping[str, Mapping[int, F
         for m in methods:
             pred = preds[m].pred[rows[m][key]]
             xy = np.vstack([human[obs - 1, :2], pred[:, :2]])
-            ax.plot(xy[:, 0], xy[:, 1], "-", lw=2.5, color=COLORS.get(m), label=label(m))
+            ax.plot(xy[:, 0], xy[:, 1], "-", lw=2.5, color=colors().get(m), label=label(m))
         session_start = wa.start_t_ns[(wa.participant == key[0]) & (wa.session == key[1])].min()
         ax.set_title(f"{key[0]}/{key[1]}, t = {(key[2] - session_start) / 1e9:.2f} s "
                      f"(fold {fold})", fontsize=10)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hapticguide import registry
 from hapticguide.io import atomic_path
 
 Curve = tuple[Sequence[float], Sequence[float]]  # (train loss, val loss) per epoch
@@ -44,7 +45,7 @@ def plot_training_curves(title: str, curves: Mapping[str, Sequence[Curve]],
     for ax, name in zip(axes, ("training", "validation"), strict=True):
         ax.set_yscale("log")
         ax.set_xlabel("epoch")
-        ax.set_title(f"{name} loss (MSE of P, normalized)")
+        ax.set_title(f"{name} loss (MSE of {registry.PERSON}, normalized)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("loss")
     axes[1].legend(fontsize=8)

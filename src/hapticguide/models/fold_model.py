@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hapticguide import registry
 from hapticguide.config import Params
 from hapticguide.data.fold_inputs import FoldData
 from hapticguide.data.normalize import MinMaxNormalizer
@@ -29,7 +30,8 @@ def predict_world(model: ResidualGRU, d: FoldData, norm: MinMaxNormalizer,
     model.eval()
     with torch.inference_mode():
         out = model(_tensor(d.robot, dev), _tensor(d.state, dev), d.target.shape[1])
-    rel = norm.inverse_transform(out[..., :3].double().cpu().numpy(), "P")
+    rel = norm.inverse_transform(out[..., :3].double().cpu().numpy(),
+                                  registry.PERSON)
     return compose(d.windows.robot_window[:, d.windows.obs_steps:], rel)
 
 

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from hapticguide import registry
 from hapticguide.data.features import ModelData
 from hapticguide.models import adam_kernel, stacked_gru
 from hapticguide.models.gru import ResidualGRU
@@ -76,7 +77,7 @@ class Job:
         cols = tuple(range(own)) if self.columns is None else tuple(self.columns)
         if len(cols) != own or cols[:3] != (0, 1, 2) or len(set(cols)) != own:
             raise ValueError(f"job {self.seed}: columns {cols} do not place its {own} state "
-                             "features (distinct, P first at 0, 1, 2)")
+                             f"features (distinct, {registry.PERSON} first at 0, 1, 2)")
         return cols
 
 

@@ -42,8 +42,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.features import GROUPS
 from hapticguide.data.fold_inputs import FoldData, FoldSetup, fold_inputs, usable, window_latents
 from hapticguide.data.fold_inputs import prepare_fold as prepare_train_fold
 from hapticguide.data.predictions import (
@@ -181,7 +181,7 @@ def prepare_fold(params: Params, variant: str, fold: dict, wa: WindowArrays) -> 
     participant = fold["participant"]
     setup = prepare_train_fold(params, PROTOCOL, variant, fold, wa)
     latents = (window_latents(wa, latents_path(params.vae.latents_dir, PROTOCOL, k_fold))
-               if "D" in GROUPS[variant] else None)
+               if registry.variant(variant).frames is not None else None)
     ok = usable(wa, variant, latents)
     order = recording_order(wa, fold["test"])
     adapt_sessions, eval_sessions = split_sessions(order, ap.shots, participant)

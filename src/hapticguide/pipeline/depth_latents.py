@@ -85,6 +85,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 
+from hapticguide import registry
 from hapticguide.config import Params
 from hapticguide.data.folds import PROTOCOLS, get_fold, load_folds
 from hapticguide.data.schema import latents_schema
@@ -107,7 +108,7 @@ from hapticguide.models.vae_training import (
 )
 
 FORMAT_VERSION = 1
-KIND, MODALITY = "vae", "D"
+KIND, MODALITY = "vae", registry.DEPTH.letter
 FIGURE_FRAMES = 6
 PARENT_KEYS = ("loss", "recon_loss", "kl", "rmse_mm")  # aggregated as test_<key>_mean/std
 _SYNCED_COLUMNS = ["t_ns", "depth_t_ns", "depth"]
@@ -306,7 +307,7 @@ def train_vae_fold(params: Params, protocol: str, fold_id: int,
             raise DepthDataError(
                 f"{name}: the fold's {len(fold['train'])} training sessions have no depth "
                 f"frame (under {synced}); the depth VAE cannot be trained. Record depth, or "
-                "leave the D variants out of train.modalities.")
+                f"leave the {MODALITY} variants out of train.modalities.")
         val_frames, val_keys = load_frames(synced, fold["val"])
         test_frames, _ = load_frames(synced, fold["test"])
         counts = {"train": len(train_frames), "val": len(val_frames), "test": len(test_frames)}

@@ -46,18 +46,20 @@ from typing import Any
 import pandas as pd
 import yaml
 
+from hapticguide import registry
 from hapticguide.config import Params, parse_params
-from hapticguide.data.features import GROUPS
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.evaluation.plots import log2_axis, paired_errorbar
 from hapticguide.evaluation.report import (
-    COLORS,
-    PLOT_NAMES,
-    VARIANT_LABELS,
+    BASELINE,
+    R,
     ablation,
     aggregate,
+    colors,
     evaluate_predictions,
     label,
+    plot_names,
+    variants,
 )
 from hapticguide.io import atomic_write_json, atomic_write_text
 from hapticguide.pipeline import tracking
@@ -69,8 +71,8 @@ from hapticguide.pipeline.windows import run_windows_stage
 from hapticguide.sim.simulate import run_simulation
 
 PROTOCOLS = ("seen", "unseen")
-BASELINE = "delayed_robot"
 DONE = "done.json"
+VS_R = f"_vs_{R}"  #: the suffix of an ablation key against R
 
 
 def size_params(base: Params, sessions: int, root: Path) -> Params:
@@ -113,7 +115,7 @@ def pipeline_steps(params: Params, protocol: str) -> list[tuple[str, Callable[[]
         ("sync", lambda: run_sync(params.ingest)),
         ("windows", lambda: run_windows_stage(params)),
     ]
-    if any("D" in GROUPS[m] for m in params.train.modalities):
+    if any(registry.variant(m).frames is not None for m in params.train.modalities):
         steps += [("vae", lambda: run_vae_stage(params, protocol)),
                   ("latents", lambda: run_latents_stage(params, protocol))]
     steps.append(("baselines", lambda: run_baselines(params, protocol, methods=[BASELINE])))
@@ -174,7 +176,7 @@ def size_rows(params: Params, protocol: str) -> tuple[list[dict], dict[str, Any]
                         f"{key}_seed_sd": m[key]["seed_sd"]})
         row["rank"] = gru.index(method) + 1 if method in gru else None
         rows.append(row)
-    abl = {k: v for k, v in ablation(evals)[protocol].items() if k.endswith("_vs_R")}
+    abl = {k: v for k, v in ablation(evals)[protocol].items() if k.endswith(VS_R)}
     return rows, abl
 
 
@@ -222,8 +224,8 @@ def run_learning_curve(base: Params, sizes: Sequence[int], work: Path | str,
                "wall_s_pipelines": round(sum(r["wall_s"] for r in records), 1),
                "wall_s_this_call": round(time.perf_counter() - start, 1),
                "ranking": {n: order for n, order in rankings}, "stable_from": stable,
-               "verdicts_vs_R": {n: {k: v["verdict"] for k, v in abl.items()}
-                                 for n, abl in ablations.items()}}
+               f"verdicts{VS_R}": {n: {k: v["verdict"] for k, v in abl.items()}
+                                   for n, abl in ablations.items()}}
     write_outputs(frame, ablations, summary, out_dir)
     return summary
 
@@ -253,7 +255,7 @@ def _fmt(v: float | None, scale: float = 1000.0, digits: int = 1) -> str:
 def curve_markdown(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]],
                    summary: dict[str, Any]) -> str:
     """``learning_curve.md``: table, verdicts against R per size, ranking stability."""
-    methods = [m for m in (BASELINE, *VARIANT_LABELS) if m in set(frame["method"])]
+    methods = [m for m in (BASELINE, *variants()) if m in set(frame["method"])]
     head = ["sessions / participant", "train windows / fold",
             *(f"{label(m)} MDE [mm]" for m in methods)]
     per_size = ", ".join(f"{n}: {s / 60:.1f} min" for n, s in summary["wall_s_per_size"].items())
@@ -276,8 +278,9 @@ def curve_markdown(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]],
             seed = "" if m == BASELINE else f" [{_fmt(r['MDE_seed_sd'], digits=2)}]"
             cells.append(f"{_fmt(r['MDE'])} ± {_fmt(r['MDE_fold_std'])}{seed}")
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "## Variants against R", "",
-              "Δ = variant - R, mean per-window MDE difference on the same test windows; "
+    lines += ["", f"## Variants against {label(R)}", "",
+              f"Δ = variant - {label(R)}, mean per-window MDE difference on the same test "
+              "windows; "
               "verdict by the report's rule (session-level sign-flip p < 0.05, bootstrap "
               "CI excluding 0, and |Δ| over twice the seed SD of Δ).", "",
               "| sessions / participant | comparison | Δ MDE [mm] | 95 % CI [mm] | p | "
@@ -314,24 +317,25 @@ def plot_curve(frame: pd.DataFrame, ablations: dict[int, dict[str, Any]], protoc
     fig = Figure(figsize=(11, 4), layout="constrained")
     ax, dax = fig.subplots(1, 2)
     sizes = sorted(frame["sessions_per_participant"].unique())
-    for method in VARIANT_LABELS:
+    palette, names = colors(), plot_names()
+    for method in variants():
         d = frame[frame["method"] == method].sort_values("sessions_per_participant")
         if d.empty:
             continue
         x = d["sessions_per_participant"].to_numpy()
         y = d["MDE"].to_numpy() * 1000
         sd = d["MDE_seed_sd"].fillna(0).to_numpy() * 1000
-        (line,) = ax.plot(x, y, marker="o", label=PLOT_NAMES.get(method, method),
-                          color=COLORS.get(method))
+        (line,) = ax.plot(x, y, marker="o", label=names.get(method, method),
+                          color=palette.get(method))
         ax.fill_between(x, y - sd, y + sd, color=line.get_color(), alpha=0.25, lw=0)
-        key = f"{method}_vs_R"
-        if method != "R" and all(key in ablations[n] for n in sizes):
+        key = f"{method}{VS_R}"
+        if method != R and all(key in ablations[n] for n in sizes):
             paired_errorbar(dax, sizes, [ablations[n][key] for n in sizes],
                             color=line.get_color(),
-                            label=f"{PLOT_NAMES.get(method, method)} - R")
-    dax.axhline(0, color=COLORS["R"], ls="--", label="R")
+                            label=f"{names.get(method, method)} - {label(R)}")
+    dax.axhline(0, color=palette[R], ls="--", label=label(R))
     for a, what in ((ax, "MDE [mm] (band: ± seed SD)"),
-                    (dax, "MDE difference to R [mm] (paired 95 % CI)")):
+                    (dax, f"MDE difference to {label(R)} [mm] (paired 95 % CI)")):
         log2_axis(a, sizes, "sessions per participant", what)
     fig.suptitle(f"{protocol}: test error of the GRU variants against data size")
     fig.savefig(path, dpi=120)

@@ -18,8 +18,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.features import DISPLAY
 from hapticguide.pipeline import tracking
 
 ALIAS = "champion"
@@ -52,12 +52,12 @@ def model_name(modality: str) -> str:
 def _selected_run(client, exp_id: str, protocol: str, modality: str, content_key: str):
     """The finished fold run of the current parent with the lowest ``best_val_loss``."""
     where = (f"tags.kind = 'gru' and tags.protocol = '{protocol}' and "
-             f"tags.modality = '{DISPLAY[modality]}' and tags.content_key = '{content_key}'")
+             f"tags.modality = '{registry.label(modality)}' and tags.content_key = '{content_key}'")
     parents = client.search_runs([exp_id], f"tags.role = 'parent' and {where}",
                                  order_by=["attributes.start_time DESC"], max_results=1)
     if not parents:
         raise ValueError(f"no {tracking.tracking_uri()} parent run of train@{protocol} "
-                         f"{DISPLAY[modality]} matches this workspace's params and inputs: "
+                         f"{registry.label(modality)} matches this workspace's params and inputs: "
                          "run dvc repro (or dvc pull) first")
     parent = parents[0].info.run_id
     runs = client.search_runs(
@@ -65,7 +65,7 @@ def _selected_run(client, exp_id: str, protocol: str, modality: str, content_key
                   "attributes.status = 'FINISHED' and metrics.best_val_loss >= 0",
         order_by=["metrics.best_val_loss ASC", "attributes.start_time DESC"], max_results=1)
     if not runs:
-        raise ValueError(f"parent run {parent} of train@{protocol} {DISPLAY[modality]} on "
+        raise ValueError(f"parent run {parent} of train@{protocol} {registry.label(modality)} on "
                          f"{tracking.tracking_uri()} has no finished fold run with a model")
     return runs[0]
 

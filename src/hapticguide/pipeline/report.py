@@ -23,7 +23,6 @@ from hapticguide.evaluation.metrics import METRIC_NAMES
 from hapticguide.evaluation.paper_ratios import ratios, ratios_markdown
 from hapticguide.evaluation.report import (
     ALPHA,
-    LABELS,
     N_BOOT,
     N_PERM,
     PAPER_TABLES,
@@ -37,6 +36,7 @@ from hapticguide.evaluation.report import (
     evaluate_predictions,
     horizon_frame,
     horizon_wide,
+    labels,
     per_fold_frame,
     plot_horizon,
     plot_trajectories,
@@ -91,7 +91,7 @@ def _flat_metrics(abl: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
 def _method_of_parent(kind: str, modality: str) -> str:
     """Prediction-folder id of a parent run (GRU parents carry the display name)."""
     if kind == "gru":
-        return {v: k for k, v in LABELS.items()}.get(modality, modality)
+        return {v: k for k, v in labels().items()}.get(modality, modality)
     return modality
 
 
@@ -233,7 +233,7 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
     metrics_json["ratios"] = ratio_rows
     write(out / "ratios.md", ratios_markdown(ratio_rows, source_note(sources)))
     write(out / "unseen_participants.md",
-          participants_markdown(participant_rows(evals.get("unseen", {})), LABELS))
+          participants_markdown(participant_rows(evals.get("unseen", {})), labels()))
     write(out / "metrics.json", json.dumps(metrics_json, indent=2) + "\n")
     skipped: list[str] = []
     cal = Path(params.calibration.report_json)

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.features import DISPLAY
 from hapticguide.data.fold_inputs import FoldData, data_inputs, prepare_fold
 from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.windows import load_windows, window_arrays
@@ -119,14 +119,14 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
             setup = prepare_fold(params, protocol, modality, fold, wa)
             model = fit_ridge(setup.train, setup.val, params.ridge.penalties)
             test = setup.test
-            rel = setup.norm.inverse_transform(model.predict_p(test), "P")
+            rel = setup.norm.inverse_transform(model.predict_p(test), registry.PERSON)
             pred = compose(test.windows.robot_window[:, test.windows.obs_steps:], rel)
             path = write_predictions(predictions_of(test.windows, pred, protocol, setup.fold,
                                                     method), root)
             out[modality][setup.fold] = {"penalty": model.penalty, "predictions": str(path)}
             if parent is not None and ident is not None:
                 run_params = {"method": method, "protocol": protocol, "fold": setup.fold,
-                              "inputs": DISPLAY[modality], "penalty": model.penalty,
+                              "inputs": registry.label(modality), "penalty": model.penalty,
                               "train_windows": len(setup.train.target),
                               "val_windows": len(setup.val.target),
                               "test_windows": len(test.target), "predictions": str(path)}

@@ -17,7 +17,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from hapticguide.data.features import DISPLAY
+from hapticguide import registry
 
 PROTOCOLS = ("seen", "unseen")
 METRIC = "best_val_loss_mean"
@@ -88,8 +88,8 @@ def sweep_markdown(runs: Sequence[Run], baseline: str) -> str:
     base = by_name[baseline]
     changed = sorted({k for r in runs for k, v in r.params.items()
                       if base.params.get(k) != v})
-    pairs = [(p, DISPLAY[v]) for p in PROTOCOLS for v in ("R", "RH", "RD", "RHD")
-             if DISPLAY[v] in base.training[p]["variants"]]
+    pairs = [(p, v.label) for p in PROTOCOLS for v in registry.variants()
+             if v.label in base.training[p]["variants"]]
     head = ["experiment", *changed, *(f"{p} {v}" for p, v in pairs), "mean"]
     lines = [f"Validation loss ({METRIC}: the kept epochs, a fold's seed mean, mean over "
              f"folds) relative to `{baseline}`, in %; negative is better. Baseline "

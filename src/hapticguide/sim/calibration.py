@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from hapticguide import registry
 from hapticguide.config import Params
 from hapticguide.evaluation.baselines import delayed_robot_predict, fit_delay
 from hapticguide.evaluation.metrics import summarize
@@ -158,17 +159,27 @@ def run_calibration(params: Params) -> dict:
     return report
 
 
-#: Linear probes: the ridge of a variant against the ridge of R (R + observed P).
-PROBES = {"RH": "+ H", "RD": "+ D", "RHD": "+ H + D"}
+def probe_variants() -> dict[str, str]:
+    """Linear probes: the ridge of each variant but R (registry order) against the ridge of
+    R (R + observed P); variant name -> what it adds (``+ H + D``)."""
+    return {v.name: " ".join(f"+ {m.letter}" for m in v.modalities)
+            for v in registry.variants() if v.modalities}
+
+
+def _ridge(variant: str) -> str:
+    """The ridge's method id (:func:`hapticguide.pipeline.ridge.method_name`)."""
+    return f"ridge_{variant}"
 
 
 def _probe_lines(probes: dict[str, dict[str, dict]]) -> list[str]:
+    inputs = f"{registry.BASE} + {registry.PERSON}"  # the ridge of R: R, the observed P
     lines = [
         "## Linear probes: information per modality",
         "",
         "A ridge regression on the observed inputs of each variant (fitted on the training",
         "sessions of each fold, penalty chosen on its validation sessions, scored on the test",
-        "sessions), compared with the ridge of R + P on the same windows. Negative ΔMDE: the",
+        f"sessions), compared with the ridge of {inputs} on the same windows. Negative ΔMDE: "
+        "the",
         "modality carries information a linear model can use. 95 % CI: session-cluster",
         "bootstrap; p: session-level sign-flip test. This shows whether the information is",
         "there; whether the GRU uses it is the experiment (`reports/ablation.md`).",
@@ -176,12 +187,13 @@ def _probe_lines(probes: dict[str, dict[str, dict]]) -> list[str]:
         "| protocol | probe | ΔMDE [m] | 95 % CI [m] | p | verdict | sessions |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    rows = [(protocol, name, probes[protocol][f"ridge_{v}_vs_ridge_R"])
-            for protocol in sorted(probes) for v, name in PROBES.items()
-            if f"ridge_{v}_vs_ridge_R" in probes[protocol]]
+    base = _ridge(registry.Variant(()).name)
+    rows = [(protocol, name, probes[protocol][f"{_ridge(v)}_vs_{base}"])
+            for protocol in sorted(probes) for v, name in probe_variants().items()
+            if f"{_ridge(v)}_vs_{base}" in probes[protocol]]
     for protocol, name, c in rows:
         lines.append(
-            f"| {protocol} | R + P {name} | {c['window_dMDE_m']:+.4f} | "
+            f"| {protocol} | {inputs} {name} | {c['window_dMDE_m']:+.4f} | "
             f"[{c['ci95_low']:+.4f}, {c['ci95_high']:+.4f}] | {c['p_sign_flip']:.4f} | "
             f"{c['verdict']} | {c['sessions']} |")
     if not rows:
