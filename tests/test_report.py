@@ -14,6 +14,7 @@ import pytest
 from figures import assert_drawn
 from test_windows import OBS, PRED, synced_table, write_session
 
+from hapticguide import registry
 from hapticguide.config import Params
 from hapticguide.data.predictions import (
     Predictions,
@@ -279,7 +280,7 @@ def test_tables_bold_best_and_dash_for_missing(world: dict) -> None:
     ours, paper = t1.split("## The paper's Table I")
     rows = {line.split("|")[1].strip(): line for line in ours.splitlines()
             if line.startswith("| ") and not line.startswith(("| Method", "| ---"))}
-    assert list(rows) == [rp.label(m) for m in rp.METHOD_ORDER]
+    assert list(rows) == [rp.label(m) for m in rp.method_order()]
     for missing in ("RH", "RD", "const_velocity", "const_relative"):
         assert rows[rp.label(missing)].count("—") == 6
     best = rows["R+H+D"]
@@ -290,7 +291,7 @@ def test_tables_bold_best_and_dash_for_missing(world: dict) -> None:
     assert "| R+D | 0.0420 | **0.0574** | 4.112 | **5.685** |" in paper
     t2 = (world["out"] / "table2.md").read_text()  # no unseen files: every row a dash
     ours2, paper2 = t2.split("## The paper's Table II")
-    assert ours2.count("| — | — | — | — | — | — |") == len(rp.METHOD_ORDER)
+    assert ours2.count("| — | — | — | — | — | — |") == len(rp.method_order())
     assert "| R+H | **0.0493** | 0.0700 | 4.936 | 7.054 |" in paper2
     abl = (world["out"] / "ablation.md").read_text()
     assert "R+H+D vs R" in abl and "better" in abl
@@ -324,7 +325,7 @@ def test_horizon_plots_and_csv(world: dict) -> None:
         assert d["DE_m"].iloc[-1] == pytest.approx(metrics[m]["FDE"]["mean"])
         assert d["AE_deg"].mean() == pytest.approx(metrics[m]["MAE"]["mean"])
     wide = pd.read_csv(plots / "horizon_seen_DE_m.csv")
-    assert list(wide.columns) == ["step", *(rp.PLOT_NAMES[m] for m in rp.METHOD_ORDER)]
+    assert list(wide.columns) == ["step", *(rp.plot_names()[m] for m in rp.method_order())]
     assert len(wide) == PRED and wide["R+H"].isna().all()
     np.testing.assert_allclose(wide["R"], long[long["method"] == "R"]["DE_m"])
     assert (plots / "horizon_seen_AE_deg.csv").stat().st_size > 0
@@ -465,7 +466,7 @@ def test_per_participant_rows(world: dict) -> None:
         assert r["R_MDE"] == ev.metrics["MDE"]
         assert r["RHD_FDE"] == evals["RHD"][r["fold"]].metrics["FDE"]
         assert r["best_variant"] == "RHD"  # the world's least noisy variant
-    text = participants_markdown(rows, rp.LABELS)
+    text = participants_markdown(rows, rp.labels())
     assert "| p01+p02 |" in text and "R+H+D" in text
     assert (world["out"] / "unseen_participants.md").read_text().count("no `unseen`") == 1
 
@@ -573,3 +574,43 @@ def test_informed_modalities_are_checked_against_twice_the_seed_sd() -> None:
     rows["RH_vs_R"] = row(0.001, "undecided (1 seed)", None)
     assert "| H | -2.0 | +1.0 (undecided (1 seed)) | — | not measured (1 seed) |" in \
         "\n".join(rp.informed_modalities_markdown(rows))
+
+
+def test_a_registered_modality_gets_its_rows_without_edits(world: dict, tmp_path: Path) -> None:
+    """A toy vector modality X: its variants join the tables, the ablation (R+X vs R), the
+    horizon columns, the ratios and the probes, with a fallback colour; the paper's
+    variants keep their rows, colours and order."""
+    paper_colors = rp.colors()
+    dst = tmp_path / "pred"
+    shutil.copytree(Path(world["params"].train.predictions_dir), dst)
+    toy = registry.Modality(letter="X", key="imu", label="imu",
+                            message_types={"sensor_msgs/msg/Imu": (0, 1)}, features=("a_x",))
+    with registry.registered(toy):
+        for k in (0, 1):
+            r = read_predictions(prediction_path(dst, "seen", "R", k))
+            write_predictions(replace(r, method="RX", pred=r.pred * 0.999 + r.true * 0.001),
+                              dst)
+        assert rp.variants() == ("R", "RH", "RD", "RHD", "RX", "RHX", "RDX", "RHDX")
+        assert rp.method_order()[:9] == ("delayed_robot", *rp.variants())
+        assert rp.label("RX") == "R+X" and rp.label("ridge_RX") == "Ridge (R+X inputs)"
+        assert ("RX", "R") in rp.comparisons() and ("ridge_RX", "ridge_R") in rp.comparisons()
+        colors = rp.colors()
+        assert {m: colors[m] for m in paper_colors} == paper_colors
+        assert colors["RX"] in rp.FALLBACK_COLORS and colors["ridge_RX"] == colors["RX"]
+        assert len({colors[v] for v in rp.variants()}) == len(rp.variants())
+        params = world["params"].model_copy(update={
+            "train": world["params"].train.model_copy(update={"predictions_dir": str(dst)})})
+        s = report_stage.run_report(params, tmp_path / "rep", track=False, trajectories=False)
+        from hapticguide.sim.calibration import probe_variants
+        assert probe_variants()["RHDX"] == "+ H + D + X"
+    out = tmp_path / "rep"
+    assert "RX_vs_R" in s["metrics"]["ablation"]["seen"]
+    assert "| R+X vs R | 2 |" in (out / "ablation.md").read_text()
+    assert "| R+X | " in (out / "table1.md").read_text()
+    assert "R+X" in pd.read_csv(out / "plots" / "horizon_seen_DE_m.csv").columns
+    assert "R+X / R, MDE" in {r["quantity"] for r in s["metrics"]["ratios"]}
+    # the paper's variants' lines are those of the report without X
+    before = (world["out"] / "ablation.md").read_text().splitlines()
+    after = (out / "ablation.md").read_text().splitlines()
+    assert [line for line in after if "R+X" not in line] == before
+    assert rp.variants() == ("R", "RH", "RD", "RHD")  # X is gone after the block

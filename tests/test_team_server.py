@@ -25,7 +25,7 @@ import team_server
 import yaml
 from team_server import MlflowServer, Postgres, wait_until
 
-from hapticguide.data.features import DISPLAY
+from hapticguide import registry
 from hapticguide.models.gru import load_gru
 from hapticguide.pipeline import model_registry, tracking
 from hapticguide.serving.predictor import Predictor, local_checkpoint
@@ -239,7 +239,7 @@ def test_two_workstations_log_to_one_server(lab: Lab, workstations: dict[str, Pa
     for f in folds:
         assert f.info.status == "FINISHED"
         assert f.data.tags["mlflow.parentRunId"] in by_parent
-        assert DISPLAY[load(f"runs:/{f.info.run_id}/model")] == f.data.tags["modality"]
+        assert registry.label(load(f"runs:/{f.info.run_id}/model")) == f.data.tags["modality"]
     assert any((lab.root / "artifacts").rglob("*.pt"))  # in the server's store
     for clone in workstations.values():
         assert not (clone / "mlruns").exists()  # not on a workstation's disk
