@@ -12,6 +12,7 @@ stages:
       - src/hapticguide/data/ros2msgs.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
+      - src/hapticguide/registry.py
       - src/hapticguide/sim/__init__.py
       - src/hapticguide/sim/depth.py
       - src/hapticguide/sim/gait.py
@@ -43,6 +44,7 @@ stages:
       - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
+      - src/hapticguide/registry.py
       - src/hapticguide/sim/__init__.py
       - src/hapticguide/sim/calibration.py
       - src/hapticguide/sim/truth.py
@@ -76,6 +78,7 @@ stages:
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/sync.py
+      - src/hapticguide/registry.py
       - ${ingest.raw_dir}
     params:
       - ingest
@@ -100,6 +103,7 @@ stages:
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/windows.py
+      - src/hapticguide/registry.py
       - ${windows.synced_dir}
     params:
       - windows
@@ -129,6 +133,7 @@ stages:
       - src/hapticguide/pipeline/depth_latents.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
       - ${windows.synced_dir}
       - ${folds.out}
     params:
@@ -156,6 +161,7 @@ stages:
       - src/hapticguide/pipeline/depth_latents.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
       - ${windows.synced_dir}
       - ${folds.out}
       - ${vae.models_dir}/${item.protocol}
@@ -198,6 +204,7 @@ stages:
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
       - src/hapticguide/pipeline/train.py
+      - src/hapticguide/registry.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
@@ -240,6 +247,7 @@ stages:
       - src/hapticguide/pipeline/ridge.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
@@ -275,6 +283,7 @@ stages:
       - src/hapticguide/pipeline/baselines.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
       - ${windows.out_dir}
       - ${folds.out}
     params:
@@ -321,6 +330,7 @@ stages:
       - src/hapticguide/pipeline/adapt.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
       - ${windows.out_dir}
       - ${folds.out}
       - ${folds.norm_dir}
@@ -358,6 +368,7 @@ stages:
       - src/hapticguide/pipeline/evaluate.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
       - ${train.predictions_dir}
     params:
       - train.predictions_dir
@@ -388,6 +399,7 @@ stages:
       - src/hapticguide/pipeline/report.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
       - src/hapticguide/sim/__init__.py
       - src/hapticguide/sim/calibration.py
       - src/hapticguide/sim/truth.py

@@ -189,23 +189,6 @@ def comparisons() -> tuple[tuple[str, str], ...]:
             (ridge(RHD), ridge(RH)))
 
 
-def _variant_labels() -> dict[str, str]:
-    return {v.name: v.label for v in registry.variants()}
-
-
-#: The former constants, now computed from the registry on each access (a modality
-#: registered at run time is in them): ``METHOD_ORDER`` is :func:`method_order`, etc.
-_COMPUTED: dict[str, Callable[[], Any]] = {
-    "VARIANTS": variants, "VARIANT_LABELS": _variant_labels, "METHOD_ORDER": method_order,
-    "LABELS": labels, "PLOT_NAMES": plot_names, "COLORS": colors, "COMPARISONS": comparisons}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _COMPUTED:
-        return _COMPUTED[name]()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by session"),
           "unseen": ("table2.md", "Table II",
                      "unseen participants: leave one participant out")}
