@@ -339,6 +339,7 @@ stages:
       - ${train.predictions_dir}/seen/${item.modality}
     params:
       - adapt
+      - train.grad_clip
       - train.seeds
       - train.threads
     outs:

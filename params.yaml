@@ -152,7 +152,7 @@ train:                            # the paper's residual two-layer GRU
   lr_factor: 0.5                  # ours: lr x factor after more than lr_patience epochs
   lr_patience: 2                  #   without a better val loss (1.0: constant, the paper's)
   hidden: 64                      # paper: 64 for both GRU cells
-  grad_clip: 5.0                  # paper: gradient-norm clip 5, per model
+  grad_clip: 5.0                  # paper: gradient-norm clip 5, per model (adaptation too)
   # ours, chosen on validation windows by the sweep of reports/experiments/regularization
   # (all zero is the paper's training): noise on the depth latent lowered the D variants'
   # val loss by 1.8-4.1 % (mean over all 8 variants -1.39 %; dropout of D -1.15 %, weight

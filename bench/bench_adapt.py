@@ -63,7 +63,8 @@ def adapt_runs(params: Params) -> dict:
             pred = Predictor.load(ckpt)
             t0 = time.perf_counter()
             r = pred.adapt(ticks, layers=layers, max_steps=a.max_steps, eval_every=a.eval_every,
-                           lr=a.lr, batch_size=a.batch_size, val_fraction=a.val_fraction)
+                           lr=a.lr, batch_size=a.batch_size, grad_clip=params.train.grad_clip,
+                           val_fraction=a.val_fraction)
             runs.append({"participant": participant, "session": session, "layers": layers,
                          "ticks": len(ticks), "train_windows": r.train_windows,
                          "val_windows": r.val_windows, "adopted": r.adopted,

@@ -47,7 +47,7 @@ def test_finetune_changes_only_its_layers_and_never_loses_on_validation(layers, 
     before = copy.deepcopy(model.state_dict())
     train_d, val_d = _data(64, 1, shift=0.2), _data(16, 2, shift=0.2)  # a biased new person
     fit = finetune(model, train_d, val_d, layers=layers, max_steps=30, eval_every=5, lr=0.01,
-                   batch_size=16, seed=3)
+                   batch_size=16, grad_clip=5.0, seed=3)
     assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())  # a copy
     moved = {k.split(".")[0] for k, v in fit.model.state_dict().items()
              if not torch.equal(v, before[k])}
@@ -56,7 +56,7 @@ def test_finetune_changes_only_its_layers_and_never_loses_on_validation(layers, 
     assert loss(fit.model, val_d) == pytest.approx(min(v for _, v in fit.val_loss))
     assert loss(fit.model, val_d) < loss(model, val_d)
     again = finetune(model, train_d, val_d, layers=layers, max_steps=30, eval_every=5,
-                     lr=0.01, batch_size=16, seed=3)
+                     lr=0.01, batch_size=16, grad_clip=5.0, seed=3)
     assert all(torch.equal(v, again.model.state_dict()[k])
                for k, v in fit.model.state_dict().items())  # deterministic
 
@@ -67,7 +67,7 @@ def test_finetune_keeps_the_start_when_adapting_only_hurts():
         model.head.weight.zero_()
         model.head.bias.zero_()
     fit = finetune(model, _data(64, 1, shift=0.5), _data(16, 2), layers="all",
-                   max_steps=20, eval_every=5, lr=0.05, batch_size=16, seed=3)
+                   max_steps=20, eval_every=5, lr=0.05, batch_size=16, grad_clip=5.0, seed=3)
     assert fit.best_step == 0
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in fit.model.state_dict().items())
 
@@ -76,12 +76,12 @@ def test_reptile_moves_towards_the_tasks():
     model = _model()
     tasks = [_data(32, s, shift=0.3) for s in range(3)]
     meta = reptile(model, tasks, iterations=10, inner_steps=4, meta_lr=0.5, lr=0.01,
-                   batch_size=16, seed=0)
+                   batch_size=16, grad_clip=5.0, seed=0)
     probe = _data(32, 9, shift=0.3)
     assert loss(meta, probe) < loss(model, probe)
     with pytest.raises(ValueError, match="at least one training task"):
         reptile(model, [], iterations=1, inner_steps=1, meta_lr=0.5, lr=0.01, batch_size=4,
-                seed=0)
+                grad_clip=5.0, seed=0)
 
 
 def _models(n: int) -> list[ResidualGRU]:
@@ -104,7 +104,7 @@ def test_stacked_finetune_equals_finetune_model_by_model():
     trains = [_data(n, 10 + i, shift=0.2) for i, n in enumerate((40, 9, 33, 64))]
     vals = [_data(n, 20 + i, shift=0.2) for i, n in enumerate((12, 5, 8, 16))]
     layers, seeds = ["head", "last", "all", "all"], [3, 4, 5, 6]
-    kw = {"max_steps": 12, "eval_every": 4, "lr": 0.01, "batch_size": 16}
+    kw = {"max_steps": 12, "eval_every": 4, "lr": 0.01, "batch_size": 16, "grad_clip": 5.0}
     stacked = finetune_stack(models, trains, vals, layers, seeds, **kw)
     for i, got in enumerate(stacked):
         ref = finetune(models[i], trains[i], vals[i], layers=layers[i], seed=seeds[i], **kw)
@@ -123,7 +123,7 @@ def test_stacked_finetune_splits_a_stack_that_does_not_fit(monkeypatch):
     models = _models(3)
     trains = [_data(30, 40 + i) for i in range(3)]
     vals = [_data(8, 50 + i) for i in range(3)]
-    kw = {"max_steps": 6, "eval_every": 3, "lr": 0.01, "batch_size": 16}
+    kw = {"max_steps": 6, "eval_every": 3, "lr": 0.01, "batch_size": 16, "grad_clip": 5.0}
     whole = finetune_stack(models, trains, vals, ["all"] * 3, [1, 2, 3], **kw)
     sizes = []
     real = adaptation.stack_size
@@ -140,7 +140,8 @@ def test_stacked_reptile_equals_reptile_model_by_model():
     models = _models(3)
     tasks = [[_data(n, 30 + 3 * i + j) for j, n in enumerate((20, 35, 12)[: i + 1])]
              for i in range(3)]
-    kw = {"iterations": 4, "inner_steps": 3, "meta_lr": 0.5, "lr": 0.01, "batch_size": 16}
+    kw = {"iterations": 4, "inner_steps": 3, "meta_lr": 0.5, "lr": 0.01, "batch_size": 16,
+          "grad_clip": 5.0}
     stacked = reptile_stack(models, tasks, [7, 8, 9], **kw)
     for i, got in enumerate(stacked):
         _same_model(got, reptile(models[i], tasks[i], seed=7 + i, **kw))

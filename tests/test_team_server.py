@@ -80,9 +80,9 @@ def load(uri: str) -> str:
     is only opened (a predictor needs its fold's VAE as well), the others become a
     :class:`Predictor`."""
     _, config, _ = load_gru(local_checkpoint(uri))
-    if "D" not in config["groups"]:
+    if "D" not in config.groups:
         assert Predictor.load(uri).config == config
-    return config["modality"]
+    return config.modality
 
 
 def predict(clone: Path, model: str, out_dir: Path, env: dict[str, str]) -> str:

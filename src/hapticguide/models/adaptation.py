@@ -93,8 +93,6 @@ def _trainable(model: ResidualGRU, layers: str) -> list[torch.nn.Parameter]:
     return chosen
 
 
-#: gradient-norm clip of every adaptation step (the paper's training clip)
-GRAD_CLIP = 5.0
 CPU = torch.device("cpu")
 
 
@@ -115,9 +113,10 @@ class _Batches:
 
 
 def _steps(model: ResidualGRU, params: list[torch.nn.Parameter], data: ModelData, steps: int,
-           lr: float, batch_size: int, rng: np.random.Generator,
+           lr: float, batch_size: int, grad_clip: float, rng: np.random.Generator,
            on_step=None) -> None:
-    """``steps`` Adam steps on batches drawn without replacement, epoch after epoch."""
+    """``steps`` Adam steps on batches drawn without replacement, epoch after epoch, each
+    gradient clipped to norm ``grad_clip`` (``train.grad_clip``: as in training)."""
     opt = torch.optim.Adam(params, lr=lr, betas=BETAS, eps=EPS)
     batches = _Batches(len(data.target), batch_size, rng)
     for step in range(1, steps + 1):
@@ -125,14 +124,14 @@ def _steps(model: ResidualGRU, params: list[torch.nn.Parameter], data: ModelData
         model.train()
         opt.zero_grad()
         batch_loss(model, data, idx, CPU).backward()
-        torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP)
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
         opt.step()
         if on_step is not None:
             on_step(step)
 
 
 def finetune(model: ResidualGRU, train: ModelData, val: ModelData, *, layers: str,
-             max_steps: int, eval_every: int, lr: float, batch_size: int,
+             max_steps: int, eval_every: int, lr: float, batch_size: int, grad_clip: float,
              seed: int) -> Finetuned:
     """Adapt a copy of ``model`` on ``train``; keep the weights best on ``val``."""
     if len(train.target) == 0 or len(val.target) == 0:
@@ -152,7 +151,8 @@ def finetune(model: ResidualGRU, train: ModelData, val: ModelData, *, layers: st
         if v < best["loss"]:
             best.update(step=step, loss=v, state=copy.deepcopy(work.state_dict()))
 
-    _steps(work, params, train, max_steps, lr, batch_size, np.random.default_rng(seed), check)
+    _steps(work, params, train, max_steps, lr, batch_size, grad_clip,
+           np.random.default_rng(seed), check)
     work.load_state_dict(best["state"])
     for p in work.parameters():
         p.requires_grad_(True)
@@ -160,7 +160,8 @@ def finetune(model: ResidualGRU, train: ModelData, val: ModelData, *, layers: st
 
 
 def reptile(model: ResidualGRU, tasks: list[ModelData], *, iterations: int, inner_steps: int,
-            meta_lr: float, lr: float, batch_size: int, seed: int) -> ResidualGRU:
+            meta_lr: float, lr: float, batch_size: int, grad_clip: float,
+            seed: int) -> ResidualGRU:
     """A meta-learned start for :func:`finetune` (all weights), from ``model``.
 
     ``tasks``: one entry per training participant and draw (its windows of a few sessions);
@@ -175,17 +176,19 @@ def reptile(model: ResidualGRU, tasks: list[ModelData], *, iterations: int, inne
     for _ in range(iterations):
         task = tasks[int(rng.integers(len(tasks)))]
         inner = copy.deepcopy(meta)
-        _steps(inner, list(inner.parameters()), task, inner_steps, lr, batch_size, rng)
+        _steps(inner, list(inner.parameters()), task, inner_steps, lr, batch_size, grad_clip,
+               rng)
         with torch.no_grad():
             for pm, pi in zip(meta.parameters(), inner.parameters(), strict=True):
                 pm.add_(meta_lr * (pi - pm))
     return meta.eval()
 
 
-def _settings(models: Sequence[ResidualGRU], lr: float, batch_size: int) -> Settings:
+def _settings(models: Sequence[ResidualGRU], lr: float, batch_size: int,
+              grad_clip: float) -> Settings:
     """The stack settings of an adaptation (no epochs: the callers count steps)."""
     return Settings(hidden=models[0].cell1.hidden_size, lr=lr, batch_size=batch_size,
-                    grad_clip=GRAD_CLIP, max_epochs=1, patience=1)
+                    grad_clip=grad_clip, max_epochs=1, patience=1)
 
 
 def _jobs(trains: Sequence[ModelData], vals: Sequence[ModelData]) -> list[Job]:
@@ -201,7 +204,7 @@ def _model(like: ResidualGRU, state: dict[str, torch.Tensor]) -> ResidualGRU:
 def finetune_stack(models: Sequence[ResidualGRU], trains: Sequence[ModelData],
                    vals: Sequence[ModelData], layers: Sequence[str], seeds: Sequence[int], *,
                    max_steps: int, eval_every: int, lr: float, batch_size: int,
-                   dev: torch.device = CPU,
+                   grad_clip: float, dev: torch.device = CPU,
                    on_step: Callable[[], None] | None = None) -> list[Finetuned]:
     """``finetune(models[i], trains[i], vals[i], layers=layers[i], seed=seeds[i], ...)`` for
     every ``i``, as one stacked network (consecutive smaller stacks when the models do not
@@ -214,13 +217,14 @@ def finetune_stack(models: Sequence[ResidualGRU], trains: Sequence[ModelData],
     for name in layers:
         if name not in LAYERS:
             raise ValueError(f"unknown layers {name!r}; have {list(LAYERS)}")
-    s, jobs = _settings(models, lr, batch_size), _jobs(trains, vals)
+    s, jobs = _settings(models, lr, batch_size, grad_clip), _jobs(trains, vals)
     size = stack_size(jobs, s, dev)
     if size < len(models):
         return [fit for lo in range(0, len(models), size) for fit in finetune_stack(
             models[lo:lo + size], trains[lo:lo + size], vals[lo:lo + size],
             layers[lo:lo + size], seeds[lo:lo + size], max_steps=max_steps,
-            eval_every=eval_every, lr=lr, batch_size=batch_size, dev=dev, on_step=on_step)]
+            eval_every=eval_every, lr=lr, batch_size=batch_size, grad_clip=grad_clip, dev=dev,
+            on_step=on_step)]
     stack = Stack(jobs, s, dev, start=[m.state_dict() for m in models])
     trainable = {k: torch.tensor([k.startswith(LAYERS[name]) for name in layers], device=dev)
                  for k in stacked_gru.NAMES}
@@ -246,7 +250,7 @@ def finetune_stack(models: Sequence[ResidualGRU], trains: Sequence[ModelData],
 
 def reptile_stack(models: Sequence[ResidualGRU], tasks: Sequence[Sequence[ModelData]],
                   seeds: Sequence[int], *, iterations: int, inner_steps: int, meta_lr: float,
-                  lr: float, batch_size: int, dev: torch.device = CPU,
+                  lr: float, batch_size: int, grad_clip: float, dev: torch.device = CPU,
                   on_step: Callable[[], None] | None = None) -> list[ResidualGRU]:
     """``reptile(models[i], tasks[i], seed=seeds[i], ...)`` for every ``i``, as one stacked
     network (each model draws its own tasks and batches from its own generator).
@@ -255,7 +259,7 @@ def reptile_stack(models: Sequence[ResidualGRU], tasks: Sequence[Sequence[ModelD
         raise ValueError("reptile needs at least one training task")
     rngs = [np.random.default_rng(seed) for seed in seeds]
     firsts = [t[0] for t in tasks]
-    stack = Stack(_jobs(firsts, firsts), _settings(models, lr, batch_size), dev,
+    stack = Stack(_jobs(firsts, firsts), _settings(models, lr, batch_size, grad_clip), dev,
                   start=[m.state_dict() for m in models])
     meta = {k: v.clone() for k, v in stack.w.items()}
     active = torch.ones(len(models), dtype=torch.bool, device=dev)

@@ -220,7 +220,7 @@ def adapt_all(params: Params, variant: str, folds: Sequence[FoldAdaptation],
                               [model_seed(seed, f.fold) for f, seed in pairs],
                               iterations=r.iterations, inner_steps=r.inner_steps,
                               meta_lr=r.meta_lr, lr=ap.lr, batch_size=ap.batch_size,
-                              on_step=on_step)
+                              grad_clip=params.train.grad_clip, on_step=on_step)
         starts = {(f.fold, seed): m for (f, seed), m in zip(pairs, metas, strict=True)}
     runs = [(f, seed, k, method) for f, seed in pairs for k in f.splits for method in ap.methods]
     fits = finetune_stack(
@@ -230,7 +230,7 @@ def adapt_all(params: Params, variant: str, folds: Sequence[FoldAdaptation],
         [LAYERS[method] for *_, method in runs],
         [model_seed(seed, f.fold) + k for f, seed, k, _ in runs],
         max_steps=ap.max_steps, eval_every=ap.eval_every, lr=ap.lr, batch_size=ap.batch_size,
-        on_step=on_step)
+        grad_clip=params.train.grad_clip, on_step=on_step)
     root = Path(ap.out_dir) / variant
     records = []
     for (f, seed, k, method), fit in zip(runs, fits, strict=True):

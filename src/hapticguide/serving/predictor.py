@@ -229,7 +229,8 @@ class Predictor:
 
     def adapt(self, ticks: Iterable[Tick], *, layers: str = "head", max_steps: int = 40,
               eval_every: int = 5, lr: float = 1e-3, batch_size: int = 32,
-              val_fraction: float = 0.25, seed: int = 0) -> Adaptation:
+              grad_clip: float = 5.0, val_fraction: float = 0.25,
+              seed: int = 0) -> Adaptation:
         """Adapt the model to a new user from their first ticks on the robot.
 
         ``ticks``: a recording of the user walking with the robot (the person's recorded
@@ -238,7 +239,8 @@ class Predictor:
         :meth:`push`. The last ``val_fraction`` of the windows (in time) is held back; the
         weights :func:`hapticguide.models.adaptation.finetune` keeps are the best on it, the
         unadapted ones included, so the predictor never gets worse on those ticks. The
-        normalizer is not refitted. Defaults: ``adapt`` section of ``params.yaml``.
+        normalizer is not refitted. Defaults: ``adapt`` section of ``params.yaml``, and its
+        ``train.grad_clip``.
         """
         from hapticguide.models.adaptation import finetune, holdout_split
 
@@ -255,7 +257,7 @@ class Predictor:
                              f"held-back {val.size} (record longer)")
         fit = finetune(self.net, samples.subset(train), samples.subset(val), layers=layers,
                        max_steps=max_steps, eval_every=eval_every, lr=lr,
-                       batch_size=batch_size, seed=seed)
+                       batch_size=batch_size, grad_clip=grad_clip, seed=seed)
         before, after = fit.val_loss[0][1], min(v for _, v in fit.val_loss)
         adopted = fit.best_step > 0
         if adopted:
