@@ -163,3 +163,5 @@ def test_a_registered_vector_modality_flows_through_live_sync_and_the_predictor(
             np.testing.assert_array_equal(a["prediction"].world, b["prediction"].world)
         pr_x.push(Tick(**{**got[-1].__dict__, "vectors": {"H": None, "X": None}}))
         assert pr_x.rejected["missing imu"] == 1
+    with pytest.raises(ValueError, match=r"state groups \['X'\], which no declared modality"):
+        Predictor.load(rx)  # the toy is no longer declared: a clear error, not a KeyError

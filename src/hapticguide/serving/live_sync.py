@@ -16,11 +16,10 @@ stream (depth) gives the newest frame at or before the tick.
 When is tick ``T`` final? When every required stream (robot pose, human pose, command)
 and each vector stream (haptic), if the topic map names it, have a sample at or after
 ``T``, and the depth stream, if named, can no longer deliver a frame stamped at or before
-``T``. A tick
-uses the newest frame stamped at or before it (never a later one), so depth waits for no
-later frame: it is settled once the newest frame is within three quarters of the camera's
-frame period before ``T`` (the next frame, a period later, is stamped after ``T``), or
-once a frame stamped after ``T`` has arrived. A triggered camera (one frame per tick,
+``T``. A tick uses the newest frame stamped at or before it (never a later one), so depth
+waits for no later frame: it is settled once the newest frame is within three quarters of
+the camera's frame period before ``T`` (the next frame, a period later, is stamped after
+``T``), or once a frame stamped after ``T`` has arrived. A triggered camera (one frame per tick,
 stamped just before it) is settled by the tick's own frame. A stream that stalls
 does not block the others for long: once the poses are ``max_gap`` past ``T``, the tick is
 computed with what is there (the missing stream is then invalid or absent by the same

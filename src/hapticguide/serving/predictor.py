@@ -97,6 +97,11 @@ class Predictor:
         self.obs, self.pred = config.obs_steps, config.pred_steps
         self.tick_hz = float(config.tick_hz)
         self.tick_ns = round(1e9 / self.tick_hz)
+        unknown = [g for g in self.groups if g not in registry.groups()]
+        if unknown:
+            raise ValueError(f"model {config.modality} reads the state groups {unknown}, which "
+                             f"no declared modality provides (hapticguide.registry: "
+                             f"{list(registry.groups())})")
         #: the vector modalities the model reads (haptic), in state-input order
         self.vectors = tuple(m for m in registry.vector_modalities() if m.letter in self.groups)
         frames = registry.frame_modality()
