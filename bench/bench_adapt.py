@@ -51,11 +51,11 @@ def adapt_runs(params: Params) -> dict:
     a, seed = params.adapt, params.train.seed_list[0]
     runs, skipped = [], []
     for fold in iter_folds(load_folds(params.folds.out), "unseen"):
-        ckpt = checkpoint_path(params, "unseen", "R", int(fold["fold"]), seed)
+        ckpt = checkpoint_path(params, "unseen", "R", fold.fold, seed)
         if not ckpt.is_file():
             skipped.append(str(ckpt))
             continue
-        first = recording_order(wa, fold["test"])[0]
+        first = recording_order(wa, fold.test)[0]
         participant, session = first.split("/")
         ticks = ticks_of(pq.read_table(Path(params.windows.synced_dir) / participant
                                        / f"{session}.parquet"))
@@ -86,7 +86,7 @@ def smoke_workspace(params: Params, root: Path) -> Params:
     """A tiny workspace with an untrained unseen R model per fold; a few adaptation steps."""
     params = scratch.tiny_workspace(params, root, ticks=80)  # room for a validation quarter
     for fold in iter_folds(load_folds(params.folds.out), "unseen"):
-        scratch.random_gru(params, "unseen", "R", int(fold["fold"]), params.train.seed_list[0])
+        scratch.random_gru(params, "unseen", "R", fold.fold, params.train.seed_list[0])
     return params.model_copy(update={"adapt": params.adapt.model_copy(
         update={"max_steps": SMOKE_STEPS, "eval_every": 2})})
 

@@ -184,15 +184,15 @@ def test_adaptation_and_evaluation_sessions_never_overlap(stage):
     params = stage["params"]
     wa = window_arrays(load_windows(params.windows.out_dir))
     for fold in iter_folds(load_folds(params.folds.out), "unseen"):
-        order = adapt_stage.recording_order(wa, fold["test"])
-        shots, evaluation = adapt_stage.split_sessions(order, [1], fold["participant"])
+        order = adapt_stage.recording_order(wa, fold.test)
+        shots, evaluation = adapt_stage.split_sessions(order, [1], fold.participant)
         tr, va = adapt_stage.adaptation_split(wa, shots[1], params.adapt.val_fraction)
         assert tr.any() and va.any() and not (tr & va).any()
         assert wa.t_ns[tr, -1].max() < wa.start_t_ns[va].min()  # no shared tick
         assert set(wa.session_id[tr | va]) == set(shots[1])
         for method in ("none", "seen", "finetune_all-k1", "reptile-k1"):
             p = read_predictions(Path(params.adapt.out_dir) / "R" / "unseen" / f"R-{method}"
-                                 / f"fold-{fold['fold']}-seed-1.parquet")
+                                 / f"fold-{fold.fold}-seed-1.parquet")
             assert set(p.session) == {s.split("/")[1] for s in evaluation}
 
 

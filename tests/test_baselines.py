@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from test_windows import HIST, OBS, PRED, synced_table, write_session
 
 from hapticguide.config import FoldParams, Params
-from hapticguide.data.folds import get_fold, load_folds, make_folds, write_folds
+from hapticguide.data.folds import Fold, get_fold, load_folds, make_folds, write_folds
 from hapticguide.data.predictions import prediction_path, read_predictions
 from hapticguide.data.windows import (
     WindowArrays,
@@ -162,7 +163,7 @@ def test_stage_fits_on_train_writes_files_and_evaluate_logs_their_metrics(
     out = run_baselines(stage_params, "unseen")
     folds = load_folds(stage_params.folds.out)
     # unseen fold 0 holds out p01 (delay 9) and trains on p02 (delay 6), and vice versa
-    assert get_fold(folds, "unseen", 0)["participant"] == "p01"
+    assert get_fold(folds, "unseen", 0).participant == "p01"
     assert out["folds"][0]["n"] == 6 and out["folds"][1]["n"] == 9
     assert out["folds"][0]["delay_distance_m"] == pytest.approx(0.0, abs=1e-12)
 
@@ -177,7 +178,7 @@ def test_stage_fits_on_train_writes_files_and_evaluate_logs_their_metrics(
             test = test_windows(wa, fold)  # every test window, nothing else
             assert len(p.start_t_ns) == len(test) > 0
             assert set(np.char.add(np.char.add(p.participant, "/"), p.session)) == \
-                set(fold["test"])
+                set(fold.test)
             np.testing.assert_array_equal(p.true, test.human_world[:, OBS:])
             np.testing.assert_array_equal(p.t_ns, test.t_ns[:, OBS:])
             row = runs[(runs["tags.modality"] == method) & (runs["tags.fold"] == str(k))]
@@ -187,7 +188,7 @@ def test_stage_fits_on_train_writes_files_and_evaluate_logs_their_metrics(
             assert "metrics.test_MDE" not in row or row["metrics.test_MDE"].isna().all()
             if method == "delayed_robot":
                 assert row["params.n"].iloc[0] == str(out["folds"][k]["n"])
-                assert row["params.train_sessions"].iloc[0] == str(len(fold["train"]))
+                assert row["params.train_sessions"].iloc[0] == str(len(fold.train))
     # the evaluate stage puts each file's metrics on the run that wrote it
     account = run_evaluate(stage_params, tmp_path / "evaluation.json", progress=False)
     assert account["files"] == account["runs_updated"] == 2 * len(bl.METHODS)
@@ -247,11 +248,11 @@ def test_stage_rejects_a_delay_range_the_windows_cannot_hold(stage_params: Param
 
 def test_evaluation_windows_is_the_test_sessions_mask() -> None:
     wa = arrays(*retracing(40, 2, 0), name="s000")
-    fold = {"test": ["p/s000"], "train": []}
+    fold = Fold("seen", 0, "seen-0", None, train=(), val=(), test=("p/s000",))
     mask = evaluation_windows(wa, fold)
     assert mask.dtype == bool and mask.all()
     assert len(test_windows(wa, fold)) == len(wa)
-    assert not evaluation_windows(wa, {"test": ["p/other"]}).any()
+    assert not evaluation_windows(wa, replace(fold, test=("p/other",))).any()
 
 
 def test_evaluate_accounts_for_files_no_current_run_wrote(stage_params: Params,

@@ -11,6 +11,7 @@ from test_windows import HIST, OBS, PRED, straight, synced_table
 
 from hapticguide.config import FoldParams
 from hapticguide.data.folds import (
+    Fold,
     get_fold,
     iter_folds,
     load_folds,
@@ -47,52 +48,52 @@ def all_ids() -> set[str]:
 
 @pytest.mark.parametrize("protocol", ["seen", "unseen"])
 def test_no_session_in_two_roles_and_every_session_in_one(folds: dict, protocol: str) -> None:
-    entries = folds["protocols"][protocol]
+    entries = list(iter_folds(folds, protocol))
     assert len(entries) == (5 if protocol == "seen" else len(PARTICIPANTS))
     for f in entries:
-        tr, va, te = set(f["train"]), set(f["val"]), set(f["test"])
-        assert not tr & va and not tr & te and not va & te, f["name"]
-        assert len(f["train"]) + len(f["val"]) + len(f["test"]) == len(all_ids())
+        tr, va, te = set(f.train), set(f.val), set(f.test)
+        assert not tr & va and not tr & te and not va & te, f.name
+        assert len(f.train) + len(f.val) + len(f.test) == len(all_ids())
         assert tr | va | te == all_ids()
-        assert va, f"{f['name']}: no validation session"
+        assert va, f"{f.name}: no validation session"
 
 
 def test_seen_each_session_tested_exactly_once(folds: dict) -> None:
-    tested = [s for f in folds["protocols"]["seen"] for s in f["test"]]
+    tested = [s for f in list(iter_folds(folds, "seen")) for s in f.test]
     assert sorted(tested) == sorted(all_ids())
 
 
 def test_seen_is_stratified_by_participant(folds: dict) -> None:
-    for f in folds["protocols"]["seen"]:
-        per_p = {p: sum(s.startswith(p + "/") for s in f["test"]) for p in PARTICIPANTS}
+    for f in list(iter_folds(folds, "seen")):
+        per_p = {p: sum(s.startswith(p + "/") for s in f.test) for p in PARTICIPANTS}
         for p, n in per_p.items():  # every participant in every test fold, in its share
             assert len(PARTICIPANTS[p]) // 5 <= n <= -(-len(PARTICIPANTS[p]) // 5), (f, p)
-        assert {s.split("/")[0] for s in f["train"]} == set(PARTICIPANTS)
-    sizes = [len(f["test"]) for f in folds["protocols"]["seen"]]
+        assert {s.split("/")[0] for s in f.train} == set(PARTICIPANTS)
+    sizes = [len(f.test) for f in list(iter_folds(folds, "seen"))]
     assert max(sizes) - min(sizes) <= 1  # the deal continues across participants
 
 
 def test_unseen_leaves_exactly_one_participant_out(folds: dict) -> None:
-    for k, f in enumerate(folds["protocols"]["unseen"]):
+    for k, f in enumerate(list(iter_folds(folds, "unseen"))):
         held = sorted(PARTICIPANTS)[k]
-        assert f["fold"] == k and f["participant"] == held
-        assert sorted(f["test"]) == sorted(f"{held}/{s}" for s in PARTICIPANTS[held])
-        assert not any(s.startswith(held + "/") for s in f["train"] + f["val"])
+        assert f.fold == k and f.participant == held
+        assert sorted(f.test) == sorted(f"{held}/{s}" for s in PARTICIPANTS[held])
+        assert not any(s.startswith(held + "/") for s in f.train + f.val)
 
 
 def test_validation_share_is_stratified(folds: dict) -> None:
     for f in iter_folds(folds):
-        n_train = len(f["train"]) + len(f["val"])
-        n_val = len(f["val"])
+        n_train = len(f.train) + len(f.val)
+        n_val = len(f.val)
         assert n_val == round(0.15 * n_train)
         for p in PARTICIPANTS:  # each participant's share is its quota, rounded down or up
-            own = sum(s.startswith(p + "/") for s in f["train"] + f["val"])
+            own = sum(s.startswith(p + "/") for s in f.train + f.val)
             if own == 0:
                 continue  # the held-out participant of an unseen fold
             quota = n_val * own / n_train
-            got = sum(s.startswith(p + "/") for s in f["val"])
-            assert int(quota) <= got <= int(quota) + 1, (f["name"], p, got, quota)
-            assert any(s.startswith(p + "/") for s in f["train"])  # nobody loses all training
+            got = sum(s.startswith(p + "/") for s in f.val)
+            assert int(quota) <= got <= int(quota) + 1, (f.name, p, got, quota)
+            assert any(s.startswith(p + "/") for s in f.train)  # nobody loses all training
 
 
 def test_deterministic_for_a_seed() -> None:
@@ -122,7 +123,7 @@ def test_impossible_protocols_raise_clearly() -> None:
 def test_minimum_validation_is_one_session() -> None:
     f = make_folds({"a": ["s0", "s1"], "b": ["s0", "s1"]}, fold_params(k=2, val=0.01))
     for fold in iter_folds(f):
-        assert len(fold["val"]) == 1 and fold["train"]
+        assert len(fold.val) == 1 and fold.train
 
 
 def test_file_round_trip_excluded_and_counts(tmp_path: Path) -> None:
@@ -135,7 +136,7 @@ def test_file_round_trip_excluded_and_counts(tmp_path: Path) -> None:
     assert back["excluded"] == {"p01/s099": "too short"}
     assert "p01/s099" not in back["sessions"]
     fold = get_fold(back, "seen", 2)
-    assert fold["windows"]["test"] == 3 * len(fold["test"])
+    assert fold.windows["test"] == 3 * len(fold.test)
     bad = json.loads(json.dumps(back))
     bad["protocols"]["seen"][0]["val"].append(bad["protocols"]["seen"][0]["test"][0])
     with pytest.raises(ValueError, match="both val and test"):
@@ -196,8 +197,8 @@ def test_fold_normalizer_is_fitted_on_training_sessions_only(tmp_path: Path) -> 
     table = windows_table(parts, OBS, PRED, HIST, 4.0)
     fp = fold_params(tmp_path, k=3, val=0.2)
     # a hand-made fold: the fast sessions are test, so the fitted range must be the slow one
-    hand = {"protocols": {"seen": [{"fold": 0, "train": ["a/s1", "b/s1", "b/s2"],
-                                    "val": ["a/s2"], "test": ["a/s0", "b/s0"]}]}}
+    hand = {"protocols": {"seen": [Fold("seen", 0, "seen-0", None, ("a/s1", "b/s1", "b/s2"),
+                                         ("a/s2",), ("a/s0", "b/s0")).to_dict()]}}
     paths = write_normalizers(fp, hand, table)
     norm = MinMaxNormalizer.load(paths["seen-0"])
     assert norm.fitted_on["sessions"] == ["a/s1", "b/s1", "b/s2"]
@@ -212,9 +213,9 @@ def test_fold_normalizer_is_fitted_on_training_sessions_only(tmp_path: Path) -> 
     paths = write_normalizers(fp, folds, table)
     assert set(paths) == {"seen-0", "seen-1", "seen-2", "unseen-0", "unseen-1"}
     for f in iter_folds(folds):
-        norm = MinMaxNormalizer.load(paths[f["name"]])
-        assert norm.fitted_on["sessions"] == sorted(f["train"])
-        fast_in_train = any(s.endswith("/s0") for s in f["train"])
+        norm = MinMaxNormalizer.load(paths[f.name])
+        assert norm.fitted_on["sessions"] == sorted(f.train)
+        fast_in_train = any(s.endswith("/s0") for s in f.train)
         assert norm.max["R"][2] == pytest.approx(0.3 if fast_in_train else 0.1)
         assert norm.min["P"][0] == pytest.approx(-2.0 if fast_in_train else -0.8)
     # stale normalizer files (the hand-made fold's, a removed fold's) are gone on rewrite

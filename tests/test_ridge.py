@@ -8,7 +8,7 @@ from synthetic_sessions import OBS, PRED, STEPS, build_dataset
 
 from hapticguide.config import Params
 from hapticguide.data.fold_inputs import FoldData
-from hapticguide.data.folds import load_folds
+from hapticguide.data.folds import iter_folds, load_folds
 from hapticguide.data.predictions import prediction_path, read_predictions
 from hapticguide.data.windows import evaluation_windows, load_windows, window_arrays
 from hapticguide.evaluation.metrics import summarize
@@ -59,11 +59,11 @@ def test_stage_writes_every_variant_on_the_gru_evaluation_windows(
     params = dataset.model_copy(update={"train": tp})
     out = ridge.run_ridge_stage(params, "unseen", track=False)
     wa = window_arrays(load_windows(params.windows.out_dir))
-    folds = load_folds(params.folds.out)["protocols"]["unseen"]
+    folds = list(iter_folds(load_folds(params.folds.out), "unseen"))
     assert set(out) == {"R", "RH"}
     for modality in ("R", "RH"):
         for fold in folds:
-            k = fold["fold"]
+            k = fold.fold
             p = read_predictions(prediction_path(tp.predictions_dir, "unseen",
                                                  f"ridge_{modality}", k))
             test = wa.select(evaluation_windows(wa, fold))

@@ -20,7 +20,7 @@ from mcap_factory import T0_NS, Entry, build_session, write_mcap
 
 from hapticguide import registry
 from hapticguide.config import Params, TopicMap
-from hapticguide.data.folds import load_folds, make_folds, write_folds
+from hapticguide.data.folds import get_fold, load_folds, make_folds, write_folds
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import (
     build_windows,
@@ -135,9 +135,9 @@ def test_a_toy_modality_flows_from_mcap_to_a_report_row(
     write_normalizers(params, folds, load_windows(params.windows.out_dir))
     wa = window_arrays(load_windows(params.windows.out_dir))
     assert wa.present["X"].all() and not wa.present["H"].any()
-    fold = load_folds(params.folds.out)["protocols"]["seen"][0]
-    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", fold["fold"]))
-    train = wa.vectors["X"][wa.in_sessions(fold["train"])][:, : wa.obs_steps]
+    fold = get_fold(load_folds(params.folds.out), "seen", 0)
+    norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", fold.fold))
+    train = wa.vectors["X"][wa.in_sessions(fold.train)][:, : wa.obs_steps]
     np.testing.assert_array_equal(norm.min["X"], train.min(axis=(0, 1)))
     np.testing.assert_array_equal(norm.max["X"], train.max(axis=(0, 1)))
 

@@ -31,7 +31,7 @@ from torch import nn
 
 from hapticguide.config import Params
 from hapticguide.data.fold_inputs import fold_inputs, usable, window_latents
-from hapticguide.data.folds import get_fold
+from hapticguide.data.folds import get_fold, iter_folds
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.predictions import prediction_path, read_predictions
 from hapticguide.data.schema import latents_schema
@@ -206,11 +206,11 @@ def test_usable_and_fold_inputs_normalized_to_unit_range(dataset: Params) -> Non
     assert 0 < wa.present["H"].sum() < len(wa)  # the haptic gaps cost some windows
     assert usable(wa, "R", None).all()
     np.testing.assert_array_equal(usable(wa, "RH", None), wa.present["H"])
-    for fold in [*folds["protocols"]["seen"], *folds["protocols"]["unseen"]]:
-        k = fold["fold"]
-        norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold["protocol"], k))
+    for fold in [*iter_folds(folds)]:
+        k = fold.fold
+        norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold.protocol, k))
         for modality, width in (("R", 3), ("RH", 5)):
-            mask = wa.in_sessions(fold["train"]) & usable(wa, modality, None)
+            mask = wa.in_sessions(fold.train) & usable(wa, modality, None)
             d = fold_inputs(wa.select(mask), modality, norm, None)
             n = int(mask.sum())
             assert d.robot.shape == (n, STEPS, 5)
@@ -230,17 +230,17 @@ def test_usable_and_fold_inputs_normalized_to_unit_range(dataset: Params) -> Non
 def test_haptic_normalizer_is_fitted_on_real_haptic_values_only(dataset: Params) -> None:
     _, folds = load(dataset)
     checked = 0
-    for fold in [*folds["protocols"]["seen"], *folds["protocols"]["unseen"]]:
-        if not set(GAP) & set(fold["train"]):
+    for fold in [*iter_folds(folds)]:
+        if not set(GAP) & set(fold.train):
             continue
         checked += 1
         real = np.concatenate([pq.read_table(Path(dataset.windows.synced_dir) / f"{s}.parquet",
                                              columns=["r_x"])["r_x"].drop_null().to_numpy()
-                               for s in fold["train"]])
+                               for s in fold.train])
         assert real.min() > 0.04  # the handle is always ~5 cm out along x
-        norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold["protocol"],
-                                               fold["fold"]))
-        assert norm.min["H"][0] >= real.min() - 1e-12, fold["name"]
+        norm = MinMaxNormalizer.load(norm_path(dataset.folds.norm_dir, fold.protocol,
+                                               fold.fold))
+        assert norm.min["H"][0] >= real.min() - 1e-12, fold.name
     assert checked >= 1  # some fold trains on the session with the haptic gap
 
 
@@ -266,18 +266,18 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
 
     wa, folds = load(params)
     out = train.run_train_stage(params, "unseen", ["RH"], progress=False)
-    fold_list = folds["protocols"]["unseen"]
-    assert set(out) == {("RH", f["fold"], 1) for f in fold_list}
+    fold_list = list(iter_folds(folds, "unseen"))
+    assert set(out) == {("RH", f.fold, 1) for f in fold_list}
     assert len(spy_jobs) == len(fold_list)  # one model per (fold, seed), one stack
     for job, fold in zip(spy_jobs, fold_list, strict=True):
-        k = fold["fold"]
+        k = fold.fold
         assert job.seed == model_seed(1, k)
         # the test sessions never reach training or model selection
-        assert ids(job.train.windows) <= set(fold["train"])
-        assert ids(job.val.windows) <= set(fold["val"])
-        assert not (ids(job.train.windows) | ids(job.val.windows)) & set(fold["test"])
+        assert ids(job.train.windows) <= set(fold.train)
+        assert ids(job.val.windows) <= set(fold.val)
+        assert not (ids(job.train.windows) | ids(job.val.windows)) & set(fold.test)
         assert len(job.train.target) == int(
-            (wa.in_sessions(fold["train"]) & wa.present["H"]).sum())
+            (wa.in_sessions(fold.train) & wa.present["H"]).sum())
         assert not np.isnan(job.train.state).any()
 
     # the stage's DVC metric: validation figures only, and what a shorter patience gives
@@ -331,7 +331,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
         assert d.dataset.digest == dvc_md5(windows) and d.dataset.digest.endswith(".dir")
         input_tags = {t.key: t.value for t in d.tags}
         assert input_tags["mlflow.data.context"] == context
-        assert input_tags["sessions"].split(",") == sorted(fold[split])
+        assert input_tags["sessions"].split(",") == sorted(fold.sessions(split))
     assert run.data.params["test_windows"] == str(len(test))
 
     # one train/val loss per epoch; the kept epoch is the best validation epoch
@@ -480,7 +480,7 @@ def write_latents(params: Params, protocol: str, k: int, fold: dict, wa,
                                                  strict=True) for t in row}
     ticks = sorted(x for x in ticks if (f"{x[0]}/{x[1]}", (x[2] - T0) // TICK_NS)
                    not in missing)
-    train_ids = set(fold["train"])
+    train_ids = set(fold.train)
     z = np.array([[(t - T0) / TICK_NS * 0.01 + i + (0 if f"{p}/{s}" in train_ids else 100)
                    for i in range(5)] for p, s, t in ticks], np.float32)
     table = pa.Table.from_arrays([
@@ -499,7 +499,7 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
         params: Params, no_model_logging: None, spy_jobs: list) -> None:
     wa, folds = load(params)
     fold = get_fold(folds, "unseen", 0)
-    gap_session = fold["train"][0]
+    gap_session = fold.train[0]
     path = write_latents(params, "unseen", 0, fold, wa,
                          {(gap_session, t) for t in range(10, 13)})
     lat = window_latents(wa, path)
@@ -516,13 +516,13 @@ def test_depth_variant_reads_latents_and_fits_d_on_training_sessions(
     train.run_train_stage(params, "unseen", ["RHD"], progress=False)
     d = spy_jobs[0].train
     assert d.state.shape[-1] == 3 + 2 + 5
-    assert len(d.target) == int((wa.in_sessions(fold["train"]) & rd & wa.present["H"]).sum())
+    assert len(d.target) == int((wa.in_sessions(fold.train) & rd & wa.present["H"]).sum())
     assert np.isfinite(d.state).all() and np.abs(d.state).max() <= 1 + 1e-12
     _, cfg, norm = load_gru(checkpoint_path(params, "unseen", "RHD", 0, 1))
     assert cfg.groups == ("P", "H", "D") and cfg.n_state == 10
     # val/test latents are offset by 100: a D range fitted on them would show it
     assert norm.is_fitted("D") and float(norm.max["D"].max()) < 50
-    assert norm.min["D"][0] == pytest.approx(0.01 * tick[wa.in_sessions(fold["train"])][
+    assert norm.min["D"][0] == pytest.approx(0.01 * tick[wa.in_sessions(fold.train)][
         :, :OBS].min(), abs=1e-5)
 
 

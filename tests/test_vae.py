@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from hapticguide.config import Params
-from hapticguide.data.folds import validate_folds
+from hapticguide.data.folds import iter_folds, validate_folds
 from hapticguide.data.schema import POSE_COLUMNS, latents_schema, synced_schema
 from hapticguide.io import latents_path, load_latents
 from hapticguide.models import vae_training as vt
@@ -235,18 +235,18 @@ def test_load_frames_skips_null_depth_and_reads_keys(world):
 
 
 def test_vae_never_sees_test_sessions(world):
-    folds = world["folds"]["protocols"]["unseen"]
+    folds = list(iter_folds(world["folds"], "unseen"))
     assert len(world["spy"]["train"]) == len(folds)
     for fold, seen_train, seen_val in zip(folds, world["spy"]["train"], world["spy"]["val"],
                                           strict=True):
-        expected, keys = dl.load_frames(world["synced"], fold["train"])
+        expected, keys = dl.load_frames(world["synced"], fold.train)
         np.testing.assert_array_equal(seen_train, expected)
-        assert set(keys["participant"].to_pylist()) == {fold["train"][0].split("/")[0]}
-        test = np.concatenate([world["truth"][s] for s in fold["test"]])
+        assert set(keys["participant"].to_pylist()) == {fold.train[0].split("/")[0]}
+        test = np.concatenate([world["truth"][s] for s in fold.test])
         assert not frame_hashes(test) & (frame_hashes(seen_train) | frame_hashes(seen_val))
-        ckpt = torch.load(dl.vae_path(world["params"].vae.models_dir, "unseen", fold["fold"]),
+        ckpt = torch.load(dl.vae_path(world["params"].vae.models_dir, "unseen", fold.fold),
                           weights_only=True)
-        assert ckpt["train_sessions"] == sorted(fold["train"])
+        assert ckpt["train_sessions"] == sorted(fold.train)
         assert ckpt["frames"]["train"] == len(expected)
 
 
@@ -357,7 +357,8 @@ def test_training_without_depth_fails_clearly_and_marks_run_failed(world, tmp_pa
         write_session(synced, "p05", s, [None] * 5, t0=0)
     ids = [f"p05/{s}" for s in SESSIONS]
     folds = {"protocols": {"seen": [{"protocol": "seen", "fold": 9, "name": "seen-9",
-                                     "train": ids[:1], "val": ids[1:2], "test": ids[2:]}]}}
+                                     "participant": None, "train": ids[:1], "val": ids[1:2],
+                                     "test": ids[2:]}]}}
     params = with_paths(world["params"], tmp_path, synced)
     with pytest.raises(vt.DepthDataError, match="no depth frame"):
         dl.train_vae_fold(params, "seen", 9, folds)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -24,6 +25,9 @@ from hapticguide.data.features import ModelData, model_state
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import WindowArrays, evaluation_windows
 from hapticguide.io import latents_path, load_latents
+
+if TYPE_CHECKING:
+    from hapticguide.data.folds import Fold
 
 
 def data_inputs(params: Params, protocol: str, modality: str) -> list[str]:
@@ -93,7 +97,7 @@ def merge_normalizers(a: MinMaxNormalizer, b: MinMaxNormalizer) -> MinMaxNormali
     return MinMaxNormalizer.from_dict({**da, "groups": {**da["groups"], **db["groups"]}})
 
 
-def fold_normalizer(params: Params, protocol: str, k: int, fold: dict, wa: WindowArrays,
+def fold_normalizer(params: Params, protocol: str, k: int, fold: Fold, wa: WindowArrays,
                     latents: np.ndarray | None) -> MinMaxNormalizer:
     """The fold's normalizer of the shards' groups plus, for depth variants, the latent's
     group fitted on the training windows' latents."""
@@ -101,9 +105,9 @@ def fold_normalizer(params: Params, protocol: str, k: int, fold: dict, wa: Windo
     frames = registry.frame_modality()
     if latents is None or frames is None:
         return norm
-    train = wa.in_sessions(fold["train"])
+    train = wa.in_sessions(fold.train)
     lat = MinMaxNormalizer({frames.letter: tuple(f"z{i}" for i in range(latents.shape[-1]))})
-    lat.fit({frames.letter: latents[train][:, : wa.obs_steps]}, sessions=fold["train"],
+    lat.fit({frames.letter: latents[train][:, : wa.obs_steps]}, sessions=fold.train,
             protocol=protocol, fold=k)
     return merge_normalizers(norm, lat)
 
@@ -118,13 +122,13 @@ class FoldSetup:
     val: FoldData
     test: FoldData
     excluded: int  # test-session windows outside the evaluation set
-    entry: dict  # the fold's folds.json entry (its session lists)
+    entry: Fold  # the fold (its session lists)
 
 
-def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
+def prepare_fold(params: Params, protocol: str, modality: str, fold: Fold,
                  wa: WindowArrays) -> FoldSetup:
     """Inputs of one fold; only its training sessions reach its normalizers."""
-    k = int(fold["fold"])
+    k = fold.fold
     latents = (window_latents(wa, latents_path(params.vae.latents_dir, protocol, k))
                if registry.variant(modality).frames else None)
     norm = fold_normalizer(params, protocol, k, fold, wa, latents)
@@ -138,9 +142,9 @@ def prepare_fold(params: Params, protocol: str, modality: str, fold: dict,
     if not ok[test_mask].all():
         raise ValueError(f"{protocol}-{k}: {int((~ok[test_mask]).sum())} evaluation windows "
                          f"lack a modality {registry.label(modality)} needs")
-    setup = FoldSetup(k, norm, subset(wa.in_sessions(fold["train"]) & ok),
-                      subset(wa.in_sessions(fold["val"]) & ok), subset(test_mask),
-                      int((wa.in_sessions(fold["test"]) & ~test_mask).sum()), fold)
+    setup = FoldSetup(k, norm, subset(wa.in_sessions(fold.train) & ok),
+                      subset(wa.in_sessions(fold.val) & ok), subset(test_mask),
+                      int((wa.in_sessions(fold.test) & ~test_mask).sum()), fold)
     if len(setup.train.target) == 0 or len(setup.val.target) == 0:
         raise ValueError(f"{protocol}-{k}: no training or validation windows with "
                          f"{registry.label(modality)}'s modalities")

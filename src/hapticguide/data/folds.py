@@ -29,7 +29,9 @@ shards. File format (JSON)::
        "unseen": [{"protocol": "unseen", "fold": 0, "name": "unseen-0",
                    "participant": "p01", ...}, ...]}}
 
-``windows`` is present when :func:`make_folds` was given per-session window counts.
+``windows`` is present when :func:`make_folds` was given per-session window counts. In
+code a fold is a :class:`Fold` (:func:`iter_folds`, :func:`get_fold`); the file holds its
+:meth:`Fold.to_dict`.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import json
 import math
 import zlib
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +52,41 @@ from hapticguide.io import atomic_write_json
 FORMAT_VERSION = 1
 PROTOCOLS = ("seen", "unseen")
 ROLES = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class Fold:
+    """One fold of a protocol: the session ids (``participant/session``) of each role."""
+
+    protocol: str
+    fold: int
+    name: str  #: ``<protocol>-<fold>``
+    participant: str | None  #: ``unseen``: the held-out participant; ``seen``: None
+    train: tuple[str, ...]
+    val: tuple[str, ...]  #: model selection (early stopping, checkpoints, penalties)
+    test: tuple[str, ...]
+    windows: Mapping[str, int] | None = None  #: windows per role, when counted
+
+    def sessions(self, role: str) -> tuple[str, ...]:
+        """The sessions of ``role`` (one of :data:`ROLES`)."""
+        if role not in ROLES:
+            raise ValueError(f"unknown role {role!r}; roles: {ROLES}")
+        return getattr(self, role)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fold's entry in ``folds.json``."""
+        out: dict[str, Any] = {"protocol": self.protocol, "fold": self.fold, "name": self.name,
+                               "participant": self.participant, "train": list(self.train),
+                               "val": list(self.val), "test": list(self.test)}
+        if self.windows is not None:
+            out["windows"] = dict(self.windows)
+        return out
+
+    @classmethod
+    def from_dict(cls, entry: Mapping[str, Any]) -> Fold:
+        return cls(entry["protocol"], int(entry["fold"]), entry["name"], entry["participant"],
+                   tuple(entry["train"]), tuple(entry["val"]), tuple(entry["test"]),
+                   entry.get("windows"))
 
 
 def _rng(*key: int | str) -> np.random.Generator:
@@ -99,19 +137,17 @@ def _split_val(train: Mapping[str, list[str]], fraction: float, rng: np.random.G
 
 def _fold(protocol: str, k: int, participant: str | None, train: Mapping[str, list[str]],
           test: list[str], params: FoldParams,
-          windows: Mapping[str, int] | None) -> dict[str, Any]:
+          windows: Mapping[str, int] | None) -> Fold:
     rng = _rng(params.seed, "val", protocol, k)
     tr, val = _split_val(train, params.val_fraction, rng, f"{protocol} fold {k}")
-    fold: dict[str, Any] = {"protocol": protocol, "fold": k, "name": f"{protocol}-{k}",
-                            "participant": participant, "train": tr, "val": val,
-                            "test": sorted(test)}
-    if windows is not None:
-        fold["windows"] = {r: int(sum(windows.get(s, 0) for s in fold[r])) for r in ROLES}
-    return fold
+    roles = {"train": tuple(tr), "val": tuple(val), "test": tuple(sorted(test))}
+    counts = None if windows is None else {
+        r: int(sum(windows.get(s, 0) for s in roles[r])) for r in ROLES}
+    return Fold(protocol, k, f"{protocol}-{k}", participant, **roles, windows=counts)
 
 
 def seen_folds(sessions: Mapping[str, Sequence[str]], params: FoldParams,
-               windows: Mapping[str, int] | None = None) -> list[dict[str, Any]]:
+               windows: Mapping[str, int] | None = None) -> list[Fold]:
     """``seen`` protocol: session-level folds, every participant in every test set."""
     k = params.seen_folds
     short = {p: len(s) for p, s in sorted(sessions.items()) if len(s) < k}
@@ -139,7 +175,7 @@ def seen_folds(sessions: Mapping[str, Sequence[str]], params: FoldParams,
 
 
 def unseen_folds(sessions: Mapping[str, Sequence[str]], params: FoldParams,
-                 windows: Mapping[str, int] | None = None) -> list[dict[str, Any]]:
+                 windows: Mapping[str, int] | None = None) -> list[Fold]:
     """``unseen`` protocol: leave one participant out; fold id = the participant's index."""
     parts = sorted(sessions)
     if len(parts) < 2:
@@ -182,8 +218,8 @@ def make_folds(sessions: Mapping[str, Sequence[str]], params: FoldParams | Param
         "participants": sorted(clean),
         "sessions": [s for p in sorted(clean) for s in _ids(p, clean[p])],
         "excluded": dict(sorted((excluded or {}).items())),
-        "protocols": {"seen": seen_folds(clean, fp, windows),
-                      "unseen": unseen_folds(clean, fp, windows)},
+        "protocols": {"seen": [f.to_dict() for f in seen_folds(clean, fp, windows)],
+                      "unseen": [f.to_dict() for f in unseen_folds(clean, fp, windows)]},
     }
     validate_folds(folds)
     return folds
@@ -194,28 +230,28 @@ def validate_folds(folds: Mapping[str, Any]) -> None:
     everyone = set(folds["sessions"])
     for protocol in PROTOCOLS:
         tested: dict[str, int] = {}
-        for f in folds["protocols"][protocol]:
-            roles = {r: set(f[r]) for r in ROLES}
+        for f in iter_folds(folds, protocol):
+            roles = {r: set(f.sessions(r)) for r in ROLES}
             for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
                 both = roles[a] & roles[b]
                 if both:
-                    raise ValueError(f"{f['name']}: sessions in both {a} and {b}: "
+                    raise ValueError(f"{f.name}: sessions in both {a} and {b}: "
                                      f"{sorted(both)[:5]}")
             union = roles["train"] | roles["val"] | roles["test"]
             if union != everyone:
-                raise ValueError(f"{f['name']}: roles do not cover the sessions exactly "
+                raise ValueError(f"{f.name}: roles do not cover the sessions exactly "
                                  f"(missing {sorted(everyone - union)[:5]}, unknown "
                                  f"{sorted(union - everyone)[:5]})")
             if not roles["train"] or not roles["val"] or not roles["test"]:
-                raise ValueError(f"{f['name']}: empty role")
+                raise ValueError(f"{f.name}: empty role")
             for s in roles["test"]:
                 tested[s] = tested.get(s, 0) + 1
             if protocol == "unseen":
-                held = f["participant"]
+                held = f.participant
                 if {s.split("/", 1)[0] for s in roles["test"]} != {held}:
-                    raise ValueError(f"{f['name']}: test is not exactly participant {held}")
+                    raise ValueError(f"{f.name}: test is not exactly participant {held}")
                 if any(s.split("/", 1)[0] == held for s in roles["train"] | roles["val"]):
-                    raise ValueError(f"{f['name']}: held-out participant {held} in train/val")
+                    raise ValueError(f"{f.name}: held-out participant {held} in train/val")
         if protocol == "seen" and (set(tested) != everyone or set(tested.values()) != {1}):
             raise ValueError("seen: not every session is test in exactly one fold")
 
@@ -236,18 +272,20 @@ def load_folds(path: Path | str) -> dict[str, Any]:
 
 
 def iter_folds(folds: Mapping[str, Any],
-               protocol: str | None = None) -> Iterator[dict[str, Any]]:
-    """Every fold entry (of one protocol, or of both in ``PROTOCOLS`` order)."""
+               protocol: str | None = None) -> Iterator[Fold]:
+    """Every fold (of one protocol, or of both in ``PROTOCOLS`` order) of a ``folds.json``
+    document (:func:`load_folds`)."""
     for p in (protocol,) if protocol else PROTOCOLS:
-        yield from folds["protocols"][p]
+        for entry in folds["protocols"][p]:
+            yield Fold.from_dict(entry)
 
 
-def get_fold(folds: Mapping[str, Any], protocol: str, fold: int) -> dict[str, Any]:
-    """One fold entry; ``KeyError`` naming what exists when it does not."""
+def get_fold(folds: Mapping[str, Any], protocol: str, fold: int) -> Fold:
+    """One fold; ``KeyError`` naming what exists when it does not."""
     if protocol not in folds["protocols"]:
         raise KeyError(f"unknown protocol {protocol!r}; have {list(folds['protocols'])}")
-    for f in folds["protocols"][protocol]:
-        if f["fold"] == fold:
+    found = list(iter_folds(folds, protocol))
+    for f in found:
+        if f.fold == fold:
             return f
-    raise KeyError(f"{protocol} has no fold {fold}; have "
-                   f"{[f['fold'] for f in folds['protocols'][protocol]]}")
+    raise KeyError(f"{protocol} has no fold {fold}; have {[f.fold for f in found]}")

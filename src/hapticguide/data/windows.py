@@ -47,7 +47,7 @@ import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -63,6 +63,9 @@ from hapticguide.data.features import (
     robot_features,
 )
 from hapticguide.io import atomic_path, atomic_write_json, fixed_list, list_column, remove_stale
+
+if TYPE_CHECKING:
+    from hapticguide.data.folds import Fold
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -623,12 +626,12 @@ def load_windows(out_dir: Path | str, sessions: Iterable[str] | None = None,
 # --- the windows of a fold ---------------------------------------------------------
 
 
-def fold_windows(wa: WindowArrays, fold: Mapping[str, Any], role: str) -> WindowArrays:
+def fold_windows(wa: WindowArrays, fold: Fold, role: str) -> WindowArrays:
     """The windows of the fold's ``role`` sessions (``"train"``, ``"val"`` or ``"test"``)."""
-    return wa.select(wa.in_sessions(fold[role]))
+    return wa.select(wa.in_sessions(fold.sessions(role)))
 
 
-def evaluation_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> np.ndarray:
+def evaluation_windows(wa: WindowArrays, fold: Fold) -> np.ndarray:
     """THE evaluation set of a fold as a bool mask over ``wa``, for every method.
 
     Baselines and GRU variants alike score exactly these windows: the windows of the
@@ -638,14 +641,14 @@ def evaluation_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> np.ndarray:
     different windows would not be an ablation. Windows left out (e.g. around a dropped
     depth frame) are counted in each run's ``test_windows_excluded``.
     """
-    mask = wa.in_sessions(fold["test"])
+    mask = wa.in_sessions(fold.test)
     for present in wa.present.values():
         if present.any():
             mask &= present
     return mask
 
 
-def test_windows(wa: WindowArrays, fold: Mapping[str, Any]) -> WindowArrays:
+def test_windows(wa: WindowArrays, fold: Fold) -> WindowArrays:
     """The windows of :func:`evaluation_windows` (``wa.select`` of its mask)."""
     return wa.select(evaluation_windows(wa, fold))
 

@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -59,6 +59,9 @@ from hapticguide.models.adaptation import CPU, finetune_stack, holdout_split, re
 from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
 from hapticguide.models.gru import ResidualGRU, load_gru
 from hapticguide.models.stacked_training import deterministic_kernels
+
+if TYPE_CHECKING:
+    from hapticguide.data.folds import Fold
 
 PROTOCOL = "unseen"
 LAYERS = {"finetune_head": "head", "finetune_last": "last", "finetune_all": "all",
@@ -109,12 +112,12 @@ def _subset(wa: WindowArrays, mask: np.ndarray, variant: str, setup: FoldSetup,
                        latents[mask] if latents is not None else None)
 
 
-def reptile_tasks(wa: WindowArrays, fold: dict, variant: str, setup: FoldSetup,
+def reptile_tasks(wa: WindowArrays, fold: Fold, variant: str, setup: FoldSetup,
                   latents: np.ndarray | None, task_sessions: int) -> list[FoldData]:
     """Training participants' windows, ``task_sessions`` consecutive sessions a task."""
     ok = usable(wa, variant, latents)
     by_participant: dict[str, list[str]] = {}
-    for s in fold["train"]:
+    for s in fold.train:
         by_participant.setdefault(s.split("/")[0], []).append(s)
     tasks = []
     for sessions in by_participant.values():
@@ -174,16 +177,16 @@ class FoldAdaptation:
     models: dict[int, ResidualGRU]  # seed -> the unseen model
 
 
-def prepare_fold(params: Params, variant: str, fold: dict, wa: WindowArrays) -> FoldAdaptation:
+def prepare_fold(params: Params, variant: str, fold: Fold, wa: WindowArrays) -> FoldAdaptation:
     """Split one held-out participant's windows and load its models; writes the ``seen`` and
     ``none`` reference predictions of the evaluation windows."""
-    ap, k_fold = params.adapt, int(fold["fold"])
-    participant = fold["participant"]
+    ap, k_fold = params.adapt, fold.fold
+    participant = fold.participant
     setup = prepare_train_fold(params, PROTOCOL, variant, fold, wa)
     latents = (window_latents(wa, latents_path(params.vae.latents_dir, PROTOCOL, k_fold))
                if registry.variant(variant).frames is not None else None)
     ok = usable(wa, variant, latents)
-    order = recording_order(wa, fold["test"])
+    order = recording_order(wa, fold.test)
     adapt_sessions, eval_sessions = split_sessions(order, ap.shots, participant)
     test = _subset(wa, evaluation_windows(wa, fold) & wa.in_sessions(eval_sessions), variant,
                    setup, latents)
@@ -318,7 +321,7 @@ def run_adapt_stage(params: Params, variant: str, *, track: bool = True,
     with tqdm(total=steps, desc=f"adapt@{variant}", unit="step", disable=not progress) as bar:
         records = adapt_all(params, variant, prepared, on_step=lambda: bar.update(1))
     root = Path(ap.out_dir) / variant
-    keep = {prediction_path(root, PROTOCOL, method_id(variant, m, k), int(f["fold"]), s)
+    keep = {prediction_path(root, PROTOCOL, method_id(variant, m, k), f.fold, s)
             for f in folds for s in seeds
             for m, k in [("none", None), ("seen", None)]
             + [(m, k) for m in ap.methods for k in ap.shots]}

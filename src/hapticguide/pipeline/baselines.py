@@ -92,15 +92,15 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
                                "folds": {}, "files": [], "removed": []}
     fold_ids = []
     for fold in iter_folds(folds, protocol):
-        k = int(fold["fold"])
+        k = fold.fold
         fold_ids.append(k)
         train = fold_windows(wa, fold, "train")
         test = test_windows(wa, fold)
         if len(test) == 0:
-            raise ValueError(f"{fold['name']}: no test windows (folds.json and window "
+            raise ValueError(f"{fold.name}: no test windows (folds.json and window "
                              "shards come from different runs? rerun the windows stage)")
-        counts = {"train_sessions": len(fold["train"]), "train_windows": len(train),
-                  "test_sessions": len(fold["test"]), "test_windows": len(test)}
+        counts = {"train_sessions": len(fold.train), "train_windows": len(train),
+                  "test_sessions": len(fold.test), "test_windows": len(test)}
         info: dict[str, Any] = dict(counts)
         for method in methods:
             fitted = fit_baseline(method, train, params.baselines.max_delay_steps)

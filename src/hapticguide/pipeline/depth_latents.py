@@ -10,10 +10,10 @@ loop :func:`hapticguide.models.vae_training.fit_vae`.
 ``vae`` stage (:func:`run_vae_stage`, one process per protocol; the folds run inside it
 because start-up dominates a fold's cost):
 
-- frames: every non-null ``depth`` of the sessions in ``fold["train"]`` (read from
+- frames: every non-null ``depth`` of the sessions in ``fold.train`` (read from
   ``windows.synced_dir``, the same synced sessions the windows stage cut);
 - **our addition** (the paper trains a fixed 100 epochs): after every epoch the loss is
-  computed on the frames of the fold's *validation* sessions (``fold["val"]``, never test)
+  computed on the frames of the fold's *validation* sessions (``fold.val``, never test)
   and the epoch with the lowest validation loss is the one saved. Should the validation
   sessions have no depth frame at all, the last epoch is kept and the run is tagged
   ``selection = last_epoch``;
@@ -87,7 +87,7 @@ import torch
 
 from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.folds import PROTOCOLS, get_fold, load_folds
+from hapticguide.data.folds import PROTOCOLS, get_fold, iter_folds, load_folds
 from hapticguide.data.schema import latents_schema
 from hapticguide.io import atomic_path, latents_path, remove_stale
 from hapticguide.models.checkpoints import save_checkpoint
@@ -302,14 +302,14 @@ def train_vae_fold(params: Params, protocol: str, fold_id: int,
 
         synced = params.windows.synced_dir
         tracking.log_datasets(run.info.run_id, ident, [synced], fold)
-        train_frames, _ = load_frames(synced, fold["train"])
+        train_frames, _ = load_frames(synced, fold.train)
         if len(train_frames) == 0:
             raise DepthDataError(
-                f"{name}: the fold's {len(fold['train'])} training sessions have no depth "
+                f"{name}: the fold's {len(fold.train)} training sessions have no depth "
                 f"frame (under {synced}); the depth VAE cannot be trained. Record depth, or "
                 f"leave the {MODALITY} variants out of train.modalities.")
-        val_frames, val_keys = load_frames(synced, fold["val"])
-        test_frames, _ = load_frames(synced, fold["test"])
+        val_frames, val_keys = load_frames(synced, fold.val)
+        test_frames, _ = load_frames(synced, fold.test)
         counts = {"train": len(train_frames), "val": len(val_frames), "test": len(test_frames)}
         h, w = train_frames.shape[1:]
         mlflow.log_params({"frames_train": counts["train"], "frames_val": counts["val"],
@@ -326,7 +326,7 @@ def train_vae_fold(params: Params, protocol: str, fold_id: int,
                 "config": model.config(), "epoch": fit.epoch, "val_loss": fit.val_loss,
                 "selection": fit.selection, "protocol": protocol, "fold": int(fold_id),
                 "beta": float(vp.beta), "seed": int(vp.seed),
-                "train_sessions": sorted(fold["train"]), "val_sessions": sorted(fold["val"]),
+                "train_sessions": sorted(fold.train), "val_sessions": sorted(fold.val),
                 "frames": counts}
         test = evaluate(model, test_frames, vp.beta)
         final = {"selected_epoch": float(fit.epoch), **{f"test_{k}": v for k, v in
@@ -336,7 +336,7 @@ def train_vae_fold(params: Params, protocol: str, fold_id: int,
         mlflow.log_metrics(final)
         mlflow.set_tag("selection", fit.selection)
         fig_frames, fig_keys = ((val_frames, val_keys) if len(val_frames) else
-                                load_frames(synced, fold["train"]))
+                                load_frames(synced, fold.train))
         mlflow.log_figure(reconstruction_figure(model, fig_frames, fig_keys),
                           "reconstructions.png")
         model_uri = _log_model(model)
@@ -381,7 +381,7 @@ def run_vae_stage(params: Params, protocol: str | None = None, *,
     tracking.setup()  # an unreachable store fails now, not after the training
     protocols = _protocols(protocol)
     folds = load_folds(params.folds.out)
-    jobs = [(p, f["fold"]) for p in protocols for f in folds["protocols"][p]]
+    jobs = [(p, f.fold) for p in protocols for f in iter_folds(folds, p)]
     results = []
     with tqdm(jobs, desc="vae", unit="fold", disable=not progress) as bar:
         for p, k in bar:
@@ -413,10 +413,10 @@ def write_latents_fold(params: Params, protocol: str, fold: int,
     ckpt_path = vae_path(vp.models_dir, protocol, fold)
     with torch_settings(params.vae.threads):
         model, ckpt = load_vae(ckpt_path)
-        if sorted(ckpt.get("train_sessions", [])) != sorted(entry["train"]):
+        if sorted(ckpt.get("train_sessions", [])) != sorted(entry.train):
             raise ValueError(f"{ckpt_path} was trained on other sessions than the training "
                              f"sessions of {protocol}-{fold} in the folds: rerun the vae stage")
-        sessions = sorted({*entry["train"], *entry["val"], *entry["test"]})
+        sessions = sorted({*entry.train, *entry.val, *entry.test})
         if frames is None:
             frames = load_frames(params.windows.synced_dir, sessions)
         arr, keys = frames
@@ -456,7 +456,7 @@ def run_latents_stage(params: Params, protocol: str | None = None, *,
     protocols = _protocols(protocol)
     folds = load_folds(params.folds.out)
     frames = load_frames(params.windows.synced_dir, folds["sessions"])
-    jobs = [(p, f["fold"]) for p in protocols for f in folds["protocols"][p]]
+    jobs = [(p, f.fold) for p in protocols for f in iter_folds(folds, p)]
     files: dict[str, str] = {}
     with tqdm(jobs, desc="latents", unit="fold", disable=not progress) as bar:
         for p, k in bar:

@@ -155,7 +155,7 @@ def run_size(params: Params, protocol: str, root: Path, *, keep_raw: bool = Fals
 
 def train_windows(params: Params, protocol: str) -> float:
     """Mean number of training windows per fold (an x axis comparable across data sets)."""
-    counts = [f["windows"]["train"] for f in iter_folds(load_folds(params.folds.out), protocol)]
+    counts = [f.windows["train"] for f in iter_folds(load_folds(params.folds.out), protocol)]
     return sum(counts) / len(counts)
 
 

@@ -134,5 +134,5 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
                 log_fitted_fold(parent, BASELINE_KIND, method, protocol, fold, ident,
                          data_inputs(params, protocol, modality), run_params, path,
                          {"val_loss_by_penalty_index": curve})
-        remove_stale_folds(root, protocol, [method], [int(f["fold"]) for f in fold_list])
+        remove_stale_folds(root, protocol, [method], [f.fold for f in fold_list])
     return out

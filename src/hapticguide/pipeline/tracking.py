@@ -34,7 +34,7 @@ import urllib.request
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from filelock import FileLock
@@ -49,6 +49,9 @@ import mlflow  # imported after the telemetry switch above
 from mlflow.entities import Dataset, DatasetInput, Experiment, InputTag, Param
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
+
+if TYPE_CHECKING:
+    from hapticguide.data.folds import Fold
 
 EXPERIMENT = "hapticguide"
 #: MLflow 3's UI opens an experiment on its GenAI pages unless it is marked as model training
@@ -261,7 +264,7 @@ def fold_run(parent_id: str, kind: str, protocol: str, modality: str, fold: int,
 
 
 def log_datasets(run_id: str, ident: StageIdentity, inputs: Sequence[str],
-                 fold: Mapping[str, Any]) -> None:
+                 fold: Fold) -> None:
     """The data a fold run was trained, validated and scored on, as MLflow dataset inputs.
 
     Each input (a data dependency of the stage as ``dvc.yaml`` names it, e.g.
@@ -276,29 +279,29 @@ def log_datasets(run_id: str, ident: StageIdentity, inputs: Sequence[str],
         digest = ident.deps.get(path) or dvc_md5(path)
         source = json.dumps({"uri": str(Path(path).resolve())})
         for split, context in SPLIT_CONTEXTS.items():
-            sessions = sorted(fold[split])
+            sessions = sorted(fold.sessions(split))
             listed = ",".join(sessions)
             if len(listed) > MAX_INPUT_TAG_CHARS:
-                listed = f"{len(sessions)} sessions: folds.json, fold {fold['name']}, {split}"
+                listed = f"{len(sessions)} sessions: folds.json, fold {fold.name}, {split}"
             items.append(DatasetInput(
                 Dataset(name=f"{path}:{split}", digest=digest, source_type="local",
                         source=source),
                 tags=[InputTag("mlflow.data.context", context),
-                      InputTag("fold", str(fold["name"])),
+                      InputTag("fold", str(fold.name)),
                       InputTag("sessions_count", str(len(sessions))),
                       InputTag("sessions", listed)]))
     MlflowClient().log_inputs(run_id, datasets=items)
 
 
 def log_fitted_fold(parent: str, kind: str, method: str, protocol: str,
-                    fold: Mapping[str, Any], ident: StageIdentity, inputs: Sequence[str],
+                    fold: Fold, ident: StageIdentity, inputs: Sequence[str],
                     params: dict[str, Any], predictions: Path,
                     curves: Mapping[str, Mapping[int, float]]) -> None:
     """The fold run of a fitted (not trained) method, such as a baseline or the ridge:
     params, the data ``inputs`` as datasets, the prediction file (tag) and the fitting
     curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
     now = int(time.time() * 1000)
-    with fold_run(parent, kind, protocol, method, int(fold["fold"]), ident, params,
+    with fold_run(parent, kind, protocol, method, fold.fold, ident, params,
                   predictions=predictions) as run:
         log_datasets(run.info.run_id, ident, inputs, fold)
         ms = [mlflow.entities.Metric(name, float(v), now, int(x))

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 
 from hapticguide.config import FoldParams, Params
-from hapticguide.data.folds import make_folds, write_folds
+from hapticguide.data.folds import iter_folds, make_folds, write_folds
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import (
     build_windows,
@@ -57,18 +57,17 @@ def write_normalizers(params: Params | FoldParams, folds: Mapping[str, Any],
     out_dir = Path(fp.norm_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
-    for protocol, entries in folds["protocols"].items():
-        for f in entries:
-            train = sorted(f["train"])
-            mask = np.isin(ids, np.asarray(train, dtype=str))
-            missing = sorted(set(train) - set(ids[mask]))
-            if missing:
-                raise ValueError(f"{protocol}-{f['fold']}: training sessions without windows "
-                                 f"in the table: {missing[:5]} (folds and windows disagree)")
-            sub = arrays.select(mask)
-            norm = MinMaxNormalizer().fit(sub.features(), sessions=train,
-                                          protocol=protocol, fold=f["fold"])
-            name = f"{protocol}-{f['fold']}"
-            written[name] = norm.save(norm_path(out_dir, protocol, f["fold"]))
+    every = [f for protocol in folds["protocols"] for f in iter_folds(folds, protocol)]
+    for f in every:
+        train = sorted(f.train)
+        mask = np.isin(ids, np.asarray(train, dtype=str))
+        missing = sorted(set(train) - set(ids[mask]))
+        if missing:
+            raise ValueError(f"{f.name}: training sessions without windows in the table: "
+                             f"{missing[:5]} (folds and windows disagree)")
+        sub = arrays.select(mask)
+        norm = MinMaxNormalizer().fit(sub.features(), sessions=train, protocol=f.protocol,
+                                      fold=f.fold)
+        written[f.name] = norm.save(norm_path(out_dir, f.protocol, f.fold))
     remove_stale(out_dir, ["*.json"], written.values())
     return written
