@@ -39,6 +39,9 @@ stages:
       - src/hapticguide/__init__.py
       - src/hapticguide/cli.py
       - src/hapticguide/config.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
       - src/hapticguide/evaluation/metrics.py

@@ -60,8 +60,6 @@ def tiny_workspace(params: Params, root: Path, ticks: int = 40) -> Params:
 def random_gru(params: Params, protocol: str, modality: str, fold: int, seed: int) -> Path:
     """An untrained GRU of ``modality`` at the fold's checkpoint path, with the fold's
     normalizer (depth variants: a D range fitted on random latents)."""
-
-
     wa = window_arrays(load_windows(params.windows.out_dir))
     latents = None
     if registry.variant(modality).frames:

@@ -173,7 +173,6 @@ def test_unknown_definitions_are_named() -> None:
         idl_type("Thing", "int32 a\n")
 
 
-
 def test_cli_play(tmp_path, capsys: pytest.CaptureFixture) -> None:
     from hapticguide import cli
 

@@ -319,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hapticguide", description=__doc__)
     variant_names = [v.name for v in registry.variants()]  # of the declared modalities
     variants_metavar = "{" + ",".join(variant_names) + "}"
-    champion = f"models:/hapticguide-{registry.Variant(()).name}@champion"  # an example URI
+    champion = f"models:/hapticguide-{registry.BASE}@champion"  # an example URI
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
                         help="parameter file (default: params.yaml)")
     sub = parser.add_subparsers(dest="command", required=True)

@@ -118,9 +118,6 @@ class Variant:
         """The state groups the variant reads on the observed ticks, in input order."""
         return (PERSON, *(m.letter for m in self.modalities))
 
-    def reads(self, m: Modality) -> bool:
-        return m in self.modalities
-
     @property
     def frames(self) -> Modality | None:
         """The frame stream it reads (depth), if any."""

@@ -114,15 +114,30 @@ def fold_normalizer(params: Params, protocol: str, k: int, fold: Fold, wa: Windo
 
 @dataclass
 class FoldSetup:
-    """One fold's normalizer and normalized train / validation / test inputs."""
+    """One fold's normalizer and normalized train / validation / test inputs, and what
+    further subsets of the same windows need (the adaptation's: :meth:`subset`)."""
 
     fold: int
+    modality: str
     norm: MinMaxNormalizer
     train: FoldData
     val: FoldData
     test: FoldData
     excluded: int  # test-session windows outside the evaluation set
     entry: Fold  # the fold (its session lists)
+    latents: np.ndarray | None  # (n, steps, latent) of every window (depth variants)
+    usable: np.ndarray  # (n,) bool: the windows that have every modality the variant reads
+
+    def subset(self, wa: WindowArrays, mask: np.ndarray) -> FoldData:
+        """Normalized inputs of the windows of ``wa`` (the arrays this setup was prepared
+        on) that ``mask`` selects; they must be usable."""
+        return _subset(wa, mask, self.modality, self.norm, self.latents)
+
+
+def _subset(wa: WindowArrays, mask: np.ndarray, modality: str, norm: MinMaxNormalizer,
+            latents: np.ndarray | None) -> FoldData:
+    return fold_inputs(wa.select(mask), modality, norm,
+                       latents[mask] if latents is not None else None)
 
 
 def prepare_fold(params: Params, protocol: str, modality: str, fold: Fold,
@@ -133,19 +148,16 @@ def prepare_fold(params: Params, protocol: str, modality: str, fold: Fold,
                if registry.variant(modality).frames else None)
     norm = fold_normalizer(params, protocol, k, fold, wa, latents)
     ok = usable(wa, modality, latents)
-
-    def subset(mask: np.ndarray) -> FoldData:
-        return fold_inputs(wa.select(mask), modality, norm,
-                           latents[mask] if latents is not None else None)
-
     test_mask = evaluation_windows(wa, fold)
     if not ok[test_mask].all():
-        raise ValueError(f"{protocol}-{k}: {int((~ok[test_mask]).sum())} evaluation windows "
+        raise ValueError(f"{fold.name}: {int((~ok[test_mask]).sum())} evaluation windows "
                          f"lack a modality {registry.label(modality)} needs")
-    setup = FoldSetup(k, norm, subset(wa.in_sessions(fold.train) & ok),
-                      subset(wa.in_sessions(fold.val) & ok), subset(test_mask),
-                      int((wa.in_sessions(fold.test) & ~test_mask).sum()), fold)
+    setup = FoldSetup(k, modality, norm,
+                      _subset(wa, wa.in_sessions(fold.train) & ok, modality, norm, latents),
+                      _subset(wa, wa.in_sessions(fold.val) & ok, modality, norm, latents),
+                      _subset(wa, test_mask, modality, norm, latents),
+                      int((wa.in_sessions(fold.test) & ~test_mask).sum()), fold, latents, ok)
     if len(setup.train.target) == 0 or len(setup.val.target) == 0:
-        raise ValueError(f"{protocol}-{k}: no training or validation windows with "
+        raise ValueError(f"{fold.name}: no training or validation windows with "
                          f"{registry.label(modality)}'s modalities")
     return setup

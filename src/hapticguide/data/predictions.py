@@ -41,6 +41,14 @@ class Predictions:
     seed: int | None = None  # training seed; None for a deterministic method
 
 
+RIDGE_PREFIX = "ridge_"  #: the method id of the ridge of a variant's inputs: ``ridge_<variant>``
+
+
+def ridge_method(variant: str) -> str:
+    """The method id (prediction folder, table key) of the ridge on ``variant``'s inputs."""
+    return f"{RIDGE_PREFIX}{variant}"
+
+
 def prediction_path(root: Path | str, protocol: str, method: str, fold: int,
                     seed: int | None = None) -> Path:
     name = f"fold-{fold}.parquet" if seed is None else f"fold-{fold}-seed-{seed}.parquet"

@@ -86,14 +86,6 @@ METRIC_NAMES = tuple(m.name for m in METRICS)
 VERDICT_METRIC = next(m for m in METRICS if m.verdict)
 
 
-def metric(name: str) -> Metric:
-    """The declaration of metric ``name``."""
-    for m in METRICS:
-        if m.name == name:
-            return m
-    raise KeyError(f"no metric {name!r} (declared: {', '.join(METRIC_NAMES)})")
-
-
 def step_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:
     """Every :class:`StepError`, ``(windows, steps)`` each, keyed by its ``key``."""
     return {e.key: e.of(pred, true) for e in STEP_ERRORS}
@@ -116,7 +108,12 @@ def horizon_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:
     """Mean of each step error per predicted step over windows: ``{"DE_m": (steps,),
     "AE_deg": (steps,)}``. Their means over steps are ``summarize``'s MDE and MAE, their
     last entries FDE and FAE."""
-    return {k: v.mean(axis=0) for k, v in step_errors(pred, true).items()}
+    return horizon_means(step_errors(pred, true))
+
+
+def horizon_means(errors: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Each step error ``(windows, steps)`` of ``errors`` averaged over windows."""
+    return {k: v.mean(axis=0) for k, v in errors.items()}
 
 
 def window_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:

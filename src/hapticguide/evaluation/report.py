@@ -76,7 +76,13 @@ import numpy as np
 import pandas as pd
 
 from hapticguide import registry
-from hapticguide.data.predictions import prediction_files, prediction_path, read_predictions
+from hapticguide.data.predictions import (
+    RIDGE_PREFIX,
+    prediction_files,
+    prediction_path,
+    read_predictions,
+    ridge_method,
+)
 from hapticguide.evaluation.metrics import (
     DE,
     METRIC_NAMES,
@@ -116,14 +122,6 @@ R, RH, RD, RHD = (registry.Variant(m).name for m in (
     (), (registry.HAPTIC,), (registry.DEPTH,), (registry.HAPTIC, registry.DEPTH)))
 BASELINE = "delayed_robot"  #: the paper's baseline
 EXTRA_BASELINES = ("const_velocity", "const_relative")  #: our extra baselines
-RIDGE = "ridge_"  #: prefix of the ridge of a variant's inputs (``ridge_<variant>``)
-
-
-def ridge(variant: str) -> str:
-    """The method id of the ridge on ``variant``'s inputs."""
-    return f"{RIDGE}{variant}"
-
-
 def variants() -> tuple[str, ...]:
     """The variants of the declared modalities (:func:`hapticguide.registry.variants`),
     in registry order: the paper's R, R+H, R+D, R+H+D, then any further modality's."""
@@ -134,14 +132,14 @@ def method_order() -> tuple[str, ...]:
     """Rows of the tables, in the paper's order, then our references: the ridge of each
     variant's inputs and the extra baselines."""
     vs = variants()
-    return (BASELINE, *vs, *(ridge(v) for v in vs), *EXTRA_BASELINES)
+    return (BASELINE, *vs, *(ridge_method(v) for v in vs), *EXTRA_BASELINES)
 
 
 def labels() -> dict[str, str]:
     """Display name of every method of :func:`method_order`."""
     vs = registry.variants()
     return {BASELINE: "Baseline (delayed robot)", **{v.name: v.label for v in vs},
-            **{ridge(v.name): f"Ridge ({v.label} inputs)" for v in vs},
+            **{ridge_method(v.name): f"Ridge ({v.label} inputs)" for v in vs},
             "const_velocity": "Constant velocity",
             "const_relative": "Constant robot-relative pose"}
 
@@ -150,7 +148,7 @@ def plot_names() -> dict[str, str]:
     """Column names of the wide horizon CSVs (short, no spaces: they are DVC plot fields)."""
     vs = registry.variants()
     return {BASELINE: "Baseline", **{v.name: v.label for v in vs},
-            **{ridge(v.name): f"{RIDGE}{v.label}" for v in vs},
+            **{ridge_method(v.name): f"{RIDGE_PREFIX}{v.label}" for v in vs},
             **{m: m for m in EXTRA_BASELINES}}
 
 
@@ -168,7 +166,7 @@ def colors() -> dict[str, str]:
     out = dict(PAPER_COLORS)
     others = [v for v in variants() if v not in out]
     out.update({v: FALLBACK_COLORS[i % len(FALLBACK_COLORS)] for i, v in enumerate(others)})
-    out.update({ridge(v): out[v] for v in variants()})
+    out.update({ridge_method(v): out[v] for v in variants()})
     return out
 
 
@@ -184,9 +182,9 @@ def comparisons() -> tuple[tuple[str, str], ...]:
     against R+H's."""
     vs = variants()
     return (*((v, R) for v in vs if v != R), (RHD, RH), (R, BASELINE),
-            *((v, ridge(v)) for v in vs),
-            *((ridge(v), ridge(R)) for v in vs if v != R),
-            (ridge(RHD), ridge(RH)))
+            *((v, ridge_method(v)) for v in vs),
+            *((ridge_method(v), ridge_method(R)) for v in vs if v != R),
+            (ridge_method(RHD), ridge_method(RH)))
 
 
 TABLES = {"seen": ("table1.md", "Table I", "seen participants: folds split by session"),
@@ -730,7 +728,7 @@ def informed_modalities_markdown(rows: Mapping[str, Mapping[str, Any]]) -> list[
     out = []
     for name, with_, without in probed():
         gru, probe = (rows.get(f"{b}_vs_{a}") for b, a in (
-            (with_, without), (ridge(with_), ridge(without))))
+            (with_, without), (ridge_method(with_), ridge_method(without))))
         if gru is None or probe is None or probe["verdict"] != "better":
             continue
         sd = gru["seed_sd_dMDE_m"]
@@ -808,7 +806,7 @@ def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -
         for ax, col in ((axes[0], "DE_m"), (axes[1], "AE_deg")):
             (line,) = ax.plot(d["step"], d[col], marker="o", ms=3, label=label(method),
                               color=palette.get(method),
-                              ls="--" if method.startswith(RIDGE) else "-")
+                              ls="--" if method.startswith(RIDGE_PREFIX) else "-")
             ax.fill_between(d["step"], d[col] - d[f"{col}_std"], d[col] + d[f"{col}_std"],
                             color=line.get_color(), alpha=0.15, lw=0)
             if col == "DE_m" and (d["DE_m_seed_sd"] > 0).any():  # seed band: retraining

@@ -13,12 +13,13 @@ from typing import Any
 
 import numpy as np
 
-from hapticguide.evaluation.report import BASELINE, R, label, ridge, variants
+from hapticguide.data.predictions import ridge_method
+from hapticguide.evaluation.report import BASELINE, R, label, variants
 
 
 def methods() -> tuple[str, ...]:
     """The columns: the paper's baseline, every variant (registry order), R's ridge."""
-    return (BASELINE, *variants(), ridge(R))
+    return (BASELINE, *variants(), ridge_method(R))
 
 
 def participant_rows(unseen: Mapping[str, Mapping[int, Any]]) -> list[dict[str, Any]]:

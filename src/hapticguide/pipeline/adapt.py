@@ -42,9 +42,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.fold_inputs import FoldData, FoldSetup, fold_inputs, usable, window_latents
+from hapticguide.data.fold_inputs import FoldData, FoldSetup
 from hapticguide.data.fold_inputs import prepare_fold as prepare_train_fold
 from hapticguide.data.predictions import (
     Predictions,
@@ -54,7 +53,7 @@ from hapticguide.data.predictions import (
     write_predictions,
 )
 from hapticguide.data.windows import WindowArrays, evaluation_windows
-from hapticguide.io import latents_path, remove_stale
+from hapticguide.io import remove_stale
 from hapticguide.models.adaptation import CPU, finetune_stack, holdout_split, reptile_stack
 from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
 from hapticguide.models.gru import ResidualGRU, load_gru
@@ -106,16 +105,10 @@ def adaptation_split(wa: WindowArrays, sessions: Sequence[str],
     return train, val
 
 
-def _subset(wa: WindowArrays, mask: np.ndarray, variant: str, setup: FoldSetup,
-            latents: np.ndarray | None) -> FoldData:
-    return fold_inputs(wa.select(mask), variant, setup.norm,
-                       latents[mask] if latents is not None else None)
-
-
-def reptile_tasks(wa: WindowArrays, fold: Fold, variant: str, setup: FoldSetup,
-                  latents: np.ndarray | None, task_sessions: int) -> list[FoldData]:
+def reptile_tasks(wa: WindowArrays, fold: Fold, setup: FoldSetup,
+                  task_sessions: int) -> list[FoldData]:
     """Training participants' windows, ``task_sessions`` consecutive sessions a task."""
-    ok = usable(wa, variant, latents)
+    ok = setup.usable
     by_participant: dict[str, list[str]] = {}
     for s in fold.train:
         by_participant.setdefault(s.split("/")[0], []).append(s)
@@ -125,7 +118,7 @@ def reptile_tasks(wa: WindowArrays, fold: Fold, variant: str, setup: FoldSetup,
         for i in range(0, max(len(order) - task_sessions + 1, 1)):
             mask = wa.in_sessions(order[i:i + task_sessions]) & ok
             if mask.any():
-                tasks.append(_subset(wa, mask, variant, setup, latents))
+                tasks.append(setup.subset(wa, mask))
     return tasks
 
 
@@ -183,24 +176,20 @@ def prepare_fold(params: Params, variant: str, fold: Fold, wa: WindowArrays) -> 
     ap, k_fold = params.adapt, fold.fold
     participant = fold.participant
     setup = prepare_train_fold(params, PROTOCOL, variant, fold, wa)
-    latents = (window_latents(wa, latents_path(params.vae.latents_dir, PROTOCOL, k_fold))
-               if registry.variant(variant).frames is not None else None)
-    ok = usable(wa, variant, latents)
+    ok = setup.usable
     order = recording_order(wa, fold.test)
     adapt_sessions, eval_sessions = split_sessions(order, ap.shots, participant)
-    test = _subset(wa, evaluation_windows(wa, fold) & wa.in_sessions(eval_sessions), variant,
-                   setup, latents)
+    test = setup.subset(wa, evaluation_windows(wa, fold) & wa.in_sessions(eval_sessions))
     root = Path(ap.out_dir) / variant
     seeds = params.train.seed_list
     for ref in seen_reference(params, variant, k_fold, test, seeds):
         write_predictions(ref, root)
-    tasks = (reptile_tasks(wa, fold, variant, setup, latents, ap.reptile.task_sessions)
+    tasks = (reptile_tasks(wa, fold, setup, ap.reptile.task_sessions)
              if "reptile" in ap.methods else [])
     splits = {}
     for k, sessions in adapt_sessions.items():
         tr, va = adaptation_split(wa, sessions, ap.val_fraction)
-        splits[k] = (_subset(wa, tr & ok, variant, setup, latents),
-                     _subset(wa, va & ok, variant, setup, latents))
+        splits[k] = (setup.subset(wa, tr & ok), setup.subset(wa, va & ok))
     models = {}
     for seed in seeds:
         models[seed] = load_gru(checkpoint_path(params, PROTOCOL, variant, k_fold, seed))[0]

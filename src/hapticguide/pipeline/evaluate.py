@@ -18,7 +18,6 @@ dropped silently.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,12 @@ from tqdm import tqdm
 
 from hapticguide.config import Params
 from hapticguide.data.predictions import prediction_files, read_predictions
-from hapticguide.evaluation.metrics import METRIC_NAMES, horizon_errors, summarize
+from hapticguide.evaluation.metrics import (
+    METRIC_NAMES,
+    horizon_means,
+    metrics_of,
+    step_errors,
+)
 from hapticguide.io import atomic_write_json
 from hapticguide.pipeline import tracking
 
@@ -37,7 +41,8 @@ def file_metrics(path: Path) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     """The metrics (``{name: value}``) and horizon curves (``{step error: (steps,)}``) of
     one prediction file."""
     p = read_predictions(path)
-    return summarize(p.pred, p.true), horizon_errors(p.pred, p.true)
+    errors = step_errors(p.pred, p.true)
+    return metrics_of(errors), horizon_means(errors)
 
 
 def current_runs(params: Params, root: Path | str) -> dict[str, Any]:
@@ -63,13 +68,9 @@ def current_runs(params: Params, root: Path | str) -> dict[str, Any]:
 def log_file(run_id: str, metrics: Mapping[str, float],
              curves: Mapping[str, np.ndarray]) -> None:
     """``test_<metric>`` (step 0) and ``test_<step error>`` (step = predicted tick)."""
-    from mlflow.entities import Metric
-
-    now = int(time.time() * 1000)
-    batch = [Metric(f"test_{k}", float(v), now, 0) for k, v in metrics.items()]
-    batch += [Metric(f"test_{k}", float(v), now, step)
-              for k, curve in curves.items() for step, v in enumerate(curve, start=1)]
-    tracking.MlflowClient().log_batch(run_id, metrics=batch)
+    tracking.log_curves(run_id, {
+        **{f"test_{k}": {0: v} for k, v in metrics.items()},
+        **{f"test_{k}": dict(enumerate(curve, start=1)) for k, curve in curves.items()}})
 
 
 def run_evaluate(params: Params, report: Path | str, files: Sequence[Path] | None = None,

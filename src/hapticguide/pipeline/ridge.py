@@ -34,11 +34,6 @@ from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.geometry import compose
 
 
-def method_name(modality: str) -> str:
-    """The prediction-folder name of the ridge of a variant (``ridge_RH``)."""
-    return f"ridge_{modality}"
-
-
 def features(d: FoldData) -> np.ndarray:
     """``(n, features)``: R on the ticks the GRU reads, the observed state, flattened."""
     steps = d.state.shape[1] + d.target.shape[1] - 1
@@ -91,7 +86,12 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
     Returns ``{modality: {fold: {"penalty", "predictions"}}}`` (the file's metrics: the
     ``evaluate`` stage).
     """
-    from hapticguide.data.predictions import predictions_of, remove_stale_folds, write_predictions
+    from hapticguide.data.predictions import (
+        predictions_of,
+        remove_stale_folds,
+        ridge_method,
+        write_predictions,
+    )
 
     folds = load_folds(params.folds.out)
     fold_list = list(iter_folds(folds, protocol))
@@ -112,7 +112,7 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
         ident = identity(stage, params)
     out: dict[str, Any] = {}
     for modality in params.train.modalities:
-        method = method_name(modality)
+        method = ridge_method(modality)
         parent = None if ident is None else parent_run(BASELINE_KIND, protocol, method, ident)
         out[modality] = {}
         for fold in fold_list:

@@ -300,14 +300,21 @@ def log_fitted_fold(parent: str, kind: str, method: str, protocol: str,
     """The fold run of a fitted (not trained) method, such as a baseline or the ridge:
     params, the data ``inputs`` as datasets, the prediction file (tag) and the fitting
     curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
-    now = int(time.time() * 1000)
     with fold_run(parent, kind, protocol, method, fold.fold, ident, params,
                   predictions=predictions) as run:
         log_datasets(run.info.run_id, ident, inputs, fold)
-        ms = [mlflow.entities.Metric(name, float(v), now, int(x))
-              for name, curve in curves.items() for x, v in curve.items()]
-        if ms:
-            mlflow.tracking.MlflowClient().log_batch(run.info.run_id, metrics=ms)
+        log_curves(run.info.run_id, curves)
+
+
+def log_curves(run_id: str, curves: Mapping[str, Mapping[int, float]]) -> None:
+    """Metric curves ``{name: {step: value}}`` of one run, one timestamp, in batches of the
+    1000 metrics MLflow accepts per call."""
+    now = int(time.time() * 1000)
+    ms = [mlflow.entities.Metric(name, float(v), now, int(step))
+          for name, curve in curves.items() for step, v in curve.items()]
+    client = MlflowClient()
+    for i in range(0, len(ms), 1000):
+        client.log_batch(run_id, metrics=ms[i:i + 1000])
 
 
 def update_parent(parent_id: str, names: Iterable[str],

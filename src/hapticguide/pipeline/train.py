@@ -29,7 +29,6 @@ dict, the model config and both normalizers as plain types, so
 
 from __future__ import annotations
 
-import time
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -67,19 +66,14 @@ def device_for(choice: str) -> torch.device:
 
 
 def _log_history(run_id: str, trained: Trained) -> None:
-    """Per-epoch train/val loss of one model, in batches MLflow accepts."""
-    import mlflow
+    """Per-epoch train/val loss of one model (step = epoch)."""
+    from hapticguide.pipeline import tracking
 
-    now = int(time.time() * 1000)
-    ms = [mlflow.entities.Metric(name, float(v), now, epoch)
-          for name, hist in (("train_loss", trained.train_loss), ("val_loss", trained.val_loss))
-          for epoch, v in enumerate(hist)]
-    client = mlflow.tracking.MlflowClient()
-    for i in range(0, len(ms), 1000):
-        client.log_batch(run_id, metrics=ms[i:i + 1000])
+    tracking.log_curves(run_id, {"train_loss": dict(enumerate(trained.train_loss)),
+                                 "val_loss": dict(enumerate(trained.val_loss))})
 
 
-def log_gru_model(model, config: dict, checkpoint: Path) -> None:
+def log_gru_model(model, config: GRUConfig, checkpoint: Path) -> None:
     """Log a trained GRU as an MLflow model that loads without pickle.
 
     The model is :mod:`hapticguide.pipeline.gru_pyfunc` (its code) plus the checkpoint (artifact

@@ -17,10 +17,7 @@ import numpy as np
 from hapticguide import registry
 from hapticguide.data.ingest import cdr
 from hapticguide.data.ingest.depth import DepthFormatError, downsample, parse_depth_cdr, to_mm
-from hapticguide.data.ingest.streams import columns, supported_types
-from hapticguide.geometry import quaternion_to_yaw
-
-_POSES = ("robot_pose", "human_pose")
+from hapticguide.data.ingest.streams import POSES, columns, supported_types, xyyaw
 
 
 class SampleError(ValueError):
@@ -55,6 +52,6 @@ def decode(stream: str, ros_type: str, data: bytes, depth_size: tuple[int, int]
     except (cdr.CdrLayoutError, DepthFormatError, ValueError, struct.error) as err:
         raise SampleError(f"{ros_type}: {err}") from None
     v = values[0, list(columns(stream)[ros_type])]
-    if stream in _POSES:
-        v = np.array([v[0], v[1], quaternion_to_yaw(v[None, 2:6])[0]])
+    if stream in POSES:
+        v = xyyaw(v[None])[0]
     return (None if stamps is None else int(stamps[0])), v

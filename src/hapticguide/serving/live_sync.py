@@ -42,11 +42,9 @@ import numpy as np
 from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ingest import resample
-from hapticguide.data.ingest.streams import REQUIRED, stream_names
+from hapticguide.data.ingest.streams import POSES, REQUIRED, stream_names
 from hapticguide.data.ingest.sync import wheel_speeds
 from hapticguide.serving.ticks import Tick
-
-_POSES = ("robot_pose", "human_pose")
 
 
 class LiveSync:
@@ -66,7 +64,7 @@ class LiveSync:
         #: the frame modality (depth), if the topic map names it
         self.frames = frames if frames is not None and frames.key in mapped else None
         #: the value width of each stream but the frames (whose values are not checked)
-        self._width = {**{s: 3 for s in _POSES}, "robot_cmd": 2,
+        self._width = {**{s: 3 for s in POSES}, "robot_cmd": 2,
                        **{m.key: len(m.features) for m in self._declared}}
         self.dropped: Counter[str] = Counter()
         self.clock_jumps = 0
@@ -109,7 +107,7 @@ class LiveSync:
         out: list[Tick] = []
         if self._next is None:
             return out
-        end = min(self._t[s][-1] for s in _POSES)
+        end = min(self._t[s][-1] for s in POSES)
         while self._next <= end:
             tick = self._compute(self._next)
             if tick is not None:
@@ -134,9 +132,9 @@ class LiveSync:
 
     def _final(self, t: int) -> bool:
         newest = {s: (self._t[s][-1] if self._t[s] else None) for s in self.streams}
-        if any(newest[s] is None or newest[s] < t for s in _POSES):
+        if any(newest[s] is None or newest[s] < t for s in POSES):
             return False
-        if min(newest[s] for s in _POSES) >= t + self.gap_ns:
+        if min(newest[s] for s in POSES) >= t + self.gap_ns:
             return True  # poses are far past the tick: do not wait for a stalled stream
         streams = ("robot_cmd", *(m.key for m in self.vectors))
         if any(newest[s] is None or newest[s] < t for s in streams):

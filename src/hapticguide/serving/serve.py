@@ -102,10 +102,10 @@ class LiveServer:
         self.predictor, self.ingest, self.bus, self.plan = predictor, ingest, bus, plan
         self.record, self.view = record, view
         topics = {s: t for s, t in ingest.topics.model_dump().items() if t}
-        self.stream_of: dict[str, str] = {}
-        for stream, topic in topics.items():  # one topic may carry two streams (odometry)
-            self.stream_of.setdefault(topic, stream)
-        self.streams = {t: [s for s, u in topics.items() if u == t] for t in self.stream_of}
+        #: topic -> the streams it carries (one topic may carry two: odometry)
+        self.streams: dict[str, list[str]] = {}
+        for stream, topic in topics.items():
+            self.streams.setdefault(topic, []).append(stream)
         self.readers: dict[str, RawReader] = {}
         self.writers: dict[str, RawWriter] = {
             topic: bus.writer(topic, ros_type, schema_text(ros_type), keep_all=False)
@@ -136,7 +136,7 @@ class LiveServer:
             self._sample(topic, source_ns, data)
 
     def _discovered(self, pub: Publication) -> None:
-        if pub.topic not in self.stream_of:
+        if pub.topic not in self.streams:
             return
         reader = self.readers.get(pub.topic)
         try:
@@ -296,7 +296,7 @@ def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None
         server = LiveServer(predictor, ingest, Bus(domain_id), plan=plan, record=recorder,
                             view=view)
         print(f"serving {predictor.config.modality} on DDS domain {domain_id}: "
-              f"{sorted(server.stream_of)} -> {sorted(TOPICS)}"
+              f"{sorted(server.streams)} -> {sorted(TOPICS)}"
               + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
         server.serve_until(stop, status_every_s)
         summary = server.finish()

@@ -23,6 +23,7 @@ import numpy as np
 
 from hapticguide import registry
 from hapticguide.config import Params
+from hapticguide.data.predictions import ridge_method
 from hapticguide.evaluation.baselines import delayed_robot_predict, fit_delay
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.geometry import relative_pose, wrap_angle
@@ -166,11 +167,6 @@ def probe_variants() -> dict[str, str]:
             for v in registry.variants() if v.modalities}
 
 
-def _ridge(variant: str) -> str:
-    """The ridge's method id (:func:`hapticguide.pipeline.ridge.method_name`)."""
-    return f"ridge_{variant}"
-
-
 def _probe_lines(probes: dict[str, dict[str, dict]]) -> list[str]:
     inputs = f"{registry.BASE} + {registry.PERSON}"  # the ridge of R: R, the observed P
     lines = [
@@ -187,10 +183,10 @@ def _probe_lines(probes: dict[str, dict[str, dict]]) -> list[str]:
         "| protocol | probe | ΔMDE [m] | 95 % CI [m] | p | verdict | sessions |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    base = _ridge(registry.Variant(()).name)
-    rows = [(protocol, name, probes[protocol][f"{_ridge(v)}_vs_{base}"])
+    base = ridge_method(registry.BASE)
+    rows = [(protocol, name, probes[protocol][f"{ridge_method(v)}_vs_{base}"])
             for protocol in sorted(probes) for v, name in probe_variants().items()
-            if f"{_ridge(v)}_vs_{base}" in probes[protocol]]
+            if f"{ridge_method(v)}_vs_{base}" in probes[protocol]]
     for protocol, name, c in rows:
         lines.append(
             f"| {protocol} | {inputs} {name} | {c['window_dMDE_m']:+.4f} | "

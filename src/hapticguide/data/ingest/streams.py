@@ -50,6 +50,7 @@ REQUIRED_COLUMNS: dict[str, dict[str, tuple[int, ...]]] = {
                   "nav_msgs/msg/Odometry": (6, 7)},  # v, omega
 }
 REQUIRED = tuple(REQUIRED_COLUMNS)
+POSES = ("robot_pose", "human_pose")  #: the required streams that carry a pose
 
 
 def columns(stream: str) -> dict[str, tuple[int, ...]]:
@@ -236,5 +237,9 @@ def read_streams(path: Path, topics: dict[str, str | None], time_source: str = "
 
 def pose_xyyaw(stream: Stream) -> np.ndarray:
     """``(n, 3)`` x, y, yaw of a pose stream (yaw from the full quaternion)."""
-    v = stream.values
-    return np.column_stack([v[:, 0], v[:, 1], quaternion_to_yaw(v[:, 2:6])])
+    return xyyaw(stream.values)
+
+
+def xyyaw(values: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` x, y, yaw of decoded pose columns ``(n, 6)`` x, y, qx, qy, qz, qw."""
+    return np.column_stack([values[:, 0], values[:, 1], quaternion_to_yaw(values[:, 2:6])])

@@ -23,6 +23,7 @@ from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ingest import resample
 from hapticguide.data.ingest.streams import (
+    POSES,
     REQUIRED,
     IngestError,
     SessionStreams,
@@ -97,7 +98,7 @@ def resample_session(ss: SessionStreams, p: IngestParams) -> tuple[dict, dict]:
                 lost.append(f"epoch {epoch} (from message {lo}): too few samples {few}")
             continue
         start = max(parts[k][0][0] for k in REQUIRED)
-        end = min(parts[k][0][-1] for k in ("robot_pose", "human_pose"))
+        end = min(parts[k][0][-1] for k in POSES)
         ticks = resample.tick_grid(int(start), int(end), tick_ns)
         if ticks.size == 0:
             spans = {s: [round(parts[s][0][0] / 1e9, 3), round(parts[s][0][-1] / 1e9, 3)]
