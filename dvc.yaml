@@ -173,60 +173,65 @@ stages:
     outs:
       - ${vae.latents_dir}/${item.protocol}
   train:
-    matrix:
-      protocol: [seen, unseen]
-    cmd: python stages/train.py ${item.protocol}
-    deps:
-      - stages/train.py
-      - src/hapticguide/__init__.py
-      - src/hapticguide/cli.py
-      - src/hapticguide/config.py
-      - src/hapticguide/data/__init__.py
-      - src/hapticguide/data/features.py
-      - src/hapticguide/data/fold_inputs.py
-      - src/hapticguide/data/folds.py
-      - src/hapticguide/data/normalize.py
-      - src/hapticguide/data/predictions.py
-      - src/hapticguide/data/schema.py
-      - src/hapticguide/data/windows.py
-      - src/hapticguide/evaluation/__init__.py
-      - src/hapticguide/evaluation/training_curves.py
-      - src/hapticguide/geometry.py
-      - src/hapticguide/io.py
-      - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/adam_kernel.py
-      - src/hapticguide/models/checkpoints.py
-      - src/hapticguide/models/fold_model.py
-      - src/hapticguide/models/gru.py
-      - src/hapticguide/models/gru_gates.py
-      - src/hapticguide/models/regularization.py
-      - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/models/stacked_training.py
-      - src/hapticguide/pipeline/__init__.py
-      - src/hapticguide/pipeline/gru_pyfunc.py
-      - src/hapticguide/pipeline/stage_identity.py
-      - src/hapticguide/pipeline/tracking.py
-      - src/hapticguide/pipeline/train.py
-      - src/hapticguide/registry.py
-      - ${windows.out_dir}
-      - ${folds.out}
-      - ${folds.norm_dir}
-      - ${vae.latents_dir}/${item.protocol}
-    params:
-      - train
-      - ingest.tick_hz
-    outs:
-      - ${train.models_dir}/${item.protocol}-R
-      - ${train.models_dir}/${item.protocol}-RH
-      - ${train.models_dir}/${item.protocol}-RD
-      - ${train.models_dir}/${item.protocol}-RHD
-      - ${train.predictions_dir}/${item.protocol}/R
-      - ${train.predictions_dir}/${item.protocol}/RH
-      - ${train.predictions_dir}/${item.protocol}/RD
-      - ${train.predictions_dir}/${item.protocol}/RHD
-    metrics:
-      - ${train.report_dir}/${item.protocol}.json:
-          cache: false
+    # one stage per (protocol, variant), so a variant reruns only when what it reads
+    # changed: `inputs` is the data only that variant reads (the protocol's depth latents
+    # for the variants with depth; the windows, already a dep, for the others)
+    foreach:
+      seen-R: {protocol: seen, variant: R, inputs: "${windows.out_dir}"}
+      seen-RH: {protocol: seen, variant: RH, inputs: "${windows.out_dir}"}
+      seen-RD: {protocol: seen, variant: RD, inputs: "${vae.latents_dir}/seen"}
+      seen-RHD: {protocol: seen, variant: RHD, inputs: "${vae.latents_dir}/seen"}
+      unseen-R: {protocol: unseen, variant: R, inputs: "${windows.out_dir}"}
+      unseen-RH: {protocol: unseen, variant: RH, inputs: "${windows.out_dir}"}
+      unseen-RD: {protocol: unseen, variant: RD, inputs: "${vae.latents_dir}/unseen"}
+      unseen-RHD: {protocol: unseen, variant: RHD, inputs: "${vae.latents_dir}/unseen"}
+    do:
+      cmd: python stages/train.py ${item.protocol} ${item.variant}
+      deps:
+        - stages/train.py
+        - src/hapticguide/__init__.py
+        - src/hapticguide/cli.py
+        - src/hapticguide/config.py
+        - src/hapticguide/data/__init__.py
+        - src/hapticguide/data/features.py
+        - src/hapticguide/data/fold_inputs.py
+        - src/hapticguide/data/folds.py
+        - src/hapticguide/data/normalize.py
+        - src/hapticguide/data/predictions.py
+        - src/hapticguide/data/schema.py
+        - src/hapticguide/data/windows.py
+        - src/hapticguide/evaluation/__init__.py
+        - src/hapticguide/evaluation/training_curves.py
+        - src/hapticguide/geometry.py
+        - src/hapticguide/io.py
+        - src/hapticguide/models/__init__.py
+        - src/hapticguide/models/adam_kernel.py
+        - src/hapticguide/models/checkpoints.py
+        - src/hapticguide/models/fold_model.py
+        - src/hapticguide/models/gru.py
+        - src/hapticguide/models/gru_gates.py
+        - src/hapticguide/models/regularization.py
+        - src/hapticguide/models/stacked_gru.py
+        - src/hapticguide/models/stacked_training.py
+        - src/hapticguide/pipeline/__init__.py
+        - src/hapticguide/pipeline/gru_pyfunc.py
+        - src/hapticguide/pipeline/stage_identity.py
+        - src/hapticguide/pipeline/tracking.py
+        - src/hapticguide/pipeline/train.py
+        - src/hapticguide/registry.py
+        - ${windows.out_dir}
+        - ${folds.out}
+        - ${folds.norm_dir}
+        - ${item.inputs}
+      params:
+        - train
+        - ingest.tick_hz
+      outs:
+        - ${train.models_dir}/${item.protocol}-${item.variant}
+        - ${train.predictions_dir}/${item.protocol}/${item.variant}
+      metrics:
+        - ${train.report_dir}/${item.protocol}-${item.variant}.json:
+            cache: false
   ridge:
     matrix:
       protocol: [seen, unseen]
@@ -296,64 +301,67 @@ stages:
       - ${train.predictions_dir}/${item.protocol}/const_velocity
       - ${train.predictions_dir}/${item.protocol}/const_relative
   adapt:
-    matrix:
-      modality: ${adapt.modalities}
-    cmd: python stages/adapt.py ${item.modality}
-    deps:
-      - stages/adapt.py
-      - src/hapticguide/__init__.py
-      - src/hapticguide/cli.py
-      - src/hapticguide/config.py
-      - src/hapticguide/data/__init__.py
-      - src/hapticguide/data/features.py
-      - src/hapticguide/data/fold_inputs.py
-      - src/hapticguide/data/folds.py
-      - src/hapticguide/data/normalize.py
-      - src/hapticguide/data/predictions.py
-      - src/hapticguide/data/schema.py
-      - src/hapticguide/data/windows.py
-      - src/hapticguide/evaluation/__init__.py
-      - src/hapticguide/evaluation/adapt_report.py
-      - src/hapticguide/evaluation/metrics.py
-      - src/hapticguide/evaluation/plots.py
-      - src/hapticguide/evaluation/report.py
-      - src/hapticguide/geometry.py
-      - src/hapticguide/io.py
-      - src/hapticguide/models/__init__.py
-      - src/hapticguide/models/adam_kernel.py
-      - src/hapticguide/models/adaptation.py
-      - src/hapticguide/models/checkpoints.py
-      - src/hapticguide/models/fold_model.py
-      - src/hapticguide/models/gru.py
-      - src/hapticguide/models/gru_gates.py
-      - src/hapticguide/models/regularization.py
-      - src/hapticguide/models/stacked_gru.py
-      - src/hapticguide/models/stacked_training.py
-      - src/hapticguide/pipeline/__init__.py
-      - src/hapticguide/pipeline/adapt.py
-      - src/hapticguide/pipeline/stage_identity.py
-      - src/hapticguide/pipeline/tracking.py
-      - src/hapticguide/registry.py
-      - ${windows.out_dir}
-      - ${folds.out}
-      - ${folds.norm_dir}
-      - ${vae.latents_dir}/unseen
-      - ${train.models_dir}/unseen-${item.modality}
-      - ${train.predictions_dir}/seen/${item.modality}
-    params:
-      - adapt
-      - train.grad_clip
-      - train.seeds
-      - train.threads
-    outs:
-      - ${adapt.out_dir}/${item.modality}
-      - ${adapt.report_dir}/${item.modality}.md:
-          cache: false
-      - ${adapt.report_dir}/${item.modality}.png:
-          cache: false
-    metrics:
-      - ${adapt.report_dir}/${item.modality}.json:
-          cache: false
+    # one stage per variant of adapt.modalities; `inputs` as for train (the unseen latents
+    # for a variant with depth)
+    foreach:
+      R: {variant: R, inputs: "${windows.out_dir}"}
+    do:
+      cmd: python stages/adapt.py ${item.variant}
+      deps:
+        - stages/adapt.py
+        - src/hapticguide/__init__.py
+        - src/hapticguide/cli.py
+        - src/hapticguide/config.py
+        - src/hapticguide/data/__init__.py
+        - src/hapticguide/data/features.py
+        - src/hapticguide/data/fold_inputs.py
+        - src/hapticguide/data/folds.py
+        - src/hapticguide/data/normalize.py
+        - src/hapticguide/data/predictions.py
+        - src/hapticguide/data/schema.py
+        - src/hapticguide/data/windows.py
+        - src/hapticguide/evaluation/__init__.py
+        - src/hapticguide/evaluation/adapt_report.py
+        - src/hapticguide/evaluation/metrics.py
+        - src/hapticguide/evaluation/plots.py
+        - src/hapticguide/evaluation/report.py
+        - src/hapticguide/geometry.py
+        - src/hapticguide/io.py
+        - src/hapticguide/models/__init__.py
+        - src/hapticguide/models/adam_kernel.py
+        - src/hapticguide/models/adaptation.py
+        - src/hapticguide/models/checkpoints.py
+        - src/hapticguide/models/fold_model.py
+        - src/hapticguide/models/gru.py
+        - src/hapticguide/models/gru_gates.py
+        - src/hapticguide/models/regularization.py
+        - src/hapticguide/models/stacked_gru.py
+        - src/hapticguide/models/stacked_training.py
+        - src/hapticguide/pipeline/__init__.py
+        - src/hapticguide/pipeline/adapt.py
+        - src/hapticguide/pipeline/stage_identity.py
+        - src/hapticguide/pipeline/tracking.py
+        - src/hapticguide/registry.py
+        - ${windows.out_dir}
+        - ${folds.out}
+        - ${folds.norm_dir}
+        - ${item.inputs}
+        - ${train.models_dir}/unseen-${item.variant}
+        - ${train.predictions_dir}/seen/${item.variant}
+      params:
+        - adapt
+        - train.grad_clip
+        - train.seeds
+        - train.threads
+      outs:
+        - ${adapt.out_dir}/${item.variant}
+        - ${adapt.report_dir}/${item.variant}.md:
+            cache: false
+        - ${adapt.report_dir}/${item.variant}.png:
+            cache: false
+      metrics:
+        - ${adapt.report_dir}/${item.variant}.json:
+            cache: false
   evaluate:
     cmd: python stages/evaluate.py
     deps:

@@ -137,7 +137,8 @@ vae:                              # depth VAE, one per fold, training-session fr
   latents_dir: data/latents
 
 train:                            # the paper's residual two-layer GRU
-  modalities: [R, RH, RD, RHD]    # variants: R, R+H, R+D, R+H+D
+  modalities: [R, RH, RD, RHD]    # variants: R, R+H, R+D, R+H+D; one dvc.yaml train
+                                  #   stage each (edit both together: a test checks)
   max_epochs: 500                 # paper: 500 (ours: the checkpoint is the best validation epoch)
   patience: 5                     # ours: stop after this many epochs without a better val loss.
                                   #   5, not 8: 17 % fewer model-epochs for a +0.29 % mean val
@@ -169,7 +170,7 @@ train:                            # the paper's residual two-layer GRU
   threads: 2                      # CPU threads: the stacked GRU's batched products use both
   models_dir: models/gru
   predictions_dir: data/predictions
-  report_dir: reports/training     # <protocol>.json: validation loss and epochs per variant
+  report_dir: reports/training     # <protocol>-<variant>.json: validation loss and epochs
 
 baselines:
   methods: [delayed_robot, const_velocity, const_relative]
@@ -179,7 +180,8 @@ ridge:                            # ours: linear reference on each GRU variant's
   penalties: [0.001, 0.01, 0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0]  # chosen on val sessions
 
 adapt:                            # ours: few-shot adaptation to a held-out participant (unseen)
-  modalities: [R]                 # variants adapted (each must be in train.modalities)
+  modalities: [R]                 # variants adapted (each in train.modalities; one
+                                  #   dvc.yaml adapt stage each, as for train)
   shots: [1, 2, 4]                # k: the participant's first k sessions in recording order
                                   #   adapt; its sessions after the largest k are evaluated
   methods: [finetune_head, finetune_last, finetune_all, reptile]

@@ -37,6 +37,7 @@ from hapticguide.evaluation.metrics import (
 )
 from hapticguide.evaluation.unseen_participants import participant_rows, participants_markdown
 from hapticguide.pipeline import report as report_stage
+from hapticguide.pipeline.stage_identity import train_stage
 from hapticguide.sim.calibration import calibration_markdown
 
 # --- metric functions on hand-computed cases ------------------------------------------------
@@ -526,7 +527,7 @@ def test_mlflow_report_run(world: dict, tmp_path: Path, monkeypatch: pytest.Monk
     ours = world["summary"]["metrics"]["seen"]
     params = world["params"]
     good = tracking.parent_run("gru", "seen", "R",  # display name "R"
-                               tracking.identity("train@seen", params))
+                               tracking.identity(train_stage("seen", "R"), params))
     stale = tracking.parent_run("baseline", "seen", "delayed_robot",
                                 tracking.identity("baselines@seen", params))
     for run_id, method, shift in ((good, "R", 0.0), (stale, "delayed_robot", 0.01)):

@@ -16,6 +16,9 @@ import pytest
 import yaml
 
 from hapticguide.cli import PROTOCOL_STAGES
+from hapticguide.config import Params
+from hapticguide.data.fold_inputs import data_inputs
+from hapticguide.pipeline.stage_identity import train_stage
 
 ROOT = Path(__file__).parents[1]
 SRC = ROOT / "src"
@@ -95,7 +98,9 @@ def stage_code(cmd: str) -> set[Path]:
 
 
 def stages() -> dict[str, dict]:
-    return yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    """Each stage's declaration (a ``foreach`` stage's ``do`` body)."""
+    return {name: entry.get("do", entry)
+            for name, entry in yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"].items()}
 
 
 @pytest.mark.parametrize("name", sorted(stages()))
@@ -126,3 +131,71 @@ def test_an_edit_reruns_exactly_the_stages_that_compute_with_it(module: str,
     path = f"src/hapticguide/{module}"
     flagged = {name for name, stage in stages().items() if path in stage["deps"]}
     assert flagged == expected
+
+
+def resolved() -> dict[str, tuple[set[str], set[str]]]:
+    """Every stage as DVC resolves it (``train@seen-R``): its file deps and its outs."""
+    from dvc.dependency.param import ParamsDependency
+    from dvc.repo import Repo
+
+    with Repo(str(ROOT)) as repo:
+        return {s.addressing: ({d.def_path for d in s.deps
+                                if not isinstance(d, ParamsDependency)},
+                               {o.def_path for o in s.outs}) for s in repo.index.stages}
+
+
+def rerun_by(path: str) -> set[str]:
+    """The stages ``dvc repro`` reruns after an edit of ``path``: those that list it, and
+    every stage that reads (a path at, above or below) an output of one of them."""
+    graph = resolved()
+
+    def overlaps(a: str, b: str) -> bool:
+        return a == b or a.startswith(b.rstrip("/") + "/") or b.startswith(a.rstrip("/") + "/")
+
+    flagged = {name for name, (deps, _) in graph.items() if path in deps}
+    while True:
+        outs = {o for name in flagged for o in graph[name][1]}
+        more = {name for name, (deps, _) in graph.items()
+                if any(overlaps(d, o) for d in deps for o in outs)} - flagged
+        if not more:
+            return flagged
+        flagged |= more
+
+
+def _train(*variants: str) -> set[str]:
+    return {f"train@{p}-{v}" for p in ("seen", "unseen") for v in variants}
+
+
+SCORING = {"evaluate", "report"}  # what reads every prediction file
+
+
+@pytest.mark.parametrize(("module", "expected"), [
+    ("evaluation/metrics.py", {"calibrate", "adapt@R"} | SCORING),
+    ("models/gru.py", _train("R", "RH", "RD", "RHD") | {"adapt@R"} | SCORING),
+    # R and R+H read no depth latent: a new VAE retrains the depth variants only (and
+    # the ridge reference, which fits every variant in one stage)
+    ("models/vae.py", {"vae@seen", "vae@unseen", "latents@seen", "latents@unseen",
+                       "ridge@seen", "ridge@unseen"} | _train("RD", "RHD") | SCORING),
+])
+def test_an_edit_reruns_downstream_only_the_stages_that_read_its_results(
+        module: str, expected: set[str]) -> None:
+    assert rerun_by(f"src/hapticguide/{module}") == expected
+
+
+def test_each_variant_stage_reads_the_data_of_its_variant(real_params: Params) -> None:
+    """The per-variant stages are the variants of the params, and each declares the data
+    folders its models read (:func:`data_inputs`: the latents only with depth)."""
+    graph = resolved()
+    protocols = ("seen", "unseen")
+    trains = {n for n in graph if n.startswith("train@")}
+    assert trains == {train_stage(p, v) for p in protocols for v in real_params.train.modalities}
+    assert {n for n in graph if n.startswith("adapt@")} == {
+        f"adapt@{v}" for v in real_params.adapt.modalities}
+    latents = {f"{real_params.vae.latents_dir}/{p}" for p in protocols}
+    for p in protocols:
+        for v in real_params.train.modalities:
+            reads = set(data_inputs(real_params, p, v))
+            assert graph[train_stage(p, v)][0] & (latents | reads) == reads
+    for v in real_params.adapt.modalities:
+        reads = set(data_inputs(real_params, "unseen", v))
+        assert graph[f"adapt@{v}"][0] & (latents | reads) == reads

@@ -40,13 +40,17 @@ def test_hashes_equal_dvcs_own(tmp_path: Path) -> None:
 
 
 def test_declaration_comes_from_dvc_yaml(real_params: Params) -> None:
-    deps, keys = declared("train@unseen", real_params, ROOT / "dvc.yaml")
+    deps, keys = declared("train@unseen-RD", real_params, ROOT / "dvc.yaml")  # foreach
     assert keys == ["train", "ingest.tick_hz"]
     assert {"data/windows", "data/folds.json", "data/norm", "data/latents/unseen",
             "src/hapticguide/pipeline/train.py", "stages/train.py"} <= set(deps)
     assert "src/hapticguide/evaluation/report.py" not in deps
-    with pytest.raises(ValueError, match="no matrix entry 'train@seen-R'"):
-        declared("train@seen-R", real_params, ROOT / "dvc.yaml")
+    r_deps, _ = declared("train@unseen-R", real_params, ROOT / "dvc.yaml")
+    assert "data/latents/unseen" not in r_deps  # R reads no depth
+    ridge, keys = declared("ridge@seen", real_params, ROOT / "dvc.yaml")  # matrix
+    assert "data/latents/seen" in ridge and keys == ["ridge", "train.modalities"]
+    with pytest.raises(ValueError, match="no entry 'train@seen'"):
+        declared("train@seen", real_params, ROOT / "dvc.yaml")
     with pytest.raises(ValueError, match="no stage 'training'"):
         declared("training@seen-R", real_params, ROOT / "dvc.yaml")
 

@@ -10,23 +10,28 @@ from hapticguide.pipeline import sweep
 
 def revision(name: str, wd: float, losses: dict[str, float] | None) -> dict:
     metrics = {} if losses is None else {
-        f"reports/training/{p}.json": {"data": {"variants": {
-            v: {"best_val_loss_mean": loss * (1.1 if p == "unseen" else 1.0),
-                "test_MDE": 99.0} for v, loss in losses.items()}}}
-        for p in sweep.PROTOCOLS}
+        f"reports/training/{p}-{name}.json": {"data": {
+            "protocol": p, "variant": label,
+            "best_val_loss_mean": loss * (1.1 if p == "unseen" else 1.0), "test_MDE": 99.0}}
+        for p in sweep.PROTOCOLS for label, (name, loss) in losses.items()}
     return {"rev": f"{name}000000", "name": name, "data": {
         "params": {"params.yaml": {"data": {"train": {"weight_decay": wd, "seeds": 3}}}},
         "metrics": metrics}}
 
 
+def losses(r: float, rd: float) -> dict[str, tuple[str, float]]:
+    """label -> (name, validation loss) of R and R+D."""
+    return {"R": ("R", r), "R+D": ("RD", rd)}
+
+
 def show() -> list[dict]:
-    base = revision("main", 0.0, {"R": 1.0, "R+D": 2.0})
+    base = revision("main", 0.0, losses(1.0, 2.0))
     return [{"rev": "workspace", "data": {}},
             {**base, "experiments": [
-                {"name": "wd-1", "revs": [revision("wd-1", 0.01, {"R": 0.99, "R+D": 1.9})]},
+                {"name": "wd-1", "revs": [revision("wd-1", 0.01, losses(0.99, 1.9))]},
                 {"name": "queued", "revs": [revision("queued", 0.05, None)],
                  "executor": {"state": "queued"}},
-                {"name": "running", "revs": [revision("running", 0.1, {"R": 1.0, "R+D": 2.0})],
+                {"name": "running", "revs": [revision("running", 0.1, losses(1.0, 2.0))],
                  "executor": {"state": "running"}}]}]
 
 

@@ -4,7 +4,7 @@ with served artifacts, one DVC remote, a registry the robot loads from.
 The lab's repository is this project with a tiny profile in ``params.yaml``. Its data, up
 to the depth latents, is made once and pushed to the DVC remote; each workstation is a
 ``git clone`` with a cache of its own, pulls that data and runs a DVC experiment of
-``train@seen`` (one seed, two folds, two epochs) at the same time as the other. A third
+``train@seen-*`` (one seed, two folds, two epochs) at the same time as the other. A third
 clone checks what arrived; a fourth pulls the first workstation's models and predicts.
 """
 
@@ -32,8 +32,9 @@ from hapticguide.serving.predictor import Predictor, local_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-TARGET = "train@seen"
-#: the lab's profile: the pipeline up to train@seen in about a minute per workstation
+#: the stages each workstation reruns: the seen protocol's training, one stage per variant
+TARGETS = tuple(f"train@seen-{v.name}" for v in registry.variants())
+#: the lab's profile: the pipeline up to train@seen-* in about a minute per workstation
 TINY = {"sim": {"participants": ["p01", "p02", "p03"], "sessions_per_participant": 2,
                 "duration_s": [6.0, 8.0], "workers": 1},
         "ingest": {"workers": 1}, "folds": {"seen_folds": 2},
@@ -161,11 +162,11 @@ def monkeypatch_module():
 def workstations(lab: Lab) -> dict[str, Path]:
     """The lab's data, made once up to the depth latents and pushed (git and ``dvc push``);
     both workstations pull it and run their experiment at once, which retrains only
-    ``train@seen``; the first then commits its result and pushes it."""
+    ``train@seen-*``; the first then commits its result and pushes it."""
     upstream = "latents@seen"
     admin = lab.clone("admin")
     lab.dvc(admin, "repro", upstream)
-    publish(lab, admin, upstream, "the lab's data")
+    publish(lab, admin, (upstream,), "the lab's data")
     clones = {name: lab.clone(name) for name in EXPERIMENTS}
     for clone in clones.values():
         lab.dvc(clone, "pull", upstream, "--with-deps")
@@ -173,7 +174,7 @@ def workstations(lab: Lab) -> dict[str, Path]:
 
     def run(name: str) -> None:
         results[name] = lab.dvc(clones[name], "exp", "run", "-n", name, "-S",
-                                f"train.lr={EXPERIMENTS[name]}", TARGET, check=False)
+                                f"train.lr={EXPERIMENTS[name]}", *TARGETS, check=False)
 
     start = time.monotonic()
     threads = [threading.Thread(target=run, args=(n,)) for n in EXPERIMENTS]
@@ -184,17 +185,17 @@ def workstations(lab: Lab) -> dict[str, Path]:
     print(f"two workstations' experiments at once: {time.monotonic() - start:.0f} s")
     for name, out in results.items():
         assert out.returncode == 0, f"{name}:\n{out.stdout[-3000:]}\n{out.stderr[-5000:]}"
-        assert "Running stage 'train@seen'" in out.stdout
+        assert all(f"Running stage '{t}'" in out.stdout for t in TARGETS)
         assert "Running stage 'simulate'" not in out.stdout  # pulled, not rerun
-    publish(lab, clones["alice-lr2"], TARGET, "alice-lr2")
+    publish(lab, clones["alice-lr2"], TARGETS, "alice-lr2")
     return clones
 
 
-def publish(lab: Lab, clone: Path, target: str, message: str) -> None:
+def publish(lab: Lab, clone: Path, targets: tuple[str, ...], message: str) -> None:
     """Commit the clone's results, push their data to the DVC remote and the commit."""
     sh(["git", "add", "-A"], clone, lab.env)
     sh(["git", "commit", "-q", "-m", message], clone, lab.env)
-    lab.dvc(clone, "push", target, "--with-deps")
+    lab.dvc(clone, "push", *targets, "--with-deps")
     sh(["git", "pull", "-q", "--rebase", "origin", "main"], clone, lab.env)
     sh(["git", "push", "-q", "origin", "HEAD:main"], clone, lab.env)
 
@@ -281,12 +282,12 @@ def test_a_fresh_clone_pulls_instead_of_retraining(lab: Lab, workstations: dict[
     """``dvc pull`` brings the first workstation's data and models: the pipeline is up to
     date, ``dvc repro`` runs nothing, and the pulled model predicts."""
     dave = lab.clone("dave")
-    lab.dvc(dave, "pull", TARGET, "--with-deps")
-    status = lab.dvc(dave, "status", TARGET)
+    lab.dvc(dave, "pull", *TARGETS, "--with-deps")
+    status = lab.dvc(dave, "status", *TARGETS)
     assert "up to date" in status.stdout, status.stdout
-    repro = lab.dvc(dave, "repro", TARGET)
+    repro = lab.dvc(dave, "repro", *TARGETS)
     assert "Running stage" not in repro.stdout, repro.stdout
-    assert f"Stage '{TARGET}' didn't change" in repro.stdout, repro.stdout
+    assert all(f"Stage '{t}' didn't change" in repro.stdout for t in TARGETS), repro.stdout
     out = predict(dave, "models/gru/seen-RH/fold-0-seed-1.pt", tmp_path, lab.env)
     assert "predicted" in out
 
@@ -317,7 +318,7 @@ def test_server_lost_mid_stage_and_postgres_restart(lab: Lab,
     lock = (ws / "dvc.lock").read_text()
     env = {**lab.env, "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0",
            "MLFLOW_HTTP_REQUEST_TIMEOUT": "5"}
-    args = ["exp", "run", "-n", "alice-lr3", "-S", "train.lr=0.003", TARGET]
+    args = ["exp", "run", "-n", "alice-lr3", "-S", "train.lr=0.003", *TARGETS]
     proc = subprocess.Popen([str(BIN / "dvc"), *args], cwd=ws, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)

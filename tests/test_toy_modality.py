@@ -147,6 +147,9 @@ def test_a_toy_modality_flows_from_mcap_to_a_report_row(
     MlflowClient(tracking_uri=uri).create_experiment(
         tracking.EXPERIMENT, artifact_location=(tmp_path / "mlruns").as_uri())
     monkeypatch.setattr("hapticguide.pipeline.train.log_gru_model", lambda *a: None)
+    # outside the DVC project: dvc.yaml has no stage of the toy variant, so its runs are
+    # identified by all their params (as the package used on its own)
+    monkeypatch.chdir(tmp_path)
     out = run_train_stage(params, "seen", progress=False)
     assert {v for v, _, _ in out} == {"R", "RX"}
     _, config, _ = load_gru(Path(params.train.models_dir) / "seen-RX" / "fold-0-seed-1.pt")

@@ -281,14 +281,14 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
         assert not np.isnan(job.train.state).any()
 
     # the stage's DVC metric: validation figures only, and what a shorter patience gives
-    summary = json.loads((Path(params.train.report_dir) / "unseen.json").read_text())
-    assert set(summary["variants"]) == {"R+H"}
-    assert summary["variants"]["R+H"]["models"] == len(fold_list)
-    assert summary["variants"]["R+H"]["best_val_loss_mean"] == pytest.approx(np.mean(
+    summary = json.loads((Path(params.train.report_dir) / "unseen-RH.json").read_text())
+    assert (summary["protocol"], summary["variant"]) == ("unseen", "R+H")
+    assert summary["models"] == len(fold_list)
+    assert summary["best_val_loss_mean"] == pytest.approx(np.mean(
         [r["best_val_loss"] for r in out.values()]))
     assert set(summary["shorter_patience"]) == {str(p) for p in range(1, EPOCHS)}
     assert not any("test" in k for k in json.dumps(summary).split('"'))
-    assert_drawn(Path(params.train.report_dir) / "unseen.png", hues=1)  # R+H's curves
+    assert_drawn(Path(params.train.report_dir) / "unseen-RH.png", hues=1)  # R+H's curves
 
     fold = get_fold(folds, "unseen", 0)
     # prediction file: the fold's evaluation windows, metrics as logged
@@ -318,7 +318,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
                                                     for r in out.values())]))
     tags = run.data.tags
     assert (tags["protocol"], tags["modality"], tags["fold"], tags["seed"], tags["stage"]) == \
-        ("unseen", "R+H", "0", "1", "train@unseen")
+        ("unseen", "R+H", "0", "1", "train@unseen-RH")
     assert tags["git_commit"] == tracking.git_commit()
     assert tags["stopped_by"] == out[("RH", 0, 1)]["stopped_by"] == "max_epochs"
     assert run.data.params["train_windows"] == str(len(spy_jobs[0].train.target))

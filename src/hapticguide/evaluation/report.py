@@ -743,7 +743,7 @@ def informed_modalities_markdown(rows: Mapping[str, Mapping[str, Any]]) -> list[
             "better): is the GRU with the modality at most twice the seed SD worse than "
             "the GRU without? ΔMDE per window in mm. Where it is not, the GRU fails to use "
             "an input that carries information: see the training curves "
-            "(`reports/training/<protocol>.png`) and the per-participant errors "
+            "(`reports/training/<protocol>-<variant>.png`) and the per-participant errors "
             "(`unseen_participants.md`).", "",
             "| modality | probe: ridge with - without | GRU with - without (verdict) | "
             "2 x seed SD | not worse by more |", "| --- | --- | --- | --- | --- |",

@@ -2,7 +2,7 @@
 ``champion`` (docs/tracking.md, "Model registry").
 
 ``hapticguide register`` registers, for each variant, the model of the current
-``train@<protocol>`` parent (the one whose ``content_key`` is this workspace's params and
+``train@<protocol>-<variant>`` parent (the one whose ``content_key`` is this workspace's params and
 inputs as they are now, as the report finds it) whose kept epoch has the lowest validation
 loss among that parent's (fold, seed) runs. One model, because a robot serves one; chosen
 on validation windows, because the test windows must select nothing. The version's tags
@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from hapticguide import registry
 from hapticguide.config import Params
 from hapticguide.pipeline import tracking
+from hapticguide.pipeline.stage_identity import train_stage
 
 ALIAS = "champion"
 #: registered model name of a variant (its file name, R / RH / RD / RHD: no "+")
@@ -56,16 +57,16 @@ def _selected_run(client, exp_id: str, protocol: str, modality: str, content_key
     parents = client.search_runs([exp_id], f"tags.role = 'parent' and {where}",
                                  order_by=["attributes.start_time DESC"], max_results=1)
     if not parents:
-        raise ValueError(f"no {tracking.tracking_uri()} parent run of train@{protocol} "
-                         f"{registry.label(modality)} matches this workspace's params and inputs: "
-                         "run dvc repro (or dvc pull) first")
+        raise ValueError(f"no {tracking.tracking_uri()} parent run of "
+                         f"{train_stage(protocol, modality)} matches this workspace's params "
+                         "and inputs: run dvc repro (or dvc pull) first")
     parent = parents[0].info.run_id
     runs = client.search_runs(
         [exp_id], f"tags.role = 'fold' and tags.mlflow.parentRunId = '{parent}' and "
                   "attributes.status = 'FINISHED' and metrics.best_val_loss >= 0",
         order_by=["metrics.best_val_loss ASC", "attributes.start_time DESC"], max_results=1)
     if not runs:
-        raise ValueError(f"parent run {parent} of train@{protocol} {registry.label(modality)} on "
+        raise ValueError(f"parent run {parent} of {train_stage(protocol, modality)} on "
                          f"{tracking.tracking_uri()} has no finished fold run with a model")
     return runs[0]
 
@@ -82,9 +83,9 @@ def register_champions(params: Params, protocol: str = "seen",
                          f"{params.train.modalities}")
     exp_id = tracking.setup()
     client = tracking.MlflowClient()
-    content_key = tracking.identity(f"train@{protocol}", params).content_key
     out = []
     for modality in variants:
+        content_key = tracking.identity(train_stage(protocol, modality), params).content_key
         run = _selected_run(client, exp_id, protocol, modality, content_key)
         name = model_name(modality)
         known = client.search_model_versions(f"name = '{name}' and run_id = "

@@ -6,10 +6,10 @@ the stage declares, of an input file or of the code makes a new one, and two DVC
 experiments never share a parent unless they computed the same thing.
 
 The stage's declaration is read from ``dvc.yaml`` itself (its ``params`` and ``deps``,
-with ``matrix`` expanded and ``${...}`` filled from the run's own parameters), so what
-identifies a run is exactly what DVC watches. Inputs are hashed the way DVC hashes them
-(:func:`dvc_md5`: a file's md5, a folder's ``<md5>.dir``), so every hash here can be found
-in ``dvc.lock``; DVC itself offers no hashes to a running stage.
+with ``matrix`` and ``foreach`` expanded and ``${...}`` filled from the run's own
+parameters), so what identifies a run is exactly what DVC watches. Inputs are hashed the
+way DVC hashes them (:func:`dvc_md5`: a file's md5, a folder's ``<md5>.dir``), so every
+hash here can be found in ``dvc.lock``; DVC itself offers no hashes to a running stage.
 """
 
 from __future__ import annotations
@@ -81,11 +81,18 @@ def _dvc_yaml(path: Path) -> dict[str, Any]:
 
 
 def _entries(params: Params, dvc_yaml: Path) -> dict[str, tuple[dict[str, Any], dict]]:
-    """Every stage of ``dvc_yaml`` as DVC names it (``train@seen`` for a matrix entry):
-    its declaration and the values its ``${...}`` are filled from."""
+    """Every stage of ``dvc_yaml`` as DVC names it (``ridge@seen`` for a matrix entry,
+    ``train@seen-R`` for a ``foreach`` key): its declaration and the values its ``${...}``
+    are filled from."""
     values = params.model_dump(mode="json")
     out: dict[str, tuple[dict[str, Any], dict]] = {}
     for name, entry in _dvc_yaml(dvc_yaml).items():
+        if "foreach" in entry:
+            for key, item in entry["foreach"].items():
+                filled = {k: _fill(v, values) if isinstance(v, str) else v
+                          for k, v in item.items()}
+                out[f"{name}@{key}"] = (entry["do"], {**values, "item": filled})
+            continue
         if "matrix" not in entry:
             out[name] = (entry, values)
             continue
@@ -99,17 +106,22 @@ def _entries(params: Params, dvc_yaml: Path) -> dict[str, tuple[dict[str, Any], 
 
 
 def declared(stage: str, params: Params, dvc_yaml: Path) -> tuple[list[str], list[str]]:
-    """``(deps, params keys)`` of ``stage`` (``train@seen`` for a matrix entry) as DVC
+    """``(deps, params keys)`` of ``stage`` (``ridge@seen``, ``train@seen-R``) as DVC
     resolves them with these parameters."""
     entries = _entries(params, dvc_yaml)
     if stage not in entries:
         name = stage.partition("@")[0]
         if name not in _dvc_yaml(dvc_yaml):
             raise ValueError(f"{dvc_yaml} has no stage {name!r}")
-        raise ValueError(f"{dvc_yaml}: stage {name!r} has no matrix entry {stage!r}")
+        raise ValueError(f"{dvc_yaml}: stage {name!r} has no entry {stage!r}")
     entry, scope = entries[stage]
     return ([str(_fill(d, scope)) for d in entry.get("deps", [])],
             [str(p) for p in entry.get("params", [])])
+
+
+def train_stage(protocol: str, variant: str) -> str:
+    """The DVC stage that trains ``variant``'s GRU on ``protocol`` (``train@seen-RH``)."""
+    return f"train@{protocol}-{variant}"
 
 
 def _digest(obj: Any) -> str:

@@ -1,7 +1,8 @@
 """The validation table of a DVC experiment sweep (``hapticguide sweep-table``).
 
 DVC runs the sweep (``dvc exp run --queue -S 'train.x=a,b'``) and keeps each experiment's
-``reports/training/<protocol>.json`` (:func:`hapticguide.pipeline.train.training_summary`);
+``reports/training/<protocol>-<variant>.json``
+(:func:`hapticguide.pipeline.train.training_summary`);
 this reads them from ``dvc exp show --json`` and tabulates, per experiment, the params it
 changed and each (protocol, variant)'s validation loss relative to a baseline revision,
 with the mean over the pairs. Only validation figures: a sweep must not choose on test
@@ -29,7 +30,8 @@ class Run:
 
     name: str
     params: dict[str, Any]
-    training: dict[str, dict]  # protocol -> reports/training/<protocol>.json
+    #: (protocol, variant label) -> reports/training/<protocol>-<variant>.json
+    training: dict[tuple[str, str], dict]
 
 
 def _flat(d: Mapping[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -47,8 +49,10 @@ def runs_of(show: Sequence[Mapping[str, Any]], report_dir: str) -> list[Run]:
 
     def run(name: str, data: Mapping[str, Any]) -> Run | None:
         metrics = data.get("metrics") or {}
-        training = {p: metrics.get(f"{report_dir}/{p}.json", {}).get("data") for p in PROTOCOLS}
-        if not all(training.values()):
+        training = {(p, v.label): figures for p in PROTOCOLS for v in registry.variants()
+                    if (figures := metrics.get(f"{report_dir}/{p}-{v.name}.json",
+                                               {}).get("data"))}
+        if not training:
             return None  # queued, running, failed, or a revision before the metric existed
         return Run(name, dict(_flat(data["params"]["params.yaml"]["data"])), training)
 
@@ -70,13 +74,8 @@ def runs_of(show: Sequence[Mapping[str, Any]], report_dir: str) -> list[Run]:
 
 def relative_changes(run: Run, baseline: Run) -> dict[tuple[str, str], float]:
     """(protocol, variant) -> relative change of the validation loss against ``baseline``."""
-    out = {}
-    for p in PROTOCOLS:
-        for v, figures in run.training[p]["variants"].items():
-            base = baseline.training[p]["variants"].get(v)
-            if base is not None:
-                out[(p, v)] = figures[METRIC] / base[METRIC] - 1
-    return out
+    return {pair: figures[METRIC] / baseline.training[pair][METRIC] - 1
+            for pair, figures in run.training.items() if pair in baseline.training}
 
 
 def sweep_markdown(runs: Sequence[Run], baseline: str) -> str:
@@ -89,11 +88,11 @@ def sweep_markdown(runs: Sequence[Run], baseline: str) -> str:
     changed = sorted({k for r in runs for k, v in r.params.items()
                       if base.params.get(k) != v})
     pairs = [(p, v.label) for p in PROTOCOLS for v in registry.variants()
-             if v.label in base.training[p]["variants"]]
+             if (p, v.label) in base.training]
     head = ["experiment", *changed, *(f"{p} {v}" for p, v in pairs), "mean"]
     lines = [f"Validation loss ({METRIC}: the kept epochs, a fold's seed mean, mean over "
              f"folds) relative to `{baseline}`, in %; negative is better. Baseline "
-             "values: " + ", ".join(f"{p} {v} {base.training[p]['variants'][v][METRIC]:.6f}"
+             "values: " + ", ".join(f"{p} {v} {base.training[(p, v)][METRIC]:.6f}"
                                     for p, v in pairs) + ".", "",
              "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in runs:

@@ -1,4 +1,4 @@
-"""The ``train`` stage: the residual GRU of every variant of a protocol, every fold and seed.
+"""The ``train`` stages: the residual GRU of a variant on every fold and seed of a protocol.
 
 Per fold, the variant's normalized inputs (:mod:`hapticguide.data.fold_inputs`: only the
 fold's training sessions reach its normalizers). Every (fold, seed) model is then trained
@@ -14,12 +14,15 @@ Each model predicts its fold's test windows
 shared with the baselines so every method is scored on the same windows), written in
 physical units to ``data/predictions/<protocol>/<modality>/fold-<k>-seed-<s>.parquet``.
 
-Why every variant, fold and seed runs inside one stage: they share one stacked network
-(the models are small; one batched product for all of them costs far less than one per
-model; a variant's absent inputs are zero columns of the stack's state, so each model is
-what it would be alone), and importing torch and mlflow costs seconds per process
-(``bench/results/train.json``). Each variant keeps its own MLflow parent run, checkpoints
-and prediction files.
+Why every fold and seed runs inside one stage: they share one stacked network (the models
+are small; one batched product for all of them costs far less than one per model), and
+importing torch and mlflow costs seconds per process (``bench/results/train.json``). Why
+one DVC stage per variant (``train@seen-RH``, :func:`train_stage`): a variant reruns only
+when what it reads changes, so a new VAE retrains the depth variants and not R or R+H.
+``hapticguide train <protocol>`` with several variants still stacks them all (a variant's
+absent inputs are zero columns of the stack's state, so each model is what it would be
+alone); each variant keeps its own stage identity, MLflow parent run, checkpoints,
+prediction files and training summary.
 
 Checkpoints (:func:`hapticguide.models.fold_model.checkpoint_path`) hold the state
 dict, the model config and both normalizers as plain types, so
@@ -56,7 +59,7 @@ from hapticguide.models.stacked_training import (
     train_stack,
     with_patience,
 )
-from hapticguide.pipeline.stage_identity import StageIdentity
+from hapticguide.pipeline.stage_identity import StageIdentity, train_stage
 
 
 def device_for(choice: str) -> torch.device:
@@ -213,7 +216,6 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
                 raise ValueError(f"variant {registry.label(modality)} needs {m.label} data, "
                                  "but no window has it (sessions without that modality serve "
                                  f"{registry.BASE} only)")
-    stage = f"train@{protocol}"
     setups = {v: [prepare_fold(params, protocol, v, f, wa) for f in fold_list]
               for v in variants}
     widths = {g: len(setups[v][0].norm.features[g]) for v in variants
@@ -223,7 +225,8 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
               for seed in tp.seed_list]
     jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val,
                 regularization(tp, v, widths), columns[v]) for v, setup, seed in models]
-    bar = tqdm(total=tp.max_epochs, desc=stage, unit="epoch", disable=not progress)
+    desc = f"train {protocol} {' '.join(registry.label(v) for v in variants)}"
+    bar = tqdm(total=tp.max_epochs, desc=desc, unit="epoch", disable=not progress)
 
     def on_epoch(epoch: int, live: int) -> None:
         bar.update(1)
@@ -232,59 +235,66 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     trained = train_stack(jobs, settings_of(tp), dev, on_epoch=on_epoch,
                           notify=bar.write)
     bar.close()
-    ident = tracking.identity(stage, params)
-    parents = {v: tracking.parent_run("gru", protocol, registry.label(v), ident) for v in variants}
+    idents = {v: tracking.identity(train_stage(protocol, v), params) for v in variants}
+    parents = {v: tracking.parent_run("gru", protocol, registry.label(v), idents[v])
+               for v in variants}
     for v in variants:
         _remove_stale(params, protocol, v, {p for setup in setups[v] for seed in tp.seed_list
                                             for p in _outputs(params, protocol, v, setup.fold,
                                                               seed)})
     results = {}
     for (v, setup, seed), t in tqdm(list(zip(models, trained, strict=True)),
-                                    desc=f"{stage} logging", unit="model",
+                                    desc=f"{desc} logging", unit="model",
                                     disable=not progress):
         results[(v, setup.fold, seed)] = finish_model(params, protocol, v, setup, seed, t,
-                                                      parents[v], ident, dev)
+                                                      parents[v], idents[v], dev)
     for v in variants:
         tracking.update_parent(parents[v], ["best_val_loss"], folds=[s.fold for s in setups[v]])
-    atomic_write_json(training_summary(protocol, tp, results, [t.val_loss for t in trained]),
-                      Path(tp.report_dir) / f"{protocol}.json")
-    plot_training_curves(f"{protocol}: every model's training and validation loss (bold: mean "
-                         "over the models still training)",
-                         {registry.label(v): [(t.train_loss, t.val_loss) for (m, _, _), t in
-                                       zip(models, trained, strict=True) if m == v]
-                          for v in variants}, Path(tp.report_dir) / f"{protocol}.png")
+        mine = [i for i, (m, _, _) in enumerate(models) if m == v]
+        keys = [(v, models[i][1].fold, models[i][2]) for i in mine]
+        out = summary_path(tp, protocol, v)
+        atomic_write_json(training_summary(protocol, v, tp, {k: results[k] for k in keys},
+                                           [trained[i].val_loss for i in mine]), out)
+        plot_training_curves(f"{protocol} {registry.label(v)}: every model's training and "
+                             "validation loss (bold: mean over the models still training)",
+                             {registry.label(v): [(trained[i].train_loss, trained[i].val_loss)
+                                                  for i in mine]}, out.with_suffix(".png"))
     return results
 
 
-def training_summary(protocol: str, tp, results: Mapping[tuple[str, int, int], dict],
+def summary_path(tp, protocol: str, variant: str) -> Path:
+    """The training summary of one variant's stage (``reports/training/seen-RH.json``; the
+    figure beside it, ``.png``)."""
+    return Path(tp.report_dir) / f"{protocol}-{variant}.json"
+
+
+def training_summary(protocol: str, variant: str, tp,
+                     results: Mapping[tuple[str, int, int], dict],
                      histories: Sequence[Sequence[float]]) -> dict:
-    """The stage's DVC metric (``<train.report_dir>/<protocol>.json``): per variant, the
-    validation loss of the kept epochs (a fold's seed mean, then mean and std over folds,
-    and the mean seed SD within a fold) and the epochs; and for each shorter patience,
-    what it would have given (exactly: :func:`with_patience`, from every model's
-    validation ``histories``): the share of model-epochs saved, the models whose kept
-    epoch changes and the mean relative rise of their validation loss. Validation windows
-    only: what ``dvc exp show`` compares when a sweep chooses settings; the test metrics
-    stay in the prediction files and the report."""
-    out: dict = {"protocol": protocol, "regularization": {
-        "weight_decay": tp.weight_decay, "dropout": tp.dropout,
-        "input_dropout": dict(tp.input_dropout),
-        "input_noise": dict(tp.input_noise)}, "variants": {}}
-    for v in dict.fromkeys(m for m, _, _ in results):
-        runs = {key: r for key, r in results.items() if key[0] == v}
-        folds = sorted({k for _, k, _ in runs})
-        per_fold = [[r["best_val_loss"] for (_, k, _), r in runs.items() if k == fold]
-                    for fold in folds]
-        means = [float(np.mean(x)) for x in per_fold]
-        out["variants"][registry.label(v)] = {
-            "best_val_loss_mean": float(np.mean(means)),
-            "best_val_loss_std": float(np.std(means)),
-            "best_val_loss_seed_sd": float(np.mean([np.std(x, ddof=1) if len(x) > 1 else 0.0
-                                                    for x in per_fold])),
-            "best_epoch_min": min(r["best_epoch"] for r in runs.values()),
-            "best_epoch_max": max(r["best_epoch"] for r in runs.values()),
-            "stop_epoch_max": max(r["stop_epoch"] for r in runs.values()),
-            "models": len(runs)}
+    """One variant's DVC metric (:func:`summary_path`): the validation loss of the kept
+    epochs (a fold's seed mean, then mean and std over folds, and the mean seed SD within
+    a fold) and the epochs; and for each shorter patience, what it would have given
+    (exactly: :func:`with_patience`, from every model's validation ``histories``): the
+    share of model-epochs saved, the models whose kept epoch changes and the mean relative
+    rise of their validation loss. Validation windows only: what ``dvc exp show`` compares
+    when a sweep chooses settings; the test metrics stay in the prediction files and the
+    report."""
+    folds = sorted({k for _, k, _ in results})
+    per_fold = [[r["best_val_loss"] for (_, k, _), r in results.items() if k == fold]
+                for fold in folds]
+    means = [float(np.mean(x)) for x in per_fold]
+    out: dict = {
+        "protocol": protocol, "variant": registry.label(variant), "regularization": {
+            "weight_decay": tp.weight_decay, "dropout": tp.dropout,
+            "input_dropout": dict(tp.input_dropout), "input_noise": dict(tp.input_noise)},
+        "best_val_loss_mean": float(np.mean(means)),
+        "best_val_loss_std": float(np.std(means)),
+        "best_val_loss_seed_sd": float(np.mean([np.std(x, ddof=1) if len(x) > 1 else 0.0
+                                                for x in per_fold])),
+        "best_epoch_min": min(r["best_epoch"] for r in results.values()),
+        "best_epoch_max": max(r["best_epoch"] for r in results.values()),
+        "stop_epoch_max": max(r["stop_epoch"] for r in results.values()),
+        "models": len(results)}
     full = [with_patience(h, tp.patience) for h in histories]
     epochs = sum(n for _, n in full)
     for p in range(1, tp.patience):
