@@ -45,6 +45,7 @@ stages:
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
       - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/evaluation/uncertainty.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/registry.py
@@ -202,12 +203,14 @@ stages:
         - src/hapticguide/data/windows.py
         - src/hapticguide/evaluation/__init__.py
         - src/hapticguide/evaluation/training_curves.py
+        - src/hapticguide/evaluation/uncertainty.py
         - src/hapticguide/geometry.py
         - src/hapticguide/io.py
         - src/hapticguide/models/__init__.py
         - src/hapticguide/models/adam_kernel.py
         - src/hapticguide/models/checkpoints.py
         - src/hapticguide/models/fold_model.py
+        - src/hapticguide/models/gaussian_head.py
         - src/hapticguide/models/gru.py
         - src/hapticguide/models/gru_gates.py
         - src/hapticguide/models/regularization.py
@@ -228,7 +231,9 @@ stages:
         - ingest.tick_hz
       outs:
         - ${train.models_dir}/${item.protocol}-${item.variant}
+        - ${train.models_dir}/${item.protocol}-gauss_${item.variant}
         - ${train.predictions_dir}/${item.protocol}/${item.variant}
+        - ${train.predictions_dir}/${item.protocol}/gauss_${item.variant}
       metrics:
         - ${train.report_dir}/${item.protocol}-${item.variant}.json:
             cache: false
@@ -285,6 +290,7 @@ stages:
       - src/hapticguide/data/windows.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/uncertainty.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
@@ -325,6 +331,7 @@ stages:
         - src/hapticguide/evaluation/metrics.py
         - src/hapticguide/evaluation/plots.py
         - src/hapticguide/evaluation/report.py
+        - src/hapticguide/evaluation/uncertainty.py
         - src/hapticguide/geometry.py
         - src/hapticguide/io.py
         - src/hapticguide/models/__init__.py
@@ -332,6 +339,7 @@ stages:
         - src/hapticguide/models/adaptation.py
         - src/hapticguide/models/checkpoints.py
         - src/hapticguide/models/fold_model.py
+        - src/hapticguide/models/gaussian_head.py
         - src/hapticguide/models/gru.py
         - src/hapticguide/models/gru_gates.py
         - src/hapticguide/models/regularization.py
@@ -374,6 +382,7 @@ stages:
       - src/hapticguide/data/schema.py
       - src/hapticguide/evaluation/__init__.py
       - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/evaluation/uncertainty.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
@@ -404,6 +413,8 @@ stages:
       - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/evaluation/paper_ratios.py
       - src/hapticguide/evaluation/report.py
+      - src/hapticguide/evaluation/uncertainty.py
+      - src/hapticguide/evaluation/uncertainty_report.py
       - src/hapticguide/evaluation/unseen_participants.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
@@ -437,6 +448,10 @@ stages:
       - reports/unseen_participants.md:
           cache: false
       - reports/metrics_per_fold.csv:
+          cache: false
+      - reports/uncertainty.md:
+          cache: false
+      - reports/uncertainty.json:
           cache: false
       - reports/plots:
           cache: false
@@ -481,3 +496,5 @@ plots:
   - reports/plots/horizon_unseen.png
   - reports/plots/trajectories_seen.png
   - reports/plots/trajectories_unseen.png
+  - reports/plots/coverage_seen.png
+  - reports/plots/coverage_unseen.png

@@ -9,7 +9,7 @@ import torch
 
 from hapticguide.config import ParamsError, load_params, parse_params
 from hapticguide.data.features import ModelData
-from hapticguide.models import adam_kernel, stacked_gru
+from hapticguide.models import adam_kernel, gaussian_head, stacked_gru
 from hapticguide.models import stacked_training as st
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.regularization import Regularization
@@ -70,6 +70,74 @@ def test_stacked_gradients_equal_autograd_model_by_model(n_state: int, dropout: 
         for name, p in net.named_parameters():
             torch.testing.assert_close(grads[name][i], p.grad, rtol=1e-4,
                                        atol=1e-5 * float(p.grad.abs().max()))
+
+
+@pytest.mark.parametrize("n_state", [3, 5])
+def test_gaussian_head_gradients_equal_autograd_model_by_model(n_state: int) -> None:
+    """The NLL of the Gaussian head (mean and spread) through the hand-written backward
+    equals autograd on the module, spread head weights included."""
+    torch.manual_seed(10 + n_state)
+    m, b, hidden = 3, 6, 16
+    models = [ResidualGRU(N_ROBOT, n_state, hidden, gaussian=True) for _ in range(m)]
+    names = stacked_gru.names(models[0].state_dict())
+    assert names[-2:] == stacked_gru.SPREAD_NAMES
+    w = {k: torch.stack([net.state_dict()[k] for net in models]) for k in names}
+    robot, state = torch.randn(m, b, OBS + PRED, N_ROBOT), torch.randn(m, b, OBS, n_state)
+    target = torch.randn(m, b, PRED, 3)
+    mask = torch.ones(m, b)
+    mask[2, 3:] = 0
+    loss, grads = stacked_gru.loss_and_grads(w, time_major(robot), time_major(state),
+                                             time_major(target), mask)
+    assert set(grads) == set(names)
+    for i, net in enumerate(models):
+        n = int(mask[i].sum())
+        out, spread = net.predict(robot[i, :n], state[i, :n], PRED)
+        ref = torch.mean(gaussian_head.nll(out[..., :3], spread, target[i, :n]))
+        ref.backward()
+        assert float(loss[i]) == pytest.approx(float(ref.detach()), rel=1e-5)
+        for name, p in net.named_parameters():
+            torch.testing.assert_close(grads[name][i], p.grad, rtol=1e-4,
+                                       atol=1e-5 * float(p.grad.abs().max()))
+
+
+def test_gaussian_nll_is_the_density_of_a_correlated_normal() -> None:
+    """The head's NLL equals torch.distributions' negative log-density: a bivariate normal
+    with the head's sigma_x, sigma_y, rho plus a normal yaw term."""
+    g = torch.Generator().manual_seed(3)
+    mean, target = torch.randn(50, 3, generator=g), torch.randn(50, 3, generator=g)
+    spread = torch.randn(50, 4, generator=g)
+    sx, sy, st = spread[:, 0].exp(), spread[:, 1].exp(), spread[:, 3].exp()
+    rho = gaussian_head.RHO_MAX * torch.tanh(spread[:, 2])
+    cov = torch.stack([torch.stack([sx * sx, rho * sx * sy], -1),
+                       torch.stack([rho * sx * sy, sy * sy], -1)], -2).double()
+    dist = torch.distributions.MultivariateNormal(mean[:, :2].double(), cov)
+    yaw = torch.distributions.Normal(mean[:, 2].double(), st.double())
+    ref = -(dist.log_prob(target[:, :2].double()) + yaw.log_prob(target[:, 2].double()))
+    torch.testing.assert_close(gaussian_head.nll(mean, spread, target).double(), ref,
+                               rtol=1e-5, atol=1e-5)
+    cov_np, yaw_sd = gaussian_head.physical(spread.numpy(), np.array([2.0, 3.0, 0.5]))
+    np.testing.assert_allclose(cov_np, cov.numpy() * np.array([[4.0, 6.0], [6.0, 9.0]]),
+                               rtol=1e-5)
+    np.testing.assert_allclose(yaw_sd, 0.5 * st.numpy(), rtol=1e-6)
+    with pytest.raises(ValueError, match="1 of 50 predicted spreads are not finite"):
+        gaussian_head.physical(np.where(np.arange(50)[:, None] == 7, np.nan, spread.numpy()),
+                               np.ones(3))
+
+
+def test_a_gaussian_stack_equals_its_models_trained_one_by_one() -> None:
+    """NLL training (the Gaussian head) in a stack equals the one-model reference, and a
+    seed starts both kinds of model from the same GRU and mean head."""
+    s = settings(max_epochs=5, patience=2, gaussian=True)
+    js = [st.Job(41 + i, windows(30 + 11 * i, 5, 60 + i, noise=0.05), windows(10, 5, 70 + i),
+                 reg=Regularization(state_noise=(0.1,) * 5) if i else Regularization())
+          for i in range(3)]
+    stacked = st.train_stack(js, s, CPU)
+    for job, a in zip(js, stacked, strict=True):
+        assert a.state_dict["spread.weight"].shape == (gaussian_head.SPREAD, s.hidden)
+        assert_same_training(a, st.train_one(job, s, CPU))
+    point = st.initial_weights(N_ROBOT, 5, s.hidden, 41).state_dict()
+    gauss = st.initial_weights(N_ROBOT, 5, s.hidden, 41, gaussian=True).state_dict()
+    assert all(torch.equal(point[k], gauss[k]) for k in point)
 
 
 def test_stacked_forward_equals_the_module() -> None:

@@ -337,7 +337,8 @@ def test_server_lost_mid_stage_and_postgres_restart(lab: Lab,
     lab.server.start()
     lab.dvc(ws, *args)
     parents = lab.runs("tags.role = 'parent' and tags.dvc_exp_name = 'alice-lr3'")
-    assert len(parents) == 4  # the rerun added to the same parents
+    assert len(parents) == 8  # the rerun added to the same parents: 4 variants, 2 kinds
     finished = lab.runs(f"{where} and attributes.status = 'FINISHED'")
-    assert len({(r.data.tags["modality"], r.data.tags["fold"]) for r in finished}) == 8
+    assert len({(r.data.tags["kind"], r.data.tags["modality"], r.data.tags["fold"])
+                for r in finished}) == 16
     assert before <= {r.info.run_id for r in lab.runs("")}

@@ -151,7 +151,7 @@ def test_a_toy_modality_flows_from_mcap_to_a_report_row(
     # identified by all their params (as the package used on its own)
     monkeypatch.chdir(tmp_path)
     out = run_train_stage(params, "seen", progress=False)
-    assert {v for v, _, _ in out} == {"R", "RX"}
+    assert {v for v, _, _ in out} == {"R", "RX", "gauss_R", "gauss_RX"}
     _, config, _ = load_gru(Path(params.train.models_dir) / "seen-RX" / "fold-0-seed-1.pt")
     assert config.groups == ("P", "X") and config.n_state == 5
 
@@ -161,3 +161,6 @@ def test_a_toy_modality_flows_from_mcap_to_a_report_row(
     table = (tmp_path / "reports" / "table1.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| R+X "))
     assert len([c for c in row.split("|") if c.strip()]) >= 5, row
+    # and its Gaussian head beside its point model's residual Gaussian
+    spread = (tmp_path / "reports" / "uncertainty.md").read_text()
+    assert "| R+X Gaussian |" in spread and "R+X Gaussian vs R+X, NLL" in spread

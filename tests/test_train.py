@@ -41,9 +41,15 @@ from hapticguide.data.windows import (
     window_arrays,
 )
 from hapticguide.evaluation.metrics import summarize
+from hapticguide.evaluation.uncertainty import check_covariance
 from hapticguide.io import latents_path
-from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
-from hapticguide.models.gru import PackedGRU, ResidualGRU, load_gru
+from hapticguide.models.fold_model import (
+    checkpoint_path,
+    model_seed,
+    predict_gaussian,
+    predict_world,
+)
+from hapticguide.models.gru import GRUConfig, PackedGRU, ResidualGRU, load_gru
 from hapticguide.pipeline import tracking, train
 from hapticguide.pipeline.evaluate import run_evaluate
 from hapticguide.pipeline.stage_identity import dvc_md5
@@ -267,9 +273,14 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     wa, folds = load(params)
     out = train.run_train_stage(params, "unseen", ["RH"], progress=False)
     fold_list = list(iter_folds(folds, "unseen"))
-    assert set(out) == {("RH", f.fold, 1) for f in fold_list}
-    assert len(spy_jobs) == len(fold_list)  # one model per (fold, seed), one stack
-    for job, fold in zip(spy_jobs, fold_list, strict=True):
+    assert set(out) == {(m, f.fold, 1) for m in ("RH", "gauss_RH") for f in fold_list}
+    # one model per (fold, seed) and kind: the point models' stack, then the Gaussian's,
+    # on the same windows with the same seeds
+    n = len(fold_list)
+    assert len(spy_jobs) == 2 * n
+    assert [(j.seed, j.train) for j in spy_jobs[n:]] == [(j.seed, j.train)
+                                                          for j in spy_jobs[:n]]
+    for job, fold in zip(spy_jobs[:n], fold_list, strict=True):
         k = fold.fold
         assert job.seed == model_seed(1, k)
         # the test sessions never reach training or model selection
@@ -283,10 +294,11 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     # the stage's DVC metric: validation figures only, and what a shorter patience gives
     summary = json.loads((Path(params.train.report_dir) / "unseen-RH.json").read_text())
     assert (summary["protocol"], summary["variant"]) == ("unseen", "R+H")
-    assert summary["models"] == len(fold_list)
-    assert summary["best_val_loss_mean"] == pytest.approx(np.mean(
-        [r["best_val_loss"] for r in out.values()]))
-    assert set(summary["shorter_patience"]) == {str(p) for p in range(1, EPOCHS)}
+    for figures, method in ((summary, "RH"), (summary["gaussian"], "gauss_RH")):
+        assert figures["models"] == len(fold_list)
+        assert figures["best_val_loss_mean"] == pytest.approx(np.mean(
+            [r["best_val_loss"] for (m, _, _), r in out.items() if m == method]))
+        assert set(figures["shorter_patience"]) == {str(p) for p in range(1, EPOCHS)}
     assert not any("test" in k for k in json.dumps(summary).split('"'))
     assert_drawn(Path(params.train.report_dir) / "unseen-RH.png", hues=1)  # R+H's curves
 
@@ -300,22 +312,23 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     np.testing.assert_array_equal(p.t_ns, test.t_ns[:, OBS:])
     np.testing.assert_array_equal(p.true, test.human_world[:, OBS:])
     metrics = summarize(p.pred, p.true)
-    (run,) = runs("tags.role = 'fold' and tags.fold = '0'")
+    (run,) = runs("tags.kind = 'gru' and tags.role = 'fold' and tags.fold = '0'")
     assert not any(k.startswith("test_") for k in run.data.metrics)  # evaluate's, not train's
     assert run.data.tags["predictions"] == out[("RH", 0, 1)]["predictions"] == \
         prediction_path(params.train.predictions_dir, "unseen", "RH", 0, 1).as_posix()
     account = run_evaluate(params, Path(params.train.report_dir) / "evaluation.json",
                            progress=False)
-    assert account["runs_updated"] == account["files"] == len(fold_list)
-    (run,) = runs("tags.role = 'fold' and tags.fold = '0'")
+    assert account["runs_updated"] == account["files"] == 2 * len(fold_list)
+    (run,) = runs("tags.kind = 'gru' and tags.role = 'fold' and tags.fold = '0'")
     pid = run.data.tags["mlflow.parentRunId"]
-    (par,) = runs("tags.role = 'parent'")
+    (par,) = runs("tags.kind = 'gru' and tags.role = 'parent'")
     assert par.info.run_id == pid
     for key, v in metrics.items():
         assert run.data.metrics[f"test_{key}"] == pytest.approx(v, rel=1e-12, abs=0)
     assert par.data.metrics["test_MDE_mean"] == pytest.approx(np.mean(
         [summarize(q.pred, q.true)["MDE"] for q in (read_predictions(Path(r["predictions"]))
-                                                    for r in out.values())]))
+                                                    for (m, _, _), r in out.items()
+                                                    if m == "RH")]))
     tags = run.data.tags
     assert (tags["protocol"], tags["modality"], tags["fold"], tags["seed"], tags["stage"]) == \
         ("unseen", "R+H", "0", "1", "train@unseen-RH")
@@ -358,6 +371,24 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     d = fold_inputs(test, "RH", norm, None)
     pred = predict_world(model, d, norm, torch.device("cpu"))
     np.testing.assert_array_equal(pred, p.pred)
+    # the Gaussian head's model and file: the head's covariances (world frame, positive
+    # definite) with a conformal factor fitted on the fold's validation windows; the point
+    # model's file carries the Gaussian of its validation residuals
+    n_val = int((wa.in_sessions(fold.val) & wa.present["H"]).sum())
+    assert (p.spread.source, p.spread.conformal_windows) == ("residuals", n_val)
+    g = read_predictions(prediction_path(params.train.predictions_dir, "unseen", "gauss_RH",
+                                         0, 1))
+    assert (g.method, g.spread.source, g.spread.conformal_windows) == ("gauss_RH", "head",
+                                                                       n_val)
+    gmodel, gcfg, _ = load_gru(checkpoint_path(params, "unseen", "gauss_RH", 0, 1))
+    assert gcfg.gaussian and gmodel.gaussian and not cfg.gaussian
+    assert gcfg == GRUConfig(**{**cfg.to_dict(), "groups": cfg.groups, "gaussian": True})
+    g_pred, g_cov, g_yaw = predict_gaussian(gmodel, d, norm, torch.device("cpu"))
+    np.testing.assert_array_equal(g_pred, g.pred)
+    np.testing.assert_array_equal(g_cov, g.spread.cov)
+    np.testing.assert_array_equal(g_yaw, g.spread.yaw_sd)
+    check_covariance(g.spread.cov)
+    assert (g.spread.conformal > 0).all() and g.spread.conformal.shape == (PRED,)
     # the logged MLflow model carries the checkpoint: its URI loads a Predictor
     served = Predictor.load(f"runs:/{run.info.run_id}/model")
     assert served.config == cfg and served.norm.to_dict() == norm.to_dict()
@@ -378,23 +409,23 @@ def test_every_seed_of_every_fold_is_trained_and_written(
         params: Params, no_model_logging: None, spy_jobs: list) -> None:
     p = params.model_copy(update={"train": params.train.model_copy(update={"seeds": [4, 9]})})
     out = train.run_train_stage(p, "seen", ["R"], progress=False)
-    assert set(out) == {("R", k, s) for k in (0, 1) for s in (4, 9)}
-    assert sorted(j.seed for j in spy_jobs) == sorted(
-        model_seed(s, k) for k in (0, 1) for s in (4, 9))
+    assert set(out) == {(m, k, s) for m in ("R", "gauss_R") for k in (0, 1) for s in (4, 9)}
+    assert sorted(j.seed for j in spy_jobs) == sorted(  # each seed twice: point, Gaussian
+        model_seed(s, k) for k in (0, 1) for s in (4, 9) for _ in range(2))
     for k in (0, 1):
         a, b = (read_predictions(prediction_path(p.train.predictions_dir, "seen", "R", k, s))
                 for s in (4, 9))
         np.testing.assert_array_equal(a.start_t_ns, b.start_t_ns)
         assert not np.array_equal(a.pred, b.pred)  # different seeds, different models
         assert checkpoint_path(p, "seen", "R", k, 9).is_file()
-    (par,) = runs("tags.role = 'parent'")
+    (par,) = runs("tags.kind = 'gru' and tags.role = 'parent'")
     assert par.data.metrics["folds"] == 2
     # a fold counts once, with its seed mean: of the validation loss here, of the test
     # metrics once evaluate has scored the files
     assert par.data.metrics["best_val_loss_mean"] == pytest.approx(np.mean(
         [np.mean([out[("R", k, s)]["best_val_loss"] for s in (4, 9)]) for k in (0, 1)]))
     run_evaluate(p, Path(p.train.report_dir) / "evaluation.json", progress=False)
-    (par,) = runs("tags.role = 'parent'")
+    (par,) = runs("tags.kind = 'gru' and tags.role = 'parent'")
     mde = {key: summarize(q.pred, q.true)["MDE"] for key, q in
            ((key, read_predictions(Path(r["predictions"]))) for key, r in out.items())}
     assert par.data.metrics["test_MDE_mean"] == pytest.approx(np.mean(
@@ -406,7 +437,7 @@ def test_variants_share_one_stack_and_train_as_they_would_alone(
     """R and R+H in one stack (R's state in columns 0-2 of the R+H width) give each variant
     what a stack of that variant alone gives: same epochs, predictions to float rounding."""
     both = train.run_train_stage(params, "seen", ["R", "RH"], progress=False)
-    assert [j.columns for j in spy_jobs] == [(0, 1, 2)] * 2 + [(0, 1, 2, 3, 4)] * 2
+    assert [j.columns for j in spy_jobs] == ([(0, 1, 2)] * 2 + [(0, 1, 2, 3, 4)] * 2) * 2
     for modality in ("R", "RH"):
         alone_params = params.model_copy(update={"train": params.train.model_copy(update={
             "predictions_dir": str(tmp_path / f"alone-{modality}")})})
@@ -565,12 +596,12 @@ def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) ->
     old_seed = checkpoint_path(params, "unseen", "R", 0, 5)  # a seed no longer trained
     old_seed.write_bytes(checkpoint_path(params, "unseen", "R", 0, 1).read_bytes())
     again = train.run_train_stage(params, "unseen", ["R"], progress=False)
-    assert set(first) == set(again) == {("R", 0, 1), ("R", 1, 1)}
+    assert set(first) == set(again) == {(m, k, 1) for m in ("R", "gauss_R") for k in (0, 1)}
     assert again == first
     assert not stale.exists() and not old_seed.exists()
     assert sorted(p.name for p in (root / "unseen" / "R").iterdir()) == \
         ["fold-0-seed-1.parquet", "fold-1-seed-1.parquet"]
-    (par,) = runs("tags.role = 'parent'")
+    (par,) = runs("tags.kind = 'gru' and tags.role = 'parent'")
     assert (par.data.tags["kind"], par.data.tags["modality"]) == ("gru", "R")
     children = runs(f"tags.mlflow.parentRunId = '{par.info.run_id}'")
     assert len(children) == 4 and {r.info.status for r in children} == {"FINISHED"}

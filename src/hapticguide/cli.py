@@ -117,8 +117,8 @@ def _train(args: argparse.Namespace) -> int:
     from hapticguide.pipeline.train import run_train_stage
 
     results = run_train_stage(load_params(args.params), args.protocol, args.modality or None)
-    for (modality, fold, seed), m in results.items():
-        print(f"{args.protocol} {registry.label(modality)} fold {fold} seed {seed}: val loss "
+    for (method, fold, seed), m in results.items():
+        print(f"{args.protocol} {method} fold {fold} seed {seed}: val loss "
               f"{m['best_val_loss']:.5f} (best epoch {m['best_epoch']}, stopped at "
               f"{m['stop_epoch']} by {m['stopped_by']}) -> {m['predictions']}")
     print("test metrics: hapticguide evaluate (then hapticguide report)")

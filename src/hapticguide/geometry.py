@@ -59,3 +59,12 @@ def compose(ref: np.ndarray, local: np.ndarray) -> np.ndarray:
         ],
         axis=-1,
     )
+
+
+def rotate_covariance(cov: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """``R cov Rᵀ`` ``(..., 2, 2)``: a position covariance given in a frame rotated by
+    ``yaw`` (the robot's, as :func:`compose` reads a local pose) expressed in the world;
+    ``yaw`` rotates the other way for the inverse."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    return rot @ np.asarray(cov, dtype=float) @ np.swapaxes(rot, -1, -2)

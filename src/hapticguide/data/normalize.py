@@ -118,6 +118,11 @@ class MinMaxNormalizer:
         lo, hi = self._stats(group)
         return (np.asarray(y, dtype=np.float64) + 1.0) * ((hi - lo) / 2.0) + lo
 
+    def scale(self, group: str) -> np.ndarray:
+        """``(k,)`` physical units per normalized unit: how a spread maps back."""
+        lo, hi = self._stats(group)
+        return (hi - lo) / 2.0
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-able description: feature names, min, max, and what it was fitted on."""
         groups = {}

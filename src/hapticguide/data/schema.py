@@ -48,16 +48,25 @@ def synced_schema(depth_width: int, depth_height: int, metadata: dict[str, str])
 # --- predictions: data/predictions/<protocol>/<method>/fold-<k>.parquet -----------------
 # One row per test window; every method (GRU variants, baselines) writes the same columns,
 # so the report computes all metrics from these files alone.
-def predictions_schema(pred_steps: int, metadata: dict[str, str] | None = None) -> pa.Schema:
-    """Predicted and true world poses (x, y, yaw; m, rad) of the ``pred_steps`` future ticks."""
-    return pa.schema([
+def predictions_schema(pred_steps: int, metadata: dict[str, str] | None = None,
+                       spread: bool = False) -> pa.Schema:
+    """Predicted and true world poses (x, y, yaw; m, rad) of the ``pred_steps`` future
+    ticks; with ``spread``, the predicted Gaussian of each tick too: the world-frame
+    position covariance (``cov``: xx, xy, yx, yy per tick, m²) and the heading's standard
+    deviation (``yaw_sd``, rad)."""
+    fields = [
         pa.field("participant", pa.string(), nullable=False),
         pa.field("session", pa.string(), nullable=False),
         pa.field("start_t_ns", pa.int64(), nullable=False),  # the window's first tick
         pa.field("t_ns", pa.list_(pa.int64(), pred_steps), nullable=False),  # predicted ticks
         pa.field("pred", pa.list_(pa.float64(), pred_steps * 3), nullable=False),
         pa.field("true", pa.list_(pa.float64(), pred_steps * 3), nullable=False),
-    ], metadata={k.encode(): str(v).encode() for k, v in (metadata or {}).items()})
+    ]
+    if spread:
+        fields += [pa.field("cov", pa.list_(pa.float64(), pred_steps * 4), nullable=False),
+                   pa.field("yaw_sd", pa.list_(pa.float64(), pred_steps), nullable=False)]
+    return pa.schema(fields, metadata={k.encode(): str(v).encode()
+                                       for k, v in (metadata or {}).items()})
 
 
 PREDICTION_META_KEYS = ("protocol", "fold", "method", "pred_steps")

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hapticguide.evaluation import uncertainty
 from hapticguide.geometry import wrap_angle
 
 
@@ -52,7 +53,7 @@ class Metric:
 
     name: str
     description: str
-    error: StepError
+    error: StepError | SpreadError
     final_step: bool  # the last predicted step only (FDE, FAE), else all steps
     decimals: int  # shown in the markdown tables
     in_paper: bool  # the paper's Tables I and II report it
@@ -84,6 +85,70 @@ METRICS = (
 )
 METRIC_NAMES = tuple(m.name for m in METRICS)
 VERDICT_METRIC = next(m for m in METRICS if m.verdict)
+
+
+# --- the scores of a predicted Gaussian (prediction files with a spread) -----------------
+
+
+@dataclass(frozen=True)
+class SpreadError:
+    """A score of every window's predicted Gaussian over the position at every predicted
+    step, on a file with a spread: of its covariances as predicted and of its recalibrated
+    ones (``<key>_cal``, :data:`CALIBRATED`). Metrics reduce it as they do a
+    :class:`StepError`."""
+
+    key: str
+    unit: str
+    of: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]  # (mean, cov, true)
+
+
+def _inside(level: float) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    return lambda mean, cov, true: uncertainty.inside(mean, cov, true, level)
+
+
+NLL_E = SpreadError("NLL_nats", "nats", uncertainty.gaussian_nll)
+INSIDE = {p: SpreadError(f"in{round(100 * p)}", "share", _inside(p)) for p in (0.5, 0.9, 0.95)}
+AREA = SpreadError("area90_m2", "m²", lambda mean, cov, true: uncertainty.ellipse_area(cov))
+SPREAD_ERRORS = (NLL_E, *INSIDE.values(), AREA)
+SPREAD_METRICS = (
+    Metric("NLL", "mean negative log-likelihood of the true position under the predicted "
+           "Gaussian", NLL_E, False, 3, False, verdict=True),
+    *(Metric(f"COV{round(100 * p)}", f"share of true positions inside the predicted "
+             f"{100 * p:g} % ellipse (calibrated: {p:g})", e, False, 3, False)
+      for p, e in INSIDE.items()),
+    Metric("AREA90", "mean area of the predicted 90 % ellipse (sharpness; smaller is "
+           "sharper, meaningful beside COV90)", AREA, False, 4, False),
+)
+SPREAD_METRIC_NAMES = tuple(m.name for m in SPREAD_METRICS)
+SPREAD_VERDICT_METRIC = next(m for m in SPREAD_METRICS if m.verdict)
+CALIBRATED = "_cal"  #: suffix of a score of the recalibrated covariances
+SAMPLES = 20  #: sampled paths of minADE/minFDE (the literature's best of 20)
+#: whole-file scores of a spread: best of :data:`SAMPLES` sampled paths (independent
+#: steps), and the miscalibration area over 1-99 % (raw and recalibrated)
+FILE_SCORES = ("minADE20", "minFDE20", "MISCAL", f"MISCAL{CALIBRATED}")
+
+
+def spread_errors(pred: np.ndarray, true: np.ndarray, cov: np.ndarray) -> dict[str, np.ndarray]:
+    """Every :class:`SpreadError` of predicted poses ``pred``, true poses ``true``
+    ``(n, steps, 3)`` and position covariances ``cov`` ``(n, steps, 2, 2)``."""
+    return {e.key: e.of(pred[..., :2], cov, true[..., :2]) for e in SPREAD_ERRORS}
+
+
+def spread_metrics_of(errors: Mapping[str, np.ndarray], suffix: str = "") -> dict[str, float]:
+    """Every spread metric from :func:`spread_errors` (names with ``suffix``)."""
+    return {m.name + suffix: m.value(errors[m.error.key]) for m in SPREAD_METRICS}
+
+
+def file_scores(pred: np.ndarray, true: np.ndarray, cov: np.ndarray,
+                calibrated: np.ndarray) -> dict[str, float]:
+    """The :data:`FILE_SCORES` of one file (sampling seeded: reproducible)."""
+    samples = uncertainty.sample_paths(pred[..., :2], cov, SAMPLES, np.random.default_rng(0))
+    ade, fde = uncertainty.min_ade_fde(samples, true[..., :2])
+    return {"minADE20": float(ade.mean()), "minFDE20": float(fde.mean()),
+            "MISCAL": float(uncertainty.miscalibration_area(
+                pred[..., :2], cov, true[..., :2]).mean()),
+            f"MISCAL{CALIBRATED}": float(uncertainty.miscalibration_area(
+                pred[..., :2], calibrated, true[..., :2]).mean())}
 
 
 def step_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:

@@ -68,7 +68,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -77,13 +77,16 @@ import pandas as pd
 
 from hapticguide import registry
 from hapticguide.data.predictions import (
+    GAUSSIAN_PREFIX,
     RIDGE_PREFIX,
+    gaussian_method,
     prediction_files,
     prediction_path,
     read_predictions,
     ridge_method,
 )
 from hapticguide.evaluation.metrics import (
+    CALIBRATED,
     DE,
     METRIC_NAMES,
     METRICS,
@@ -91,8 +94,11 @@ from hapticguide.evaluation.metrics import (
     VERDICT_METRIC,
     Metric,
     bootstrap_mean_ci,
+    file_scores,
     metrics_of,
     paired_sign_flip_test,
+    spread_errors,
+    spread_metrics_of,
     step_errors,
     wilcoxon_p,
 )
@@ -129,16 +135,18 @@ def variants() -> tuple[str, ...]:
 
 
 def method_order() -> tuple[str, ...]:
-    """Rows of the tables, in the paper's order, then our references: the ridge of each
-    variant's inputs and the extra baselines."""
+    """Rows of the tables, in the paper's order, then ours: each variant with the Gaussian
+    head, the ridge of each variant's inputs and the extra baselines."""
     vs = variants()
-    return (BASELINE, *vs, *(ridge_method(v) for v in vs), *EXTRA_BASELINES)
+    return (BASELINE, *vs, *(gaussian_method(v) for v in vs), *(ridge_method(v) for v in vs),
+            *EXTRA_BASELINES)
 
 
 def labels() -> dict[str, str]:
     """Display name of every method of :func:`method_order`."""
     vs = registry.variants()
     return {BASELINE: "Baseline (delayed robot)", **{v.name: v.label for v in vs},
+            **{gaussian_method(v.name): f"{v.label} Gaussian" for v in vs},
             **{ridge_method(v.name): f"Ridge ({v.label} inputs)" for v in vs},
             "const_velocity": "Constant velocity",
             "const_relative": "Constant robot-relative pose"}
@@ -148,11 +156,13 @@ def plot_names() -> dict[str, str]:
     """Column names of the wide horizon CSVs (short, no spaces: they are DVC plot fields)."""
     vs = registry.variants()
     return {BASELINE: "Baseline", **{v.name: v.label for v in vs},
+            **{gaussian_method(v.name): f"{GAUSSIAN_PREFIX}{v.label}" for v in vs},
             **{ridge_method(v.name): f"{RIDGE_PREFIX}{v.label}" for v in vs},
             **{m: m for m in EXTRA_BASELINES}}
 
 
-#: One colour per method in every figure (a ridge: its variant's colour, drawn dashed).
+#: One colour per method in every figure (a ridge or a Gaussian head: its variant's
+#: colour, drawn dashed or dotted).
 PAPER_COLORS = {BASELINE: "tab:red", R: "tab:blue", RH: "tab:orange", RD: "tab:purple",
                 RHD: "tab:green", "const_velocity": "tab:brown", "const_relative": "tab:gray"}
 #: Colours of the variants the paper does not have, in registry order (cycled).
@@ -160,13 +170,20 @@ FALLBACK_COLORS = ("tab:pink", "tab:olive", "tab:cyan", "navy", "gold", "teal", 
                    "lime")
 
 
+def line_style(method: str) -> str:
+    """Dashed for a ridge, dotted for a Gaussian head, solid otherwise."""
+    return ("--" if method.startswith(RIDGE_PREFIX)
+            else ":" if method.startswith(GAUSSIAN_PREFIX) else "-")
+
+
 def colors() -> dict[str, str]:
     """:data:`PAPER_COLORS`, a :data:`FALLBACK_COLORS` colour for each further variant, and
-    each variant's colour for its ridge."""
+    each variant's colour for its ridge and its Gaussian head."""
     out = dict(PAPER_COLORS)
     others = [v for v in variants() if v not in out]
     out.update({v: FALLBACK_COLORS[i % len(FALLBACK_COLORS)] for i, v in enumerate(others)})
     out.update({ridge_method(v): out[v] for v in variants()})
+    out.update({gaussian_method(v): out[v] for v in variants()})
     return out
 
 
@@ -243,14 +260,22 @@ class FoldEval:
     tick_s: float  # time step of the predicted ticks, s
     seeded: bool = False  # a trained model's file (metadata ``seed``): seed-to-seed noise
     seeds: int = 1  # training seeds averaged (path: the first seed's file)
-    seed_de: np.ndarray | None = None  # (seeds, n, steps) per-seed displacement errors
+    #: (seeds, n, steps) per-seed errors of every key of ``errors``
+    seed_errors: dict[str, np.ndarray] = field(default_factory=dict)
     seed_metrics: tuple[dict[str, float], ...] = ()  # metrics_of() each seed's file
+    spread: bool = False  # the file has a predicted Gaussian (its scores are in errors)
+    conformal_windows: int = 0  # validation windows its conformal factor saw (fewest seed)
 
     def __post_init__(self) -> None:
-        if self.seed_de is None:
-            self.seed_de = self.de[None]
+        if not self.seed_errors:
+            self.seed_errors = {k: v[None] for k, v in self.errors.items()}
         if not self.seed_metrics:
             self.seed_metrics = (self.metrics,)
+
+    @property
+    def seed_de(self) -> np.ndarray:
+        """``(seeds, n, steps)`` displacement errors of each seed's file [m]."""
+        return self.seed_errors[DE.key]
 
     @property
     def de(self) -> np.ndarray:
@@ -294,9 +319,17 @@ def evaluate_file(path: Path) -> FoldEval:
     dt = np.diff(p.t_ns, axis=1)
     tick_s = float(np.median(dt)) / 1e9 if dt.size else math.nan
     errors = step_errors(p.pred, p.true)
+    metrics = metrics_of(errors)
+    if p.spread is not None:
+        for cov, suffix in ((p.spread.cov, ""), (p.spread.calibrated(), CALIBRATED)):
+            spread = spread_errors(p.pred, p.true, cov)
+            errors.update({k + suffix: v for k, v in spread.items()})
+            metrics.update(spread_metrics_of(spread, suffix))
+        metrics.update(file_scores(p.pred, p.true, p.spread.cov, p.spread.calibrated()))
     return FoldEval(protocol=p.protocol, method=p.method, fold=p.fold, path=path, keys=keys,
-                    errors=errors, metrics=metrics_of(errors), tick_s=tick_s,
-                    seeded=p.seed is not None)
+                    errors=errors, metrics=metrics, tick_s=tick_s,
+                    seeded=p.seed is not None, spread=p.spread is not None,
+                    conformal_windows=0 if p.spread is None else p.spread.conformal_windows)
 
 
 def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
@@ -314,13 +347,15 @@ def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
         return first
     return FoldEval(protocol=first.protocol, method=first.method, fold=first.fold,
                     path=first.path, keys=first.keys,
-                    errors={e.key: np.mean([ev.errors[e.key] for ev in evs], axis=0)
-                            for e in STEP_ERRORS},
+                    errors={k: np.mean([ev.errors[k] for ev in evs], axis=0)
+                            for k in first.errors},
                     metrics={m: float(np.mean([ev.metrics[m] for ev in evs]))
                              for m in first.metrics},
                     tick_s=first.tick_s, seeded=first.seeded, seeds=len(evs),
-                    seed_de=np.stack([ev.de for ev in evs]),
-                    seed_metrics=tuple(ev.metrics for ev in evs))
+                    seed_errors={k: np.stack([ev.errors[k] for ev in evs])
+                                 for k in first.errors},
+                    seed_metrics=tuple(ev.metrics for ev in evs), spread=first.spread,
+                    conformal_windows=min(ev.conformal_windows for ev in evs))
 
 
 def evaluate_predictions(root: Path | str) -> dict[str, dict[str, dict[int, FoldEval]]]:
@@ -415,10 +450,25 @@ def match_windows(a: FoldEval, b: FoldEval) -> tuple[np.ndarray, np.ndarray]:
     return both["_ia"].to_numpy(), both["_ib"].to_numpy()
 
 
+def window_key(metric: Metric) -> str:
+    """The key of :func:`compare_methods`' mean paired difference of ``metric``
+    (``window_dMDE_m``)."""
+    return f"window_d{metric.name}_{metric.unit}"
+
+
+def seed_sd_key(metric: Metric) -> str:
+    """The key of the seed SD of that difference (``seed_sd_dMDE_m``)."""
+    return f"seed_sd_d{metric.name}_{metric.unit}"
+
+
 def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldEval], *,
                     seed: int = SEED, n_perm: int = N_PERM, n_boot: int = N_BOOT,
-                    alpha: float = ALPHA) -> dict[str, Any]:
+                    alpha: float = ALPHA, metric: Metric = VERDICT_METRIC) -> dict[str, Any]:
     """Paired comparison of method B against method A (differences are B - A).
+
+    ``metric``: the per-window metric the verdict is decided on (the registry's MDE by
+    default; the NLL of :data:`SPREAD_VERDICT_METRIC` for predicted Gaussians, whose keys
+    are then ``window_dNLL_nats`` and ``seed_sd_dNLL_nats``).
 
     Over the folds both methods have, windows are matched by (participant, session,
     start_t_ns). Returns ``{"folds", "windows" (matched), "unmatched" (windows only one
@@ -458,10 +508,10 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
         for m in METRICS:
             err_a, err_b = a.errors[m.error.key][ia], b.errors[m.error.key][ib]
             per_fold[m.name].append(m.value(err_b) - m.value(err_a))
-        v = VERDICT_METRIC
-        diffs.append(v.per_window(b.de[ib]) - v.per_window(a.de[ia]))
-        seed_diffs.append([v.per_window(b.seed_de[min(s, b.seeds - 1)][ib])
-                           - v.per_window(a.seed_de[min(s, a.seeds - 1)][ia])
+        v, key = metric, metric.error.key
+        diffs.append(v.per_window(b.errors[key][ib]) - v.per_window(a.errors[key][ia]))
+        seed_diffs.append([v.per_window(b.seed_errors[key][min(s, b.seeds - 1)][ib])
+                           - v.per_window(a.seed_errors[key][min(s, a.seeds - 1)][ia])
                            for s in range(n_seeds)])
         keys = a.keys.iloc[ia]
         clusters.append((f"{k}/" + keys["participant"] + "/" + keys["session"]).to_numpy())
@@ -492,9 +542,9 @@ def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldE
                            "sessions": int(np.unique(groups).size)}
     for m, vals in per_fold.items():
         out[f"d{m}"] = {"mean": float(np.mean(vals)), "std": float(np.std(vals))}
-    out.update(window_dMDE_m=float(diff.mean()), ci95_low=lo, ci95_high=hi, p_sign_flip=p,
-               p_wilcoxon=wilcoxon_p(diff), seeds=n_seeds, seed_sd_dMDE_m=sd,
-               verdict=verdict)
+    out.update({window_key(metric): float(diff.mean()), "ci95_low": lo, "ci95_high": hi,
+                "p_sign_flip": p, "p_wilcoxon": wilcoxon_p(diff), "seeds": n_seeds,
+                seed_sd_key(metric): sd, "verdict": verdict})
     return out
 
 
@@ -806,7 +856,7 @@ def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -
         for ax, col in ((axes[0], "DE_m"), (axes[1], "AE_deg")):
             (line,) = ax.plot(d["step"], d[col], marker="o", ms=3, label=label(method),
                               color=palette.get(method),
-                              ls="--" if method.startswith(RIDGE_PREFIX) else "-")
+                              ls=line_style(method))
             ax.fill_between(d["step"], d[col] - d[f"{col}_std"], d[col] + d[f"{col}_std"],
                             color=line.get_color(), alpha=0.15, lw=0)
             if col == "DE_m" and (d["DE_m_seed_sd"] > 0).any():  # seed band: retraining

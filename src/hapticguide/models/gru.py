@@ -30,21 +30,30 @@ from hapticguide.models.checkpoints import (
     read_checkpoint,
     save_checkpoint,
 )
+from hapticguide.models.gaussian_head import SPREAD
 
 
 class ResidualGRU(nn.Module):
-    """Residual 2-layer GRU over ``n_robot`` known and ``n_state`` predicted features."""
+    """Residual 2-layer GRU over ``n_robot`` known and ``n_state`` predicted features; with
+    ``gaussian``, a second head giving each predicted tick's spread
+    (:mod:`hapticguide.models.gaussian_head`). The spread head is made after the others,
+    so a seed gives both kinds of model the same initial GRU and mean head."""
 
-    def __init__(self, n_robot: int, n_state: int, hidden: int = 64):
+    def __init__(self, n_robot: int, n_state: int, hidden: int = 64, gaussian: bool = False):
         super().__init__()
         self.n_robot, self.n_state, self.hidden = n_robot, n_state, hidden
         self.cell1 = nn.GRUCell(n_robot + n_state, hidden)
         self.cell2 = nn.GRUCell(hidden, hidden)
         self.head = nn.Linear(hidden, n_state)
+        self.spread = nn.Linear(hidden, SPREAD) if gaussian else None
+
+    @property
+    def gaussian(self) -> bool:
+        return self.spread is not None
 
     def forward(self, robot: torch.Tensor, state_obs: torch.Tensor, pred: int,
                 h1_keep: torch.Tensor | None = None) -> torch.Tensor:
-        """Predict ``pred`` future states.
+        """Predict ``pred`` future states (the mean path; :meth:`predict` adds the spread).
 
         ``robot``: ``(B, obs + pred, n_robot)``, known for all ticks (the last one unused);
         ``state_obs``: ``(B, obs, n_state)`` observed P ⊕ H ⊕ D. Returns ``(B, pred, n_state)``:
@@ -52,11 +61,18 @@ class ResidualGRU(nn.Module):
         hidden)``: training only, dropout multipliers of cell 1's output as cell 2's input
         (:mod:`hapticguide.models.regularization`).
         """
+        return self.predict(robot, state_obs, pred, h1_keep)[0]
+
+    def predict(self, robot: torch.Tensor, state_obs: torch.Tensor, pred: int,
+                h1_keep: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The states of :meth:`forward` and, with the Gaussian head, its raw outputs
+        ``(B, pred, 4)`` (else ``None``)."""
         b, obs = state_obs.shape[0], state_obs.shape[1]
         h1 = state_obs.new_zeros(b, self.hidden)
         h2 = state_obs.new_zeros(b, self.hidden)
         y = state_obs[:, 0]
-        outputs = []
+        outputs, spreads = [], []
         for t in range(obs + pred - 1):
             s = state_obs[:, t] if t < obs else y  # observed data, then own predictions
             h1 = self.cell1(torch.cat([robot[:, t], s], dim=-1), h1)
@@ -64,7 +80,10 @@ class ResidualGRU(nn.Module):
             y = self.head(h2) + s  # residual: the network models the change
             if t >= obs - 1:
                 outputs.append(y)
-        return torch.stack(outputs, dim=1)
+                if self.spread is not None:
+                    spreads.append(self.spread(h2))
+        return (torch.stack(outputs, dim=1),
+                torch.stack(spreads, dim=1) if spreads else None)
 
 
 class PackedGRU(nn.Module):
@@ -97,6 +116,8 @@ class GRUConfig:
     pred_steps: int
     tick_hz: float
     groups: tuple[str, ...]  #: the state groups in input order (P first)
+    #: a Gaussian head (:mod:`hapticguide.models.gaussian_head`); absent in older files
+    gaussian: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """The checkpoint's ``config`` (plain types: a checkpoint loads without code)."""
@@ -126,6 +147,6 @@ def load_gru(path: Path | str) -> tuple[ResidualGRU, GRUConfig, MinMaxNormalizer
     except (KeyError, TypeError) as err:
         raise CheckpointError(f"{path}: the GRU checkpoint's config does not fit: {err}"
                               ) from None
-    model = ResidualGRU(cfg.n_robot, cfg.n_state, cfg.hidden)
+    model = ResidualGRU(cfg.n_robot, cfg.n_state, cfg.hidden, cfg.gaussian)
     load_weights(model, ckpt, path, "GRU")
     return model.eval(), cfg, MinMaxNormalizer.from_dict(ckpt["normalizer"])

@@ -32,14 +32,22 @@ from dataclasses import dataclass
 
 import torch
 
-from hapticguide.models import gru_gates
+from hapticguide.models import gaussian_head, gru_gates
 
 #: Parameter names, in ``ResidualGRU.state_dict()`` order.
 NAMES = ("cell1.weight_ih", "cell1.weight_hh", "cell1.bias_ih", "cell1.bias_hh",
          "cell2.weight_ih", "cell2.weight_hh", "cell2.bias_ih", "cell2.bias_hh",
          "head.weight", "head.bias")
+#: the Gaussian head's (:mod:`hapticguide.models.gaussian_head`), after the others
+SPREAD_NAMES = ("spread.weight", "spread.bias")
 
 Weights = dict[str, torch.Tensor]
+
+
+def names(w: Weights | dict) -> tuple[str, ...]:
+    """The parameter names of weights ``w``, in ``state_dict`` order: with the Gaussian
+    head's when ``w`` has them."""
+    return NAMES + SPREAD_NAMES if SPREAD_NAMES[0] in w else NAMES
 
 
 def gate_kernels(dev: torch.device) -> tuple[Callable, Callable, Callable]:
@@ -123,6 +131,8 @@ class Tape:
     #: cell 2's inputs so dropped; ``None`` without dropout
     h1_keep: torch.Tensor | None = None
     h1_in2: torch.Tensor | None = None
+    #: the Gaussian head's outputs ``(pred, M, 4, B)``; ``None`` without the head
+    spread: torch.Tensor | None = None
 
 
 def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
@@ -164,6 +174,10 @@ def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
                              ("ghn2", 1))}
     gi2, gh = ws.get("gi2", (m, 3 * hid, b), state), ws.get("gh", (m, 3 * hid, b), state)
     out = ws.get("out", (pred, m, n_state, b), state)
+    spread = None
+    if SPREAD_NAMES[0] in w:
+        spread = ws.get("spread", (pred, m, w["spread.bias"].shape[-1], b), state)
+        bs = w["spread.bias"].unsqueeze(-1).expand(-1, -1, b).contiguous()
     h1_in2 = None if h1_keep is None else ws.get("h1_in2", (steps, m, hid, b), state)
     # the gate kernels' views of the buffers (numpy on the CPU), step-indexed in the loop
     gi1_k, gi2_k, gh_k, h1_k, h2_k, b1i_k, b1h_k, b2i_k, b2h_k = (
@@ -185,14 +199,18 @@ def forward(w: Weights, robot: torch.Tensor, state: torch.Tensor, pred: int,
             y = out[t - obs + 1]
             torch.baddbmm(bo, w["head.weight"], h2[h_next], out=y)
             y += x[t, :, n_robot:]
+            if spread is not None:
+                torch.baddbmm(bs, w["spread.weight"], h2[h_next], out=spread[t - obs + 1])
             if t + 1 < steps:
                 x[t + 1, :, n_robot:] = y
-    return out, Tape(x, h1, h2, obs=obs, h1_keep=h1_keep, h1_in2=h1_in2, **tape)
+    return out, Tape(x, h1, h2, obs=obs, h1_keep=h1_keep, h1_in2=h1_in2, spread=spread,
+                     **tape)
 
 
-def backward(w: Weights, tape: Tape, dout: torch.Tensor,
-             ws: Workspace | None = None) -> Weights:
-    """Gradients of every weight given ``dout = dL/d(output)``, ``(pred, M, n_state, B)``."""
+def backward(w: Weights, tape: Tape, dout: torch.Tensor, ws: Workspace | None = None,
+             dspread: torch.Tensor | None = None) -> Weights:
+    """Gradients of every weight given ``dout = dL/d(output)``, ``(pred, M, n_state, B)``,
+    and for the Gaussian head ``dspread = dL/d(spread)``, ``(pred, M, 4, B)``."""
     steps, m, n_in, b = tape.x.shape
     obs, pred, n_state = tape.obs, dout.shape[0], dout.shape[2]
     n_robot = n_in - n_state
@@ -211,7 +229,8 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor,
     dy = torch.zeros(m, n_state, b, device=dout.device, dtype=dout.dtype)
     # transposed weights, contiguous: the backward products are W^T @ gradient
     wt = {k: w[k].transpose(1, 2).contiguous() for k in (
-        "cell1.weight_hh", "cell2.weight_ih", "cell2.weight_hh", "head.weight")}
+        "cell1.weight_hh", "cell2.weight_ih", "cell2.weight_hh", "head.weight",
+        *SPREAD_NAMES[:1 if dspread is not None else 0])}
     w1i_st = w["cell1.weight_ih"][:, :, n_robot:].transpose(1, 2).contiguous()
     # the gate kernels' views (numpy on the CPU)
     dh1_k, dh2_k, carry_k, dgi1_k, dgh1_k, dgi2_k, dgh2_k = (
@@ -222,6 +241,8 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor,
         if t >= obs - 1:
             dy = torch.add(dy, dout[t - obs + 1], out=dys[t - obs + 1])
             dh2.baddbmm_(wt["head.weight"], dy)
+            if dspread is not None:
+                dh2.baddbmm_(wt["spread.weight"], dspread[t - obs + 1])
         cell_backward(dh2_k, *(tape_k[k][t] for k in ("h2", "rz2", "n2", "ghn2")), dgi2_k,
                       dgh2_k, t, carry_k)
         torch.baddbmm(carry, wt["cell2.weight_hh"], dgh2[:, :, t], out=dh2)
@@ -256,7 +277,11 @@ def backward(w: Weights, tape: Tape, dout: torch.Tensor,
     dys = model_major("dys_t", dys)
     grads["head.weight"] = torch.bmm(dys, h2[:, :, obs * b:].transpose(1, 2))
     grads["head.bias"] = dys.sum(dim=-1)
-    return {k: grads[k] for k in NAMES}
+    if dspread is not None:
+        ds = model_major("dspread_t", dspread)
+        grads["spread.weight"] = torch.bmm(ds, h2[:, :, obs * b:].transpose(1, 2))
+        grads["spread.bias"] = ds.sum(dim=-1)
+    return {k: grads[k] for k in names(w)}
 
 
 def mse_grad(out: torch.Tensor, target: torch.Tensor,
@@ -275,12 +300,35 @@ def mse_grad(out: torch.Tensor, target: torch.Tensor,
     return loss, dout
 
 
+def nll_grad(out: torch.Tensor, spread: torch.Tensor, target: torch.Tensor,
+             mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-model loss and its gradients for the Gaussian head: the mean over a model's real
+    rows and ticks of :func:`hapticguide.models.gaussian_head.nll`. Returns ``(loss (M,),
+    dL/d(out), dL/d(spread))``; the elementwise gradient comes from autograd on this small
+    function (the recurrent part stays hand-written)."""
+    count = mask.sum(dim=1).clamp(min=1) * target.shape[0]
+    with torch.enable_grad():
+        mean = out[:, :, :3].detach().requires_grad_(True)
+        s = spread.detach().requires_grad_(True)
+        per = gaussian_head.nll(mean.movedim(2, -1), s.movedim(2, -1),
+                                target.movedim(2, -1))  # (pred, M, B)
+        loss = (per * mask).sum(dim=(0, 2)) / count
+        d_mean, d_spread = torch.autograd.grad(loss.sum(), (mean, s))
+    dout = torch.zeros_like(out)
+    dout[:, :, :3] = d_mean
+    return loss.detach(), dout, d_spread
+
+
 def loss_and_grads(w: Weights, robot: torch.Tensor, state: torch.Tensor, target: torch.Tensor,
                    mask: torch.Tensor, ws: Workspace | None = None,
                    h1_keep: torch.Tensor | None = None) -> tuple[torch.Tensor, Weights]:
     """Per-model training loss ``(M,)`` and the gradient of each model's own loss
-    (``h1_keep``: between-cell dropout, as in :func:`forward`)."""
+    (``h1_keep``: between-cell dropout, as in :func:`forward`): the paper's MSE, or the
+    NLL when ``w`` has the Gaussian head."""
     ws = ws or Workspace()
     out, tape = forward(w, robot, state, target.shape[0], ws, h1_keep=h1_keep)
-    loss, dout = mse_grad(out, target, mask)
-    return loss, backward(w, tape, dout, ws)
+    if tape.spread is None:
+        loss, dout = mse_grad(out, target, mask)
+        return loss, backward(w, tape, dout, ws)
+    loss, dout, dspread = nll_grad(out, tape.spread, target, mask)
+    return loss, backward(w, tape, dout, ws, dspread)

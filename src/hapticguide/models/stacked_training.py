@@ -49,7 +49,7 @@ import torch
 
 from hapticguide import registry
 from hapticguide.data.features import ModelData
-from hapticguide.models import adam_kernel, stacked_gru
+from hapticguide.models import adam_kernel, gaussian_head, stacked_gru
 from hapticguide.models.gru import ResidualGRU
 from hapticguide.models.regularization import Regularization, draw, generator
 
@@ -93,6 +93,9 @@ class Settings:
     patience: int
     lr_factor: float = 1.0  # 1: constant learning rate
     lr_patience: int = 0
+    #: the Gaussian head and its NLL (:mod:`hapticguide.models.gaussian_head`), else the
+    #: paper's point model and MSE
+    gaussian: bool = False
 
 
 def settings_of(tp) -> Settings:
@@ -129,10 +132,11 @@ def deterministic_kernels(dev: torch.device) -> None:
         torch.use_deterministic_algorithms(True)
 
 
-def initial_weights(n_robot: int, n_state: int, hidden: int, seed: int) -> ResidualGRU:
+def initial_weights(n_robot: int, n_state: int, hidden: int, seed: int,
+                    gaussian: bool = False) -> ResidualGRU:
     """The reference's initialisation: ``torch.manual_seed(seed)``, then the module."""
     torch.manual_seed(seed)
-    return ResidualGRU(n_robot, n_state, hidden)
+    return ResidualGRU(n_robot, n_state, hidden, gaussian)
 
 
 def bytes_per_model(job: Job, batch_size: int, hidden: int) -> int:
@@ -202,11 +206,14 @@ class Stack:
         self.columns = [j.state_columns() for j in jobs]
         width = max(max(c) for c in self.columns) + 1
         if start is None:
-            start = [initial_weights(self.n_robot, len(c), s.hidden, j.seed).state_dict()
+            start = [initial_weights(self.n_robot, len(c), s.hidden, j.seed,
+                                     s.gaussian).state_dict()
                      for j, c in zip(jobs, self.columns, strict=True)]
         start = [_embed(m, c, width, self.n_robot)
                  for m, c in zip(start, self.columns, strict=True)]
-        self.w = {k: torch.stack([m[k] for m in start]).to(dev) for k in stacked_gru.NAMES}
+        self.names = stacked_gru.names(start[0])
+        self.gaussian = self.names != stacked_gru.NAMES
+        self.w = {k: torch.stack([m[k] for m in start]).to(dev) for k in self.names}
         self.lr = torch.full((len(jobs),), s.lr, dtype=torch.float64, device=dev)
         self.weight_decay = torch.tensor([j.reg.weight_decay for j in jobs],
                                          dtype=torch.float64, device=dev)
@@ -226,7 +233,7 @@ class Stack:
     def reset_adam(self) -> None:
         """A fresh Adam state for every model (as a new ``torch.optim.Adam``).
 
-        The moments are flat, ``(M, parameters)`` in :data:`stacked_gru.NAMES` order, so
+        The moments are flat, ``(M, parameters)`` in :attr:`names` order, so
         the clip and update are one pass over one block (:mod:`adam_kernel`); per weight
         tensor they were 130 small operators, 3.5 ms of a 20 ms step at M = 5."""
         width = sum(v[0].numel() for v in self.w.values())
@@ -265,7 +272,7 @@ class Stack:
             for k, g in grads.items():
                 g.mul_(trainable[k].to(g.dtype).view((-1,) + (1,) * (g.dim() - 1)))
         m = len(self.slots)
-        g = torch.cat([grads[k].reshape(m, -1) for k in stacked_gru.NAMES], dim=1,
+        g = torch.cat([grads[k].reshape(m, -1) for k in self.names], dim=1,
                       out=self.ws.get("flat_grad", tuple(self.m.shape), self.m))
         b1, b2 = BETAS
         a = active.to(self.steps.dtype)
@@ -281,8 +288,8 @@ class Stack:
         decay = None
         if bool(self.weight_decay.any()):
             decay = (1 - self.lr * self.weight_decay * a).to(g.dtype)[:, None]
-        widths = [self.w[k][0].numel() for k in stacked_gru.NAMES]
-        for k, u in zip(stacked_gru.NAMES, update.split(widths, dim=1), strict=True):
+        widths = [self.w[k][0].numel() for k in self.names]
+        for k, u in zip(self.names, update.split(widths, dim=1), strict=True):
             flat = self.w[k].view(m, -1)
             if decay is not None:
                 flat.mul_(decay)
@@ -319,19 +326,26 @@ class Stack:
         return (robot, state, target, mask), h1_keep
 
     def val_loss(self, chunk: int = VAL_CHUNK) -> torch.Tensor:
-        """Each model's mean validation loss (MSE of P over its validation windows), in
-        passes of at most ``chunk`` windows per model, padded only to the longest set."""
+        """Each model's mean validation loss (its training loss, MSE or NLL of P, over its
+        validation windows), in passes of at most ``chunk`` windows per model, padded only
+        to the longest set."""
         total = torch.zeros(len(self.slots), dtype=torch.float64, device=self.dev)
         longest = max(self.val.sizes)
         for lo in range(0, longest, chunk):
             rows = [np.arange(lo, min(lo + chunk, n)) for n in self.val.sizes]
             robot, state, target, mask = self.val.batch(rows, min(chunk, longest - lo))
-            out, _ = stacked_gru.forward(self.w, robot, state, target.shape[0], self.ws_val,
-                                         keep_tape=False)
-            err = (out[:, :, :3] - target) * mask[:, None, :]
-            total += (err * err).sum(dim=(0, 2, 3)).double()
+            out, tape = stacked_gru.forward(self.w, robot, state, target.shape[0],
+                                            self.ws_val, keep_tape=False)
+            if tape.spread is None:
+                err = (out[:, :, :3] - target) * mask[:, None, :]
+                total += (err * err).sum(dim=(0, 2, 3)).double()
+            else:
+                per = gaussian_head.nll(out[:, :, :3].movedim(2, -1),
+                                        tape.spread.movedim(2, -1), target.movedim(2, -1))
+                total += (per * mask).sum(dim=(0, 2)).double()
         n = torch.tensor(self.val.sizes, dtype=torch.float64, device=self.dev)
-        return total / (n * target.shape[0] * target.shape[2])
+        per_tick = 1 if self.gaussian else target.shape[2]  # the MSE is a mean over P's 3
+        return total / (n * target.shape[0] * per_tick)
 
 
 class Pool:
@@ -492,9 +506,10 @@ def with_patience(val_loss: Sequence[float], patience: int) -> tuple[float, int]
 def batch_loss(model: ResidualGRU, d: ModelData, idx: np.ndarray | slice, dev: torch.device,
                reg: Regularization | None = None, gen: torch.Generator | None = None
                ) -> torch.Tensor:
-    """The paper's loss of windows ``idx`` of ``d``: the mean squared error of the
-    predicted normalized P (the stacked engine's, ``stacked_gru``, equals it per model);
-    with ``gen``, the inputs perturbed by ``reg`` (training)."""
+    """The loss of windows ``idx`` of ``d``: the paper's mean squared error of the
+    predicted normalized P, or with a Gaussian head the mean NLL (the stacked engine's,
+    ``stacked_gru``, equals it per model); with ``gen``, the inputs perturbed by ``reg``
+    (training)."""
     def tensor(a: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(a[idx], dtype=torch.float32, device=dev)
 
@@ -504,7 +519,9 @@ def batch_loss(model: ResidualGRU, d: ModelData, idx: np.ndarray | slice, dev: t
         drawn = draw(reg, gen, state.cpu(), robot.shape[1] - 1, model.hidden)
         state = state if drawn.state is None else drawn.state.to(dev)
         h1_keep = None if drawn.h1_keep is None else drawn.h1_keep.to(dev)
-    out = model(robot, state, pred, h1_keep)
+    out, spread = model.predict(robot, state, pred, h1_keep)
+    if spread is not None:
+        return torch.mean(gaussian_head.nll(out[..., :3], spread, tensor(d.target)))
     return torch.mean((out[..., :3] - tensor(d.target)) ** 2)
 
 
@@ -513,7 +530,7 @@ def train_one(job: Job, s: Settings, dev: torch.device) -> Trained:
     (``torch.optim.AdamW``, which is Adam at ``weight_decay`` 0)."""
     first = job.train
     model = initial_weights(first.robot.shape[-1], first.state.shape[-1], s.hidden,
-                            job.seed).to(dev)
+                            job.seed, s.gaussian).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=s.lr, betas=BETAS, eps=EPS,
                             weight_decay=job.reg.weight_decay)
     gen = generator(job.seed) if job.reg.stochastic else None

@@ -4,9 +4,11 @@ For every fold of a protocol (``data/folds.json``) and every method of
 ``baselines.methods`` (:mod:`hapticguide.evaluation.baselines`):
 
 1. fit on the fold's ``train`` sessions only (only ``delayed_robot`` has a parameter, the
-   delay ``n`` in ``0..baselines.max_delay_steps``; ``val`` sessions are not used);
+   delay ``n`` in ``0..baselines.max_delay_steps``);
 2. predict the fold's evaluation windows (:func:`hapticguide.data.windows.test_windows`, the
-   same set the GRU stage scores);
+   same set the GRU stage scores), with the Gaussian of the method's residuals on the
+   fold's ``val`` windows (:func:`hapticguide.evaluation.uncertainty.residual_spread`, as
+   the point GRUs are given one), so the uncertainty figures have a model-free yardstick;
 3. write ``<train.predictions_dir>/<protocol>/<method>/fold-<k>.parquet``
    (:func:`hapticguide.data.predictions.write_predictions`);
 4. log one MLflow run per (method, fold), nested under the parent run of
@@ -42,6 +44,7 @@ from hapticguide.evaluation.baselines import (
     fit_baseline,
     predict_baseline,
 )
+from hapticguide.evaluation.uncertainty import residual_spread
 
 __all__ = ["run_baselines", "stage_name"]
 
@@ -95,17 +98,24 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
         k = fold.fold
         fold_ids.append(k)
         train = fold_windows(wa, fold, "train")
+        val = fold_windows(wa, fold, "val")
         test = test_windows(wa, fold)
         if len(test) == 0:
             raise ValueError(f"{fold.name}: no test windows (folds.json and window "
                              "shards come from different runs? rerun the windows stage)")
         counts = {"train_sessions": len(fold.train), "train_windows": len(train),
-                  "test_sessions": len(fold.test), "test_windows": len(test)}
+                  "val_windows": len(val), "test_sessions": len(fold.test),
+                  "test_windows": len(test)}
         info: dict[str, Any] = dict(counts)
         for method in methods:
             fitted = fit_baseline(method, train, params.baselines.max_delay_steps)
             pred = predict_baseline(method, test, fitted)
-            path = write_predictions(predictions_of(test, pred, protocol, k, method), root)
+            obs = test.obs_steps
+            spread = residual_spread((predict_baseline(method, val, fitted),
+                                      val.human_world[:, obs:], val.robot_window[:, obs:, 2]),
+                                     test.robot_window[:, obs:, 2])
+            path = write_predictions(predictions_of(test, pred, protocol, k, method,
+                                                    spread=spread), root)
             summary["files"].append(str(path))
             if method == "delayed_robot":
                 info.update(n=fitted["n"], delay_distance_m=fitted["curve"][fitted["n"]])

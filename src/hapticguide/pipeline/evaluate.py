@@ -3,9 +3,10 @@
 The stages that predict (``train``, ``ridge``, ``baselines``) write prediction files and
 tag the fold run of each with its path (:data:`hapticguide.pipeline.tracking.PREDICTIONS_TAG`);
 they compute no test metric. This stage scores every file under ``train.predictions_dir``
-with the metric registry (:data:`hapticguide.evaluation.metrics.METRICS`) and logs on the
-file's fold run ``test_<metric>`` and the horizon curves ``test_<step error>`` (step = the
-predicted tick, 1-based), then on each parent the fold mean and std
+with the metric registry (:data:`hapticguide.evaluation.metrics.METRICS`; for a file with
+a spread also ``SPREAD_METRICS``, raw and recalibrated, and ``FILE_SCORES``) and logs on
+the file's fold run ``test_<metric>`` and the horizon curves ``test_<step error>`` (step =
+the predicted tick, 1-based), then on each parent the fold mean and std
 (:func:`hapticguide.pipeline.tracking.update_parent`). So editing a metric reruns this stage
 and the report, never a training.
 
@@ -28,9 +29,15 @@ from tqdm import tqdm
 from hapticguide.config import Params
 from hapticguide.data.predictions import prediction_files, read_predictions
 from hapticguide.evaluation.metrics import (
+    CALIBRATED,
+    FILE_SCORES,
     METRIC_NAMES,
+    SPREAD_METRIC_NAMES,
+    file_scores,
     horizon_means,
     metrics_of,
+    spread_errors,
+    spread_metrics_of,
     step_errors,
 )
 from hapticguide.io import atomic_write_json
@@ -39,10 +46,19 @@ from hapticguide.pipeline import tracking
 
 def file_metrics(path: Path) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     """The metrics (``{name: value}``) and horizon curves (``{step error: (steps,)}``) of
-    one prediction file."""
+    one prediction file; for a file with a spread also the scores of its Gaussians, as
+    predicted and recalibrated (``_cal``), and its :data:`FILE_SCORES`."""
     p = read_predictions(path)
     errors = step_errors(p.pred, p.true)
-    return metrics_of(errors), horizon_means(errors)
+    metrics, curves = metrics_of(errors), horizon_means(errors)
+    if p.spread is not None:
+        calibrated = p.spread.calibrated()
+        for cov, suffix in ((p.spread.cov, ""), (calibrated, CALIBRATED)):
+            spread = spread_errors(p.pred, p.true, cov)
+            metrics.update(spread_metrics_of(spread, suffix))
+            curves.update({k + suffix: v for k, v in horizon_means(spread).items()})
+        metrics.update(file_scores(p.pred, p.true, p.spread.cov, calibrated))
+    return metrics, curves
 
 
 def current_runs(params: Params, root: Path | str) -> dict[str, Any]:
@@ -102,8 +118,9 @@ def run_evaluate(params: Params, report: Path | str, files: Sequence[Path] | Non
         parent = run.data.tags.get("mlflow.parentRunId")
         if parent:
             parents.setdefault(parent, set()).add(int(run.data.tags["fold"]))
-    names = [f"test_{m}" for m in METRIC_NAMES]
-    for parent, folds in parents.items():
+    names = [f"test_{m}" for m in (*METRIC_NAMES, *SPREAD_METRIC_NAMES, *FILE_SCORES,
+                                   *(m + CALIBRATED for m in SPREAD_METRIC_NAMES))]
+    for parent, folds in parents.items():  # a parent without spreads has none of theirs
         tracking.update_parent(parent, names, folds=sorted(folds))
     account = {"files": len(files), "runs_updated": len(files) - len(without),
                "parents_updated": len(parents), "without_run": without,

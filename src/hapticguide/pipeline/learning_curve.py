@@ -119,7 +119,8 @@ def pipeline_steps(params: Params, protocol: str) -> list[tuple[str, Callable[[]
         steps += [("vae", lambda: run_vae_stage(params, protocol)),
                   ("latents", lambda: run_latents_stage(params, protocol))]
     steps.append(("baselines", lambda: run_baselines(params, protocol, methods=[BASELINE])))
-    steps.append(("train", lambda: run_train_stage(params, protocol)))
+    # the point models only: the curve ranks the variants by the mean path's MDE
+    steps.append(("train", lambda: run_train_stage(params, protocol, gaussian=False)))
     return steps
 
 

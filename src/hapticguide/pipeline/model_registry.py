@@ -52,7 +52,7 @@ def model_name(modality: str) -> str:
 
 def _selected_run(client, exp_id: str, protocol: str, modality: str, content_key: str):
     """The finished fold run of the current parent with the lowest ``best_val_loss``."""
-    where = (f"tags.kind = 'gru' and tags.protocol = '{protocol}' and "
+    where = (f"tags.kind = '{tracking.GRU_KIND}' and tags.protocol = '{protocol}' and "
              f"tags.modality = '{registry.label(modality)}' and tags.content_key = '{content_key}'")
     parents = client.search_runs([exp_id], f"tags.role = 'parent' and {where}",
                                  order_by=["attributes.start_time DESC"], max_results=1)

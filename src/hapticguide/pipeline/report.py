@@ -17,8 +17,9 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from hapticguide import registry
 from hapticguide.config import Params
-from hapticguide.data.predictions import prediction_files
+from hapticguide.data.predictions import gaussian_method, prediction_files
 from hapticguide.evaluation.metrics import METRIC_NAMES
 from hapticguide.evaluation.paper_ratios import ratios, ratios_markdown
 from hapticguide.evaluation.report import (
@@ -42,6 +43,11 @@ from hapticguide.evaluation.report import (
     plot_trajectories,
     source_note,
     table_markdown,
+)
+from hapticguide.evaluation.uncertainty_report import (
+    plot_coverage,
+    summarize_uncertainty,
+    uncertainty_markdown,
 )
 from hapticguide.evaluation.unseen_participants import participant_rows, participants_markdown
 from hapticguide.io import atomic_write_text, remove_stale
@@ -89,9 +95,14 @@ def _flat_metrics(abl: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
 
 
 def _method_of_parent(kind: str, modality: str) -> str:
-    """Prediction-folder id of a parent run (GRU parents carry the display name)."""
-    if kind == "gru":
-        return {v: k for k, v in labels().items()}.get(modality, modality)
+    """Prediction-folder id of a parent run (GRU parents carry the variant's label)."""
+    from hapticguide.pipeline import tracking
+
+    variant = {v.label: v.name for v in registry.variants()}.get(modality, modality)
+    if kind == tracking.GRU_KIND:
+        return variant
+    if kind == tracking.GAUSSIAN_KIND:
+        return gaussian_method(variant)
     return modality
 
 
@@ -211,7 +222,8 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
     out = Path(out_dir)
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    remove_stale(plots, ["horizon_*", "trajectories_*"])  # no figure of an earlier run lingers
+    # no figure of an earlier run lingers
+    remove_stale(plots, ["horizon_*", "trajectories_*", "coverage_*"])
 
     pred_files = prediction_files(root)
     evals = evaluate_predictions(root)
@@ -235,6 +247,13 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
     write(out / "unseen_participants.md",
           participants_markdown(participant_rows(evals.get("unseen", {})), labels()))
     write(out / "metrics.json", json.dumps(metrics_json, indent=2) + "\n")
+    spread = summarize_uncertainty(evals)
+    write(out / "uncertainty.md", uncertainty_markdown(spread))
+    write(out / "uncertainty.json", json.dumps(spread, indent=2) + "\n")
+    for protocol, s in spread.items():
+        if s["methods"]:
+            plot_coverage(protocol, s, plots / f"coverage_{protocol}.png")
+            files.append(plots / f"coverage_{protocol}.png")
     skipped: list[str] = []
     cal = Path(params.calibration.report_json)
     if cal.is_file():

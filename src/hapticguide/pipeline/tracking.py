@@ -66,6 +66,9 @@ SPLIT_CONTEXTS = {"train": "training", "val": "validation", "test": "testing"}
 PREDICTIONS_TAG = "predictions"
 #: ``kind`` of the runs of fitted references (the baselines and the ridge)
 BASELINE_KIND = "baseline"
+#: ``kind`` of a GRU's runs: the paper's point model (the one the registry registers) and
+#: the same variant with the Gaussian head
+GRU_KIND, GAUSSIAN_KIND = "gru", "gru_gaussian"
 #: seconds a tracking server has to answer its health check before a stage gives up
 HEALTH_TIMEOUT_S = 10
 

@@ -33,7 +33,8 @@ dict, the model config and both normalizers as plain types, so
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -44,11 +45,23 @@ from hapticguide import registry
 from hapticguide.config import Params
 from hapticguide.data.fold_inputs import FoldSetup, data_inputs, prepare_fold
 from hapticguide.data.folds import iter_folds, load_folds
-from hapticguide.data.predictions import prediction_path, predictions_of, write_predictions
+from hapticguide.data.predictions import (
+    Predictions,
+    gaussian_method,
+    prediction_path,
+    predictions_of,
+    write_predictions,
+)
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.evaluation.training_curves import plot_training_curves
+from hapticguide.evaluation.uncertainty import head_spread, residual_spread
 from hapticguide.io import atomic_write_json, remove_stale
-from hapticguide.models.fold_model import checkpoint_path, model_seed, predict_world
+from hapticguide.models.fold_model import (
+    checkpoint_path,
+    model_seed,
+    predict_gaussian,
+    predict_world,
+)
 from hapticguide.models.gru import GRUConfig, PackedGRU, ResidualGRU, save_gru
 from hapticguide.models.regularization import Regularization
 from hapticguide.models.stacked_training import (
@@ -104,9 +117,42 @@ def log_gru_model(model, config: GRUConfig, checkpoint: Path) -> None:
             pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", "hapticguide"])
 
 
+def method_of(variant: str, gaussian: bool) -> str:
+    """The method id (prediction folder, checkpoint folder) of a variant's GRU: the
+    variant itself, or :func:`gaussian_method` with the Gaussian head."""
+    return gaussian_method(variant) if gaussian else variant
+
+
+def kind_of(gaussian: bool) -> str:
+    """The MLflow ``kind`` tag of a GRU's runs (the registry registers ``gru`` only)."""
+    from hapticguide.pipeline import tracking
+
+    return tracking.GAUSSIAN_KIND if gaussian else tracking.GRU_KIND
+
+
+def model_predictions(model: ResidualGRU, setup: FoldSetup, protocol: str, method: str,
+                      seed: int) -> Predictions:
+    """A trained model's test-window predictions with their spread: its Gaussian head's,
+    or for a point model the Gaussian of its validation residuals; either way with the
+    conformal factor fitted on the fold's validation windows."""
+    cpu, val, test = torch.device("cpu"), setup.val, setup.test
+    obs = test.windows.obs_steps
+    v_true = val.windows.human_world[:, obs:]
+    if model.gaussian:
+        v_pred, v_cov, _ = predict_gaussian(model, val, setup.norm, cpu)
+        pred, cov, yaw_sd = predict_gaussian(model, test, setup.norm, cpu)
+        spread = head_spread(cov, yaw_sd, (v_pred, v_true, v_cov))
+    else:
+        pred = predict_world(model, test, setup.norm, cpu)
+        v_pred = predict_world(model, val, setup.norm, cpu)
+        spread = residual_spread((v_pred, v_true, val.windows.robot_window[:, obs:, 2]),
+                                 test.windows.robot_window[:, obs:, 2])
+    return predictions_of(test.windows, pred, protocol, setup.fold, method, seed, spread)
+
+
 def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup, seed: int,
                  trained: Trained, parent_id: str, ident: StageIdentity,
-                 dev: torch.device) -> dict:
+                 dev: torch.device, gaussian: bool = False) -> dict:
     """Log, predict and save one trained (fold, seed) model; returns its training figures
     and prediction file. Its test metrics are the ``evaluate`` stage's (from that file)."""
     import mlflow
@@ -114,24 +160,26 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
     from hapticguide.pipeline import tracking
     k, tp = setup.fold, params.train
     d_train, d_test = setup.train, setup.test
+    method = method_of(modality, gaussian)
     run_params = {**tp.model_dump(exclude={"modalities", "seeds"}), "seed": seed,
                   "model_seed": model_seed(seed, k), "protocol": protocol,
                   "modality": registry.label(modality), "fold": k,
+                  "objective": "nll" if gaussian else "mse",
                   "train_windows": len(d_train.target), "val_windows": len(setup.val.target),
                   "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
                   "device": str(dev)}
-    path = prediction_path(tp.predictions_dir, protocol, modality, k, seed)
-    with tracking.fold_run(parent_id, "gru", protocol, registry.label(modality), k, ident,
-                           run_params, seed=seed, predictions=path) as run:
+    path = prediction_path(tp.predictions_dir, protocol, method, k, seed)
+    with tracking.fold_run(parent_id, kind_of(gaussian), protocol, registry.label(modality),
+                           k, ident, run_params, seed=seed, predictions=path) as run:
         _log_history(run.info.run_id, trained)
         tracking.log_datasets(run.info.run_id, ident, data_inputs(params, protocol, modality),
                               setup.entry)
-        model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden)
+        model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden,
+                            gaussian)
         model.load_state_dict(trained.state_dict)
         obs = d_test.windows.obs_steps
-        write_predictions(predictions_of(
-            d_test.windows, predict_world(model, d_test, setup.norm, torch.device("cpu")),
-            protocol, k, modality, seed), tp.predictions_dir)
+        write_predictions(model_predictions(model, setup, protocol, method, seed),
+                          tp.predictions_dir)
         info = {"best_epoch": trained.best_epoch, "stop_epoch": trained.stop_epoch,
                 "best_val_loss": trained.best_val_loss}
         mlflow.log_metrics(info)
@@ -139,8 +187,8 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
         config = GRUConfig(modality=modality, n_robot=d_train.robot.shape[-1],
                            n_state=d_train.state.shape[-1], hidden=tp.hidden, obs_steps=obs,
                            pred_steps=d_test.windows.pred_steps, tick_hz=params.ingest.tick_hz,
-                           groups=registry.variant(modality).groups)
-        ckpt = checkpoint_path(params, protocol, modality, k, seed)
+                           groups=registry.variant(modality).groups, gaussian=gaussian)
+        ckpt = checkpoint_path(params, protocol, method, k, seed)
         save_gru(ckpt, model, config, setup.norm,
                  {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
                   "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
@@ -186,13 +234,24 @@ def regularization(tp, modality: str, widths: Mapping[str, int]) -> Regularizati
                           state_noise=per_column(tp.input_noise))
 
 
-def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | None = None,
-                    progress: bool = True) -> dict[tuple[str, int, int], dict]:
-    """Train every (variant, fold, seed) of ``protocol`` as one stack.
+def _epoch_counter(bar: tqdm, models: int) -> Callable[[int, int], None]:
+    """A :func:`train_stack` ``on_epoch`` that advances ``bar`` and shows who still trains."""
+    def on_epoch(epoch: int, live: int) -> None:
+        bar.update(1)
+        bar.set_postfix_str(f"{live}/{models} models training")
+    return on_epoch
 
-    ``modalities``: the variants to train (default: all of ``train.modalities``). Returns
+
+def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | None = None,
+                    progress: bool = True,
+                    gaussian: bool = True) -> dict[tuple[str, int, int], dict]:
+    """Train every (variant, fold, seed) of ``protocol``: the point models as one stack,
+    then the Gaussian-head models as another.
+
+    ``modalities``: the variants to train (default: all of ``train.modalities``);
+    ``gaussian=False``: the point models only (the learning curve's ranking). Returns
     each model's best and stop epoch, best validation loss and prediction file, keyed
-    ``(modality, fold, seed)``.
+    ``(method, fold, seed)`` (method: the variant, or :func:`gaussian_method` of it).
     """
     from hapticguide.pipeline import tracking
     tracking.setup()  # an unreachable store fails now, not after the training
@@ -221,44 +280,52 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     widths = {g: len(setups[v][0].norm.features[g]) for v in variants
               for g in registry.variant(v).groups}
     columns = state_columns(variants, widths)
-    models = [(v, setup, seed) for v in variants for setup in setups[v]
-              for seed in tp.seed_list]
-    jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val,
-                regularization(tp, v, widths), columns[v]) for v, setup, seed in models]
-    desc = f"train {protocol} {' '.join(registry.label(v) for v in variants)}"
-    bar = tqdm(total=tp.max_epochs, desc=desc, unit="epoch", disable=not progress)
-
-    def on_epoch(epoch: int, live: int) -> None:
-        bar.update(1)
-        bar.set_postfix_str(f"{live}/{len(jobs)} models training")
-
-    trained = train_stack(jobs, settings_of(tp), dev, on_epoch=on_epoch,
-                          notify=bar.write)
-    bar.close()
+    settings = settings_of(tp)
+    # every model twice: the paper's point model (MSE) and the Gaussian head (NLL), each
+    # kind one stack; a seed starts both from the same GRU and mean head
+    heads = (False, True) if gaussian else (False,)
+    models = [(v, setup, seed, g) for g in heads for v in variants
+              for setup in setups[v] for seed in tp.seed_list]
+    trained: list[Trained] = []
+    for head in heads:
+        jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val,
+                    regularization(tp, v, widths), columns[v])
+                for v, setup, seed, g in models if g == head]
+        desc = (f"train {protocol} {' '.join(registry.label(v) for v in variants)} "
+                f"({'Gaussian, NLL' if head else 'MSE'})")
+        with tqdm(total=tp.max_epochs, desc=desc, unit="epoch", disable=not progress) as bar:
+            trained += train_stack(jobs, replace(settings, gaussian=head), dev,
+                                   on_epoch=_epoch_counter(bar, len(jobs)), notify=bar.write)
     idents = {v: tracking.identity(train_stage(protocol, v), params) for v in variants}
-    parents = {v: tracking.parent_run("gru", protocol, registry.label(v), idents[v])
-               for v in variants}
+    parents = {(v, g): tracking.parent_run(kind_of(g), protocol, registry.label(v), idents[v])
+               for v in variants for g in heads}
     for v in variants:
-        _remove_stale(params, protocol, v, {p for setup in setups[v] for seed in tp.seed_list
-                                            for p in _outputs(params, protocol, v, setup.fold,
-                                                              seed)})
+        for g in heads:
+            _remove_stale(params, protocol, method_of(v, g), {
+                p for setup in setups[v] for seed in tp.seed_list
+                for p in _outputs(params, protocol, method_of(v, g), setup.fold, seed)})
     results = {}
-    for (v, setup, seed), t in tqdm(list(zip(models, trained, strict=True)),
-                                    desc=f"{desc} logging", unit="model",
-                                    disable=not progress):
-        results[(v, setup.fold, seed)] = finish_model(params, protocol, v, setup, seed, t,
-                                                      parents[v], idents[v], dev)
+    for (v, setup, seed, g), t in tqdm(list(zip(models, trained, strict=True)),
+                                       desc=f"train {protocol} logging", unit="model",
+                                       disable=not progress):
+        results[(method_of(v, g), setup.fold, seed)] = finish_model(
+            params, protocol, v, setup, seed, t, parents[(v, g)], idents[v], dev, g)
     for v in variants:
-        tracking.update_parent(parents[v], ["best_val_loss"], folds=[s.fold for s in setups[v]])
-        mine = [i for i, (m, _, _) in enumerate(models) if m == v]
-        keys = [(v, models[i][1].fold, models[i][2]) for i in mine]
+        for g in heads:
+            tracking.update_parent(parents[(v, g)], ["best_val_loss"],
+                                   folds=[s.fold for s in setups[v]])
+        kinds = {g: [i for i, m in enumerate(models) if m[0] == v and m[3] == g]
+                 for g in heads}
         out = summary_path(tp, protocol, v)
-        atomic_write_json(training_summary(protocol, v, tp, {k: results[k] for k in keys},
-                                           [trained[i].val_loss for i in mine]), out)
+        atomic_write_json(training_summary(protocol, v, tp, {
+            g: ({(method_of(v, g), models[i][1].fold, models[i][2]):
+                 results[(method_of(v, g), models[i][1].fold, models[i][2])] for i in rows},
+                [trained[i].val_loss for i in rows]) for g, rows in kinds.items()}), out)
+        curves = {g: {registry.label(v): [(trained[i].train_loss, trained[i].val_loss)
+                                          for i in rows]} for g, rows in kinds.items()}
         plot_training_curves(f"{protocol} {registry.label(v)}: every model's training and "
                              "validation loss (bold: mean over the models still training)",
-                             {registry.label(v): [(trained[i].train_loss, trained[i].val_loss)
-                                                  for i in mine]}, out.with_suffix(".png"))
+                             curves[False], out.with_suffix(".png"), gaussian=curves.get(True))
     return results
 
 
@@ -269,24 +336,35 @@ def summary_path(tp, protocol: str, variant: str) -> Path:
 
 
 def training_summary(protocol: str, variant: str, tp,
-                     results: Mapping[tuple[str, int, int], dict],
-                     histories: Sequence[Sequence[float]]) -> dict:
-    """One variant's DVC metric (:func:`summary_path`): the validation loss of the kept
-    epochs (a fold's seed mean, then mean and std over folds, and the mean seed SD within
-    a fold) and the epochs; and for each shorter patience, what it would have given
-    (exactly: :func:`with_patience`, from every model's validation ``histories``): the
-    share of model-epochs saved, the models whose kept epoch changes and the mean relative
-    rise of their validation loss. Validation windows only: what ``dvc exp show`` compares
-    when a sweep chooses settings; the test metrics stay in the prediction files and the
+                     kinds: Mapping[bool, tuple[Mapping[tuple[str, int, int], dict],
+                                                Sequence[Sequence[float]]]]) -> dict:
+    """One variant's DVC metric (:func:`summary_path`): for the point model (top level)
+    and the Gaussian head (``gaussian``; its loss is the NLL), the validation loss of the
+    kept epochs (a fold's seed mean, then mean and std over folds, and the mean seed SD
+    within a fold) and the epochs; and for each shorter patience, what it would have given
+    (exactly: :func:`with_patience`, from every model's validation history): the share of
+    model-epochs saved, the models whose kept epoch changes and the mean relative rise of
+    their validation loss. ``kinds``: ``{gaussian: (results keyed (method, fold, seed),
+    validation histories)}``. Validation windows only: what ``dvc exp show`` compares when
+    a sweep chooses settings; the test metrics stay in the prediction files and the
     report."""
+    out: dict = {
+        "protocol": protocol, "variant": registry.label(variant), "regularization": {
+            "weight_decay": tp.weight_decay, "dropout": tp.dropout,
+            "input_dropout": dict(tp.input_dropout), "input_noise": dict(tp.input_noise)},
+        **_selection_figures(*kinds[False], tp.patience)}
+    if True in kinds:
+        out["gaussian"] = _selection_figures(*kinds[True], tp.patience)
+    return out
+
+
+def _selection_figures(results: Mapping[tuple[str, int, int], dict],
+                       histories: Sequence[Sequence[float]], patience: int) -> dict:
     folds = sorted({k for _, k, _ in results})
     per_fold = [[r["best_val_loss"] for (_, k, _), r in results.items() if k == fold]
                 for fold in folds]
     means = [float(np.mean(x)) for x in per_fold]
     out: dict = {
-        "protocol": protocol, "variant": registry.label(variant), "regularization": {
-            "weight_decay": tp.weight_decay, "dropout": tp.dropout,
-            "input_dropout": dict(tp.input_dropout), "input_noise": dict(tp.input_noise)},
         "best_val_loss_mean": float(np.mean(means)),
         "best_val_loss_std": float(np.std(means)),
         "best_val_loss_seed_sd": float(np.mean([np.std(x, ddof=1) if len(x) > 1 else 0.0
@@ -295,13 +373,14 @@ def training_summary(protocol: str, variant: str, tp,
         "best_epoch_max": max(r["best_epoch"] for r in results.values()),
         "stop_epoch_max": max(r["stop_epoch"] for r in results.values()),
         "models": len(results)}
-    full = [with_patience(h, tp.patience) for h in histories]
+    full = [with_patience(h, patience) for h in histories]
     epochs = sum(n for _, n in full)
-    for p in range(1, tp.patience):
+    for p in range(1, patience):
         short = [with_patience(h, p) for h in histories]
+        # relative rise over |loss|: an NLL may be negative
         out.setdefault("shorter_patience", {})[str(p)] = {
             "epochs_saved_share": 1 - sum(n for _, n in short) / epochs,
             "models_changed": sum(b > a for (a, _), (b, _) in zip(full, short, strict=True)),
-            "val_loss_rise_mean": float(np.mean([b / a - 1 for (a, _), (b, _) in
+            "val_loss_rise_mean": float(np.mean([(b - a) / abs(a) for (a, _), (b, _) in
                                                  zip(full, short, strict=True)]))}
     return out
