@@ -78,12 +78,16 @@ def test_the_head_that_knows_the_spread_wins_on_nll(summary: dict) -> None:
     assert pooled["calibrated"]["AREA90"]["mean"] > head["calibrated"]["AREA90"]["mean"]
     assert head["file"]["minADE20"]["mean"] < head["file"]["minFDE20"]["mean"] + 1
     assert head["conformal_windows_min"] == SESSIONS * PER_SESSION
+    # per participant: every one of the four covered about 90 % after recalibration
+    assert list(head["coverage90_per_participant"]) == [f"p{i:02d}" for i in range(4)]
+    assert all(0.85 < c < 0.95 for c in head["coverage90_per_participant"].values())
 
 
 def test_the_markdown_and_the_figure(summary: dict, tmp_path) -> None:
     text = uncertainty_markdown({"seen": summary})
     assert "| R Gaussian |" in text and "| R Gaussian vs R, NLL |" in text
     assert "better" in text and "Recalibrated on the validation windows" in text
+    assert "| Method | p00 | p01 | p02 | p03 |" in text
     path = tmp_path / "coverage.png"
     plot_coverage("seen", summary, path)
     assert_drawn(path, hues=1)

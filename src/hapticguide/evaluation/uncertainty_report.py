@@ -82,6 +82,17 @@ def per_step(folds: Mapping[int, FoldEval], key: str) -> list[float]:
     return np.mean([ev.errors[key].mean(axis=0) for ev in folds.values()], axis=0).tolist()
 
 
+def per_participant(folds: Mapping[int, FoldEval], key: str) -> dict[str, float]:
+    """Mean of error ``key`` over each participant's windows (and steps), all folds pooled:
+    under ``unseen`` a participant's windows are one fold's test set."""
+    sums: dict[str, list[float]] = {}
+    for ev in folds.values():
+        for part, mean in ev.keys.assign(v=ev.errors[key].mean(axis=1)).groupby(
+                "participant")["v"]:
+            sums.setdefault(part, []).extend(mean.tolist())
+    return {part: float(np.mean(v)) for part, v in sorted(sums.items())}
+
+
 def summarize_protocol(evals: Evals, **kwargs: Any) -> dict[str, Any]:
     """One protocol's figures: per method with a spread its scores (raw, recalibrated,
     whole-file), the per-step coverage of the 90 % region, and the verdicts."""
@@ -101,7 +112,9 @@ def summarize_protocol(evals: Evals, **kwargs: Any) -> dict[str, Any]:
             "coverage90_per_step": {"raw": per_step(folds, inside.error.key),
                                     "calibrated": per_step(folds, inside.error.key
                                                            + CALIBRATED)},
-            "area90_per_step": per_step(folds, "area90_m2" + CALIBRATED)}
+            "area90_per_step": per_step(folds, "area90_m2" + CALIBRATED),
+            "coverage90_per_participant": per_participant(folds, inside.error.key
+                                                          + CALIBRATED)}
     nll, nll_cal = SPREAD_VERDICT_METRIC, calibrated(SPREAD_VERDICT_METRIC)
     for v in variants():
         g = gaussian_method(v)
@@ -184,6 +197,15 @@ def uncertainty_markdown(summary: Mapping[str, Any]) -> str:
             cov = e["coverage90_per_step"]["calibrated"]
             parts.append(f"| {e['label']} | " + " | ".join(
                 f"{c:.3f}" if lo <= c <= hi else f"**{c:.3f}**" for c in cov) + " |")
+        people = list(next(iter(rows.values()))["coverage90_per_participant"])
+        parts += ["", "Coverage of the 90 % region per participant (all ticks of the "
+                  "participant's test windows, recalibrated):", "",
+                  "| Method | " + " | ".join(people) + " |", "|" + " --- |" * (len(people) + 1)]
+        for e in rows.values():
+            cov = e["coverage90_per_participant"]
+            parts.append(f"| {e['label']} | " + " | ".join(
+                f"{cov[q]:.3f}" if lo <= cov[q] <= hi else f"**{cov[q]:.3f}**"
+                for q in people) + " |")
         parts += ["", "Verdicts, B vs A (differences B - A per window; session-cluster "
                   "bootstrap CI and sign-flip p; seed SD of the difference; the verdict "
                   "needs p < 0.05, a CI without 0 and |Δ| above twice the seed SD):", "",
@@ -209,7 +231,7 @@ def plot_coverage(protocol: str, summary: Mapping[str, Any], path: Path | str) -
     grey band: 0.87-0.93) and the recalibrated 90 % ellipse's mean area, per method."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    fig = Figure(figsize=(13, 4.2), layout="constrained")
     cov_ax, area_ax = fig.subplots(1, 2)
     palette = colors()
     for method, e in summary["methods"].items():
@@ -228,7 +250,7 @@ def plot_coverage(protocol: str, summary: Mapping[str, Any], path: Path | str) -
                 title="area of the recalibrated 90 % ellipse")
     for ax in (cov_ax, area_ax):
         ax.grid(alpha=0.3)
-    cov_ax.legend(fontsize=7)
+    fig.legend(*cov_ax.get_legend_handles_labels(), loc="outside right center", fontsize=7)
     fig.suptitle(f"{protocol}: the predicted Gaussians on the test windows (mean over folds)")
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
