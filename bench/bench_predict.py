@@ -67,9 +67,11 @@ class TimedKernel:
     def __init__(self, kernel: GRUKernel) -> None:
         self.kernel, self.seconds = kernel, 0.0
 
-    def __call__(self, robot: np.ndarray, state_obs: np.ndarray, pred: int) -> np.ndarray:
+    def predict(self, robot: np.ndarray, state_obs: np.ndarray,
+                pred: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`GRUKernel.predict`, timed (what :class:`Predictor` calls)."""
         t = time.perf_counter()
-        out = self.kernel(robot, state_obs, pred)
+        out = self.kernel.predict(robot, state_obs, pred)
         self.seconds += time.perf_counter() - t
         return out
 

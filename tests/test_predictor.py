@@ -24,7 +24,7 @@ from hapticguide.data.fold_inputs import fold_inputs, merge_normalizers, usable
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.models.checkpoints import CheckpointError
-from hapticguide.models.fold_model import predict_world
+from hapticguide.models.fold_model import predict_gaussian, predict_world
 from hapticguide.models.gru import GRUConfig, ResidualGRU, load_gru, save_gru
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.pipeline import tracking
@@ -41,7 +41,8 @@ def dataset(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> Pa
     return build_dataset(real_params, tmp_path_factory.mktemp("predictor_data"))
 
 
-def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path:
+def save_model(params: Params, modality: str, path: Path, seed: int = 0,
+               gaussian: bool = False) -> Path:
     """A randomly initialised model of ``modality`` with fold seen-0's normalizer."""
     norm = MinMaxNormalizer.load(norm_path(params.folds.norm_dir, "seen", 0))
     groups = registry.variant(modality).groups
@@ -51,10 +52,10 @@ def save_model(params: Params, modality: str, path: Path, seed: int = 0) -> Path
         norm = merge_normalizers(norm, lat)
     n_state = sum(len(norm.features[g]) for g in groups)
     torch.manual_seed(seed)
-    model = ResidualGRU(5, n_state, 8)
+    model = ResidualGRU(5, n_state, 8, gaussian)
     config = {"modality": modality, "n_robot": 5, "n_state": n_state, "hidden": 8,
               "obs_steps": OBS, "pred_steps": PRED, "tick_hz": 4.0,
-              "groups": list(groups)}
+              "groups": list(groups), "gaussian": gaussian}
     save_gru(path, model, GRUConfig.from_dict(config), norm, {})
     return path
 
@@ -97,6 +98,21 @@ def test_kernel_equals_the_eager_model(n_state: int) -> None:
         np.testing.assert_allclose(got, ref, atol=TOL, rtol=0)
 
 
+def test_kernel_gives_the_gaussian_heads_outputs() -> None:
+    torch.manual_seed(3)
+    model = ResidualGRU(5, 5, 64, gaussian=True).eval()
+    kernel = GRUKernel.from_model(model)
+    assert kernel.gaussian and not GRUKernel.from_model(ResidualGRU(5, 5, 8)).gaussian
+    robot, state = torch.randn(OBS + PRED, 5), torch.randn(OBS, 5)
+    with torch.inference_mode():
+        ref_out, ref_spread = model.predict(robot[None], state[None], PRED)
+    out, spread = kernel.predict(robot.numpy(), state.numpy(), PRED)
+    np.testing.assert_allclose(out, ref_out[0].numpy(), atol=TOL, rtol=0)
+    np.testing.assert_allclose(spread, ref_spread[0].numpy(), atol=TOL, rtol=0)
+    assert GRUKernel.from_model(ResidualGRU(5, 5, 8)).predict(
+        robot.numpy(), state.numpy(), PRED)[1] is None
+
+
 def test_kernel_rejects_inputs_of_the_wrong_shape() -> None:
     kernel = GRUKernel.from_model(ResidualGRU(5, 3, 8))
     with pytest.raises(ValueError, match="kernel expects"):
@@ -127,6 +143,31 @@ def test_streamed_ticks_reproduce_the_training_predictions(dataset: Params,
     # every tick accounted for
     assert acc["ticks"] == len(ticks) == acc["predicted"] + acc["filling_history"] + \
         acc["no_recorded_future"] + sum(acc["rejected"].values())
+
+
+def test_a_gaussian_model_streams_the_training_covariances(
+        dataset: Params, tmp_path: Path) -> None:
+    """A Gaussian-head checkpoint, served tick by tick, gives the world covariances and
+    heading SDs the training code writes (:func:`predict_gaussian`); a point model none."""
+    path = save_model(dataset, "RH", tmp_path / "gauss.pt", seed=4, gaussian=True)
+    wa = window_arrays(load_windows(dataset.windows.out_dir))
+    model, _, norm = load_gru(path)
+    wa = wa.select(usable(wa, "RH", None) & (wa.participant == "p01")
+                   & (wa.session == "s000"))
+    _, ref_cov, ref_yaw = predict_gaussian(model, fold_inputs(wa, "RH", norm, None), norm,
+                                           torch.device("cpu"))
+    ticks = session_ticks(dataset, "p01", "s000")
+    records, _ = replay(Predictor.load(path), ticks)
+    last_obs = {int(t): i for i, t in enumerate(wa.t_ns[:, OBS - 1])}
+    matched = [r for r in records if ticks[r["index"]].t_ns in last_obs]
+    assert len(matched) == len(wa) > 0
+    for r in matched:
+        i = last_obs[ticks[r["index"]].t_ns]
+        pr = r["prediction"]
+        np.testing.assert_allclose(pr.cov, ref_cov[i], rtol=1e-4, atol=1e-9)
+        np.testing.assert_allclose(pr.yaw_sd, ref_yaw[i], rtol=1e-4)
+    point = replay(Predictor.load(save_model(dataset, "RH", tmp_path / "p.pt")), ticks)[0]
+    assert all(r["prediction"].cov is None for r in point)
 
 
 def test_first_prediction_needs_obs_plus_one_contiguous_ticks(dataset: Params,

@@ -51,7 +51,8 @@ def _gru_cell(x: np.ndarray, h: np.ndarray, w_ih: np.ndarray, w_hh: np.ndarray,
 def _forward(robot: np.ndarray, state_obs: np.ndarray, pred: int, w1i: np.ndarray,
              w1h: np.ndarray, b1i: np.ndarray, b1h: np.ndarray, w2i: np.ndarray,
              w2h: np.ndarray, b2i: np.ndarray, b2h: np.ndarray, wo: np.ndarray,
-             bo: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+             bo: np.ndarray, ws: np.ndarray, bs: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
     obs, n_robot, n_state = state_obs.shape[0], robot.shape[1], state_obs.shape[1]
     hid = w1h.shape[1]
     h1 = np.zeros(hid, np.float32)
@@ -63,6 +64,7 @@ def _forward(robot: np.ndarray, state_obs: np.ndarray, pred: int, w1i: np.ndarra
     s = np.empty(n_state, np.float32)
     y = state_obs[0].copy()
     out = np.empty((pred, n_state), np.float32)
+    spread = np.empty((pred, ws.shape[0]), np.float32)  # (pred, 0) without the head
     for t in range(obs + pred - 1):
         s[:] = state_obs[t] if t < obs else y  # observed data, then own predictions
         x[:n_robot] = robot[t]
@@ -78,7 +80,12 @@ def _forward(robot: np.ndarray, state_obs: np.ndarray, pred: int, w1i: np.ndarra
             y[j] = a + s[j]  # residual: the network models the change
         if t >= obs - 1:
             out[t - obs + 1] = y
-    return out
+            for j in range(ws.shape[0]):  # the Gaussian head reads the same h2
+                a = bs[j]
+                for k in range(hid):
+                    a += ws[j, k] * h2[k]
+                spread[t - obs + 1, j] = a
+    return out, spread
 
 
 @dataclass(frozen=True)
@@ -87,7 +94,13 @@ class GRUKernel:
 
     n_robot: int
     n_state: int
-    weights: tuple[np.ndarray, ...]  # cell1 ih, hh, b_ih, b_hh; cell2 ...; head W, b
+    #: cell1 ih, hh, b_ih, b_hh; cell2 ...; head W, b; the Gaussian head's W, b (``(0,
+    #: hidden)`` and ``(0,)`` for a point model)
+    weights: tuple[np.ndarray, ...]
+
+    @property
+    def gaussian(self) -> bool:
+        return self.weights[-1].shape[0] > 0
 
     @classmethod
     def from_model(cls, model: ResidualGRU) -> GRUKernel:
@@ -95,9 +108,13 @@ class GRUKernel:
         for cell in (model.cell1, model.cell2):
             tensors += [cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh]
         tensors += [model.head.weight, model.head.bias]
-        weights = tuple(np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32)
-                        for t in tensors)
-        return cls(model.n_robot, model.n_state, weights)
+        if model.spread is not None:
+            tensors += [model.spread.weight, model.spread.bias]
+        weights = [np.ascontiguousarray(t.detach().cpu().numpy(), dtype=np.float32)
+                   for t in tensors]
+        if model.spread is None:
+            weights += [np.zeros((0, model.hidden), np.float32), np.zeros(0, np.float32)]
+        return cls(model.n_robot, model.n_state, tuple(weights))
 
     def __call__(self, robot: np.ndarray, state_obs: np.ndarray, pred: int) -> np.ndarray:
         """``ResidualGRU.forward`` of one window, without the batch axis.
@@ -105,9 +122,17 @@ class GRUKernel:
         ``robot``: ``(obs + pred, n_robot)`` normalized R (the last tick unused);
         ``state_obs``: ``(obs, n_state)``. Returns ``(pred, n_state)`` float32.
         """
+        return self.predict(robot, state_obs, pred)[0]
+
+    def predict(self, robot: np.ndarray, state_obs: np.ndarray,
+                pred: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """``ResidualGRU.predict`` of one window: the states of :meth:`__call__` and, for a
+        Gaussian-head model, the head's raw outputs ``(pred, 4)`` (else ``None``)."""
         obs = state_obs.shape[0]
         if robot.shape != (obs + pred, self.n_robot) or state_obs.shape[1] != self.n_state:
             raise ValueError(f"kernel expects robot ({obs + pred}, {self.n_robot}) and state "
                              f"({obs}, {self.n_state}); got {robot.shape}, {state_obs.shape}")
-        return _forward(np.ascontiguousarray(robot, dtype=np.float32),
-                        np.ascontiguousarray(state_obs, dtype=np.float32), pred, *self.weights)
+        out, spread = _forward(np.ascontiguousarray(robot, dtype=np.float32),
+                               np.ascontiguousarray(state_obs, dtype=np.float32), pred,
+                               *self.weights)
+        return out, (spread if self.gaussian else None)

@@ -56,7 +56,8 @@ import numpy as np
 from hapticguide import registry
 from hapticguide.data.features import ModelData, model_state, person_features, robot_features
 from hapticguide.data.normalize import MinMaxNormalizer
-from hapticguide.geometry import compose
+from hapticguide.geometry import compose, rotate_covariance
+from hapticguide.models.gaussian_head import physical
 from hapticguide.models.gru import GRUConfig, ResidualGRU, load_gru
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.models.vae import encode_frames, load_vae
@@ -84,6 +85,11 @@ class Prediction:
     future_t_ns: np.ndarray  # (pred,) int64
     robot_frame: np.ndarray  # (pred, 3) x, y, yaw in the robot frame of each future tick
     world: np.ndarray  # (pred, 3) world x, y, yaw
+    #: a Gaussian-head model's spread (else ``None``): the world position covariance
+    #: ``(pred, 2, 2)`` [m²] and the heading SD ``(pred,)`` [rad], as the model predicts
+    #: them (the conformal factor of its fold is in the prediction files, not here)
+    cov: np.ndarray | None = None
+    yaw_sd: np.ndarray | None = None
 
 
 class Predictor:
@@ -187,11 +193,20 @@ class Predictor:
         robot = np.concatenate([robot_hist, robot_plan])
         wheels = np.concatenate([np.stack([t.wheels for t in ticks]), wheels_plan])
         r_norm, state, _ = self._inputs(robot, wheels, ticks, [z for _, z in self._ticks])
-        out = self.kernel(r_norm, state, self.pred)
+        out, spread = self.kernel.predict(r_norm, state, self.pred)
         rel = self.norm.inverse_transform(out[:, :3].astype(np.float64), registry.PERSON)
         t_last = ticks[-1].t_ns
+        cov = yaw_sd = None
+        if spread is not None:  # a non-finite spread is an error, never an output
+            cov, yaw_sd = physical(spread, self.norm.scale(registry.PERSON))
+            det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+            if not (np.isfinite(cov).all() and np.isfinite(yaw_sd).all() and (det > 0).all()
+                    and (yaw_sd > 0).all()):
+                raise ValueError("the model's predicted covariances are not finite and "
+                                 "positive definite (an overflowing or vanishing spread)")
+            cov = rotate_covariance(cov, robot_plan[:, 2])
         return Prediction(t_last, t_last + self.tick_ns * np.arange(1, self.pred + 1),
-                          rel, compose(robot_plan, rel))
+                          rel, compose(robot_plan, rel), cov, yaw_sd)
 
 
     def _inputs(self, robot: np.ndarray, wheels: np.ndarray, ticks: Sequence[Tick],
