@@ -332,6 +332,7 @@ stages:
         - src/hapticguide/evaluation/plots.py
         - src/hapticguide/evaluation/report.py
         - src/hapticguide/evaluation/uncertainty.py
+        - src/hapticguide/evaluation/verdicts.py
         - src/hapticguide/geometry.py
         - src/hapticguide/io.py
         - src/hapticguide/models/__init__.py
@@ -412,10 +413,14 @@ stages:
       - src/hapticguide/evaluation/baselines.py
       - src/hapticguide/evaluation/metrics.py
       - src/hapticguide/evaluation/paper_ratios.py
+      - src/hapticguide/evaluation/replica_spread.py
       - src/hapticguide/evaluation/report.py
+      - src/hapticguide/evaluation/report_figures.py
+      - src/hapticguide/evaluation/shot_calibration.py
       - src/hapticguide/evaluation/uncertainty.py
       - src/hapticguide/evaluation/uncertainty_report.py
       - src/hapticguide/evaluation/unseen_participants.py
+      - src/hapticguide/evaluation/verdicts.py
       - src/hapticguide/geometry.py
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
@@ -429,11 +434,14 @@ stages:
       - ${train.predictions_dir}
       - ${windows.out_dir}
       - ${calibration.report_json}
+      - ${calibration.truth_file}
       - reports/evaluation.json
     params:
       - train.predictions_dir
       - windows.out_dir
       - calibration.report_json
+      - calibration.truth_file
+      - adapt.shots
     outs:
       - reports/table1.md:
           cache: false

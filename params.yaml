@@ -200,8 +200,10 @@ adapt:                            # ours: few-shot adaptation to a held-out part
 
 calibration:
   max_delay_steps: 16             # search range of the delayed-robot baseline's n
-  spread_points: 2                # intrinsic spread: branch instants per session,
-  spread_replicas: 6              #   person-noise replicas per instant,
-  spread_horizon_s: 3.0           #   and how far ahead the spread is measured
-  truth_file: data/sim_truth.parquet  # written by simulate: true paths and spreads
+  spread_points: 1                # the person's true future: branch ticks per session,
+  spread_replicas: 20             #   futures per tick (the recorded one and 19 replays
+                                  #   with other person noise; the report compares them
+                                  #   with the predicted Gaussians: 20+ for a stable spread),
+  spread_horizon_s: 3.0           #   and how far ahead (12 ticks, as predicted)
+  truth_file: data/sim_truth.parquet  # written by simulate: true paths and futures
   report_json: reports/sim_calibration.json

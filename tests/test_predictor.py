@@ -251,15 +251,28 @@ def test_loads_from_an_mlflow_artifact_uri(dataset: Params, rh_model: Path, tmp_
 # --- torch.export --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("modality", ["R", "RH"])
-def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modality: str) -> None:
-    ckpt = save_model(dataset, modality, tmp_path / f"{modality}.pt", seed=3)
+@pytest.mark.parametrize(("modality", "gaussian"), [("R", False), ("RH", False),
+                                                  ("RH", True)])
+def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modality: str,
+                                        gaussian: bool) -> None:
+    """The export's pose (and, with the head, its covariances and heading SDs) equal the
+    training code's path."""
+    ckpt = save_model(dataset, modality, tmp_path / f"{modality}.pt", seed=3,
+                      gaussian=gaussian)
     out = export_checkpoint(ckpt, tmp_path / f"{modality}.pt2")
     wa = window_arrays(load_windows(dataset.windows.out_dir))
     wa = wa.select(usable(wa, modality, None))
     parts = {"P": wa.P[:, :OBS], "H": wa.vectors["H"][:, :OBS]}
     state = np.concatenate([parts[g] for g in registry.variant(modality).groups], axis=-1)
     assert check_export(out, ckpt, wa.R, state) < TOL
+    outputs = torch.export.load(out).module()(torch.zeros(3, OBS + PRED, 5),
+                                               torch.zeros(3, OBS, state.shape[-1]))
+    if gaussian:
+        pose, cov, yaw_sd = outputs
+        assert cov.shape == (3, PRED, 2, 2) and yaw_sd.shape == (3, PRED)
+        assert (torch.linalg.eigvalsh(cov) > 0).all() and (yaw_sd > 0).all()
+    else:
+        assert outputs.shape == (3, PRED, 3)
     extra = {EXTRA_FILE: ""}
     torch.export.load(out, extra_files=extra)
     meta = json.loads(extra[EXTRA_FILE])

@@ -7,6 +7,7 @@ writes them) and ``conftest.tiny_rh_model``.
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -17,7 +18,16 @@ from mcap_ros2.decoder import DecoderFactory
 
 from hapticguide import cli
 from hapticguide.config import Params
-from hapticguide.serving.replay import TOPICS, ReplayError, run_predict
+from hapticguide.evaluation.uncertainty import chi2_2
+from hapticguide.serving.predictor import Prediction
+from hapticguide.serving.replay import (
+    ELLIPSE_LEVEL,
+    TOPICS,
+    UNCERTAINTY_TOPIC,
+    ReplayError,
+    run_predict,
+    uncertainty_msg,
+)
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +39,21 @@ def recording(tiny_run) -> tuple[Params, Path]:
 @pytest.fixture(scope="module")
 def model(tiny_rh_model: Path) -> Path:
     return tiny_rh_model
+
+
+@pytest.fixture(scope="module")
+def gaussian_model(model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The R+H model of ``model`` given a Gaussian head (random weights, same normalizer)."""
+    import torch
+
+    from hapticguide.models.gru import ResidualGRU, load_gru, save_gru
+
+    _, config, norm = load_gru(model)
+    torch.manual_seed(1)
+    out = tmp_path_factory.mktemp("gauss") / "gauss_rh.pt"
+    save_gru(out, ResidualGRU(5, 5, 16, gaussian=True), replace(config, gaussian=True), norm,
+             {})
+    return out
 
 
 def topic_counts(path: Path) -> Counter:
@@ -130,3 +155,56 @@ def test_depth_variant_encodes_each_tick_with_the_vae(recording, tiny_rd_model,
     assert s["predicted"] > 0
     assert s["ticks"] == s["predicted"] + s["filling_history"] + s["no_recorded_future"] + \
         sum(s["rejected"].values())
+
+
+def test_uncertainty_markers_draw_each_ticks_ellipse() -> None:
+    """One closed line strip per predicted tick, centred on the predicted position, whose
+    points give back the covariance (uniform angles: their covariance is χ²₂(p) / 2 Σ)."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(12, 2, 2)) * 0.05
+    cov = a @ a.transpose(0, 2, 1) + 1e-4 * np.eye(2)
+    world = np.c_[rng.normal(size=(12, 2)), np.zeros(12)]
+    p = Prediction(t_ns=10**9, future_t_ns=10**9 + 250_000_000 * np.arange(1, 13),
+                   robot_frame=world, world=world, cov=cov, yaw_sd=np.ones(12))
+    markers = uncertainty_msg(p, 250_000_000)["markers"]
+    assert [m["id"] for m in markers] == list(range(12))
+    for m, mean, c in zip(markers, world, cov, strict=True):
+        ring = np.array([[q["x"], q["y"]] for q in m["points"]])
+        assert m["type"] == 4 and m["header"]["frame_id"] == "world"
+        np.testing.assert_array_equal(ring[0], ring[-1])
+        np.testing.assert_allclose(ring[:-1].mean(0), mean[:2], atol=1e-12)
+        np.testing.assert_allclose(np.cov(ring[:-1].T, bias=True) * 2 / chi2_2(ELLIPSE_LEVEL),
+                                   c, atol=1e-12)
+        assert m["lifetime"] == {"sec": 0, "nanosec": 250_000_000}
+
+
+def test_a_gaussian_model_writes_its_uncertainty(recording, model: Path, gaussian_model: Path,
+                                                 tmp_path: Path) -> None:
+    """A Gaussian-head model adds the ellipses (decodable with the standard ROS 2 decoder,
+    centred on the predicted path); a point model writes none and is refused where the
+    uncertainty is required."""
+    params, path = recording
+    out = tmp_path / "gauss.mcap"
+    s = run_predict(path, gaussian_model, out, params.ingest, uncertainty=True)
+    assert topic_counts(out)[UNCERTAINTY_TOPIC] == s["predicted"] > 0
+    with out.open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        msgs = list(reader.iter_decoded_messages(topics=["/hapticguide/prediction",
+                                                         UNCERTAINTY_TOPIC]))
+    paths = [m.decoded_message for m in msgs if m.channel.topic == "/hapticguide/prediction"]
+    rings = [m for m in msgs if m.channel.topic == UNCERTAINTY_TOPIC]
+    assert rings[0].schema.name == "visualization_msgs/msg/MarkerArray"
+    for path_msg, ring_msg in zip(paths, rings, strict=True):
+        markers = ring_msg.decoded_message.markers
+        assert len(markers) == 12
+        for pose, marker in zip(path_msg.poses, markers, strict=True):
+            xy = np.array([[q.x, q.y] for q in marker.points[:-1]])
+            np.testing.assert_allclose(xy.mean(0), [pose.pose.position.x,
+                                                    pose.pose.position.y], atol=1e-9)
+            assert (marker.header.stamp.sec, marker.header.stamp.nanosec) == (
+                pose.header.stamp.sec, pose.header.stamp.nanosec)
+    run_predict(path, model, tmp_path / "point.mcap", params.ingest)
+    assert UNCERTAINTY_TOPIC not in topic_counts(tmp_path / "point.mcap")
+    with pytest.raises(ReplayError, match=r"rh\.pt: a point model \(no Gaussian head\)"):
+        run_predict(path, model, tmp_path / "never.mcap", params.ingest, uncertainty=True)
+    assert not (tmp_path / "never.mcap").exists()

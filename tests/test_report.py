@@ -24,6 +24,8 @@ from hapticguide.data.predictions import (
 )
 from hapticguide.data.windows import build_windows, load_windows, window_arrays
 from hapticguide.evaluation import report as rp
+from hapticguide.evaluation import report_figures as rf
+from hapticguide.evaluation import verdicts as vd
 from hapticguide.evaluation.metrics import (
     METRIC_NAMES,
     angle_errors_deg,
@@ -336,7 +338,7 @@ def test_horizon_plots_and_csv(world: dict) -> None:
 def test_trajectory_windows_are_seeded_and_in_every_method(world: dict) -> None:
     traj = world["summary"]["trajectories"]["seen"]
     assert traj["fold"] == 0 and traj["methods"] == ["delayed_robot", "R", "RHD"]
-    assert len(traj["windows"]) == rp.N_TRAJECTORIES
+    assert len(traj["windows"]) == rf.N_TRAJECTORIES
     keys = {(w["participant"], w["session"], w["start_t_ns"]) for w in traj["windows"]}
     for m in NOISE:
         p = world["written"][(m, 0)]
@@ -344,8 +346,8 @@ def test_trajectory_windows_are_seeded_and_in_every_method(world: dict) -> None:
         assert keys <= have
     assert len({k[:2] for k in keys}) == len(keys)  # one window per session
     evals = rp.evaluate_predictions(world["params"].train.predictions_dir)["seen"]
-    a = rp.choose_windows(evals, 4, seed=0)
-    b = rp.choose_windows(evals, 4, seed=0)
+    a = rf.choose_windows(evals, 4, seed=0)
+    b = rf.choose_windows(evals, 4, seed=0)
     assert a[0] == b[0] and a[2].equals(b[2])
 
 
@@ -389,7 +391,7 @@ def test_seed_sd_and_the_seed_rule_of_the_verdict(world: dict, tmp_path: Path) -
                for k in (0, 1)]
     assert agg["R"]["MDE"]["seed_sd"] == pytest.approx(np.mean(fold_sd))
     assert agg["RHD"]["MDE"]["seed_sd"] == 0.0
-    res = rp.compare_methods(evals["RHD"], evals["R"])
+    res = vd.compare_methods(evals["RHD"], evals["R"])
     per_seed = []
     for s in (1, 2):
         d = [rp.evaluate_file(prediction_path(dst, "seen", "RHD", k)).de.mean(axis=1)
@@ -403,7 +405,7 @@ def test_seed_sd_and_the_seed_rule_of_the_verdict(world: dict, tmp_path: Path) -
     assert res["verdict"] == "no clear difference"
     # with a small seed-to-seed difference the same comparison is decided
     dst = seed_files(world, tmp_path / "small", offset=0.001)
-    res = rp.compare_methods(*(rp.evaluate_predictions(dst)["seen"][m] for m in ("RHD", "R")))
+    res = vd.compare_methods(*(rp.evaluate_predictions(dst)["seen"][m] for m in ("RHD", "R")))
     assert res["verdict"] == "better" and abs(res["window_dMDE_m"]) > 2 * res["seed_sd_dMDE_m"]
 
 
@@ -411,7 +413,7 @@ def test_one_seed_of_a_trained_method_leaves_the_verdict_undecided(world: dict,
                                                                     tmp_path: Path) -> None:
     dst = seed_files(world, tmp_path, offset=None)
     evals = rp.evaluate_predictions(dst)
-    res = rp.compare_methods(evals["seen"]["RHD"], evals["seen"]["R"])
+    res = vd.compare_methods(evals["seen"]["RHD"], evals["seen"]["R"])
     assert res["seed_sd_dMDE_m"] is None and res["p_sign_flip"] < rp.ALPHA
     assert res["verdict"] == "undecided (1 seed)"
     agg = rp.aggregate(evals)
@@ -419,7 +421,7 @@ def test_one_seed_of_a_trained_method_leaves_the_verdict_undecided(world: dict,
     table = rp.format_table(agg["seen"])
     assert re.search(r"\| R \|.*\| 1 \(—\) \|", table)
     assert re.search(r"\| R\+H\+D \|.*\| deterministic \|", table)
-    assert "| 1 (—) | undecided (1 seed) |" in rp.ablation_markdown(rp.ablation(evals))
+    assert "| 1 (—) | undecided (1 seed) |" in rp.ablation_markdown(vd.ablation(evals))
 
 
 def test_a_seed_missing_for_one_fold_stops_the_report(world: dict, tmp_path: Path) -> None:
@@ -482,7 +484,7 @@ def test_pairing_matches_windows_by_key_not_by_row(world: dict, tmp_path: Path) 
                               start_t_ns=r1.start_t_ns[perm], t_ns=r1.t_ns[perm],
                               pred=r1.pred[perm], true=r1.true[perm]), dst)
     evals = rp.evaluate_predictions(dst)["seen"]
-    res = rp.compare_methods(evals["RHD"], evals["R"])
+    res = vd.compare_methods(evals["RHD"], evals["R"])
     assert res["windows"] == len(world["wa"]) - 3 and res["unmatched"] == 3
     # on the matched windows the per-fold difference is the plain difference of MDEs
     rhd1 = world["written"][("RHD", 1)]

@@ -673,3 +673,37 @@ def test_cli_rejects_invalid_overrides(tiny_params: Params, tmp_path: Path, caps
     assert main(["--params", str(path), "simulate", "--quiet", flag, value]) == 2
     assert key in capsys.readouterr().err
     assert keep.read_bytes() == b"earlier run"
+
+
+def test_branch_futures_sample_the_true_future(tiny_run) -> None:
+    """Each branch tick's futures: the recorded session first, then replays that start from
+    the same state and part (by cm, not m, and more with the horizon); keyed by the stamp of
+    the synced tick after the branch, whose recorded pose is the first future's."""
+    from hapticguide.serving.replay import synced_ticks
+    from hapticguide.sim.truth import futures_by_window
+
+    params, results = tiny_run
+    sessions, meta = read_truth(params.calibration.truth_file)
+    cal = params.calibration
+    horizon = round(cal.spread_horizon_s * params.ingest.tick_hz)
+    assert int(meta["spread_ticks"]) == horizon
+    for s in sessions:
+        assert s.branches.futures.shape == (cal.spread_points, cal.spread_replicas, horizon, 3)
+        for k, f in zip(s.branches.ticks, s.branches.futures, strict=True):
+            np.testing.assert_array_equal(f[0], s.ticks.torso[k + 1:k + 1 + horizon])
+            near = np.hypot(*(f[:, 0, :2] - f[0, 0, :2]).T)
+            far = np.hypot(*(f[:, -1, :2] - f[:, -1, :2].mean(0)).T)
+            assert near.max() < 0.03 and 0.005 < np.sqrt(np.mean(far ** 2)) < 0.3
+            assert np.sqrt(np.mean(far ** 2)) > np.sqrt(np.mean(near ** 2))
+        np.testing.assert_allclose(s.branches.spread_m, [
+            np.sqrt(np.mean(np.sum((f[:, -1, :2] - f[:, -1, :2].mean(0)) ** 2, -1)))
+            for f in s.branches.futures])
+    futures = futures_by_window(sessions, float(meta["tick_hz"]))
+    _, table = synced_ticks(Path(results[0].path), params.ingest)
+    t_ns = table["t_ns"].to_numpy()
+    first = sessions[0]
+    (key, f), = [(k, v) for k, v in futures.items() if k[:2] == (first.participant,
+                                                                 first.session)]
+    row = int(np.flatnonzero(t_ns == key[2])[0])
+    recorded = np.array([table["human_x"][row].as_py(), table["human_y"][row].as_py()])
+    assert np.hypot(*(recorded - f[0, 0])) < 0.01  # mocap noise and latency only

@@ -31,8 +31,23 @@ def test_isotropic_gaussian_by_hand() -> None:
     assert u.mahalanobis2(mean, cov, true)[0, 0] == pytest.approx(0.25 / 0.0625)
     assert u.gaussian_nll(mean, cov, true)[0, 0] == pytest.approx(
         0.25 / (2 * 0.0625) + math.log(2 * math.pi * 0.0625))
-    assert u.sharpness(cov, 0.9)[0] == pytest.approx(math.pi * -2 * math.log(0.1) * 0.0625)
+    assert u.ellipse_area(cov, 0.9)[0, 0] == pytest.approx(math.pi * -2 * math.log(0.1) * 0.0625)
     assert u.chi2_2(0.5) == pytest.approx(2 * math.log(2))
+
+
+def test_ellipse_outline_lies_on_the_level_set() -> None:
+    """Every point of the outline is at exactly the level's Mahalanobis distance, the
+    polygon is closed, and its area approaches the ellipse's."""
+    cov = np.array([[[0.04, 0.015], [0.015, 0.01]]])
+    mean = np.array([[1.0, -2.0]])
+    ring = u.ellipse_outline(mean, cov, 0.9, points=400)
+    assert ring.shape == (1, 401, 2)
+    np.testing.assert_array_equal(ring[0, 0], ring[0, -1])
+    d2 = u.mahalanobis2(mean[:, None], cov[:, None], ring)
+    np.testing.assert_allclose(d2, u.chi2_2(0.9), rtol=1e-9)
+    x, y = (ring[0] - mean[0]).T
+    shoelace = 0.5 * abs(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))
+    assert shoelace == pytest.approx(u.ellipse_area(cov, 0.9)[0], rel=1e-3)
 
 
 def test_correlation_changes_the_distance() -> None:

@@ -256,7 +256,7 @@ def _predict(args: argparse.Namespace) -> int:
     png = None if args.no_png else Path(args.png or out.with_suffix(".png"))
     video = None if args.no_video else Path(args.video or out.with_suffix(".mp4"))
     s = run_predict(Path(args.recording), args.model, out, load_params(args.params).ingest,
-                    vae=args.vae, png=png, video=video)
+                    vae=args.vae, png=png, video=video, uncertainty=args.uncertainty)
     m = s["metrics"]
     score = (f"; MDE {m['MDE']:.4f} m, FDE {m['FDE']:.4f} m against the recording"
              if m else "")
@@ -423,6 +423,9 @@ def build_parser() -> argparse.ArgumentParser:
     pre.add_argument("--video", help="MP4 video (default: OUT with .mp4)")
     pre.add_argument("--no-png", action="store_true", help="no figure")
     pre.add_argument("--no-video", action="store_true", help="no video")
+    pre.add_argument("--uncertainty", action="store_true",
+                     help="require the predicted Gaussians (a Gaussian-head model; a point "
+                          "model is an error); a Gaussian-head model writes them anyway")
     pre.set_defaults(func=_predict)
     srv = sub.add_parser("serve", help="live predictions as a ROS 2 node over DDS: the topic "
                                        "map's streams in, the predict topics out")

@@ -370,7 +370,7 @@ class CalibrationParams(_Strict):
 
     max_delay_steps: Annotated[int, Field(ge=1)]
     spread_points: Annotated[int, Field(ge=1)]  # branch instants per session
-    spread_replicas: Annotated[int, Field(ge=2)]  # person-noise replicas per instant
+    spread_replicas: Annotated[int, Field(ge=2)]  # futures per instant, recorded included
     spread_horizon_s: Pos
     truth_file: str  # the simulator's truth (simulate writes it, calibrate reads it)
     report_json: str

@@ -12,6 +12,8 @@ _SEP = "=" * 80
 
 _DEFS: dict[str, str] = {
     "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
+    "builtin_interfaces/Duration": "int32 sec\nuint32 nanosec",
+    "std_msgs/ColorRGBA": "float32 r\nfloat32 g\nfloat32 b\nfloat32 a",
     "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",
     "geometry_msgs/Point": "float64 x\nfloat64 y\nfloat64 z",
     "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z",
@@ -42,6 +44,20 @@ _DEFS: dict[str, str] = {
         "uint8 is_bigendian\nuint32 step\nuint8[] data"
     ),
     "sensor_msgs/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data",
+    # ROS 2 Humble's Marker (later distributions append texture and mesh-file fields,
+    # which readers of this file do not need)
+    "visualization_msgs/Marker": (
+        "int32 ARROW=0\nint32 CUBE=1\nint32 SPHERE=2\nint32 CYLINDER=3\nint32 LINE_STRIP=4\n"
+        "int32 LINE_LIST=5\nint32 CUBE_LIST=6\nint32 SPHERE_LIST=7\nint32 POINTS=8\n"
+        "int32 TEXT_VIEW_FACING=9\nint32 MESH_RESOURCE=10\nint32 TRIANGLE_LIST=11\n"
+        "int32 ADD=0\nint32 MODIFY=0\nint32 DELETE=2\nint32 DELETEALL=3\n"
+        "std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\n"
+        "geometry_msgs/Pose pose\ngeometry_msgs/Vector3 scale\nstd_msgs/ColorRGBA color\n"
+        "builtin_interfaces/Duration lifetime\nbool frame_locked\n"
+        "geometry_msgs/Point[] points\nstd_msgs/ColorRGBA[] colors\nstring text\n"
+        "string mesh_resource\nbool mesh_use_embedded_materials"
+    ),
+    "visualization_msgs/MarkerArray": "Marker[] markers",
 }
 
 _DEPS: dict[str, list[str]] = {
@@ -66,6 +82,10 @@ _DEPS: dict[str, list[str]] = {
     "geometry_msgs/TransformStamped": ["std_msgs/Header", "geometry_msgs/Transform"],
     "nav_msgs/Path": ["std_msgs/Header", "geometry_msgs/PoseStamped"],
     "tf2_msgs/TFMessage": ["geometry_msgs/TransformStamped"],
+    "visualization_msgs/Marker": ["std_msgs/Header", "geometry_msgs/Pose",
+                                  "geometry_msgs/Vector3", "std_msgs/ColorRGBA",
+                                  "builtin_interfaces/Duration", "geometry_msgs/Point"],
+    "visualization_msgs/MarkerArray": ["visualization_msgs/Marker"],
 }
 
 

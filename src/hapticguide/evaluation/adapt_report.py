@@ -2,7 +2,7 @@
 
 Computed from the adapt stage's prediction files alone, with the report stage's functions
 (:func:`hapticguide.evaluation.report.evaluate_predictions`,
-:func:`~hapticguide.evaluation.report.compare_methods`),
+:func:`~hapticguide.evaluation.verdicts.compare_methods`),
 so seeds count the same way: per window, errors are averaged over the seeds first.
 
 * **MDE / FDE** per (method, k): the mean over all evaluation windows of every held-out
@@ -26,14 +26,8 @@ import numpy as np
 
 from hapticguide.evaluation.metrics import bootstrap_mean_ci
 from hapticguide.evaluation.plots import log2_axis, paired_errorbar
-from hapticguide.evaluation.report import (
-    N_BOOT,
-    SEED,
-    FoldEval,
-    colors,
-    compare_methods,
-    evaluate_predictions,
-)
+from hapticguide.evaluation.report import N_BOOT, SEED, FoldEval, colors, evaluate_predictions
+from hapticguide.evaluation.verdicts import compare_methods
 from hapticguide.io import atomic_path, atomic_write_text
 
 METHOD_LABELS = {"none": "none (unadapted)", "finetune_head": "fine-tune head",

@@ -12,12 +12,16 @@ fold run and parent, the report's tables, ``metrics.json`` and ablation show it.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from hapticguide.evaluation import uncertainty
 from hapticguide.geometry import wrap_angle
+
+if TYPE_CHECKING:
+    from hapticguide.data.predictions import Spread
 
 
 def displacement_errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -128,6 +132,14 @@ SAMPLES = 20  #: sampled paths of minADE/minFDE (the literature's best of 20)
 FILE_SCORES = ("minADE20", "minFDE20", "MISCAL", f"MISCAL{CALIBRATED}")
 
 
+def recalibrated(metric: Metric) -> Metric:
+    """``metric`` scored on the recalibrated covariances (name and key with
+    :data:`CALIBRATED`), as :func:`spread_scores` names it."""
+    e = metric.error
+    return replace(metric, name=metric.name + CALIBRATED,
+                   error=SpreadError(e.key + CALIBRATED, e.unit, e.of))
+
+
 def spread_errors(pred: np.ndarray, true: np.ndarray, cov: np.ndarray) -> dict[str, np.ndarray]:
     """Every :class:`SpreadError` of predicted poses ``pred``, true poses ``true``
     ``(n, steps, 3)`` and position covariances ``cov`` ``(n, steps, 2, 2)``."""
@@ -149,6 +161,22 @@ def file_scores(pred: np.ndarray, true: np.ndarray, cov: np.ndarray,
                 pred[..., :2], cov, true[..., :2]).mean()),
             f"MISCAL{CALIBRATED}": float(uncertainty.miscalibration_area(
                 pred[..., :2], calibrated, true[..., :2]).mean())}
+
+
+def spread_scores(pred: np.ndarray, true: np.ndarray,
+                  spread: Spread) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """A file's Gaussians scored as predicted and recalibrated (keys and names with
+    :data:`CALIBRATED`): every :class:`SpreadError` per window and step, and the spread
+    metrics with the :data:`FILE_SCORES`."""
+    calibrated = spread.calibrated()
+    errors: dict[str, np.ndarray] = {}
+    metrics: dict[str, float] = {}
+    for cov, suffix in ((spread.cov, ""), (calibrated, CALIBRATED)):
+        scored = spread_errors(pred, true, cov)
+        errors.update({k + suffix: v for k, v in scored.items()})
+        metrics.update(spread_metrics_of(scored, suffix))
+    metrics.update(file_scores(pred, true, spread.cov, calibrated))
+    return errors, metrics
 
 
 def step_errors(pred: np.ndarray, true: np.ndarray) -> dict[str, np.ndarray]:

@@ -22,7 +22,7 @@ def log2_axis(ax: Any, ticks: Sequence[int], xlabel: str, ylabel: str,
 
 def paired_errorbar(ax: Any, x: Sequence[float], comparisons: Sequence[Mapping[str, Any]],
                     **style: Any) -> None:
-    """:func:`hapticguide.evaluation.report.compare_methods` results against ``x``: the mean
+    """:func:`hapticguide.evaluation.verdicts.compare_methods` results against ``x``: the mean
     per-window MDE difference in mm with its bootstrap 95 % CI."""
     d, lo, hi = (np.array([c[key] for c in comparisons]) * 1000
                  for key in ("window_dMDE_m", "ci95_low", "ci95_high"))

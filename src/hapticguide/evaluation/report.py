@@ -20,7 +20,7 @@ Outputs (``out_dir``, default ``reports/``):
     parent runs); ``windows`` is the total over folds. A method trained with several seeds
     counts each fold once with its *seed mean*: per window, the errors are averaged over
     the seeds (so a fold's MDE is the mean of its seeds' MDEs); ``seeds`` is the number of
-    seeds per fold. Ablation entries: see :func:`compare_methods`.
+    seeds per fold. Ablation entries: see :func:`hapticguide.evaluation.verdicts.compare_methods`.
 ``metrics_per_fold.csv``
     One row per prediction file: ``protocol, method, fold, windows, MDE, FDE, MAE, FAE``.
 ``table1.md`` / ``table2.md``
@@ -62,6 +62,12 @@ independent; a test that treats windows as independent (the Wilcoxon column) ove
 significance. The verdict therefore uses the sign-flip test and bootstrap that flip or
 resample whole *sessions* (all windows of a session together), matched window by window
 (``participant, session, start_t_ns``) within each fold.
+
+Beside this module: the verdicts (:mod:`hapticguide.evaluation.verdicts`), the horizon and
+trajectory figures (:mod:`hapticguide.evaluation.report_figures`), the predicted Gaussians
+(:mod:`hapticguide.evaluation.uncertainty_report`, :mod:`~hapticguide.evaluation.shot_calibration`,
+:mod:`~hapticguide.evaluation.replica_spread`), the paper ratios and the unseen
+participants' table.
 """
 
 from __future__ import annotations
@@ -86,35 +92,24 @@ from hapticguide.data.predictions import (
     ridge_method,
 )
 from hapticguide.evaluation.metrics import (
-    CALIBRATED,
     DE,
     METRIC_NAMES,
     METRICS,
-    STEP_ERRORS,
     VERDICT_METRIC,
     Metric,
-    bootstrap_mean_ci,
-    file_scores,
     metrics_of,
-    paired_sign_flip_test,
-    spread_errors,
-    spread_metrics_of,
+    spread_scores,
     step_errors,
-    wilcoxon_p,
 )
 
 __all__ = [
     "PAPER_TABLES",
     "FoldEval",
-    "ablation",
     "aggregate",
-    "choose_windows",
     "colors",
-    "compare_methods",
     "comparisons",
     "evaluate_predictions",
     "format_table",
-    "horizon_frame",
     "label",
     "labels",
     "method_order",
@@ -188,7 +183,6 @@ def colors() -> dict[str, str]:
 
 
 #: The paper's Fig. 5 shows its baseline, R and R+H+D.
-TRAJECTORY_METHODS = (BASELINE, R, RHD)
 
 
 def comparisons() -> tuple[tuple[str, str], ...]:
@@ -230,7 +224,6 @@ PAPER_TABLES: dict[str, dict[str, dict[str, float]]] = {
 SEED = 0
 N_PERM = 10_000
 N_BOOT = 2_000
-N_TRAJECTORIES = 4
 ALPHA = 0.05
 KEY = ["participant", "session", "start_t_ns"]
 #: Keys of ``metrics.json`` beside the protocols.
@@ -240,10 +233,6 @@ SUMMARY_KEYS = ("ablation", "ratios")
 # --------------------------------------------------------------------------------------
 # reading and scoring the prediction files
 # --------------------------------------------------------------------------------------
-
-
-class NothingToPlotError(ValueError):
-    """The trajectory figure has no window to show (the report goes on without it)."""
 
 
 @dataclass
@@ -321,11 +310,9 @@ def evaluate_file(path: Path) -> FoldEval:
     errors = step_errors(p.pred, p.true)
     metrics = metrics_of(errors)
     if p.spread is not None:
-        for cov, suffix in ((p.spread.cov, ""), (p.spread.calibrated(), CALIBRATED)):
-            spread = spread_errors(p.pred, p.true, cov)
-            errors.update({k + suffix: v for k, v in spread.items()})
-            metrics.update(spread_metrics_of(spread, suffix))
-        metrics.update(file_scores(p.pred, p.true, p.spread.cov, p.spread.calibrated()))
+        spread_errors, spread_metrics = spread_scores(p.pred, p.true, p.spread)
+        errors.update(spread_errors)
+        metrics.update(spread_metrics)
     return FoldEval(protocol=p.protocol, method=p.method, fold=p.fold, path=path, keys=keys,
                     errors=errors, metrics=metrics, tick_s=tick_s,
                     seeded=p.seed is not None, spread=p.spread is not None,
@@ -435,138 +422,6 @@ def per_fold_frame(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]]) ->
             for p in sorted(evals) for m in sorted(evals[p], key=method_rank)
             for k, ev in sorted(evals[p][m].items())]
     return pd.DataFrame(rows, columns=["protocol", "method", "fold", "windows", *METRIC_NAMES])
-
-
-# --------------------------------------------------------------------------------------
-# paired comparison (ablation)
-# --------------------------------------------------------------------------------------
-
-
-def match_windows(a: FoldEval, b: FoldEval) -> tuple[np.ndarray, np.ndarray]:
-    """Row indices into ``a`` and ``b`` of the windows both evaluated, in ``a``'s order."""
-    left = a.keys.assign(_ia=np.arange(a.windows))
-    right = b.keys.assign(_ib=np.arange(b.windows))
-    both = left.merge(right, on=KEY, how="inner", sort=False)
-    return both["_ia"].to_numpy(), both["_ib"].to_numpy()
-
-
-def window_key(metric: Metric) -> str:
-    """The key of :func:`compare_methods`' mean paired difference of ``metric``
-    (``window_dMDE_m``)."""
-    return f"window_d{metric.name}_{metric.unit}"
-
-
-def seed_sd_key(metric: Metric) -> str:
-    """The key of the seed SD of that difference (``seed_sd_dMDE_m``)."""
-    return f"seed_sd_d{metric.name}_{metric.unit}"
-
-
-def compare_methods(folds_b: Mapping[int, FoldEval], folds_a: Mapping[int, FoldEval], *,
-                    seed: int = SEED, n_perm: int = N_PERM, n_boot: int = N_BOOT,
-                    alpha: float = ALPHA, metric: Metric = VERDICT_METRIC) -> dict[str, Any]:
-    """Paired comparison of method B against method A (differences are B - A).
-
-    ``metric``: the per-window metric the verdict is decided on (the registry's MDE by
-    default; the NLL of :data:`SPREAD_VERDICT_METRIC` for predicted Gaussians, whose keys
-    are then ``window_dNLL_nats`` and ``seed_sd_dNLL_nats``).
-
-    Over the folds both methods have, windows are matched by (participant, session,
-    start_t_ns). Returns ``{"folds", "windows" (matched), "unmatched" (windows only one
-    method has), "sessions" (clusters), "dMDE"/"dFDE"/"dMAE"/"dFAE": {"mean", "std"}
-    (over folds of the per-fold differences on the matched windows), "window_dMDE_m"
-    (mean over all matched windows of the per-window MDE difference), "ci95_low",
-    "ci95_high" (session-cluster bootstrap of that mean), "p_sign_flip" (session-cluster
-    sign-flip test), "p_wilcoxon" (window-level Wilcoxon),
-    "seeds", "seed_sd_dMDE_m", "verdict"}``.
-
-    Seeds: per window, each method's errors are averaged over its seeds before the test
-    (:func:`seed_mean`). ``seed_sd_dMDE_m`` is the standard deviation (ddof = 1) over seeds
-    of the per-window mean difference, seed ``s`` of B against seed ``s`` of A (or A's only
-    file when A is deterministic): how far the difference moves when the models are
-    retrained. It is 0 when neither method has seeds (deterministic), and ``None`` when a
-    trained method has a single seed (not measured).
-
-    ``verdict`` is ``"better"``/``"worse"`` (B's error lower/higher) when the sign-flip p is
-    below ``alpha``, the CI excludes 0 **and** ``|window_dMDE_m|`` exceeds twice the seed
-    SD; ``"undecided (1 seed)"`` when the test alone would decide but the seed SD was not
-    measured; else ``"no clear difference"``.
-    """
-    common = sorted(set(folds_b) & set(folds_a))
-    if not common:
-        raise ValueError("the two methods share no fold")
-    per_fold: dict[str, list[float]] = {m.name: [] for m in METRICS}
-    diffs, clusters, seed_diffs = [], [], []
-    matched = unmatched = 0
-    n_seeds = _paired_seeds(folds_b[common[0]], folds_a[common[0]])
-    for k in common:
-        a, b = folds_a[k], folds_b[k]
-        ia, ib = match_windows(a, b)
-        if ia.size == 0:
-            raise ValueError(f"fold {k}: {a.path} and {b.path} share no window")
-        matched += ia.size
-        unmatched += a.windows + b.windows - 2 * ia.size
-        for m in METRICS:
-            err_a, err_b = a.errors[m.error.key][ia], b.errors[m.error.key][ib]
-            per_fold[m.name].append(m.value(err_b) - m.value(err_a))
-        v, key = metric, metric.error.key
-        diffs.append(v.per_window(b.errors[key][ib]) - v.per_window(a.errors[key][ia]))
-        seed_diffs.append([v.per_window(b.seed_errors[key][min(s, b.seeds - 1)][ib])
-                           - v.per_window(a.seed_errors[key][min(s, a.seeds - 1)][ia])
-                           for s in range(n_seeds)])
-        keys = a.keys.iloc[ia]
-        clusters.append((f"{k}/" + keys["participant"] + "/" + keys["session"]).to_numpy())
-    diff = np.concatenate(diffs)
-    groups = np.concatenate(clusters).astype(str)
-    lo, hi = bootstrap_mean_ci(diff, groups, n_boot=n_boot, seed=seed)
-    p = paired_sign_flip_test(diff, groups, n_perm=n_perm, seed=seed)
-    a0, b0 = folds_a[common[0]], folds_b[common[0]]
-    if not (a0.seeded or b0.seeded):
-        sd: float | None = 0.0
-    elif n_seeds < 2:
-        sd = None
-    else:
-        per_seed = [float(np.concatenate([f[s] for f in seed_diffs]).mean())
-                    for s in range(n_seeds)]
-        sd = float(np.std(per_seed, ddof=1))
-    test = "better" if p < alpha and hi < 0 else "worse" if p < alpha and lo > 0 else None
-    if test is None:
-        verdict = "no clear difference"
-    elif sd is None:
-        verdict = "undecided (1 seed)"
-    elif abs(float(diff.mean())) > 2 * sd:
-        verdict = test
-    else:
-        verdict = "no clear difference"
-    out: dict[str, Any] = {"folds": len(common), "windows": int(matched),
-                           "unmatched": int(unmatched),
-                           "sessions": int(np.unique(groups).size)}
-    for m, vals in per_fold.items():
-        out[f"d{m}"] = {"mean": float(np.mean(vals)), "std": float(np.std(vals))}
-    out.update({window_key(metric): float(diff.mean()), "ci95_low": lo, "ci95_high": hi,
-                "p_sign_flip": p, "p_wilcoxon": wilcoxon_p(diff), "seeds": n_seeds,
-                seed_sd_key(metric): sd, "verdict": verdict})
-    return out
-
-
-def _paired_seeds(b: FoldEval, a: FoldEval) -> int:
-    """Seeds paired in a comparison: the common count, or the count of the one that has
-    several when the other has one file (a deterministic method, or a single seed)."""
-    if a.seeds > 1 and b.seeds > 1 and a.seeds != b.seeds:
-        raise ValueError(f"{b.protocol}: {b.method} has {b.seeds} seeds and {a.method} "
-                         f"{a.seeds}: retrain them with the same train.seeds to compare")
-    return max(a.seeds, b.seeds)
-
-
-def ablation(evals: Mapping[str, Mapping[str, Mapping[int, FoldEval]]],
-             **kwargs: Any) -> dict[str, dict[str, Any]]:
-    """``{protocol: {"<B>_vs_<A>": compare_methods(B, A)}}`` for the pairs both run."""
-    out: dict[str, dict[str, Any]] = {}
-    for protocol in sorted(evals):
-        have = evals[protocol]
-        out[protocol] = {f"{b}_vs_{a}": compare_methods(have[b], have[a], **kwargs)
-                         for b, a in comparisons()
-                         if b in have and a in have and set(have[b]) & set(have[a])}
-    return out
 
 
 # --------------------------------------------------------------------------------------
@@ -798,198 +653,3 @@ def informed_modalities_markdown(rows: Mapping[str, Mapping[str, Any]]) -> list[
             "| modality | probe: ridge with - without | GRU with - without (verdict) | "
             "2 x seed SD | not worse by more |", "| --- | --- | --- | --- | --- |",
             *out, ""]
-
-
-# --------------------------------------------------------------------------------------
-# horizon curves
-# --------------------------------------------------------------------------------------
-
-
-def horizon_frame(protocol_evals: Mapping[str, Mapping[int, FoldEval]]) -> pd.DataFrame:
-    """Long per-step errors of one protocol (mean and std over folds of fold means, and the
-    seed SD of the displacement error: mean over folds of the std over seeds of the fold's
-    per-step mean, NaN for a trained method with one seed, 0 for a deterministic one)."""
-    rows = []
-    for method in sorted(protocol_evals, key=method_rank):
-        folds = [protocol_evals[method][k] for k in sorted(protocol_evals[method])]
-        curves = {e.key: np.stack([f.errors[e.key].mean(axis=0) for f in folds])
-                  for e in STEP_ERRORS}
-        steps = folds[0].de.shape[1]
-        seed_sd_de = seed_spread(folds, lambda f: f.seed_de.mean(axis=1))
-        if seed_sd_de is None:
-            seed_sd_de = np.full(steps, np.nan)
-        for s in range(steps):
-            rows.append({"method": method, "step": s + 1,
-                         **{k: float(c[:, s].mean()) for k, c in curves.items()},
-                         **{f"{k}_std": float(c[:, s].std()) for k, c in curves.items()},
-                         f"{DE.key}_seed_sd": float(seed_sd_de[s]), "label": label(method)})
-    keys = [e.key for e in STEP_ERRORS]
-    return pd.DataFrame(rows, columns=["method", "step", *keys, *(f"{k}_std" for k in keys),
-                                       f"{DE.key}_seed_sd", "label"])
-
-
-def horizon_wide(long: pd.DataFrame, value: str) -> pd.DataFrame:
-    """``step`` + one column per method (every :func:`method_order` method, empty if not
-    run), named by :func:`plot_names`."""
-    steps = sorted(long["step"].unique())
-    out = pd.DataFrame({"step": steps})
-    order, names = method_order(), plot_names()
-    methods = [*order, *sorted(set(long["method"]) - set(order))]
-    for m in methods:
-        sel = long[long["method"] == m].set_index("step")[value]
-        out[names.get(m, m)] = [sel.get(s, np.nan) for s in steps]
-    return out
-
-
-def _figure(**kwargs: Any):
-    from matplotlib.figure import Figure  # no pyplot: no global backend state (Agg canvas)
-
-    return Figure(**kwargs)
-
-
-def plot_horizon(long: pd.DataFrame, protocol: str, tick_s: float, path: Path) -> None:
-    fig = _figure(figsize=(10, 4), layout="constrained")
-    axes = fig.subplots(1, 2)
-    palette = colors()
-    for method in sorted(long["method"].unique(), key=method_rank):
-        d = long[long["method"] == method]
-        for ax, col in ((axes[0], "DE_m"), (axes[1], "AE_deg")):
-            (line,) = ax.plot(d["step"], d[col], marker="o", ms=3, label=label(method),
-                              color=palette.get(method),
-                              ls=line_style(method))
-            ax.fill_between(d["step"], d[col] - d[f"{col}_std"], d[col] + d[f"{col}_std"],
-                            color=line.get_color(), alpha=0.15, lw=0)
-            if col == "DE_m" and (d["DE_m_seed_sd"] > 0).any():  # seed band: retraining
-                ax.fill_between(d["step"], d[col] - d["DE_m_seed_sd"],
-                                d[col] + d["DE_m_seed_sd"], color=line.get_color(), alpha=0.4,
-                                lw=0)
-    dt = f" (Δt = {tick_s * 1000:.0f} ms)" if math.isfinite(tick_s) else ""
-    for ax, what in ((axes[0], "displacement error [m]"), (axes[1], "angle error [deg]")):
-        ax.set_xlabel(f"prediction step{dt}")
-        ax.set_ylabel(what)
-        ax.grid(alpha=0.3)
-        ax.set_xticks(sorted(long["step"].unique()))
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{protocol}: error per prediction step, mean ± std over folds (dark band: "
-                 "± seed SD, where several seeds were trained)")
-    fig.savefig(path, dpi=120)
-
-
-# --------------------------------------------------------------------------------------
-# trajectory figures (paper Fig. 5)
-# --------------------------------------------------------------------------------------
-
-
-def choose_windows(protocol_evals: Mapping[str, Mapping[int, FoldEval]], n: int,
-                   seed: int = SEED) -> tuple[int, list[str], pd.DataFrame]:
-    """(fold, methods, keys) of ``n`` seeded test windows every plotted method predicted.
-
-    Methods: :data:`TRAJECTORY_METHODS` that were run (else the first three run); fold: the
-    lowest fold they all have; keys: every window present in all their files, in a seeded
-    random order that takes one window per session first (:func:`plot_trajectories` then
-    prefers, in this order, windows in which the person walks).
-    """
-    methods = [m for m in TRAJECTORY_METHODS if m in protocol_evals]
-    if not methods:
-        methods = sorted(protocol_evals, key=method_rank)[:3]
-    folds = sorted(set.intersection(*(set(protocol_evals[m]) for m in methods)))
-    if not folds:
-        raise ValueError("the plotted methods share no fold")
-    fold = folds[0]
-    keys = protocol_evals[methods[0]][fold].keys
-    for m in methods[1:]:
-        keys = keys.merge(protocol_evals[m][fold].keys, on=KEY, how="inner")
-    keys = keys.sort_values(KEY).reset_index(drop=True)
-    if keys.empty:
-        raise NothingToPlotError(f"fold {fold}: no window is in every file of {methods}")
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(len(keys))
-    picked: list[int] = []
-    seen_sessions: set[tuple[str, str]] = set()
-    for idx in order:  # one window per session first
-        s = (keys.at[idx, "participant"], keys.at[idx, "session"])
-        if s not in seen_sessions:
-            picked.append(int(idx))
-            seen_sessions.add(s)
-    first = set(picked)
-    picked += [int(i) for i in order if int(i) not in first]
-    return fold, methods, keys.iloc[picked].reset_index(drop=True)
-
-
-def plot_trajectories(protocol: str, protocol_evals: Mapping[str, Mapping[int, FoldEval]],
-                      windows_dir: Path, path: Path, n: int = N_TRAJECTORIES,
-                      seed: int = SEED) -> dict[str, Any]:
-    """Fig. 5 analogue; returns what was plotted (fold, methods, window keys)."""
-    from hapticguide.data.windows import load_windows, window_arrays
-
-    fold, methods, candidates = choose_windows(protocol_evals, n, seed)
-    candidates = candidates.iloc[:max(50, 10 * n)]  # a pool: load few sessions' windows
-    sessions = sorted({f"{p}/{s}" for p, s in zip(candidates["participant"],
-                                                  candidates["session"], strict=True)})
-    wa = window_arrays(load_windows(windows_dir, sessions=sessions, strict=False))
-    index = {(p, s, int(t)): i for i, (p, s, t) in
-             enumerate(zip(wa.participant, wa.session, wa.start_t_ns, strict=True))}
-    preds = {m: read_predictions(protocol_evals[m][fold].path) for m in methods}
-    rows = {m: {(p, s, int(t)): i for i, (p, s, t) in
-                enumerate(zip(pr.participant, pr.session, pr.start_t_ns, strict=True))}
-            for m, pr in preds.items()}
-    # prefer windows in which the person walks (the paper's examples do)
-    chosen, still = [], []
-    for key in candidates.itertuples(index=False, name=None):
-        key = (str(key[0]), str(key[1]), int(key[2]))
-        if key not in index:
-            raise ValueError(f"window {key} of {protocol_evals[methods[0]][fold].path} is not "
-                             f"in the window shards under {windows_dir}: shards and "
-                             "predictions come from different runs (rerun the pipeline)")
-        hw = wa.human_world[index[key]]
-        moving = np.hypot(*(hw[-1, :2] - hw[wa.obs_steps - 1, :2])) >= 0.5
-        (chosen if moving else still).append(key)
-    keys = (chosen + still)[:n]
-
-    cols = 2 if len(keys) > 1 else 1
-    nrows = math.ceil(len(keys) / cols)
-    fig = _figure(figsize=(5.5 * cols, 5 * nrows), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(nrows, cols)).reshape(-1)
-    obs = wa.obs_steps
-    for ax, key in zip(axes, keys, strict=False):
-        i = index[key]
-        robot, human = wa.robot_world[i], wa.human_world[i]
-        for m in methods:
-            true = preds[m].true[rows[m][key]]
-            if not np.allclose(true, human[obs:], atol=1e-6):
-                raise ValueError(f"{protocol_evals[m][fold].path}: true poses of window {key} "
-                                 f"differ from the window shards under {windows_dir}")
-        ax.plot(robot[:, 0], robot[:, 1], ":", color="0.45", lw=1.5, label="robot")
-        ax.plot(robot[wa.history + obs - 1, 0], robot[wa.history + obs - 1, 1], "s",
-                color="0.45", ms=5, label="robot at the last observed tick")
-        ax.plot(human[:, 0], human[:, 1], ":", color="k", lw=1.5, label="person (true)")
-        ax.plot(human[:obs, 0], human[:obs, 1], "o", color="k", ms=3,
-                label="person (observed)")
-        for m in methods:
-            pred = preds[m].pred[rows[m][key]]
-            xy = np.vstack([human[obs - 1, :2], pred[:, :2]])
-            ax.plot(xy[:, 0], xy[:, 1], "-", lw=2.5, color=colors().get(m), label=label(m))
-        session_start = wa.start_t_ns[(wa.participant == key[0]) & (wa.session == key[1])].min()
-        ax.set_title(f"{key[0]}/{key[1]}, t = {(key[2] - session_start) / 1e9:.2f} s "
-                     f"(fold {fold})", fontsize=10)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.grid(alpha=0.3)
-    for ax in axes[len(keys):]:
-        ax.set_visible(False)
-    if keys:
-        axes[0].legend(fontsize=8, loc="best")
-    tick_s = protocol_evals[methods[0]][fold].tick_s
-    fig.suptitle(f"{protocol}: {wa.obs_steps * tick_s:g} s observed, "
-                 f"{wa.pred_steps * tick_s:g} s predicted (world frame; dotted: true paths, "
-                 "bold: predictions)")
-    fig.savefig(path, dpi=120)
-    return {"fold": fold, "methods": methods,
-            "windows": [{"participant": p, "session": s, "start_t_ns": t}
-                        for p, s, t in keys]}
-
-
-# --------------------------------------------------------------------------------------
-# the stage
-# --------------------------------------------------------------------------------------

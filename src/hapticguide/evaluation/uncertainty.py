@@ -11,8 +11,9 @@ the person with a known probability) is scored here, model-free and per horizon 
   (:func:`mahalanobis2`); a calibrated prediction covers ``p``;
 - :func:`miscalibration_area`: the mean gap ``|coverage(p) - p|`` over levels ``p`` (0 when
   calibrated, whatever the sharpness);
-- :func:`sharpness`: the mean area of the level-``p`` ellipse (m²; smaller is sharper, and
-  only meaningful beside a coverage);
+- :func:`ellipse_area`: the area of the level-``p`` ellipse (m²; its mean is the sharpness:
+  smaller is sharper, and only meaningful beside a coverage); :func:`ellipse_outline`: the
+  ellipse as a polygon (what ``hapticguide predict`` draws);
 - :func:`min_ade_fde`: the best of ``k`` sampled paths (the minADE/minFDE of the
   trajectory-forecasting literature, ``k = 20`` by convention);
 - :func:`conformal_scale`: split-conformal recalibration, a per-step factor on the
@@ -111,9 +112,16 @@ def miscalibration_area(mean: np.ndarray, cov: np.ndarray, true: np.ndarray,
     return np.abs(coverage(mean, cov, true, levels) - np.asarray(levels)[:, None]).mean(axis=0)
 
 
-def sharpness(cov: np.ndarray, level: float = 0.9) -> np.ndarray:
-    """Mean area of the level-``p`` ellipse per step ``(steps,)``, m² (:func:`ellipse_area`)."""
-    return ellipse_area(cov, level).mean(axis=0)
+def ellipse_outline(mean: np.ndarray, cov: np.ndarray, level: float = 0.9,
+                    points: int = 36) -> np.ndarray:
+    """The level-``p`` ellipse of each Gaussian as a closed polygon ``(..., points + 1, 2)``
+    (the first point repeated last): ``mean + L sqrt(χ²₂(p)) (cos θ, sin θ)``, ``L L' = cov``."""
+    check_covariance(cov)
+    theta = np.linspace(0, 2 * np.pi, points + 1)
+    theta[-1] = 0.0  # exactly closed
+    circle = np.sqrt(chi2_2(level)) * np.stack([np.cos(theta), np.sin(theta)], -1)
+    return np.asarray(mean, float)[..., None, :] + np.einsum(
+        "...ij,kj->...ki", np.linalg.cholesky(cov), circle)
 
 
 def sample_paths(mean: np.ndarray, cov: np.ndarray, k: int,

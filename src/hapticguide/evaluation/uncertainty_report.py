@@ -10,7 +10,7 @@ area). Methods with a spread: each variant's GRU with the Gaussian head
 (``gauss_<variant>``), and every point predictor given the Gaussian of its validation
 residuals (the GRU variants, the baselines): the yardstick a learned spread must beat.
 
-Verdicts (:func:`hapticguide.evaluation.report.compare_methods`, paired by window,
+Verdicts (:func:`hapticguide.evaluation.verdicts.compare_methods`, paired by window,
 sessions as clusters, seed-aware): per variant the Gaussian head against the same
 variant's point model with its residual Gaussian on NLL (as predicted and recalibrated),
 and on the mean path's MDE (is the head's mean no worse?); and the paper's ablation
@@ -20,7 +20,6 @@ pairs among the Gaussian heads on NLL (does a modality sharpen the distribution?
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -34,35 +33,26 @@ from hapticguide.evaluation.metrics import (
     SPREAD_VERDICT_METRIC,
     VERDICT_METRIC,
     Metric,
-    SpreadError,
+    recalibrated,
 )
 from hapticguide.evaluation.report import (
     DASH,
     FoldEval,
     colors,
-    compare_methods,
     comparisons,
     label,
     line_style,
     method_rank,
     seed_sd,
-    seed_sd_key,
     variants,
-    window_key,
 )
 from hapticguide.evaluation.uncertainty import conformal_minimum
+from hapticguide.evaluation.verdicts import compare_methods, seed_sd_key, window_key
 from hapticguide.io import atomic_path
 
 Evals = Mapping[str, Mapping[int, FoldEval]]  #: one protocol: method -> fold -> FoldEval
 LEVEL = 0.9  #: the region the done criterion and the figure follow
 BAND = (0.87, 0.93)  #: what "covers 90 %" is taken to mean per horizon step
-
-
-def calibrated(metric: Metric) -> Metric:
-    """``metric`` scored on the recalibrated covariances (names and keys ``_cal``)."""
-    e = metric.error
-    return replace(metric, name=metric.name + CALIBRATED,
-                   error=SpreadError(e.key + CALIBRATED, e.unit, e.of))
 
 
 def spread_methods(evals: Evals) -> list[str]:
@@ -115,7 +105,7 @@ def summarize_protocol(evals: Evals, **kwargs: Any) -> dict[str, Any]:
             "area90_per_step": per_step(folds, "area90_m2" + CALIBRATED),
             "coverage90_per_participant": per_participant(folds, inside.error.key
                                                           + CALIBRATED)}
-    nll, nll_cal = SPREAD_VERDICT_METRIC, calibrated(SPREAD_VERDICT_METRIC)
+    nll, nll_cal = SPREAD_VERDICT_METRIC, recalibrated(SPREAD_VERDICT_METRIC)
     for v in variants():
         g = gaussian_method(v)
         if g in methods and v in methods:
@@ -211,7 +201,7 @@ def uncertainty_markdown(summary: Mapping[str, Any]) -> str:
                   "needs p < 0.05, a CI without 0 and |Δ| above twice the seed SD):", "",
                   "| B vs A, metric | Δ [95 % CI] | p | Seeds (seed SD) | Verdict |",
                   "| --- | --- | --- | --- | --- |"]
-        metrics = {"NLL": SPREAD_VERDICT_METRIC, "NLL_cal": calibrated(SPREAD_VERDICT_METRIC),
+        metrics = {"NLL": SPREAD_VERDICT_METRIC, "NLL_cal": recalibrated(SPREAD_VERDICT_METRIC),
                    "MDE": VERDICT_METRIC}
         for pair, by in s["verdicts"].items():
             b, a = pair.split("_vs_")

@@ -33,11 +33,9 @@ from hapticguide.evaluation.metrics import (
     FILE_SCORES,
     METRIC_NAMES,
     SPREAD_METRIC_NAMES,
-    file_scores,
     horizon_means,
     metrics_of,
-    spread_errors,
-    spread_metrics_of,
+    spread_scores,
     step_errors,
 )
 from hapticguide.io import atomic_write_json
@@ -52,12 +50,9 @@ def file_metrics(path: Path) -> tuple[dict[str, float], dict[str, np.ndarray]]:
     errors = step_errors(p.pred, p.true)
     metrics, curves = metrics_of(errors), horizon_means(errors)
     if p.spread is not None:
-        calibrated = p.spread.calibrated()
-        for cov, suffix in ((p.spread.cov, ""), (calibrated, CALIBRATED)):
-            spread = spread_errors(p.pred, p.true, cov)
-            metrics.update(spread_metrics_of(spread, suffix))
-            curves.update({k + suffix: v for k, v in horizon_means(spread).items()})
-        metrics.update(file_scores(p.pred, p.true, p.spread.cov, calibrated))
+        spread_errors, spread_metrics = spread_scores(p.pred, p.true, p.spread)
+        metrics.update(spread_metrics)
+        curves.update(horizon_means(spread_errors))
     return metrics, curves
 
 

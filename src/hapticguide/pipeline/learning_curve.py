@@ -53,7 +53,6 @@ from hapticguide.evaluation.plots import log2_axis, paired_errorbar
 from hapticguide.evaluation.report import (
     BASELINE,
     R,
-    ablation,
     aggregate,
     colors,
     evaluate_predictions,
@@ -61,6 +60,7 @@ from hapticguide.evaluation.report import (
     plot_names,
     variants,
 )
+from hapticguide.evaluation.verdicts import ablation
 from hapticguide.io import atomic_write_json, atomic_write_text
 from hapticguide.pipeline import tracking
 from hapticguide.pipeline.baselines import run_baselines

@@ -22,6 +22,11 @@ from hapticguide.config import Params
 from hapticguide.data.predictions import gaussian_method, prediction_files
 from hapticguide.evaluation.metrics import METRIC_NAMES
 from hapticguide.evaluation.paper_ratios import ratios, ratios_markdown
+from hapticguide.evaluation.replica_spread import (
+    plot_replica_spread,
+    replica_markdown,
+    summarize_replicas,
+)
 from hapticguide.evaluation.report import (
     ALPHA,
     N_BOOT,
@@ -30,26 +35,29 @@ from hapticguide.evaluation.report import (
     SEED,
     SUMMARY_KEYS,
     TABLES,
-    NothingToPlotError,
-    ablation,
     ablation_markdown,
     aggregate,
     evaluate_predictions,
-    horizon_frame,
-    horizon_wide,
     labels,
     per_fold_frame,
-    plot_horizon,
-    plot_trajectories,
     source_note,
     table_markdown,
 )
+from hapticguide.evaluation.report_figures import (
+    NothingToPlotError,
+    horizon_frame,
+    horizon_wide,
+    plot_horizon,
+    plot_trajectories,
+)
+from hapticguide.evaluation.shot_calibration import shots_markdown, summarize_shots
 from hapticguide.evaluation.uncertainty_report import (
     plot_coverage,
     summarize_uncertainty,
     uncertainty_markdown,
 )
 from hapticguide.evaluation.unseen_participants import participant_rows, participants_markdown
+from hapticguide.evaluation.verdicts import ablation
 from hapticguide.io import atomic_write_text, remove_stale
 from hapticguide.sim.calibration import calibration_markdown
 
@@ -71,6 +79,17 @@ def data_sources(windows_dir: Path | str) -> set[str]:
         if b"source" in meta:
             out.add(meta[b"source"].decode())
     return out
+
+
+def simulator_futures(params: Params) -> dict[tuple[str, str, int], np.ndarray]:
+    """The replicated futures of the simulator's truth file; none for real data (no file)."""
+    from hapticguide.sim.truth import futures_by_window, read_truth
+
+    path = Path(params.calibration.truth_file)
+    if not path.is_file():
+        return {}
+    sessions, meta = read_truth(path)
+    return futures_by_window(sessions, float(meta["tick_hz"]))
 
 
 def _digest(files: Iterable[Path]) -> str:
@@ -223,7 +242,7 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
     # no figure of an earlier run lingers
-    remove_stale(plots, ["horizon_*", "trajectories_*", "coverage_*"])
+    remove_stale(plots, ["horizon_*", "trajectories_*", "coverage_*", "replica_spread.png"])
 
     pred_files = prediction_files(root)
     evals = evaluate_predictions(root)
@@ -248,12 +267,21 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
           participants_markdown(participant_rows(evals.get("unseen", {})), labels()))
     write(out / "metrics.json", json.dumps(metrics_json, indent=2) + "\n")
     spread = summarize_uncertainty(evals)
-    write(out / "uncertainty.md", uncertainty_markdown(spread))
-    write(out / "uncertainty.json", json.dumps(spread, indent=2) + "\n")
+    truth = summarize_replicas(root, simulator_futures(params))
+    shots = (summarize_shots(root, params.adapt.shots) if "unseen" in evals
+             else {"shots": params.adapt.shots, "methods": {}})
+    write(out / "uncertainty.md", "\n".join([uncertainty_markdown(spread),
+                                             *shots_markdown(shots),
+                                             *replica_markdown(truth)]))
+    write(out / "uncertainty.json", json.dumps(
+        {"protocols": spread, "shots": shots, "truth": truth}, indent=2) + "\n")
     for protocol, s in spread.items():
         if s["methods"]:
             plot_coverage(protocol, s, plots / f"coverage_{protocol}.png")
             files.append(plots / f"coverage_{protocol}.png")
+    if any(s["methods"] for s in truth.values()):
+        plot_replica_spread(truth, plots / "replica_spread.png")
+        files.append(plots / "replica_spread.png")
     skipped: list[str] = []
     cal = Path(params.calibration.report_json)
     if cal.is_file():

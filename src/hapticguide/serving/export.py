@@ -14,7 +14,12 @@ Interface of the exported module (``forward(robot, state)``):
   frame [m, rad]) followed by each modality's group the variant reads (H: r_x, r_y [m];
   D: the depth latent), in the order of ``groups`` in the embedded JSON;
 * returns float32 ``(B, pred, 3)``: the person's pose in the robot frame of each future tick
-  (compose with the robot's planned world pose to get world coordinates).
+  (compose with the robot's planned world pose to get world coordinates);
+* a Gaussian-head checkpoint returns ``(pose, cov, yaw_sd)``: that pose, the position
+  covariance ``(B, pred, 2, 2)`` [m²] in the same robot frame (rotate it with the planned
+  heading for the world: ``R cov Rᵀ``) and the heading SD ``(B, pred)`` [rad], as the model
+  predicts them (:func:`hapticguide.models.gaussian_head.physical`; the fold's conformal
+  factor is not applied).
 
 The file embeds ``hapticguide.json`` (``extra_files``): the checkpoint's model config and
 normalizer, for provenance. :func:`check_export` is the test that the export reproduces the
@@ -34,6 +39,7 @@ from hapticguide import registry
 from hapticguide.data.features import model_state
 from hapticguide.data.normalize import MinMaxNormalizer
 from hapticguide.io import atomic_path
+from hapticguide.models.gaussian_head import RHO_MAX, physical
 from hapticguide.models.gru import ResidualGRU, load_gru
 from hapticguide.serving.predictor import local_checkpoint
 
@@ -70,10 +76,19 @@ class DeployedGRU(nn.Module):
                         ("s_shift", s_shift), ("p_scale", p_scale), ("p_shift", p_shift)):
             self.register_buffer(name, t)
 
-    def forward(self, robot: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        out = self.model(robot * self.r_scale + self.r_shift, state * self.s_scale + self.s_shift,
-                         self.pred)
-        return out[..., :3] * self.p_scale + self.p_shift
+    def forward(self, robot: torch.Tensor, state: torch.Tensor
+                ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out, spread = self.model.predict(robot * self.r_scale + self.r_shift,
+                                         state * self.s_scale + self.s_shift, self.pred)
+        pose = out[..., :3] * self.p_scale + self.p_shift
+        if spread is None:
+            return pose
+        # gaussian_head.physical in torch (check_export holds the two equal)
+        sx = torch.exp(spread[..., 0]) * self.p_scale[0]
+        sy = torch.exp(spread[..., 1]) * self.p_scale[1]
+        sxy = RHO_MAX * torch.tanh(spread[..., 2]) * sx * sy
+        cov = torch.stack([torch.stack([sx * sx, sxy], -1), torch.stack([sxy, sy * sy], -1)], -2)
+        return pose, cov, torch.exp(spread[..., 3]) * self.p_scale[2]
 
 
 def export_checkpoint(checkpoint: Path | str, out: Path | str) -> Path:
@@ -99,10 +114,12 @@ def export_checkpoint(checkpoint: Path | str, out: Path | str) -> Path:
 
 def check_export(exported: Path | str, checkpoint: Path | str, robot: np.ndarray,
                  state: np.ndarray) -> float:
-    """Largest difference (m / rad) between the export and the eager model on given inputs.
+    """Largest difference (m / rad; m² for a covariance) between the export and the eager
+    model on given inputs, over every output.
 
     ``robot`` / ``state`` in physical units as the exported module takes them; the eager
-    side is the training code's path (normalizer, :class:`ResidualGRU`, inverse).
+    side is the training code's path (normalizer, :class:`ResidualGRU`, inverse,
+    :func:`~hapticguide.models.gaussian_head.physical`).
     """
     model, config, norm = load_gru(checkpoint)
     groups = config.groups
@@ -111,9 +128,15 @@ def check_export(exported: Path | str, checkpoint: Path | str, robot: np.ndarray
     state_n = model_state(parts, groups, norm)
     with torch.inference_mode():
         robot_n = norm.transform(robot, registry.BASE)
-        eager = model(torch.as_tensor(robot_n, dtype=torch.float32),
-                      torch.as_tensor(state_n, dtype=torch.float32), config.pred_steps)
-        ref = norm.inverse_transform(eager[..., :3].double().numpy(), registry.PERSON)
+        eager, spread = model.predict(torch.as_tensor(robot_n, dtype=torch.float32),
+                                      torch.as_tensor(state_n, dtype=torch.float32),
+                                      config.pred_steps)
+        ref = [norm.inverse_transform(eager[..., :3].double().numpy(), registry.PERSON)]
+        if spread is not None:
+            ref += physical(spread.double().numpy(), norm.scale(registry.PERSON))
         got = torch.export.load(exported).module()(torch.as_tensor(robot, dtype=torch.float32),
                                                    torch.as_tensor(state, dtype=torch.float32))
-    return float(np.abs(got.double().numpy() - ref).max())
+    got = list(got) if isinstance(got, tuple) else [got]
+    if len(got) != len(ref):
+        raise ValueError(f"{exported}: {len(got)} outputs, the checkpoint gives {len(ref)}")
+    return max(float(np.abs(g.double().numpy() - r).max()) for g, r in zip(got, ref, strict=True))

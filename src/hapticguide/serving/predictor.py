@@ -95,6 +95,11 @@ class Prediction:
 class Predictor:
     """A trained residual GRU served on a stream of ticks (module docstring)."""
 
+    @property
+    def gaussian(self) -> bool:
+        """Whether the model has the Gaussian head (its predictions carry ``cov``)."""
+        return self.kernel.gaussian
+
     def __init__(self, net: ResidualGRU, config: GRUConfig, normalizer: MinMaxNormalizer,
                  vae=None):
         self.net, self.config, self.norm = net.eval(), config, normalizer

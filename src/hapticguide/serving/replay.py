@@ -13,7 +13,10 @@ Outputs (formats in ``data/README.md``):
   ``/hapticguide/prediction`` (world frame), ``/hapticguide/prediction_robot`` (robot
   frame), ``/hapticguide/actual`` (the recorded future), ``/hapticguide/observed`` (the
   observed ticks), and ``/hapticguide/tf`` (``tf2_msgs/TFMessage``, world -> robot at every
-  tick, so the robot-frame path lines up), and a metadata record ``hapticguide_predict``
+  tick, so the robot-frame path lines up), with a Gaussian-head model
+  ``/hapticguide/prediction_uncertainty`` (``visualization_msgs/MarkerArray``: per
+  predicted tick the 90 % ellipse of the predicted position as a closed line strip in the
+  world frame, as the model predicts it), and a metadata record ``hapticguide_predict``
   with the replay summary;
 * a PNG (whole session, every few predictions, error per horizon) and an MP4 (one frame per
   tick) for people without Foxglove.
@@ -42,6 +45,7 @@ from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ros2msgs import schema_text, stamp
 from hapticguide.evaluation.metrics import summarize
+from hapticguide.evaluation.uncertainty import ellipse_outline
 from hapticguide.geometry import yaw_to_quaternion
 from hapticguide.io import atomic_path, list_column
 from hapticguide.serving.predictor import Prediction, Predictor, RobotPlan
@@ -56,6 +60,10 @@ TOPICS = {  # topic -> ROS 2 type
     "/hapticguide/observed": "nav_msgs/msg/Path",
     "/hapticguide/tf": "tf2_msgs/msg/TFMessage",
 }
+UNCERTAINTY_TOPIC = "/hapticguide/prediction_uncertainty"  #: Gaussian-head models only
+UNCERTAINTY_TYPE = "visualization_msgs/msg/MarkerArray"
+ELLIPSE_LEVEL = 0.9
+LINE_STRIP = 4  #: visualization_msgs/Marker type
 
 
 class ReplayError(ValueError):
@@ -185,6 +193,25 @@ def tf_msg(t_ns: int, robot: np.ndarray) -> dict:
                       "rotation": _quaternion(robot[2])}}]}
 
 
+def uncertainty_msg(p: Prediction, tick_ns: int) -> dict:
+    """``visualization_msgs/MarkerArray``: one closed line strip per predicted tick, the
+    :data:`ELLIPSE_LEVEL` ellipse of ``p.cov`` around ``p.world`` (world frame, z = 0),
+    fading with the horizon and living one tick (the next prediction replaces it)."""
+    rings = ellipse_outline(p.world[:, :2], p.cov, ELLIPSE_LEVEL)
+    steps = len(rings)
+    return {"markers": [{
+        "header": {"stamp": stamp(int(t)), "frame_id": WORLD_FRAME},
+        "ns": "hapticguide_uncertainty", "id": k, "type": LINE_STRIP, "action": 0,
+        "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                 "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+        "scale": {"x": 0.01, "y": 0.0, "z": 0.0},
+        "color": {"r": 0.12, "g": 0.47, "b": 0.71, "a": 1.0 - 0.6 * k / max(steps - 1, 1)},
+        "lifetime": stamp(tick_ns), "frame_locked": False,
+        "points": [{"x": float(x), "y": float(y), "z": 0.0} for x, y in ring],
+        "colors": [], "text": "", "mesh_resource": "", "mesh_use_embedded_materials": False}
+        for k, (t, ring) in enumerate(zip(p.future_t_ns, rings, strict=True))]}
+
+
 def replay_messages(ticks: list[Tick], records: list[dict],
                      tick_ns: int) -> Iterator[tuple[str, int, dict]]:
     """``(topic, log time, message)`` of everything the replay adds, in time order."""
@@ -205,6 +232,8 @@ def replay_messages(ticks: list[Tick], records: list[dict],
                                                            p.future_t_ns, rec["true"])
         yield "/hapticguide/observed", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, obs_t,
                                                          rec["observed"])
+        if p.cov is not None:
+            yield UNCERTAINTY_TOPIC, p.t_ns, uncertainty_msg(p, tick_ns)
 
 
 def copy_records(src: Path, writer: Writer) -> str | None:
@@ -259,9 +288,15 @@ def register_topics(writer: Writer, topics: dict[str, str]) -> dict[str, int]:
     return channels
 
 
+def output_topics(gaussian: bool) -> dict[str, str]:
+    """The topics ``predict`` adds (topic -> ROS 2 type); the uncertainty with a head."""
+    return {**TOPICS, UNCERTAINTY_TOPIC: UNCERTAINTY_TYPE} if gaussian else dict(TOPICS)
+
+
 def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tick_ns: int,
-               summary: dict[str, Any]) -> str:
-    """The output MCAP (module docstring), written atomically.
+               summary: dict[str, Any], topics: dict[str, str]) -> str:
+    """The output MCAP (module docstring), written atomically, with ``topics``
+    (:func:`output_topics`).
 
     Returns ``"complete"`` or what stopped the copy of the input (:func:`copy_records`).
     """
@@ -269,7 +304,7 @@ def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tic
         writer = Writer(fh, compression=CompressionType.ZSTD)
         writer.start(profile="ros2", library="hapticguide predict")
         copied = copy_records(src, writer) or "complete"
-        channels, encoders = register_topics(writer, TOPICS), topic_encoders(TOPICS)
+        channels, encoders = register_topics(writer, topics), topic_encoders(topics)
         counts: dict[str, int] = {}
         for topic, t_ns, msg in replay_messages(ticks, records, tick_ns):
             writer.add_message(channels[topic], t_ns, encoders[topic](msg), t_ns,
@@ -294,16 +329,21 @@ def load_predictor(model: Path | str, vae: Path | str | None,
 
 def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestParams, *,
                 vae: Path | str | None = None, png: Path | None = None,
-                video: Path | None = None) -> dict[str, Any]:
+                video: Path | None = None, uncertainty: bool = False) -> dict[str, Any]:
     """Replay ``recording`` through the model; write ``out`` (MCAP), ``png``, ``video``.
 
     Returns the summary (also stored in the MCAP's ``hapticguide_predict`` metadata).
     Refused with :class:`ReplayError` before anything is written when the recording cannot
-    be synchronized, lacks a modality the model reads, or uses another tick rate.
+    be synchronized, lacks a modality the model reads, uses another tick rate, or when
+    ``uncertainty`` requires the predicted Gaussians of a model without the Gaussian head.
     """
     from hapticguide.serving.replay_plots import plot_replay, write_video
 
     predictor = load_predictor(model, vae, ingest)
+    if uncertainty and not predictor.gaussian:
+        raise ReplayError(f"{model}: a point model (no Gaussian head), so no uncertainty to "
+                          "write; use a Gaussian-head checkpoint (models/gru/<protocol>/"
+                          "gauss_<variant>/...)")
     entry, table = synced_ticks(recording, ingest)
     topics = ingest.topics.model_dump()
     for m in registry.modalities():
@@ -318,7 +358,7 @@ def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestPar
     summary = {"recording": str(recording), "model": str(model), "sync_status": entry["status"],
                "sync_reason": entry.get("reason", ""), **accounting, "metrics": metrics}
     summary["input_copy"] = write_mcap(recording, out, ticks, records, predictor.tick_ns,
-                                       summary)
+                                       summary, output_topics(predictor.gaussian))
     title = f"{entry.get('participant', '?')}/{entry.get('session', '?')}"
     if png is not None:
         plot_replay(ticks, records, 1 / ingest.tick_hz, png, title)

@@ -6,7 +6,7 @@ ticks with :class:`~hapticguide.serving.live_sync.LiveSync`, and handles every t
 ``hapticguide predict`` does (:func:`hapticguide.serving.replay.replay_tick`): the same
 ``nav_msgs/Path`` and ``tf2_msgs/TFMessage`` messages, built by the same code
 (:func:`~hapticguide.serving.replay.replay_messages`), are published on the same topics
-(:data:`hapticguide.serving.replay.TOPICS`). A recording played into it
+(:func:`hapticguide.serving.replay.output_topics`). A recording played into it
 (``hapticguide play``) therefore gets the answer ``predict`` gives offline.
 
 Only the optional streams the model reads are subscribed (:func:`model_ingest`).
@@ -55,9 +55,9 @@ from hapticguide.serving.live_sinks import FoxgloveView, McapRecorder
 from hapticguide.serving.live_sync import LiveSync
 from hapticguide.serving.predictor import Predictor
 from hapticguide.serving.replay import (
-    TOPICS,
     accounting,
     load_predictor,
+    output_topics,
     push,
     replay_messages,
     replay_tick,
@@ -109,8 +109,8 @@ class LiveServer:
         self.readers: dict[str, RawReader] = {}
         self.writers: dict[str, RawWriter] = {
             topic: bus.writer(topic, ros_type, schema_text(ros_type), keep_all=False)
-            for topic, ros_type in TOPICS.items()}
-        self.encoders = topic_encoders(TOPICS)
+            for topic, ros_type in output_topics(predictor.gaussian).items()}
+        self.encoders = topic_encoders(output_topics(predictor.gaussian))
         self.live = LiveSync(ingest)
         self.window: list[Tick] = []  # the last observed ticks and those not handled yet
         self.cursor = 0  # index in window of the next tick to handle
@@ -288,15 +288,16 @@ def run_serve(model: Path | str, ingest: IngestParams, *, vae: Path | str | None
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     with ExitStack() as stack:
-        recorder = McapRecorder(record, TOPICS) if record is not None else None
-        view = FoxgloveView(TOPICS, port=foxglove_port) if foxglove_port is not None else None
+        topics = output_topics(predictor.gaussian)
+        recorder = McapRecorder(record, topics) if record is not None else None
+        view = FoxgloveView(topics, port=foxglove_port) if foxglove_port is not None else None
         for sink in (recorder, view):
             if sink is not None:
                 stack.callback(sink.close)  # also when the node stops on an error
         server = LiveServer(predictor, ingest, Bus(domain_id), plan=plan, record=recorder,
                             view=view)
         print(f"serving {predictor.config.modality} on DDS domain {domain_id}: "
-              f"{sorted(server.streams)} -> {sorted(TOPICS)}"
+              f"{sorted(server.streams)} -> {sorted(topics)}"
               + (f"; Foxglove on ws://127.0.0.1:{view.port}" if view else ""), flush=True)
         server.serve_until(stop, status_every_s)
         summary = server.finish()

@@ -108,7 +108,7 @@ def check_targets(fig: dict[str, object]) -> dict[str, bool]:
 
 
 def _spread(sessions: Sequence[SessionTruth]) -> dict[str, float | int]:
-    values = np.concatenate([s.spread_m for s in sessions])
+    values = np.concatenate([s.branches.spread_m for s in sessions])
     minutes = sum(s.duration_s for s in sessions) / 60
     return {"intrinsic_spread_m": float(np.sqrt(np.mean(values**2))),
             "spread_branches": int(values.size),

@@ -27,7 +27,7 @@ from hapticguide.sim.participants import (
 )
 from hapticguide.sim.physics import Truth, physics_steps, simulate_truth
 from hapticguide.sim.recorder import SessionRecorder, session_start_ns
-from hapticguide.sim.truth import SessionTruth, TickSamples, write_truth
+from hapticguide.sim.truth import Branches, SessionTruth, TickSamples, write_truth
 
 
 @dataclass(kw_only=True)
@@ -57,33 +57,43 @@ def session_robot_rng(params: Params, participant: str,
     return rng, float(rng.uniform(*params.sim.duration_s))
 
 
-def intrinsic_spread(params: Params, participant: str, index: int, person: Participant,
-                     noise: PersonNoise, truth: Truth) -> list[float]:
-    """Spread of the person's position ``spread_horizon_s`` after each branch instant.
+def tick_indices(truth: Truth, tick_hz: float) -> np.ndarray:
+    """Physics rows of the tick instants (every 1 / ``tick_hz`` s from t = 0), the grid
+    ``sync`` resamples the recording on."""
+    return np.searchsorted(truth.t, np.arange(0, truth.t[-1] + 1e-9, 1.0 / tick_hz))
 
-    The session is replayed ``spread_replicas - 1`` times with the same robot path and the
-    same person noise up to the instant, fresh person noise after it; the figure is the
-    RMS distance of the torso, over all replicas and the original, from their mean. No
-    sensor and no model is involved: it bounds what any predictor can reach.
+
+def branch_futures(params: Params, participant: str, index: int, person: Participant,
+                   noise: PersonNoise, truth: Truth) -> Branches:
+    """The person's futures after ``spread_points`` tick instants of the session.
+
+    At each instant (a tick, spread evenly over the session) the session is replayed
+    ``spread_replicas - 1`` times with the same robot path and the same person noise up
+    to and including the tick, fresh person noise after it. The futures (the recorded one
+    first) at the ``spread_horizon_s * tick_hz`` ticks after the instant are samples of
+    the person's true conditional future: no sensor and no model is involved, so their
+    spread bounds what any predictor can reach, and a predicted distribution can be
+    checked against them.
     """
     cal, sim = params.calibration, params.sim
-    duration = float(truth.t[-1])
-    span = duration - cal.spread_horizon_s
-    out = []
-    for b in range(cal.spread_points):
-        t_b = span * (b + 1) / (cal.spread_points + 1)
-        i_b = round(t_b * sim.physics_hz)
-        i_end = i_b + round(cal.spread_horizon_s * sim.physics_hz)
-        ends = [truth.torso[i_end, :2]]
-        for k in range(1, cal.spread_replicas):
+    tick_hz = params.ingest.tick_hz
+    horizon = round(cal.spread_horizon_s * tick_hz)
+    last = int(truth.t[-1] * tick_hz + 1e-9)  # the session's last tick
+    ticks = [round((last - horizon) * (b + 1) / (cal.spread_points + 1))
+             for b in range(cal.spread_points)]
+    futures = np.zeros((len(ticks), cal.spread_replicas, horizon, 3))
+    grid = tick_indices(truth, tick_hz)
+    for b, k in enumerate(ticks):
+        i_fork = int(grid[k]) + 1
+        rows = grid[k + 1:k + 1 + horizon]
+        futures[b, 0] = truth.torso[rows]
+        for r in range(1, cal.spread_replicas):
             rng, _ = session_robot_rng(params, participant, index)
-            fork = noise.branch(i_b, np.random.default_rng(
-                seed_sequence(sim.seed, participant, 4, index, b, k)))
-            replica = simulate_truth(sim, person, i_end / sim.physics_hz, rng, fork)
-            ends.append(replica.torso[i_end, :2])
-        ends_a = np.asarray(ends)
-        out.append(float(np.sqrt(np.mean(np.sum((ends_a - ends_a.mean(0)) ** 2, axis=1)))))
-    return out
+            fork = noise.branch(i_fork, np.random.default_rng(
+                seed_sequence(sim.seed, participant, 4, index, b, r)))
+            replica = simulate_truth(sim, person, float(truth.t[rows[-1]]), rng, fork)
+            futures[b, r] = replica.torso[tick_indices(replica, tick_hz)[k + 1:k + 1 + horizon]]
+    return Branches(ticks, futures)
 
 
 def simulate_session(params: Params, participant: str, index: int, order: int) -> SessionResult:
@@ -104,14 +114,14 @@ def simulate_session(params: Params, participant: str, index: int, order: int) -
         "session_traits": {k: str(v) for k, v in person.as_dict().items()},
     }
     counts = SessionRecorder(sim, person, truth, rng, session_start_ns(sim, order)).write(out, meta)
-    step = 1.0 / params.ingest.tick_hz
-    idx = np.searchsorted(truth.t, np.arange(0, truth.t[-1] + 1e-9, step))
+    idx = tick_indices(truth, params.ingest.tick_hz)
     ticks = TickSamples(truth.robot[idx], truth.torso[idx], truth.walk[idx])
-    spread = intrinsic_spread(params, participant, index, person, noise, truth)
+    branches = branch_futures(params, participant, index, person, noise, truth)
     hesitations = int(np.sum(truth.hesitating[1:] & ~truth.hesitating[:-1]))
     return SessionResult(participant=participant, session=session_name(index),
-                         duration_s=duration, bytes=out.stat().st_size,
-                         hesitations=hesitations, spread_m=spread, ticks=ticks, path=str(out),
+                         duration_s=duration, start_ns=session_start_ns(sim, order),
+                         bytes=out.stat().st_size, hesitations=hesitations,
+                         branches=branches, ticks=ticks, path=str(out),
                          messages=counts)
 
 
@@ -151,5 +161,6 @@ def run_simulation(params: Params, progress: bool = True) -> list[SessionResult]
     write_truth(results, cal.truth_file, {
         "tick_hz": params.ingest.tick_hz, "spread_horizon_s": cal.spread_horizon_s,
         "spread_points": cal.spread_points, "spread_replicas": cal.spread_replicas,
+        "spread_ticks": round(cal.spread_horizon_s * params.ingest.tick_hz),
         "depth_camera": sim.sensors.depth_camera})
     return results

@@ -1,11 +1,13 @@
-"""The simulator's ground truth of every session, for the model-free calibration stage.
+"""The simulator's ground truth of every session, for the model-free calibration stage
+and for checking predicted distributions.
 
 The ``simulate`` stage knows what no recording shows: the robot's and the person's true
-paths (the torso, and the walking path without the gait's sway) and the intrinsic spread of
-the person's future (the same session replayed with other person noise). It writes them to
+paths (the torso, and the walking path without the gait's sway) and samples of the
+person's true future at a few tick instants (the same session replayed with other person
+noise after the tick: :func:`hapticguide.sim.simulate.branch_futures`). It writes them to
 one Parquet file (``calibration.truth_file``; ``data/README.md``, "data/sim_truth.parquet"),
-one row per session, so the ``calibrate`` stage computes its figures from the file alone and
-editing a figure (or a metric it uses) never reruns the simulation.
+one row per session, so the ``calibrate`` and ``report`` stages compute their figures from
+the file alone and editing a figure (or a metric it uses) never reruns the simulation.
 """
 
 from __future__ import annotations
@@ -34,23 +36,41 @@ class TickSamples:
 
 
 @dataclass
+class Branches:
+    """Samples of the person's true future after some tick instants of one session."""
+
+    ticks: list[int]  # the instants: tick index from t = 0 (the last observed tick)
+    futures: np.ndarray  # (instants, replicas, horizon ticks, 3) torso pose; replica 0 is
+    # the recorded session
+
+    @property
+    def spread_m(self) -> np.ndarray:
+        """Intrinsic spread per instant: RMS distance of the last future tick's positions
+        from their mean."""
+        end = self.futures[:, :, -1, :2]
+        return np.sqrt(np.mean(np.sum((end - end.mean(1, keepdims=True)) ** 2, -1), 1))
+
+
+@dataclass
 class SessionTruth:
     """What the calibration needs of one simulated session."""
 
     participant: str
     session: str
     duration_s: float
+    start_ns: int  # session clock at t = 0: tick k is stamped start_ns + k / tick_hz
     bytes: int  # size of the session's MCAP file
     hesitations: int  # hesitation onsets
-    spread_m: list[float]  # intrinsic spread at each branch instant (RMS about the mean)
+    branches: Branches
     ticks: TickSamples
 
 
 def _schema(metadata: Mapping[str, str]) -> pa.Schema:
     path = pa.list_(pa.float64())
     return pa.schema([("participant", pa.string()), ("session", pa.string()),
-                      ("duration_s", pa.float64()), ("bytes", pa.int64()),
-                      ("hesitations", pa.int64()), ("spread_m", pa.list_(pa.float64())),
+                      ("duration_s", pa.float64()), ("start_ns", pa.int64()),
+                      ("bytes", pa.int64()), ("hesitations", pa.int64()),
+                      ("branch_ticks", pa.list_(pa.int64())), ("futures", path),
                       *((name, path) for name in PATHS)],
                      metadata={k.encode(): str(v).encode() for k, v in metadata.items()})
 
@@ -62,9 +82,11 @@ def write_truth(sessions: Sequence[SessionTruth], path: Path | str,
     columns = {"participant": [s.participant for s in sessions],
                "session": [s.session for s in sessions],
                "duration_s": [s.duration_s for s in sessions],
+               "start_ns": [s.start_ns for s in sessions],
                "bytes": [s.bytes for s in sessions],
                "hesitations": [s.hesitations for s in sessions],
-               "spread_m": [list(s.spread_m) for s in sessions],
+               "branch_ticks": [list(s.branches.ticks) for s in sessions],
+               "futures": [s.branches.futures.reshape(-1) for s in sessions],
                **{name: [np.asarray(getattr(s.ticks, name), np.float64).reshape(-1)
                          for s in sessions] for name in PATHS}}
     table = pa.table(columns, schema=_schema(metadata))
@@ -74,7 +96,8 @@ def write_truth(sessions: Sequence[SessionTruth], path: Path | str,
 
 
 def read_truth(path: Path | str) -> tuple[list[SessionTruth], dict[str, str]]:
-    """The sessions and metadata of a file :func:`write_truth` wrote."""
+    """The sessions and metadata of a file :func:`write_truth` wrote (each branch's
+    futures shaped by the metadata's ``spread_replicas`` and ``spread_ticks``)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no simulator truth file (run the simulate stage)")
@@ -84,8 +107,21 @@ def read_truth(path: Path | str) -> tuple[list[SessionTruth], dict[str, str]]:
         raise ValueError(f"{path}: not a simulator truth file (it lacks columns {missing})")
     rows = table.to_pylist()
     meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
-    return [SessionTruth(r["participant"], r["session"], r["duration_s"], r["bytes"],
-                         r["hesitations"], list(r["spread_m"]),
+    shape = (int(meta["spread_replicas"]), int(meta["spread_ticks"]), 3)
+    return [SessionTruth(r["participant"], r["session"], r["duration_s"], r["start_ns"],
+                         r["bytes"], r["hesitations"],
+                         Branches(list(r["branch_ticks"]),
+                                  np.asarray(r["futures"], np.float64).reshape(-1, *shape)),
                          TickSamples(*(np.asarray(r[name], np.float64).reshape(-1, 3)
                                        for name in PATHS)))
             for r in rows], meta
+
+
+def futures_by_window(sessions: Sequence[SessionTruth], tick_hz: float) -> dict[
+        tuple[str, str, int], np.ndarray]:
+    """The future positions ``(replicas, ticks, 2)`` of every branch instant, keyed as a
+    prediction window is: (participant, session, stamp of its first predicted tick)."""
+    tick_ns = round(1e9 / tick_hz)
+    return {(s.participant, s.session, s.start_ns + (k + 1) * tick_ns): f[:, :, :2]
+            for s in sessions
+            for k, f in zip(s.branches.ticks, s.branches.futures, strict=True)}
