@@ -185,8 +185,10 @@ def test_a_gaussian_model_writes_its_uncertainty(recording, model: Path, gaussia
     uncertainty is required."""
     params, path = recording
     out = tmp_path / "gauss.mcap"
-    s = run_predict(path, gaussian_model, out, params.ingest, uncertainty=True)
+    s = run_predict(path, gaussian_model, out, params.ingest, uncertainty=True,
+                    png=tmp_path / "gauss.png")
     assert topic_counts(out)[UNCERTAINTY_TOPIC] == s["predicted"] > 0
+    assert cv2.imread(str(tmp_path / "gauss.png")) is not None  # with the ellipses
     with out.open("rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         msgs = list(reader.iter_decoded_messages(topics=["/hapticguide/prediction",

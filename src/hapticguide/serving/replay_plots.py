@@ -1,7 +1,8 @@
 """Pictures of a replay (:mod:`hapticguide.serving.replay`) for people without Foxglove.
 
 * PNG: the session from above (robot and person paths, every ``every``-th prediction next to
-  what the person then did) and the mean displacement error per horizon over the replay;
+  what the person then did; for a Gaussian-head model the 90 % ellipses 1, 2 and 3 s ahead,
+  the ones the MCAP carries) and the mean displacement error per horizon over the replay;
 * MP4: one frame per tick (played at the recording's 4 Hz): paths so far, the observed
   ticks, the 3 s prediction and the recorded future.
 """
@@ -14,9 +15,11 @@ import cv2
 import numpy as np
 
 from hapticguide.evaluation.metrics import horizon_errors
+from hapticguide.evaluation.uncertainty import ellipse_outline
 from hapticguide.serving.ticks import Tick
 
 ROBOT, PERSON, OBSERVED, PREDICTED, ACTUAL = "0.55", "black", "tab:blue", "tab:red", "tab:green"
+ELLIPSE_SECONDS = (1, 2, 3)  #: horizons whose 90 % ellipses the PNG draws
 # the same colours in BGR for OpenCV
 _BGR = {"robot": (140, 140, 140), "person": (40, 40, 40), "observed": (180, 119, 31),
         "predicted": (40, 39, 214), "actual": (44, 160, 44)}
@@ -42,6 +45,13 @@ def plot_replay(ticks: list[Tick], records: list[dict], tick_s: float, path: Pat
                 label="recorded 3 s" if j == 0 else None)
         ax.plot(*rec["observed"][-1, :2], "o", color=OBSERVED, ms=3,
                 label="last observed tick" if j == 0 else None)
+        if p.cov is not None:
+            steps = [round(s / tick_s) - 1 for s in ELLIPSE_SECONDS]
+            for k, ring in zip(steps, ellipse_outline(p.world[steps, :2], p.cov[steps]),
+                               strict=True):
+                ax.plot(ring[:, 0], ring[:, 1], color=PREDICTED, lw=0.8, alpha=0.5,
+                        label=("predicted 90 % region, 1 / 2 / 3 s"
+                               if j == 0 and k == steps[0] else None))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set(xlabel="x [m] (world)", ylabel="y [m]",
            title=f"{title}: every {every * tick_s:g} s of predictions")
