@@ -268,7 +268,7 @@ def test_export_matches_the_eager_model(dataset: Params, tmp_path: Path, modalit
     outputs = torch.export.load(out).module()(torch.zeros(3, OBS + PRED, 5),
                                                torch.zeros(3, OBS, state.shape[-1]))
     if gaussian:
-        pose, cov, yaw_sd = outputs
+        _, cov, yaw_sd = outputs
         assert cov.shape == (3, PRED, 2, 2) and yaw_sd.shape == (3, PRED)
         assert (torch.linalg.eigvalsh(cov) > 0).all() and (yaw_sd > 0).all()
     else:

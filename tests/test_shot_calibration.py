@@ -5,6 +5,8 @@ the sessions after the largest k only."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -16,7 +18,7 @@ from hapticguide.data.predictions import (
 )
 from hapticguide.evaluation.shot_calibration import (
     session_order,
-    shot_scores,
+    shot_eval,
     shots_markdown,
     summarize_shots,
 )
@@ -24,9 +26,11 @@ from hapticguide.evaluation.shot_calibration import (
 SESSIONS, PER_SESSION, STEPS, TICK = 8, 60, 4, 250_000_000
 
 
-def write_fold(root, fold: int, participant: str, participants: list[str] | None = None) -> None:
+def write_fold(root, fold: int, participant: str, participants: list[str] | None = None,
+               point: bool = False) -> None:
     """One unseen fold: the person's positions have SD 0.1 m, the head predicts 0.05 m with
-    a validation factor of 1; sessions written in reverse recording order."""
+    a validation factor of 1 (``point``: also ``R``, whose Gaussian is the true one);
+    sessions written in reverse recording order."""
     rng = np.random.default_rng(fold)
     n = SESSIONS * PER_SESSION
     order = np.repeat(np.arange(SESSIONS)[::-1], PER_SESSION)  # s008 first in the file
@@ -37,19 +41,24 @@ def write_fold(root, fold: int, participant: str, participants: list[str] | None
                     np.ones(STEPS), "head", 500)
     people = np.array(participants * (n // len(participants)) if participants
                       else [participant] * n)
-    write_predictions(Predictions(
-        protocol="unseen", fold=fold, method="gauss_R", participant=people,
-        session=np.array([f"s{k + 1:03d}" for k in order]), start_t_ns=start,
-        t_ns=start[:, None] + TICK * np.arange(9, 9 + STEPS), pred=np.zeros_like(true),
-        true=true, seed=1, spread=spread), root)
+    keys = dict(participant=people, session=np.array([f"s{k + 1:03d}" for k in order]),
+                start_t_ns=start, t_ns=start[:, None] + TICK * np.arange(9, 9 + STEPS))
+    write_predictions(Predictions(protocol="unseen", fold=fold, method="gauss_R",
+                                  pred=np.zeros_like(true), true=true, seed=None, spread=spread,
+                                  **keys), root)
+    if point:  # the point model: the same means, the true spread as its Gaussian
+        wide = replace(spread, cov=spread.cov * 4)
+        write_predictions(Predictions(protocol="unseen", fold=fold, method="R",
+                                      pred=np.zeros_like(true), true=true, seed=None,
+                                      spread=wide, **keys), root)
 
 
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = tmp_path_factory.mktemp("shots")
-    for fold, person in enumerate(["p01", "p02"]):
-        write_fold(root, fold, person)
-    return summarize_shots(root, [1, 2])
+    for fold, person in enumerate(["p01", "p02", "p03"]):
+        write_fold(root, fold, person, point=True)
+    return summarize_shots(root, [1, 2], n_perm=2000, n_boot=500)
 
 
 def test_the_persons_first_sessions_recalibrate_the_regions(summary: dict) -> None:
@@ -60,23 +69,33 @@ def test_the_persons_first_sessions_recalibrate_the_regions(summary: dict) -> No
     for k in ("k1", "k2"):
         assert by[k]["COV90"] == pytest.approx(0.9, abs=0.05)
         assert by[k]["NLL"] < by["val"]["NLL"]
-        assert set(by[k]["coverage90_per_participant"]) == {"p01", "p02"}
+        assert set(by[k]["coverage90_per_participant"]) == {"p01", "p02", "p03"}
         assert len(by[k]["coverage90_per_step"]) == STEPS
     assert by["k1"]["fit_windows_min"] == PER_SESSION
     assert by["k2"]["fit_windows_min"] == 2 * PER_SESSION
     assert by["val"]["fit_windows_min"] == 500
     text = "\n".join(shots_markdown(summary))
     assert "| R Gaussian | k1 | 60 |" in text and "| R Gaussian | val | 500 |" in text
+    # the point model's Gaussian is the true one: as validated the overconfident head is
+    # far worse on NLL; recalibrated on the first session both are the same Gaussian
+    # (one scale each), so no clear difference
+    verdicts = summary["verdicts"]["gauss_R_vs_R"]
+    assert verdicts["val"]["verdict"] == "worse"
+    assert verdicts["k1"]["window_dNLL_k1_nats"] == pytest.approx(0, abs=0.05)
+    assert "| R Gaussian vs R, k1 |" in text
 
 
 def test_fit_and_evaluation_sessions_follow_recording_order(tmp_path) -> None:
     write_fold(tmp_path, 0, "p01")
-    p = read_predictions(next(tmp_path.rglob("*.parquet")))
+    path = next(tmp_path.rglob("*.parquet"))
+    p = read_predictions(path)
     assert session_order(p) == [f"s{k:03d}" for k in range(1, SESSIONS + 1)]
-    scores = shot_scores(p, [1, 3])
-    assert {len(s["in90"]) for s in scores.values()} == {(SESSIONS - 3) * PER_SESSION}
+    ev, fitted = shot_eval(p, path, [1, 3])
+    assert fitted == {"val": 500, "k1": PER_SESSION, "k3": 3 * PER_SESSION}
+    assert set(ev.keys["session"]) == {f"s{k:03d}" for k in range(4, SESSIONS + 1)}
+    assert {len(ev.errors[f"in90_{f}"]) for f in fitted} == {(SESSIONS - 3) * PER_SESSION}
     with pytest.raises(ValueError, match="k = 8 leaves none to evaluate"):
-        shot_scores(p, [8])
+        shot_eval(p, path, [8])
 
 
 def test_a_fold_of_several_people_is_refused(tmp_path) -> None:

@@ -140,7 +140,7 @@ def _scores_table(rows: Mapping[str, Any], part: str, extra: Sequence[str]) -> l
     return lines
 
 
-def _verdict_row(name: str, r: Mapping[str, Any], metric: Metric) -> str:
+def verdict_row(name: str, r: Mapping[str, Any], metric: Metric) -> str:
     sd = r[seed_sd_key(metric)]
     return (f"| {name} | {r[window_key(metric)]:+.4f} [{r['ci95_low']:+.4f}, "
             f"{r['ci95_high']:+.4f}] | {r['p_sign_flip']:.2g} | {r['seeds']} "
@@ -206,11 +206,11 @@ def uncertainty_markdown(summary: Mapping[str, Any]) -> str:
         for pair, by in s["verdicts"].items():
             b, a = pair.split("_vs_")
             for key, metric in metrics.items():
-                parts.append(_verdict_row(f"{label(b)} vs {label(a)}, {key}", by[key],
+                parts.append(verdict_row(f"{label(b)} vs {label(a)}, {key}", by[key],
                                           metric))
         for pair, r in s["ablation_NLL"].items():
             b, a = pair.split("_vs_")
-            parts.append(_verdict_row(f"{label(b)} vs {label(a)}, NLL", r,
+            parts.append(verdict_row(f"{label(b)} vs {label(a)}, NLL", r,
                                       SPREAD_VERDICT_METRIC))
         parts.append("")
     return "\n".join(parts)
