@@ -56,6 +56,8 @@ def test_the_true_covariance_has_ratio_one_and_the_replicas_nll(summary: dict) -
     np.testing.assert_allclose(exact["nll"], exact["nll_own"], atol=0.05)
     assert all(w > e + 0.3 for w, e in zip(wide["nll"], exact["nll"], strict=True))
     assert max(exact["offset_median"]) < 0.1  # the predicted mean is the true one
+    assert exact["true_spread_m_median"] == wide["true_spread_m_median"]
+    assert min(exact["true_spread_m_median"]) > 0.01
 
 
 def test_unmatched_files_score_nothing(tmp_path) -> None:

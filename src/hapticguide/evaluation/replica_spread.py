@@ -50,15 +50,15 @@ def sample_covariance(x: np.ndarray) -> np.ndarray:
 
 def score_file(p: Predictions, futures: Futures) -> dict[str, np.ndarray]:
     """Per matched window and tick ``(m, ticks)``: ``ratio`` / ``ratio_cal``, ``nll`` /
-    ``nll_cal`` (mean over replicas), ``nll_own`` (under the replicas' own Gaussian) and
-    ``offset`` (mean offset / true RMS spread). Ticks: the fewer of the prediction's and
-    the replicas'."""
+    ``nll_cal`` (mean over replicas), ``nll_own`` (under the replicas' own Gaussian),
+    ``offset`` (mean offset / true RMS spread) and ``true_sd`` (the replicas' RMS spread,
+    m). Ticks: the fewer of the prediction's and the replicas'."""
     assert p.spread is not None
     keys = zip(p.participant.astype(str), p.session.astype(str),
                p.t_ns[:, 0].astype(np.int64), strict=True)
     rows = [(i, futures[key]) for i, key in enumerate(keys) if key in futures]
     empty = np.zeros((0, p.pred.shape[1]))
-    names = ("ratio", "ratio_cal", "nll", "nll_cal", "nll_own", "offset")
+    names = ("ratio", "ratio_cal", "nll", "nll_cal", "nll_own", "offset", "true_sd")
     if not rows:
         return dict.fromkeys(names, empty)
     idx = np.array([i for i, _ in rows])
@@ -74,13 +74,15 @@ def score_file(p: Predictions, futures: Futures) -> dict[str, np.ndarray]:
         out["nll" + suffix] = gaussian_nll(mean[:, None], c[:, None], x).mean(1)
     out["nll_own"] = gaussian_nll(x.mean(1, keepdims=True), true_cov[:, None], x).mean(1)
     out["offset"] = np.linalg.norm(mean - x.mean(1), axis=-1) / np.sqrt(true_var)
+    out["true_sd"] = np.sqrt(true_var)
     return out
 
 
 def summarize_replicas(predictions_dir: Path | str, futures: Futures) -> dict[str, Any]:
     """Per protocol and method with a spread: matched windows, and per tick the spread
     ratio's quartiles (as predicted and recalibrated), the mean replica NLL (both), the
-    replicas' own NLL and the median mean offset, every fold and seed file pooled."""
+    replicas' own NLL, the median mean offset and the median true RMS spread, every fold and
+    seed file pooled."""
     pooled: dict[tuple[str, str], list[dict[str, np.ndarray]]] = {}
     for path in prediction_files(predictions_dir):
         p = read_predictions(path)
@@ -98,7 +100,8 @@ def summarize_replicas(predictions_dir: Path | str, futures: Futures) -> dict[st
                 s["ratio" + suffix], q, axis=0).tolist() for q in QUANTILES}
                for suffix in ("", "_cal")},
             **{k: s[k].mean(0).tolist() for k in ("nll", "nll_cal", "nll_own")},
-            "offset_median": np.median(s["offset"], axis=0).tolist()}
+            "offset_median": np.median(s["offset"], axis=0).tolist(),
+            "true_spread_m_median": np.median(s["true_sd"], axis=0).tolist()}
     return out
 
 
@@ -113,12 +116,20 @@ def replica_markdown(summary: Mapping[str, Any]) -> list[str]:
              "above 1 is right, below 1 is overconfident), the mean NLL of the replicas "
              "under the prediction beside their own Gaussian's, and the distance of the "
              "predicted mean from the replicas' mean in true RMS spreads. Every fold and "
-             "seed file pooled; ticks 1, 6 and 12 (3 s).", ""]
+             "seed file pooled; ticks 1, 6 and 12 (3 s). A quarter second after the branch "
+             "the replicas have barely parted (millimetres), so every ratio is large there; "
+             "the later ticks are the telling ones.", ""]
     if not any(s["methods"] for s in summary.values()):
         return [*lines, "No test window ends at a tick with simulator truth (real data, or "
                 "no truth file).", ""]
     for protocol, s in summary.items():
-        lines += [f"### {protocol}", "",
+        if not s["methods"]:
+            continue
+        true_sd = next(iter(s["methods"].values()))["true_spread_m_median"]
+        lines += [f"### {protocol}", "", f"{s['instants']} branch ticks; the replicas' RMS "
+                  "spread (median over the windows) at ticks 1 / 6 / 12: "
+                  + " / ".join(f"{1000 * true_sd[t]:.1f}" for t in (0, len(true_sd) // 2 - 1, -1))
+                  + " mm.", "",
                   "| Method | windows | spread ratio, median [IQR], tick 1 / 6 / 12 | "
                   "recalibrated, tick 12 | replica NLL, tick 12 (recal.) | own NLL, tick 12 "
                   "| mean offset / spread, tick 12 |",
