@@ -213,11 +213,14 @@ def calibration_markdown(report: dict, probes: dict[str, dict[str, dict]]) -> st
         f"in {TARGETS['best_n']}, sway {TARGETS['sway_pp_m']} m, speed {TARGETS['speed_m_s']} "
         f"m/s, intrinsic spread {TARGETS['intrinsic_spread_m']} m.",
         "",
-        f"*Intrinsic spread*: at {sp['points_per_session']} instants of every session the",
+        f"*Intrinsic spread*: at {sp['points_per_session']} "
+        f"tick{'s' if sp['points_per_session'] > 1 else ''} of every session the",
         f"person is replayed {sp['replicas'] - 1} times with the same robot path and the same",
-        "past but other person noise (pace and turn preferences, hesitations, steps); the RMS",
-        f"distance of the torso from the replicas' mean {sp['horizon_s']:g} s later is what no",
-        "predictor can remove (the paper's best FDE, 0.057 m, bounds it from above).",
+        "past but other person noise after the tick (pace and turn preferences, hesitations,",
+        f"steps); the RMS distance of the torso from the replicas' mean {sp['horizon_s']:g} s",
+        "later is what no predictor can remove (the paper's best FDE, 0.057 m, bounds it from",
+        "above). The replicas' futures are also the truth the predicted Gaussians are scored",
+        "against (`uncertainty.md`, \"Against the simulator's truth\").",
         "A `*` marks a figure outside its target.",
         "",
         "| group | sessions | windows | n | MDE [m] | FDE [m] | MAE [°] | FAE [°] "
