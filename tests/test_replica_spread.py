@@ -8,13 +8,18 @@ import numpy as np
 import pytest
 from figures import assert_drawn
 
-from hapticguide.data.predictions import Predictions, Spread, write_predictions
+from hapticguide.data.predictions import (
+    Predictions,
+    Spread,
+    write_predictions,
+)
 from hapticguide.evaluation.replica_spread import (
     plot_replica_spread,
     replica_markdown,
     score_file,
     summarize_replicas,
 )
+from hapticguide.evaluation.report import spread_predictions
 
 N, STEPS, REPLICAS = 60, 6, 400
 TICK = 250_000_000
@@ -44,7 +49,8 @@ def files(root) -> dict:
 @pytest.fixture(scope="module")
 def summary(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = tmp_path_factory.mktemp("replicas")
-    return summarize_replicas(root, files(root))
+    futures = files(root)
+    return summarize_replicas(spread_predictions(root), futures)
 
 
 def test_the_true_covariance_has_ratio_one_and_the_replicas_nll(summary: dict) -> None:
@@ -62,7 +68,7 @@ def test_the_true_covariance_has_ratio_one_and_the_replicas_nll(summary: dict) -
 
 def test_unmatched_files_score_nothing(tmp_path) -> None:
     files(tmp_path)
-    s = summarize_replicas(tmp_path, {})
+    s = summarize_replicas(spread_predictions(tmp_path), {})
     assert s["seen"]["methods"] == {}
     assert "No test window ends at a tick with simulator truth" in "\n".join(
         replica_markdown(s))

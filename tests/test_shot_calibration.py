@@ -16,6 +16,7 @@ from hapticguide.data.predictions import (
     read_predictions,
     write_predictions,
 )
+from hapticguide.evaluation.report import spread_predictions
 from hapticguide.evaluation.shot_calibration import (
     session_order,
     shot_eval,
@@ -58,7 +59,7 @@ def summary(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = tmp_path_factory.mktemp("shots")
     for fold, person in enumerate(["p01", "p02", "p03"]):
         write_fold(root, fold, person, point=True)
-    return summarize_shots(root, [1, 2], n_perm=2000, n_boot=500)
+    return summarize_shots(spread_predictions(root), [1, 2], n_perm=2000, n_boot=500)
 
 
 def test_the_persons_first_sessions_recalibrate_the_regions(summary: dict) -> None:
@@ -101,4 +102,4 @@ def test_fit_and_evaluation_sessions_follow_recording_order(tmp_path) -> None:
 def test_a_fold_of_several_people_is_refused(tmp_path) -> None:
     write_fold(tmp_path, 0, "", participants=["p01", "p02"])
     with pytest.raises(ValueError, match="windows of several participants"):
-        summarize_shots(tmp_path, [1])
+        summarize_shots(spread_predictions(tmp_path), [1])

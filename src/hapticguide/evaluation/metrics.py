@@ -132,12 +132,12 @@ SAMPLES = 20  #: sampled paths of minADE/minFDE (the literature's best of 20)
 FILE_SCORES = ("minADE20", "minFDE20", "MISCAL", f"MISCAL{CALIBRATED}")
 
 
-def recalibrated(metric: Metric) -> Metric:
-    """``metric`` scored on the recalibrated covariances (name and key with
-    :data:`CALIBRATED`), as :func:`spread_scores` names it."""
+def recalibrated(metric: Metric, suffix: str = CALIBRATED) -> Metric:
+    """``metric`` scored on recalibrated covariances: name and key with ``suffix``
+    (:data:`CALIBRATED`, as :func:`spread_scores` names them, or another recalibration's)."""
     e = metric.error
-    return replace(metric, name=metric.name + CALIBRATED,
-                   error=SpreadError(e.key + CALIBRATED, e.unit, e.of))
+    return replace(metric, name=metric.name + suffix,
+                   error=SpreadError(e.key + suffix, e.unit, e.of))
 
 
 def spread_errors(pred: np.ndarray, true: np.ndarray, cov: np.ndarray) -> dict[str, np.ndarray]:

@@ -25,13 +25,13 @@ Recordings without simulator truth (real data) match nothing; the section says s
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hapticguide.data.predictions import Predictions, prediction_files, read_predictions
+from hapticguide.data.predictions import Predictions
 from hapticguide.evaluation.report import colors, label, line_style
 from hapticguide.evaluation.uncertainty import gaussian_nll
 from hapticguide.io import atomic_path
@@ -78,16 +78,15 @@ def score_file(p: Predictions, futures: Futures) -> dict[str, np.ndarray]:
     return out
 
 
-def summarize_replicas(predictions_dir: Path | str, futures: Futures) -> dict[str, Any]:
+def summarize_replicas(files: Sequence[tuple[Path, Predictions]],
+                       futures: Futures) -> dict[str, Any]:
     """Per protocol and method with a spread: matched windows, and per tick the spread
     ratio's quartiles (as predicted and recalibrated), the mean replica NLL (both), the
     replicas' own NLL, the median mean offset and the median true RMS spread, every fold and
-    seed file pooled."""
+    seed file pooled. ``files``: :func:`~hapticguide.data.predictions.spread_predictions`."""
     pooled: dict[tuple[str, str], list[dict[str, np.ndarray]]] = {}
-    for path in prediction_files(predictions_dir):
-        p = read_predictions(path)
-        if p.spread is not None:
-            pooled.setdefault((p.protocol, p.method), []).append(score_file(p, futures))
+    for _, p in files:
+        pooled.setdefault((p.protocol, p.method), []).append(score_file(p, futures))
     out: dict[str, Any] = {}
     for (protocol, method), scores in sorted(pooled.items()):
         s = {k: np.concatenate([f[k] for f in scores]) for k in scores[0]}

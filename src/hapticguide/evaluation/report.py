@@ -85,6 +85,7 @@ from hapticguide import registry
 from hapticguide.data.predictions import (
     GAUSSIAN_PREFIX,
     RIDGE_PREFIX,
+    Predictions,
     gaussian_method,
     prediction_files,
     prediction_path,
@@ -343,6 +344,13 @@ def seed_mean(evs: Sequence[FoldEval]) -> FoldEval:
                                  for k in first.errors},
                     seed_metrics=tuple(ev.metrics for ev in evs), spread=first.spread,
                     conformal_windows=min(ev.conformal_windows for ev in evs))
+
+
+def spread_predictions(root: Path | str) -> list[tuple[Path, Predictions]]:
+    """Every prediction file under ``root`` whose predictions carry a spread, read once for
+    the report's sections that score the Gaussians themselves (shots, replicas)."""
+    read = [(f, read_predictions(f)) for f in prediction_files(root)]
+    return [(f, p) for f, p in read if p.spread is not None]
 
 
 def evaluate_predictions(root: Path | str) -> dict[str, dict[str, dict[int, FoldEval]]]:

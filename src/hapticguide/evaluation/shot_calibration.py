@@ -24,18 +24,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from hapticguide.data.predictions import (
-    Predictions,
-    gaussian_method,
-    prediction_files,
-    read_predictions,
-)
+from hapticguide.data.predictions import Predictions, gaussian_method
 from hapticguide.evaluation.metrics import (
     INSIDE,
     NLL_E,
     SPREAD_VERDICT_METRIC,
     Metric,
-    SpreadError,
+    recalibrated,
     step_errors,
 )
 from hapticguide.evaluation.report import FoldEval, label, seed_mean, variants
@@ -62,9 +57,7 @@ def factor_names(shots: Sequence[int]) -> list[str]:
 
 def nll_metric(name: str) -> Metric:
     """The verdicts' NLL under factor ``name`` (keys ``NLL_nats_<name>``)."""
-    e = SPREAD_VERDICT_METRIC.error
-    return replace(SPREAD_VERDICT_METRIC, name=f"NLL_{name}",
-                   error=SpreadError(f"{e.key}_{name}", e.unit, e.of))
+    return recalibrated(SPREAD_VERDICT_METRIC, f"_{name}")
 
 
 def shot_eval(p: Predictions, path: Path, shots: Sequence[int]) -> tuple[FoldEval, dict[str, int]]:
@@ -102,18 +95,18 @@ def shot_eval(p: Predictions, path: Path, shots: Sequence[int]) -> tuple[FoldEva
     return ev, {name: w for name, (_, w) in factors.items()}
 
 
-def summarize_shots(predictions_dir: Path | str, shots: Sequence[int],
+def summarize_shots(files: Sequence[tuple[Path, Predictions]], shots: Sequence[int],
                     **kwargs: Any) -> dict[str, Any]:
     """Per ``unseen`` method with a spread and factor: coverage of the 50/90/95 % regions
     and NLL (mean over folds of the evaluation windows' seed means), the 90 % coverage per
     tick and per participant, the fewest windows a factor was fitted on; and the verdicts
     head vs residual Gaussian on NLL per factor (``kwargs`` to
-    :func:`~hapticguide.evaluation.verdicts.compare_methods`)."""
+    :func:`~hapticguide.evaluation.verdicts.compare_methods`). ``files``:
+    :func:`~hapticguide.data.predictions.spread_predictions`."""
     per_seed: dict[str, dict[int, list[FoldEval]]] = {}
     fitted: dict[str, dict[str, list[int]]] = {}
-    for path in prediction_files(predictions_dir):
-        p = read_predictions(path)
-        if p.protocol == PROTOCOL and p.spread is not None:
+    for path, p in files:
+        if p.protocol == PROTOCOL:
             ev, windows = shot_eval(p, path, shots)
             per_seed.setdefault(p.method, {}).setdefault(p.fold, []).append(ev)
             for name, w in windows.items():

@@ -41,6 +41,7 @@ from hapticguide.evaluation.report import (
     labels,
     per_fold_frame,
     source_note,
+    spread_predictions,
     table_markdown,
 )
 from hapticguide.evaluation.report_figures import (
@@ -267,8 +268,9 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
           participants_markdown(participant_rows(evals.get("unseen", {})), labels()))
     write(out / "metrics.json", json.dumps(metrics_json, indent=2) + "\n")
     spread = summarize_uncertainty(evals)
-    truth = summarize_replicas(root, simulator_futures(params))
-    shots = (summarize_shots(root, params.adapt.shots) if "unseen" in evals
+    spread_files = spread_predictions(root)
+    truth = summarize_replicas(spread_files, simulator_futures(params))
+    shots = (summarize_shots(spread_files, params.adapt.shots) if "unseen" in evals
              else {"shots": params.adapt.shots, "methods": {}})
     write(out / "uncertainty.md", "\n".join([uncertainty_markdown(spread),
                                              *shots_markdown(shots),

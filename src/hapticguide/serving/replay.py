@@ -62,7 +62,7 @@ TOPICS = {  # topic -> ROS 2 type
 }
 UNCERTAINTY_TOPIC = "/hapticguide/prediction_uncertainty"  #: Gaussian-head models only
 UNCERTAINTY_TYPE = "visualization_msgs/msg/MarkerArray"
-ELLIPSE_LEVEL = 0.9
+ELLIPSE_LEVEL = 0.9  #: the region drawn (MCAP and PNG)
 LINE_STRIP = 4  #: visualization_msgs/Marker type
 
 
@@ -361,7 +361,7 @@ def run_predict(recording: Path, model: Path | str, out: Path, ingest: IngestPar
                                        summary, output_topics(predictor.gaussian))
     title = f"{entry.get('participant', '?')}/{entry.get('session', '?')}"
     if png is not None:
-        plot_replay(ticks, records, 1 / ingest.tick_hz, png, title)
+        plot_replay(ticks, records, 1 / ingest.tick_hz, png, title, ELLIPSE_LEVEL)
     if video is not None:
         write_video(ticks, records, ingest.tick_hz, video)
     return summary

@@ -26,8 +26,9 @@ _BGR = {"robot": (140, 140, 140), "person": (40, 40, 40), "observed": (180, 119,
 
 
 def plot_replay(ticks: list[Tick], records: list[dict], tick_s: float, path: Path,
-                title: str, every: int = 8) -> None:
-    """The PNG described in the module docstring."""
+                title: str, ellipse_level: float, every: int = 8) -> None:
+    """The PNG described in the module docstring (``ellipse_level``: the region a
+    Gaussian-head model's ellipses show, the MCAP's)."""
     from matplotlib.figure import Figure  # no pyplot: no global backend state
 
     fig = Figure(figsize=(11, 5), layout="constrained")
@@ -47,10 +48,11 @@ def plot_replay(ticks: list[Tick], records: list[dict], tick_s: float, path: Pat
                 label="last observed tick" if j == 0 else None)
         if p.cov is not None:
             steps = [round(s / tick_s) - 1 for s in ELLIPSE_SECONDS]
-            for k, ring in zip(steps, ellipse_outline(p.world[steps, :2], p.cov[steps]),
+            for k, ring in zip(steps, ellipse_outline(p.world[steps, :2], p.cov[steps],
+                                                           ellipse_level),
                                strict=True):
                 ax.plot(ring[:, 0], ring[:, 1], color=PREDICTED, lw=0.8, alpha=0.5,
-                        label=("predicted 90 % region, 1 / 2 / 3 s"
+                        label=(f"predicted {100 * ellipse_level:g} % region, 1 / 2 / 3 s"
                                if j == 0 and k == steps[0] else None))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set(xlabel="x [m] (world)", ylabel="y [m]",
