@@ -31,10 +31,16 @@ Bad samples, counted in :attr:`LiveSync.dropped` by reason: non-finite values, a
 already seen (duplicate), a sample older than the last emitted tick (too late to use). A
 stamp more than ``max_gap`` before the stream's newest one is a clock jump: all buffers
 start again (:attr:`LiveSync.clock_jumps`), as sync splits the session there.
+
+Cost: a tick is computed from the samples around it only (:meth:`LiveSync._around`), not
+from the whole buffer of about a second per stream, and buffers are searched with
+:mod:`bisect`, not NumPy (which would copy the list into an array first): the node
+computes a tick in the time between a tick's last sample and its prediction.
 """
 
 from __future__ import annotations
 
+from bisect import bisect_left, bisect_right
 from collections import Counter
 
 import numpy as np
@@ -91,7 +97,7 @@ class LiveSync:
         if self._next is not None and t_ns < self._next - self.tick_ns - self.gap_ns:
             self.dropped["too late"] += 1
             return []
-        i = int(np.searchsorted(ts, t_ns))
+        i = bisect_left(ts, t_ns)
         if i < len(ts) and ts[i] == t_ns:
             self.dropped["duplicate"] += 1
             return []
@@ -150,22 +156,32 @@ class LiveSync:
             return True
         return len(ts) >= 2 and ts[-1] + 0.75 * (ts[-1] - ts[-2]) > t
 
-    def _arrays(self, s: str) -> tuple[np.ndarray, np.ndarray]:
-        """Stamps and values of a pose, command or vector buffer (frames: see _compute)."""
-        t = np.asarray(self._t[s], np.int64)
-        return t, (np.stack(self._v[s]).astype(np.float64) if self._v[s]
-                   else np.zeros((0, self._width[s])))
+    def _around(self, s: str, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """Stamps and values of a pose, command or vector buffer around tick ``t``: the
+        last sample at or before it and the one after (frames: see _compute).
+
+        The resampling functions read no other sample (the bracket of an interpolation,
+        the last sample of a hold), and the slice keeps what they test at the ends (a tick
+        before the first sample, or at or after the last): they return what the whole
+        buffer would give."""
+        ts = self._t[s]
+        j = bisect_right(ts, t) - 1
+        lo, hi = max(j, 0), min(j + 2, len(ts))
+        values = self._v[s][lo:hi]
+        return (np.asarray(ts[lo:hi], np.int64),
+                np.stack(values).astype(np.float64) if values
+                else np.zeros((0, self._width[s])))
 
     def _compute(self, t: int) -> Tick | None:
         at = np.array([t], np.int64)
-        robot, ok_r = resample.interp_pose(*self._arrays("robot_pose"), at, self.gap_ns)
-        human, ok_h = resample.interp_pose(*self._arrays("human_pose"), at, self.gap_ns)
-        cmd, ok_c = resample.hold(*self._arrays("robot_cmd"), at, self.gap_ns)
+        robot, ok_r = resample.interp_pose(*self._around("robot_pose", t), at, self.gap_ns)
+        human, ok_h = resample.interp_pose(*self._around("human_pose", t), at, self.gap_ns)
+        cmd, ok_c = resample.hold(*self._around("robot_cmd", t), at, self.gap_ns)
         if not (ok_r[0] and ok_h[0] and ok_c[0]):
             return None
         vectors: dict[str, np.ndarray | None] = {m.letter: None for m in self._declared}
         for m in self.vectors:
-            v, ok = resample.interp_linear(*self._arrays(m.key), at, self.gap_ns)
+            v, ok = resample.interp_linear(*self._around(m.key, t), at, self.gap_ns)
             vectors[m.letter] = v[0] if ok[0] else None
         frame = None
         if self.frames is not None:
@@ -180,7 +196,7 @@ class LiveSync:
         """Drop samples no later tick can use (keep one before ``before`` for hold/bracket)."""
         for s in self.streams:
             ts = self._t[s]
-            k = max(int(np.searchsorted(ts, before)) - 1, 0)
+            k = max(bisect_left(ts, before) - 1, 0)
             if k:
                 del ts[:k]
                 del self._v[s][:k]
