@@ -29,14 +29,15 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from hapticguide.config import Params
-from hapticguide.data.ros2msgs import schema_text
-from hapticguide.geometry import wrap_angle
+from hapticguide.data.ros2msgs import schema_text, stamp
+from hapticguide.geometry import wrap_angle, yaw_to_quaternion
 from hapticguide.serving import dds
 from hapticguide.serving.dds import Bus
 from hapticguide.serving.play import run_play
 from hapticguide.serving.replay import (
     TOPICS,
     load_predictor,
+    path_cdr,
     run_predict,
     synced_ticks,
     ticks_of,
@@ -379,6 +380,26 @@ def test_a_taken_foxglove_port_is_reported() -> None:
         with pytest.raises(ValueError, match=rf"Foxglove server on 127\.0\.0\.1:{port}: .*"
                                              "--foxglove-port"):
             FoxgloveView(TOPICS, port=port)
+
+
+@pytest.mark.parametrize(("frame", "n"), [("world", 12), ("hapticguide_robot", 8), ("", 1),
+                                           ("odom", 0)])
+def test_paths_are_encoded_as_ros2_encodes_them(frame: str, n: int) -> None:
+    """``path_cdr`` writes the bytes of the ROS 2 encoder (``mcap_ros2``) for the same
+    ``nav_msgs/Path``: every frame-id length (each alignment of the poses), negative
+    stamps, poses of any sign."""
+    rng = np.random.default_rng(n)
+    t_ns = int(rng.integers(-2**60, 2**60))  # seconds within int32
+    stamps = t_ns + 250_000_000 * np.arange(1, n + 1)
+    poses = rng.normal(scale=5.0, size=(n, 3))
+    pose_msgs = [{"header": {"stamp": stamp(int(t)), "frame_id": frame},
+                  "pose": {"position": {"x": x, "y": y, "z": 0.0},
+                           "orientation": dict(zip("xyzw", yaw_to_quaternion(yaw).tolist(),
+                                                   strict=True))}}
+                 for t, (x, y, yaw) in zip(stamps, poses.tolist(), strict=True)]
+    message = {"header": {"stamp": stamp(t_ns), "frame_id": frame}, "poses": pose_msgs}
+    encode = topic_encoders({"/path": TOPICS["/hapticguide/prediction"]})["/path"]
+    assert path_cdr(t_ns, frame, stamps, poses) == encode(message)
 
 
 def test_hold_plan_follows_the_differential_drive() -> None:

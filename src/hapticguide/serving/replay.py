@@ -28,7 +28,9 @@ future at the end of a segment.
 
 from __future__ import annotations
 
+import functools
 import json
+import struct
 import tempfile
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -64,6 +66,7 @@ UNCERTAINTY_TOPIC = "/hapticguide/prediction_uncertainty"  #: Gaussian-head mode
 UNCERTAINTY_TYPE = "visualization_msgs/msg/MarkerArray"
 ELLIPSE_LEVEL = 0.9  #: the region drawn (MCAP and PNG)
 LINE_STRIP = 4  #: visualization_msgs/Marker type
+CDR_LE = b"\x00\x01\x00\x00"  #: encapsulation header: plain CDR, little-endian
 
 
 class ReplayError(ValueError):
@@ -172,16 +175,43 @@ def _quaternion(yaw: float) -> dict:
     return dict(zip("xyzw", yaw_to_quaternion(yaw).tolist(), strict=True))
 
 
-def _pose_msg(t_ns: int, frame: str, pose: np.ndarray) -> dict:
-    return {"header": {"stamp": stamp(t_ns), "frame_id": frame},
-            "pose": {"position": {"x": float(pose[0]), "y": float(pose[1]), "z": 0.0},
-                     "orientation": _quaternion(pose[2])}}
+@functools.cache
+def _path_layout(poses: int, name_bytes: int) -> struct.Struct:
+    """The little-endian CDR layout of a ``nav_msgs/Path`` of ``poses`` poses whose frame
+    ids take ``name_bytes`` (NUL included): each field at its alignment from the start of
+    the payload, padding explicit."""
+    fmt, at = ["<"], 0
+
+    def field(code: str, size: int, align: int) -> None:
+        nonlocal at
+        pad = -at % align
+        fmt.append(f"{pad}x{code}")
+        at += pad + size
+
+    header = (("i", 4, 4), ("I", 4, 4), ("I", 4, 4), (f"{name_bytes}s", name_bytes, 1))
+    for f in (*header, ("I", 4, 4)):  # the path's header and the number of poses
+        field(*f)
+    for _ in range(poses):  # PoseStamped: header, position x y z, orientation x y z w
+        for f in (*header, ("7d", 56, 8)):
+            field(*f)
+    return struct.Struct("".join(fmt))
 
 
-def path_msg(t_ns: int, frame: str, stamps: np.ndarray, poses: np.ndarray) -> dict:
-    """``nav_msgs/Path`` as a dict: poses ``(n, 3)`` x, y, yaw with their own stamps."""
-    return {"header": {"stamp": stamp(t_ns), "frame_id": frame},
-            "poses": [_pose_msg(int(s), frame, p) for s, p in zip(stamps, poses, strict=True)]}
+def path_cdr(t_ns: int, frame: str, stamps: np.ndarray, poses: np.ndarray) -> bytes:
+    """``nav_msgs/Path`` in CDR: poses ``(n, 3)`` x, y, yaw (z 0) with their own stamps.
+
+    The bytes ROS 2's encoder (``mcap_ros2``'s) writes for the message, in one
+    ``struct.pack`` instead of a walk over a dict per pose: 0.05 ms instead of about
+    1 ms for the paths of a tick, which ``serve`` publishes between a tick's last sample
+    and its prediction (``tests/test_serve_dds.py`` holds the two encoders equal)."""
+    name = frame.encode() + b"\0"
+    secs, nsecs = np.divmod(np.asarray(stamps, np.int64), 1_000_000_000)
+    head = stamp(t_ns)
+    values: list = [head["sec"], head["nanosec"], len(name), name, len(poses)]
+    for sec, nsec, (x, y), q in zip(secs.tolist(), nsecs.tolist(), poses[:, :2].tolist(),
+                                    yaw_to_quaternion(poses[:, 2]).tolist(), strict=True):
+        values += [sec, nsec, len(name), name, x, y, 0.0, *q]
+    return CDR_LE + _path_layout(len(poses), len(name)).pack(*values)
 
 
 def tf_msg(t_ns: int, robot: np.ndarray) -> dict:
@@ -213,27 +243,28 @@ def uncertainty_msg(p: Prediction, tick_ns: int) -> dict:
 
 
 def replay_messages(ticks: list[Tick], records: list[dict],
-                     tick_ns: int) -> Iterator[tuple[str, int, dict]]:
-    """``(topic, log time, message)`` of everything the replay adds, in time order."""
+                    tick_ns: int) -> Iterator[tuple[str, int, bytes]]:
+    """``(topic, log time, CDR bytes)`` of everything the replay adds, in time order."""
     by_index = {r["index"]: r for r in records}
+    tf, markers = _encoder(TOPICS["/hapticguide/tf"]), _encoder(UNCERTAINTY_TYPE)
     for i, tick in enumerate(ticks):
-        yield "/hapticguide/tf", tick.t_ns, tf_msg(tick.t_ns, tick.robot)
+        yield "/hapticguide/tf", tick.t_ns, tf(tf_msg(tick.t_ns, tick.robot))
         rec = by_index.get(i)
         if rec is None:
             continue
         p: Prediction = rec["prediction"]
         obs_t = tick.t_ns - tick_ns * np.arange(len(rec["observed"]) - 1, -1, -1)
-        yield "/hapticguide/prediction", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, p.future_t_ns,
+        yield "/hapticguide/prediction", p.t_ns, path_cdr(p.t_ns, WORLD_FRAME, p.future_t_ns,
                                                            p.world)
-        yield "/hapticguide/prediction_robot", p.t_ns, path_msg(
+        yield "/hapticguide/prediction_robot", p.t_ns, path_cdr(
             p.t_ns, ROBOT_FRAME, p.future_t_ns, p.robot_frame)
         if rec["true"] is not None:  # live, with a planned future: not recorded yet
-            yield "/hapticguide/actual", p.t_ns, path_msg(p.t_ns, WORLD_FRAME,
+            yield "/hapticguide/actual", p.t_ns, path_cdr(p.t_ns, WORLD_FRAME,
                                                            p.future_t_ns, rec["true"])
-        yield "/hapticguide/observed", p.t_ns, path_msg(p.t_ns, WORLD_FRAME, obs_t,
+        yield "/hapticguide/observed", p.t_ns, path_cdr(p.t_ns, WORLD_FRAME, obs_t,
                                                          rec["observed"])
         if p.cov is not None:
-            yield UNCERTAINTY_TOPIC, p.t_ns, uncertainty_msg(p, tick_ns)
+            yield UNCERTAINTY_TOPIC, p.t_ns, markers(uncertainty_msg(p, tick_ns))
 
 
 def copy_records(src: Path, writer: Writer) -> str | None:
@@ -269,11 +300,17 @@ def copy_records(src: Path, writer: Writer) -> str | None:
     return None
 
 
-def topic_encoders(topics: dict[str, str]) -> dict[str, Callable[[dict], bytes]]:
-    """Per topic (topic -> ROS 2 type), the CDR encoder of its messages given as dicts."""
+@functools.cache
+def _encoder(ros_type: str) -> Callable[[dict], bytes]:
+    """The CDR encoder of ``ros_type``'s messages given as dicts (built once)."""
     from mcap_ros2._dynamic import serialize_dynamic  # the encoder mcap_ros2's Writer uses
 
-    return {topic: serialize_dynamic(t, schema_text(t))[t] for topic, t in topics.items()}
+    return serialize_dynamic(ros_type, schema_text(ros_type))[ros_type]
+
+
+def topic_encoders(topics: dict[str, str]) -> dict[str, Callable[[dict], bytes]]:
+    """Per topic (topic -> ROS 2 type), the CDR encoder of its messages given as dicts."""
+    return {topic: _encoder(t) for topic, t in topics.items()}
 
 
 def register_topics(writer: Writer, topics: dict[str, str]) -> dict[str, int]:
@@ -304,11 +341,10 @@ def write_mcap(src: Path, out: Path, ticks: list[Tick], records: list[dict], tic
         writer = Writer(fh, compression=CompressionType.ZSTD)
         writer.start(profile="ros2", library="hapticguide predict")
         copied = copy_records(src, writer) or "complete"
-        channels, encoders = register_topics(writer, topics), topic_encoders(topics)
+        channels = register_topics(writer, topics)
         counts: dict[str, int] = {}
-        for topic, t_ns, msg in replay_messages(ticks, records, tick_ns):
-            writer.add_message(channels[topic], t_ns, encoders[topic](msg), t_ns,
-                               counts.get(topic, 0))
+        for topic, t_ns, data in replay_messages(ticks, records, tick_ns):
+            writer.add_message(channels[topic], t_ns, data, t_ns, counts.get(topic, 0))
             counts[topic] = counts.get(topic, 0) + 1
         meta = {**summary, "input_copy": copied}
         writer.add_metadata("hapticguide_predict", {

@@ -61,7 +61,6 @@ from hapticguide.serving.replay import (
     push,
     replay_messages,
     replay_tick,
-    topic_encoders,
 )
 from hapticguide.serving.robot_plan import hold_plan
 from hapticguide.serving.ticks import Tick
@@ -110,7 +109,6 @@ class LiveServer:
         self.writers: dict[str, RawWriter] = {
             topic: bus.writer(topic, ros_type, schema_text(ros_type), keep_all=False)
             for topic, ros_type in output_topics(predictor.gaussian).items()}
-        self.encoders = topic_encoders(output_topics(predictor.gaussian))
         self.live = LiveSync(ingest)
         self.window: list[Tick] = []  # the last observed ticks and those not handled yet
         self.cursor = 0  # index in window of the next tick to handle
@@ -188,9 +186,9 @@ class LiveServer:
             outcome, record = self._handle(self.cursor)
             self.outcomes[outcome] += 1
             records = [] if record is None else [{"index": 0, **record}]
-            for topic, t_ns, msg in replay_messages([self.window[self.cursor]], records,
-                                                    self.predictor.tick_ns):
-                self._publish(topic, t_ns, self.encoders[topic](msg))
+            for topic, t_ns, data in replay_messages([self.window[self.cursor]], records,
+                                                     self.predictor.tick_ns):
+                self._publish(topic, t_ns, data)
             self.tick_seconds.append(time.perf_counter() - start)
             if outcome == "predicted" and self._trigger is not None:
                 self.answered.append((*self._trigger, time.monotonic_ns()))
