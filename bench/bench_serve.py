@@ -14,14 +14,22 @@ time does not depend on the weights.
 A prediction's latency runs from just before the player wrote the sample that completed
 its tick (with ``--plan hold`` the tick itself, with ``--plan recorded`` the
 tick 3 s later whose arrival closes the recorded future) to the moment the node had
-published all of that tick's messages: DDS transport, take, decode, live sync, VAE
-encoding (R+D), the network and the writes. Player and node share one interpreter, so the
+published all of that tick's messages. Player and node share one interpreter, so the
 node also waits for the player's turns of the GIL: an upper bound on a node alone.
 
-Figures per variant and plan: predictions timed, p50 and p99 and max in ms, and the share
-over the target; the machine's 1-minute load average before and after (other processes
-on the same cores lengthen the tail). Target (issue 26): p99 under 10 ms. A run that
-times no prediction exits non-zero and writes nothing.
+Where the time goes (:func:`latency_parts`): ``delivery_and_wait``, from the write to the
+node waking with the sample (DDS transport over loopback, and a node still busy with
+earlier samples or waiting for the GIL), then the node's stages until the prediction was
+published (:data:`hapticguide.serving.serve.STAGES`: DDS take, CDR decoding, depth
+decoding and downsampling, live sync, VAE encoding, the predictor with its network,
+building and writing the messages), the batch's earlier samples included. They add up to
+the latency.
+
+Figures per variant and plan: predictions timed, p50 and p99 and max in ms, the share
+over the target, and the mean of each part over all predictions and over the slowest 1 %;
+the machine's 1-minute load average before and after (other processes on the same cores
+lengthen the tail). Target (issue 26): p99 under 10 ms. A run that times no prediction
+exits non-zero and writes nothing.
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ from hapticguide.config import Params, load_params
 from hapticguide.serving.dds import LOOPBACK_CONFIG, Bus
 from hapticguide.serving.play import run_play
 from hapticguide.serving.replay import load_predictor, replay, synced_ticks, ticks_of
-from hapticguide.serving.serve import PLANS, LiveServer
+from hapticguide.serving.serve import PLANS, Answer, LiveServer
 from hapticguide.sim.simulate import simulate_session
 
 MODALITIES = ("R", "RD")
@@ -58,9 +66,10 @@ WARMUP_TICKS = 24
 
 
 def serve_latency(params: Params, session: Path, model: Path, vae: Path | None, plan: str,
-                  rate: float) -> tuple[list[float], float]:
-    """Play ``session`` into a fresh node of ``model``: its predictions' latencies (ms), and
-    how far the player fell behind its schedule (s).
+                  rate: float) -> tuple[list[dict[str, float]], float]:
+    """Play ``session`` into a fresh node of ``model``: per prediction, its latency and
+    where it went (:func:`latency_parts`, ms), and how far the player fell behind its
+    schedule (s).
 
     A replay of the session's first ticks beforehand compiles or loads the network's
     kernel, which the first prediction of a process would otherwise pay."""
@@ -82,21 +91,38 @@ def serve_latency(params: Params, session: Path, model: Path, vae: Path | None, 
     if sorted(played["matched"]) != sorted(mapped):
         nothing_measured(f"the node's readers did not match the player's writers: "
                          f"{played['matched']} of {mapped}")
-    return ([(done - written[topic, t]) / 1e6 for topic, t, done in server.answered],
+    return ([latency_parts(a, written[a.topic, a.source_ns]) for a in server.answered],
             played["max_behind_s"])
 
 
-def latency_figures(runs: list[tuple[list[float], float]], what: str) -> dict:
-    """p50, p99, max and the share over the target of the latencies of ``runs``."""
-    ms = np.array([x for latencies, _ in runs for x in latencies])
-    if not ms.size:
+def latency_parts(answer: Answer, written_ns: int) -> dict[str, float]:
+    """One prediction's latency and its parts (ms): from the write of the sample that
+    completed the tick to the node waking up with it (DDS delivery, and the node busy
+    with earlier samples or waiting for the player's turn of the GIL), then the node's
+    stages (:data:`~hapticguide.serving.serve.STAGES`) until it was published."""
+    return {"latency": (answer.done_ns - written_ns) / 1e6,
+            "delivery_and_wait": (answer.woke_ns - written_ns) / 1e6,
+            **{stage: ns / 1e6 for stage, ns in answer.stages_ns.items()}}
+
+
+def latency_figures(runs: list[tuple[list[dict[str, float]], float]], what: str) -> dict:
+    """p50, p99, max and the share over the target of the latencies of ``runs``, and the
+    mean of each part over all predictions and over the slowest 1 % (the tail)."""
+    parts = [p for predictions, _ in runs for p in predictions]
+    if not parts:
         nothing_measured(f"no prediction timed for {what}")
+    table = {k: np.array([p[k] for p in parts]) for k in parts[0]}
+    ms = table.pop("latency")
+    tail = ms >= np.percentile(ms, 99)
     return {"predictions_timed": int(ms.size),
             "p50_ms": round(float(np.percentile(ms, 50)), 3),
             "p99_ms": round(float(np.percentile(ms, 99)), 3),
             "max_ms": round(float(ms.max()), 3),
             "share_over_target": round(float((ms > TARGET_P99_MS).mean()), 4),
-            "player_max_behind_s": max(behind for _, behind in runs)}
+            "player_max_behind_s": max(behind for _, behind in runs),
+            "parts_mean_ms": {k: round(float(v.mean()), 3) for k, v in table.items()},
+            "parts_mean_ms_slowest_1pct": {k: round(float(v[tail].mean()), 3)
+                                           for k, v in table.items()}}
 
 
 def bench_models(params: Params, root: Path, smoke: bool) -> tuple[Params, dict[str, tuple]]:

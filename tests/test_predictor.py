@@ -21,13 +21,16 @@ from hapticguide import registry
 from hapticguide.cli import main
 from hapticguide.config import Params
 from hapticguide.data.fold_inputs import fold_inputs, merge_normalizers, usable
+from hapticguide.data.ingest.depth import downsample
 from hapticguide.data.normalize import MinMaxNormalizer, norm_path
 from hapticguide.data.windows import load_windows, window_arrays
 from hapticguide.models.checkpoints import CheckpointError
 from hapticguide.models.fold_model import predict_gaussian, predict_world
 from hapticguide.models.gru import GRUConfig, ResidualGRU, load_gru, save_gru
 from hapticguide.models.gru_kernel import GRUKernel
+from hapticguide.models.vae import DepthVAE, encode_frames
 from hapticguide.pipeline import tracking
+from hapticguide.serving.depth_kernels import EncoderKernel, downsample_frame
 from hapticguide.serving.export import EXTRA_FILE, check_export, export_checkpoint
 from hapticguide.serving.predictor import Predictor, RobotPlan
 from hapticguide.serving.replay import replay, ticks_of
@@ -117,6 +120,57 @@ def test_kernel_rejects_inputs_of_the_wrong_shape() -> None:
     kernel = GRUKernel.from_model(ResidualGRU(5, 3, 8))
     with pytest.raises(ValueError, match="kernel expects"):
         kernel(np.zeros((OBS + PRED, 4)), np.zeros((OBS, 3)), PRED)
+
+
+# --- the compiled depth work -------------------------------------------------------------
+
+
+def random_depth(rng: np.random.Generator, shape: tuple[int, int], top: int) -> np.ndarray:
+    """uint16 mm below ``top``, a random share of the pixels invalid (0)."""
+    mm = rng.integers(0, top, shape).astype(np.uint16)
+    mm[rng.random(shape) < rng.random()] = 0
+    return mm
+
+
+@pytest.mark.parametrize("size", [(64, 48), (32, 24), (128, 96), (16, 12), (60, 48)])
+def test_compiled_downsampling_is_the_sync_stages_bit_for_bit(size: tuple[int, int]) -> None:
+    """What serve makes of a frame is what sync makes of it: in whole blocks of up to 256
+    pixels compiled, else (blocks of 1600 pixels at 16x12, 60x48 not tiling 640x480, float
+    or big-endian pixels) ``downsample`` itself."""
+    rng = np.random.default_rng(size[0])
+    for top in (65536, 4500, 300, 1):
+        mm = random_depth(rng, (480, 640), top)
+        for frame in (mm, mm.astype(np.float32) * np.float32(1.001), mm.astype(">u2")):
+            got = downsample_frame(frame, size)
+            assert got.dtype == np.uint16 and got.shape == (size[1], size[0])
+            np.testing.assert_array_equal(got, downsample(frame, size))
+
+
+@pytest.mark.parametrize(("height", "width", "channels"),
+                         [(48, 64, (16, 32, 64)), (3, 4, (8,)), (47, 63, (4, 8))])
+def test_compiled_encoder_equals_the_vae(height: int, width: int,
+                                         channels: tuple[int, ...]) -> None:
+    """The latent mean of the compiled encoder is the VAE's to float32 rounding, for the
+    stage's network, the tiny one of the tests and odd frame sizes."""
+    torch.manual_seed(height)
+    vae = DepthVAE(height, width, 5, channels).eval()
+    frames = random_depth(np.random.default_rng(width), (6, height, width), 6000)
+    kernel = EncoderKernel.from_model(vae)
+    got = np.stack([kernel(f) for f in frames])
+    np.testing.assert_allclose(got, encode_frames(vae, frames), atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="encoder expects a frame of"):
+        kernel(frames[0, 1:])
+
+
+def test_each_frame_is_encoded_once(dataset: Params, tmp_path: Path) -> None:
+    """serve encodes a frame when it arrives; the tick that uses it finds the latent."""
+    net, config, norm = load_gru(save_model(dataset, "RD", tmp_path / "rd.pt"))
+    pr = Predictor(net, config, norm, DepthVAE(3, 4, 5, (8,)))
+    frame = random_depth(np.random.default_rng(0), (3, 4), 6000)
+    z = pr.latent(frame)
+    assert pr.latent(frame) is z
+    copy = pr.latent(frame.copy())  # another frame with the same pixels
+    assert copy is not z and np.array_equal(copy, z)
 
 
 # --- the streaming predictor ---------------------------------------------------------------

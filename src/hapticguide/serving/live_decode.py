@@ -16,8 +16,9 @@ import numpy as np
 
 from hapticguide import registry
 from hapticguide.data.ingest import cdr
-from hapticguide.data.ingest.depth import DepthFormatError, downsample, parse_depth_cdr, to_mm
+from hapticguide.data.ingest.depth import DepthFormatError, parse_depth_cdr, to_mm
 from hapticguide.data.ingest.streams import POSES, columns, supported_types, xyyaw
+from hapticguide.serving.depth_kernels import downsample_frame
 
 
 class SampleError(ValueError):
@@ -35,6 +36,36 @@ def check_type(stream: str, topic: str, ros_type: str) -> None:
                         f"supported for {stream}: {supported_types(stream)}")
 
 
+def frame_types() -> tuple[str, ...]:
+    """The message types of the frame modality (depth), empty without one."""
+    frames = registry.frame_modality()
+    return () if frames is None else tuple(frames.message_types)
+
+
+def decode_frame(ros_type: str, data: bytes) -> tuple[int, np.ndarray]:
+    """``(header stamp ns, (H, W) mm)`` of one depth image at the camera's size.
+
+    Separate from its downsampling so that the node can time the two (``bench_serve``)."""
+    try:
+        msg = parse_depth_cdr(ros_type, data)
+        return msg.stamp_ns, to_mm(ros_type, msg)
+    except (DepthFormatError, ValueError, struct.error) as err:
+        raise SampleError(f"{ros_type}: {err}") from None
+
+
+def decode_value(stream: str, ros_type: str, data: bytes) -> tuple[int | None, np.ndarray]:
+    """``(header stamp ns or None for unstamped types, value)`` of a sample of a pose, the
+    command or a vector modality (module docstring of :func:`decode`)."""
+    try:
+        stamps, values = cdr.decode_fixed(ros_type, [data])
+    except (cdr.CdrLayoutError, ValueError, struct.error) as err:
+        raise SampleError(f"{ros_type}: {err}") from None
+    v = values[0, list(columns(stream)[ros_type])]
+    if stream in POSES:
+        v = xyyaw(v[None])[0]
+    return (None if stamps is None else int(stamps[0])), v
+
+
 def decode(stream: str, ros_type: str, data: bytes, depth_size: tuple[int, int]
            ) -> tuple[int | None, np.ndarray]:
     """``(header stamp ns or None for unstamped types, value)`` of one sample.
@@ -43,15 +74,7 @@ def decode(stream: str, ros_type: str, data: bytes, depth_size: tuple[int, int]
     ``(v, omega)``, a vector modality its features (haptic ``(r_x, r_y)``), the frame
     modality (depth) ``depth_size`` (width, height) uint16 mm.
     """
-    frames = registry.frame_modality()
-    try:
-        if frames is not None and ros_type in frames.message_types:
-            msg = parse_depth_cdr(ros_type, data)
-            return msg.stamp_ns, downsample(to_mm(ros_type, msg), depth_size)
-        stamps, values = cdr.decode_fixed(ros_type, [data])
-    except (cdr.CdrLayoutError, DepthFormatError, ValueError, struct.error) as err:
-        raise SampleError(f"{ros_type}: {err}") from None
-    v = values[0, list(columns(stream)[ros_type])]
-    if stream in POSES:
-        v = xyyaw(v[None])[0]
-    return (None if stamps is None else int(stamps[0])), v
+    if ros_type in frame_types():
+        stamp, mm = decode_frame(ros_type, data)
+        return stamp, downsample_frame(mm, depth_size)
+    return decode_value(stream, ros_type, data)

@@ -46,7 +46,7 @@ predictor is built, and a robot plan of the wrong length or with NaN raises ``Va
 from __future__ import annotations
 
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,12 +61,16 @@ from hapticguide.models.gaussian_head import physical
 from hapticguide.models.gru import GRUConfig, ResidualGRU, load_gru
 from hapticguide.models.gru_kernel import GRUKernel
 from hapticguide.models.vae import encode_frames, load_vae
+from hapticguide.serving.depth_kernels import EncoderKernel
 from hapticguide.serving.ticks import Tick
 
 #: a tick more than this many periods after the previous one is a gap
 GAP_PERIODS = 1.5
 #: problems after which the tick itself is good and starts a new history
 _RESTARTS = ("gap", "clock jump")
+#: frames whose latents :meth:`Predictor.latent` keeps: a tick's frame is pushed up to
+#: ``pred_steps`` ticks after it arrived (the recorded plan), a few frames per tick
+LATENT_CACHE = 256
 
 
 @dataclass(frozen=True)
@@ -122,7 +126,11 @@ class Predictor:
             raise ValueError(f"model {config.modality} reads {self.frames.label} latents: "
                              "pass the fold's VAE checkpoint (models/vae/<protocol>/fold-<k>.pt)")
         self.vae = vae if self.frames is not None else None
+        #: the VAE's encoder compiled for one frame (:mod:`hapticguide.serving.depth_kernels`)
+        self.encoder = EncoderKernel.from_model(vae) if self.vae is not None else None
         self._ticks: deque[tuple[Tick, np.ndarray | None]] = deque(maxlen=self.obs + 1)
+        #: id(frame) -> (frame, latent), oldest first (:meth:`latent`)
+        self._latents: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.breaks: Counter[str] = Counter()  # gap / clock jump -> count (history restarted)
         self.rejected: Counter[str] = Counter()  # unusable ticks by reason (dropped)
 
@@ -155,11 +163,28 @@ class Predictor:
                 self.rejected[problem] += 1
                 return False
             self.breaks[problem] += 1  # the tick itself is good: it starts the new history
-        latent = None
-        if self.vae is not None:
-            latent = encode_frames(self.vae, tick.frame[None])[0].astype(np.float64)
+        latent = None if self.vae is None else self.latent(tick.frame)
         self._ticks.append((tick, latent))
         return self.ready
+
+    def latent(self, frame: np.ndarray) -> np.ndarray:
+        """The VAE latent (float64) of a frame of the frame modality, each frame encoded once.
+
+        Why: the live node (:mod:`hapticguide.serving.serve`) encodes a depth frame when
+        it arrives, off the path from a tick's last sample to its prediction, and
+        :meth:`push` finds the latent here. The encoder is the compiled one
+        (:class:`~hapticguide.serving.depth_kernels.EncoderKernel`, equal to the VAE's to
+        float32 rounding). Frames are told apart by identity: the cache
+        holds each frame it keys, so its ``id`` cannot be reused, and keeps the last
+        :data:`LATENT_CACHE` of them."""
+        cached = self._latents.get(id(frame))
+        if cached is not None and cached[0] is frame:
+            return cached[1]
+        z = self.encoder(frame).astype(np.float64)
+        self._latents[id(frame)] = (frame, z)
+        if len(self._latents) > LATENT_CACHE:
+            self._latents.popitem(last=False)
+        return z
 
     def _problem(self, tick: Tick, previous: Tick | None) -> str | None:
         values = [tick.robot, tick.human, tick.wheels]

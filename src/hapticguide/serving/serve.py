@@ -29,6 +29,11 @@ line (:meth:`LiveServer.status`).
 Stamps are the header stamps, as in the sync stage; unstamped types (``Twist``) and
 ``time_source: log`` use the DDS source timestamp, the writer's clock (``hapticguide play``
 sets it to the recording's log time).
+
+Latency: a depth image is downsampled as it arrives and encoded by the VAE once the batch
+it came in is handled (:meth:`LiveServer._encode_arrived`), both by compiled kernels
+(:mod:`hapticguide.serving.depth_kernels`), so a prediction seldom waits for the VAE.
+:class:`StageClock` times each stage of the node's work (``bench/bench_serve.py``).
 """
 
 from __future__ import annotations
@@ -38,8 +43,9 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +56,15 @@ from hapticguide import registry
 from hapticguide.config import IngestParams
 from hapticguide.data.ros2msgs import schema_text
 from hapticguide.serving.dds import Bus, Publication, RawReader, RawWriter
-from hapticguide.serving.live_decode import SampleError, WireTypeError, check_type, decode
+from hapticguide.serving.depth_kernels import downsample_frame
+from hapticguide.serving.live_decode import (
+    SampleError,
+    WireTypeError,
+    check_type,
+    decode_frame,
+    decode_value,
+    frame_types,
+)
 from hapticguide.serving.live_sinks import FoxgloveView, McapRecorder
 from hapticguide.serving.live_sync import LiveSync
 from hapticguide.serving.predictor import Predictor
@@ -67,6 +81,49 @@ from hapticguide.serving.ticks import Tick
 
 #: where the robot's motion over the predicted ticks comes from (module docstring)
 PLANS = ("recorded", "hold")
+#: the node's work on a batch of samples, in the order a sample goes through it
+#: (:class:`StageClock`): DDS take, CDR decoding of poses, command and vectors, depth
+#: decoding (CDR and pixels at the camera's size), depth downsampling, live sync, VAE
+#: encoding, the predictor (history, features, normalization, network, world transform),
+#: building, encoding and writing the messages
+STAGES = ("take", "decode", "depth_decode", "downsample", "sync", "vae", "network",
+          "publish")
+ANSWERS_KEPT = 10_000  # timed predictions a node keeps (40 min at 4 Hz)
+
+
+class StageClock:
+    """Where the node's time goes after it wakes: nanoseconds per stage, lap by lap.
+
+    Why: a prediction's latency is its sample's DDS delivery plus everything the node did
+    after waking up until the prediction was published, the batch's earlier samples
+    included. Each :meth:`lap` charges the time since the previous one to a stage, so
+    the stages add up to the time since :meth:`restart` (``time.monotonic_ns``, the
+    player's clock in ``bench/bench_serve.py``)."""
+
+    def __init__(self) -> None:
+        self.restart()
+
+    def restart(self) -> None:
+        """The node woke: every stage at 0."""
+        self.woke_ns = self.last_ns = time.monotonic_ns()
+        self.ns = dict.fromkeys(STAGES, 0)
+
+    def lap(self, stage: str) -> None:
+        """Charge the time since the last lap (or the restart) to ``stage``."""
+        now = time.monotonic_ns()
+        self.ns[stage] += now - self.last_ns
+        self.last_ns = now
+
+
+@dataclass(frozen=True)
+class Answer:
+    """One published prediction, timed (the latency benchmark's record)."""
+
+    topic: str  # the sample that completed its tick: topic
+    source_ns: int  # ... and DDS source timestamp
+    woke_ns: int  # time.monotonic_ns() when the node woke to take that batch
+    stages_ns: dict[str, int]  # the node's work since then, per stage (StageClock)
+    done_ns: int  # time.monotonic_ns() once every message of the tick was published
 
 
 def model_ingest(ingest: IngestParams, predictor: Predictor) -> IngestParams:
@@ -117,21 +174,39 @@ class LiveServer:
         self.malformed: Counter[str] = Counter()
         self.unexpected: Counter[str] = Counter()  # "topic type" -> writers not read
         self.tick_seconds: list[float] = []  # handling and publishing, per tick
-        # per published prediction: the sample that completed its tick (topic, source
-        # timestamp) and time.monotonic_ns() once published, for the latency benchmark
-        self.answered: list[tuple[str, int, int]] = []
+        self.clock = StageClock()
+        #: per published prediction, the last ANSWERS_KEPT, for bench/bench_serve.py
+        self.answered: deque[Answer] = deque(maxlen=ANSWERS_KEPT)
+        self._frame_types = frame_types()
+        self._arrived: list[np.ndarray] = []  # depth frames of this batch, to encode
         self._trigger: tuple[str, int] | None = None  # the sample being handled
 
     def poll(self, timeout_s: float) -> None:
         """Wait for data (at most ``timeout_s``), then handle everything that arrived."""
         self.bus.wait(timeout_s)
+        self.clock.restart()
         for pub in self.bus.publications():
             self._discovered(pub)
         batch = [(ts, topic, data) for topic, reader in self.readers.items()
                  for ts, data in reader.take()]
         batch.sort(key=lambda b: b[0])  # publication order across topics
+        self.clock.lap("take")
         for source_ns, topic, data in batch:
             self._sample(topic, source_ns, data)
+        self._encode_arrived()
+
+    def _encode_arrived(self) -> None:
+        """Encode the batch's depth frames now that its ticks are handled, so that a tick
+        using one finds its latent when it is predicted (:meth:`Predictor.latent`).
+
+        Why: the VAE then runs between samples, not between a tick's last sample and its
+        prediction (with the recorded plan always; with the hold plan unless the frame is
+        that last sample, when :meth:`_tick` encodes it first). Causal: a frame is stamped
+        before the ticks that use it, and its latent is its own."""
+        if self.predictor.vae is not None:
+            for frame in self._arrived:
+                self.predictor.latent(frame)
+        self._arrived.clear()
 
     def _discovered(self, pub: Publication) -> None:
         if pub.topic not in self.streams:
@@ -162,7 +237,15 @@ class LiveServer:
             self.view.log(topic, source_ns, data)
         for stream in self.streams[topic]:
             try:
-                stamp, value = decode(stream, ros_type, data, tuple(self.ingest.depth_size))
+                if ros_type in self._frame_types:
+                    stamp, mm = decode_frame(ros_type, data)
+                    self.clock.lap("depth_decode")
+                    value = downsample_frame(mm, tuple(self.ingest.depth_size))
+                    self._arrived.append(value)
+                    self.clock.lap("downsample")
+                else:
+                    stamp, value = decode_value(stream, ros_type, data)
+                    self.clock.lap("decode")
             except SampleError as err:
                 if not self.malformed[topic]:
                     print(f"warning: topic {topic}: malformed sample ({err}); counted, "
@@ -172,7 +255,9 @@ class LiveServer:
             t = stamp if stamp is not None and self.ingest.time_source == "header" \
                 else source_ns
             self._trigger = (topic, source_ns)
-            for tick in self.live.add(stream, t, value):
+            ticks = self.live.add(stream, t, value)
+            self.clock.lap("sync")
+            for tick in ticks:
                 self._tick(tick)
 
     def _tick(self, tick: Tick | None) -> None:
@@ -183,15 +268,22 @@ class LiveServer:
         wait = self.predictor.pred if self.plan == "recorded" and tick is not None else 0
         while len(self.window) - self.cursor > wait:
             start = time.perf_counter()
+            frame = self.window[self.cursor].frame
+            if self.predictor.vae is not None and frame is not None:
+                self.predictor.latent(frame)  # if not encoded on arrival yet: timed apart
+            self.clock.lap("vae")
             outcome, record = self._handle(self.cursor)
+            self.clock.lap("network")
             self.outcomes[outcome] += 1
             records = [] if record is None else [{"index": 0, **record}]
             for topic, t_ns, data in replay_messages([self.window[self.cursor]], records,
                                                      self.predictor.tick_ns):
                 self._publish(topic, t_ns, data)
+            self.clock.lap("publish")
             self.tick_seconds.append(time.perf_counter() - start)
             if outcome == "predicted" and self._trigger is not None:
-                self.answered.append((*self._trigger, time.monotonic_ns()))
+                self.answered.append(Answer(*self._trigger, self.clock.woke_ns,
+                                            dict(self.clock.ns), self.clock.last_ns))
             self.cursor += 1
             while self.cursor > self.predictor.obs:
                 self.window.pop(0)
