@@ -38,6 +38,7 @@ it came in is handled (:meth:`LiveServer._encode_arrived`), both by compiled ker
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import sys
@@ -315,8 +316,15 @@ class LiveServer:
         Torch runs one thread here: a tick is one frame and one sequence, too little work
         to share, and a new thread's default team (one per core) costs tens of ms per VAE
         encoding whenever the cores are busy (measured: 1.9 ms with one thread, 126 ms
-        with the default, on 2 loaded cores)."""
+        with the default, on 2 loaded cores).
+
+        What is alive when serving starts (the models, torch, NumPy: about 250 000
+        objects) is moved out of the garbage collector's sight (``gc.freeze``): a full
+        collection would otherwise walk them all, about 120 ms on this machine, on
+        whatever tick it happened to hit."""
         torch.set_num_threads(1)
+        gc.collect()
+        gc.freeze()
         next_status = time.monotonic() + status_every_s
         while not stop.is_set():
             self.poll(0.1)
