@@ -15,7 +15,6 @@ script exits non-zero and writes nothing. Target: under 2 s for one session of t
 
 from __future__ import annotations
 
-import platform
 import tempfile
 import time
 from collections.abc import Sequence
@@ -74,8 +73,7 @@ def adapt_runs(params: Params) -> dict:
         nothing_measured(f"no unseen R checkpoint of seed {seed} (missing: {', '.join(skipped)};"
                          " run dvc repro, or use --smoke)")
     seconds = np.array([r["seconds"] for r in runs])
-    return {"machine": {"cpu_count": torch.get_num_threads(), "platform": platform.platform()},
-            "threads": params.train.threads, "seed": seed, "max_steps": a.max_steps,
+    return {"threads": params.train.threads, "seed": seed, "max_steps": a.max_steps,
             "median_s": float(np.median(seconds)), "max_s": float(seconds.max()),
             "target_s": TARGET_S, "meets_target": bool(seconds.max() < TARGET_S),
             "adopted_share": float(np.mean([r["adopted"] for r in runs])),
@@ -98,8 +96,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         figures = adapt_runs(params)
     else:
         with tempfile.TemporaryDirectory(prefix="bench_adapt-") as tmp:
-            figures = adapt_runs(smoke_workspace(params, Path(tmp)))
-    write_results(figures, args.out, args.smoke)
+            params = smoke_workspace(params, Path(tmp))
+            figures = adapt_runs(params)
+    write_results(figures, args, params, ("adapt", "train", "windows", "folds"),
+                  threads=(params.train.threads,))
 
 
 if __name__ == "__main__":

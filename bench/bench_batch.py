@@ -107,7 +107,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             rows = stage_runs(params, SMOKE_VARIANTS, SMOKE_GRID, Path(tmp))
     write_results({"threads": params.train.threads, "seeds": params.train.seed_list,
                    "criterion": "mean best validation loss of the stage's models",
-                   "runs": rows}, args.out, args.smoke)
+                   "runs": rows}, args, params, ("train", "windows", "folds", "vae"),
+                  threads=(params.train.threads,))
 
 
 if __name__ == "__main__":

@@ -15,8 +15,6 @@ fills at least one cell, and the cost of one VAE epoch on 2,000 frames at that s
 
 from __future__ import annotations
 
-import os
-import platform
 import tempfile
 import time
 from collections.abc import Sequence
@@ -96,8 +94,6 @@ def visibility(params: Params, vae_frames: int) -> dict:
                 vae_epoch_s(np.stack(frames), (w, h), params, vae_frames), 2),
         }
     return {
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-                    "python": platform.python_version()},
         "frames": len(masks),
         "foot_pixels_per_frame_640x480": round(float(full.sum(axis=(1, 2)).mean()), 1),
         "chosen_depth_size": list(params.ingest.depth_size),
@@ -119,8 +115,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         figures = visibility(params, VAE_FRAMES)
     else:
         with tempfile.TemporaryDirectory(prefix="bench_depth_visibility-") as tmp:
-            figures = visibility(smoke_profile(params, Path(tmp)), SMOKE_VAE_FRAMES)
-    write_results(figures, args.out, args.smoke)
+            params = smoke_profile(params, Path(tmp))
+            figures = visibility(params, SMOKE_VAE_FRAMES)
+    write_results(figures, args, params, ("sim", "ingest", "vae"),
+                  threads=(params.vae.threads,))
 
 
 if __name__ == "__main__":

@@ -154,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             params = scratch.tiny_workspace(params, Path(tmp))
             smoke_models(params, args.protocol)
             figures = bench_variants(params, args.protocol, reps=60, warmup=20)
-    write_results(figures, args.out, args.smoke)
+    write_results(figures, args, params, ("ingest", "windows", "vae", "train"), threads=(1,))
 
 
 if __name__ == "__main__":

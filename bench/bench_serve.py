@@ -26,10 +26,10 @@ building and writing the messages), the batch's earlier samples included. They a
 the latency.
 
 Figures per variant and plan: predictions timed, p50 and p99 and max in ms, the share
-over the target, and the mean of each part over all predictions and over the slowest 1 %;
-the machine's 1-minute load average before and after (other processes on the same cores
-lengthen the tail). Target (issue 26): p99 under 10 ms. A run that times no prediction
-exits non-zero and writes nothing.
+over the target, and the mean of each part over all predictions and over the slowest 1 %.
+Other processes on the same cores lengthen the tail: the provenance has the 1-minute load
+before and after (``bench/results_file.py``). Target (issue 26): p99 under 10 ms. A run
+that times no prediction exits non-zero and writes nothing.
 """
 
 from __future__ import annotations
@@ -145,7 +145,6 @@ def main(argv: Sequence[str] | None = None) -> None:
                     help="simulated sessions played per variant and plan (default: 3)")
     args = parse(ap, argv, "serve")
     params = load_params(args.params)
-    load_before = os.getloadavg()[0]
     os.environ["CYCLONEDDS_URI"] = LOOPBACK_CONFIG  # never the network, whatever is set
     with tempfile.TemporaryDirectory(prefix="bench_serve-") as tmp_s:
         tmp = Path(tmp_s)
@@ -159,11 +158,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             [serve_latency(ws, f, gru, vae, plan, rate) for f in sessions],
             f"{registry.label(m)} ({plan})") for plan in PLANS}
             for m, (gru, vae) in models.items()}
-    figures = {"machine": {"cpu_count": os.cpu_count(), "load_1min_before": load_before,
-                           "load_1min_after": os.getloadavg()[0]}, "threads": 1, "rate": rate,
-               "sessions": n, "session_s": duration, "hidden": ws.train.hidden,
-               "variants": variants, "target_p99_ms": TARGET_P99_MS}
-    write_results(figures, args.out, args.smoke)
+    figures = {"threads": 1, "rate": rate, "sessions": n, "session_s": duration,
+               "hidden": ws.train.hidden, "variants": variants, "target_p99_ms": TARGET_P99_MS}
+    write_results(figures, args, ws.model_copy(update={"sim": sim.sim}),
+                  ("sim", "ingest", "train", "vae"), threads=(1,))
 
 
 if __name__ == "__main__":

@@ -13,8 +13,6 @@ Target (issue 2): the default profile generates in under 2 minutes on 2 cores.
 
 from __future__ import annotations
 
-import os
-import platform
 import tempfile
 import time
 from collections.abc import Sequence
@@ -70,8 +68,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     default_n = n_part * params.sim.sessions_per_participant
     paper_n = n_part * PAPER_SESSIONS_PER_PARTICIPANT
     figures = {
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-                    "python": platform.python_version()},
         "workers": timed.sim.workers,
         "depth_frames_per_s_one_core": round(fps, 1),
         "timed_sessions": n,
@@ -87,7 +83,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                           "projected_wall_s": round(paper_n * per_session_s, 1),
                           "projected_disk_gib": round(paper_n * mean_bytes / 2**30, 2)},
     }
-    write_results(figures, args.out, args.smoke)
+    write_results(figures, args, timed, ("sim",), threads=(1,))
 
 
 if __name__ == "__main__":

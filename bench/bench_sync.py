@@ -136,7 +136,6 @@ def main(argv: Sequence[str] | None = None) -> None:
                       "peak_rss_mib": round(peak_rss_mib(long, args.params, tmp / "m"), 1),
                       "target_mib": 1024}
     figures = {
-        "machine": {"cpu_count": os.cpu_count()},
         "files": len(files), "file_mb": round(mb, 1), "messages": messages,
         "depth_frames": frames,
         "raw_read": {"s": round(t_raw, 3), "mb_per_s": round(mb / t_raw, 1),
@@ -149,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "memory_10min_session": memory,
         "parent_peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
     }
-    write_results(figures, args.out, args.smoke)
+    write_results(figures, args, params, ("sim", "ingest"), threads=(1,))
 
 
 if __name__ == "__main__":

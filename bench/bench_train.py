@@ -34,7 +34,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
-from results_file import bench_parser, parse, write_results
+from results_file import bench_parser, parse, sgemm_gflops, write_results
 from torch import nn
 
 from hapticguide.config import Params, load_params
@@ -69,15 +69,6 @@ def train_curve(model: nn.Module, batches: list, lr: float, clip: float) -> tupl
         opt.step()
         losses.append(loss.item())
     return losses, time.perf_counter() - t
-
-
-def matmul_gflops(n: int = 1024, reps: int = 10) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    t = time.perf_counter()
-    for _ in range(reps):
-        a @ b
-    return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
 
 def latency_us(call: Callable[[], object], reps: int = LATENCY_REPS,
@@ -188,7 +179,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     sizes = sorted({*stage_sizes, *paper_sizes, *(f * seeds for f in folds)})
     stacked = {(m, b): stacked_windows_per_s(m, b, max(min_steps, args.batches * 32 // (m * b)))
                for b in sorted({tp.batch_size, ref_batch, PAPER_BATCH}) for m in sizes}
-    mm = matmul_gflops()
+    mm = sgemm_gflops(tp.threads)
     fpw = flops_per_window()
     training = {
         "reference_eager_batch128": {"windows_per_s": round(ref, 1),
@@ -226,7 +217,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             "variants": variants, "gru_training_hours": round(paper_s / 3600, 1),
             "note": "at the 500-epoch cap; early stopping ends most models sooner"},
     }
-    write_results(figures, args.out, args.smoke)
+    write_results(figures, args, params, ("train", "folds", "sim"),
+                  threads=(1, tp.threads))
 
 
 if __name__ == "__main__":

@@ -13,13 +13,11 @@ layouts alternate, twice each, so a drift of the machine's speed hits both.
 
 from __future__ import annotations
 
-import platform
 import time
 from collections.abc import Sequence
 
 import torch
-from bench_train import matmul_gflops
-from results_file import bench_parser, parse, write_results
+from results_file import bench_parser, parse, sgemm_gflops, write_results
 
 from hapticguide.config import load_params
 from hapticguide.models.vae import DEFAULT_CHANNELS, DepthVAE
@@ -61,12 +59,13 @@ def step_ms(nhwc: bool, batch: int, height: int, width: int, steps: int = STEPS,
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse(bench_parser(__doc__), argv, "vae")
     params = load_params(args.params)
-    width, height = params.ingest.depth_size
-    batch, threads = params.vae.batch_size, params.vae.threads
     steps, warmup, sgemm_reps = STEPS, WARMUP, SGEMM_REPS
     if args.smoke:
-        batch, threads = SMOKE_BATCH, 1
+        params = params.model_copy(update={"vae": params.vae.model_copy(
+            update={"batch_size": SMOKE_BATCH, "threads": 1})})
         steps, warmup, sgemm_reps = SMOKE_STEPS, SMOKE_WARMUP, SMOKE_SGEMM_REPS
+    width, height = params.ingest.depth_size
+    batch, threads = params.vae.batch_size, params.vae.threads
     torch.set_num_threads(threads)
     torch.use_deterministic_algorithms(True)
     runs: dict[str, list[float]] = {"nchw": [], "nhwc": []}
@@ -74,10 +73,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         for name in runs:
             runs[name].append(step_ms(name == "nhwc", batch, height, width, steps, warmup))
     flops = conv_flops_per_frame(height, width) * batch
-    sgemm = matmul_gflops(reps=sgemm_reps)
-    figures = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                           "threads": threads},
-               "frame": [height, width], "batch_size": batch,
+    sgemm = sgemm_gflops(threads, sgemm_reps)
+    figures = {"threads": threads, "frame": [height, width], "batch_size": batch,
                "sgemm_1024_gflops_same_threads": round(sgemm, 1)}
     for name, ms in runs.items():
         best = min(ms)
@@ -86,7 +83,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                          "gflops": round(flops / best / 1e6, 1),
                          "share_of_sgemm": round(flops / best / 1e6 / sgemm, 3)}
     figures["nhwc_speedup"] = round(min(runs["nchw"]) / min(runs["nhwc"]), 2)
-    write_results(figures, args.out, args.smoke)
+    write_results(figures, args, params, ("ingest", "vae"), threads=(threads,))
 
 
 if __name__ == "__main__":

@@ -8,20 +8,19 @@ folder, figures written to ``tmp_path``, never to ``bench/results/``) and must e
 positive figures and nothing skipped; the scripts that read pipeline outputs must exit
 non-zero, writing nothing, in a workspace that has none.
 
-The smoke runs run as a user runs them, ``python bench/<script>.py``, each in its own
-process (their thread settings, MLflow tracking URI and worker pools stay out of this
-one), two at a time: most of a smoke run is start-up on one core. One numba thread: the
-smoke figures mean nothing, and the compiled loops' OpenMP threads stall for seconds when
-another process keeps the cores busy. The empty-workspace runs stop before any of that,
-so they call the scripts' ``main`` here, sparing three interpreter start-ups.
+The smoke runs run as ``bench/run_all.py --smoke`` runs them (its command line and
+environment: one numba thread, an MLflow store of their own), each in its own process
+(their thread settings, MLflow tracking URI and worker pools stay out of this one), two
+at a time: most of a smoke run is start-up on one core. Every results file carries its
+provenance (``bench/results_file.py``), and the README's table is written from the files
+(``run_all.write_table``). The empty-workspace runs stop before any of that, so they call
+the scripts' ``main`` here, sparing three interpreter start-ups.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
-import os
-import subprocess
 import sys
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -32,10 +31,15 @@ from typing import Any
 
 import pytest
 
+from hapticguide.config import load_params
+
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "bench"
 PARAMS = ROOT / "params.yaml"
 TIMEOUT_S = 300
+sys.path.insert(0, str(BENCH))  # the scripts' modules, as running one finds them
+import results_file  # noqa: E402
+import run_all  # noqa: E402
 
 #: per script: figures that must be positive numbers (``*``: every key at that level)
 FIGURES: dict[str, tuple[str, ...]] = {
@@ -76,19 +80,19 @@ class Run:
         return json.loads(self.out.read_text())
 
 
-def test_every_bench_script_has_a_smoke_case() -> None:
+def test_every_bench_script_has_a_smoke_case_and_runs_in_run_all() -> None:
     scripts = {p.stem for p in BENCH.glob("bench_*.py")}
-    assert scripts == set(FIGURES)
+    assert scripts == set(FIGURES) == {Path(b.script).stem for b in run_all.BENCHES}
+    assert {b.results for b in run_all.BENCHES} >= {p.name for p in (BENCH / "results").glob(
+        "*.json")}  # every committed results file is rerun
 
 
 def _smoke(script: str, root: Path) -> Run:
+    """``script``'s smoke run, as ``run_all.py --smoke`` runs it (its MLflow store, a
+    guard: no smoke run may open the project's, in the run's own folder)."""
+    bench = next(b for b in run_all.BENCHES if b.script == f"{script}.py")
     out = root / script / "results.json"
-    env = {**os.environ, "MLFLOW_DISABLE_TELEMETRY": "true", "NUMBA_NUM_THREADS": "1",
-           # a guard: no smoke run may open the project's store
-           "MLFLOW_TRACKING_URI": f"sqlite:///{root}/guard-{script}.db"}
-    proc = subprocess.run([sys.executable, str(BENCH / f"{script}.py"), "--smoke",
-                           "--params", str(PARAMS), "--out", str(out)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=TIMEOUT_S)
+    proc = run_all.run_bench(bench, str(PARAMS), out, smoke=True, timeout_s=TIMEOUT_S)
     return Run(proc.returncode, proc.stdout[-3000:] + proc.stderr[-3000:], out)
 
 
@@ -144,6 +148,19 @@ def test_smoke_run_measures(script: str, smoke_runs: dict[str, Future[Run]]) -> 
         assert set(figures["variants"]) == PREDICT_VARIANTS
     if script == "bench_serve":
         assert set(figures["variants"]) == {"R", "R+D"}
+    assert_provenance(figures["provenance"])
+
+
+def assert_provenance(p: dict[str, Any]) -> None:
+    """Commit, parameters, CPU, threads, load and sgemm of a results file."""
+    assert len(p["git"]["commit"]) == 40 and isinstance(p["git"]["dirty"], bool)
+    assert len(p["params"]["sha256"]) == 64 and p["params"]["sections"]
+    assert all(isinstance(v, dict) for v in p["params"]["sections"].values())
+    assert p["cpu_model"] and p["cpu_count"] >= 1
+    assert p["torch_threads"] and set(p["sgemm_1024_gflops"]) == {
+        str(t) for t in p["torch_threads"]}
+    assert all(g > 0 for g in p["sgemm_1024_gflops"].values())
+    assert set(p["load_1min"]) == {"before", "after"} and p["wall_s"] >= 0
 
 
 @pytest.fixture
@@ -167,15 +184,10 @@ def test_nothing_to_measure_exits_non_zero(script: str, bench: Callable[[str], M
     assert not out.exists()
 
 
-# --- the shared command line ------------------------------------------------------------------
+# --- the shared command line and results files ----------------------------------------------
 
 
-@pytest.fixture
-def results_file(bench: Callable[[str], ModuleType]) -> ModuleType:
-    return bench("results_file")
-
-
-def test_smoke_figures_never_go_to_bench_results(results_file: ModuleType) -> None:
+def test_smoke_figures_never_go_to_bench_results() -> None:
     ap = results_file.bench_parser("A benchmark.")
     args = results_file.parse(ap, ["--smoke"], "x")
     assert args.out == results_file.SMOKE_DIR / "x.json"
@@ -185,15 +197,71 @@ def test_smoke_figures_never_go_to_bench_results(results_file: ModuleType) -> No
     assert err.value.code == 2
 
 
-def test_smoke_results_say_so(results_file: ModuleType, tmp_path: Path) -> None:
-    results_file.write_results({"a": 1}, tmp_path / "r.json", smoke=True)
-    assert json.loads((tmp_path / "r.json").read_text()) == {"smoke": True, "a": 1}
-    results_file.write_results({"a": 1}, tmp_path / "f.json")
-    assert json.loads((tmp_path / "f.json").read_text()) == {"a": 1}
+def write_figures(figures: dict[str, Any], out: Path, *options: str) -> dict[str, Any]:
+    """``figures`` written as a script writes them; what the file holds."""
+    args = results_file.parse(results_file.bench_parser("A benchmark."),
+                              ["--params", str(PARAMS), "--out", str(out), *options], "x")
+    results_file.write_results(figures, args, load_params(PARAMS), ("sim", "train"),
+                               threads=(1, 2))
+    return json.loads(out.read_text())
 
 
-def test_counts_must_be_positive(results_file: ModuleType) -> None:
+def test_results_carry_their_provenance_and_smoke_results_say_so(tmp_path: Path) -> None:
+    smoke = write_figures({"a": 1}, tmp_path / "r.json", "--smoke")
+    assert smoke.keys() == {"smoke", "a", "provenance"} and smoke["smoke"] is True
+    full = write_figures({"a": 1}, tmp_path / "f.json")
+    assert full.keys() == {"a", "provenance"}
+    p = full["provenance"]
+    assert_provenance(p)
+    assert p["torch_threads"] == [1, 2] and set(p["params"]["sections"]) == {"sim", "train"}
+    assert p["params"]["sections"]["train"]["seeds"] == load_params(PARAMS).train.seeds
+
+
+def test_counts_must_be_positive() -> None:
     ap = results_file.bench_parser("A benchmark.")
     ap.add_argument("--files", type=results_file.positive_int, default=1)
     with pytest.raises(SystemExit):
         results_file.parse(ap, ["--files", "0"], "x")
+
+
+# --- the README's table -----------------------------------------------------------------------
+
+
+def test_the_readme_table_is_written_from_the_results_files(tmp_path: Path) -> None:
+    """One row per results file there is, in ``run_all.BENCHES`` order, with its headline
+    figures and provenance; a file without provenance or of an older format says so; the
+    README outside the markers is left as it was, and a second write changes nothing."""
+    results = tmp_path / "results"
+    serve = {"variants": {"R+D": {"hold": {"p50_ms": 2.12, "p99_ms": 7.96}}},
+             "target_p99_ms": 10.0}
+    write_figures(serve, results / "serve.json")
+    (results / "adapt.json").write_text(json.dumps(
+        {"median_s": 0.41, "max_s": 1.45, "target_s": 2.0, "adopted_share": 0.94}))
+    (results / "vae.json").write_text(json.dumps({"nhwc": {}}))  # before a rename, say
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# T\n\n## Benchmarks\n\ntext\n\n{run_all.START}\nstale rows\n"
+                      f"{run_all.END}\n\n## Layout\n")
+    run_all.write_table(readme, results)
+    text = readme.read_text()
+    assert text.startswith("# T\n\n## Benchmarks\n\ntext\n\n") and \
+        text.endswith(f"{run_all.END}\n\n## Layout\n") and "stale rows" not in text
+    rows = [r for r in text.splitlines() if r.startswith("| `")]
+    assert [r.split("`")[1] for r in rows] == ["vae.json", "serve.json", "adapt.json"]
+    vae, serve_row, adapt = rows
+    assert "(an older format: rerun)" in vae and "no provenance: rerun" in vae
+    assert "R+D hold 2.1 / 8.0" in serve_row and "(target p99 10)" in serve_row
+    commit = json.loads((results / "serve.json").read_text())["provenance"]["git"]["commit"]
+    assert f"`{commit[:7]}" in serve_row and "GFLOP/s on 1" in serve_row
+    assert "median 0.41 s, max 1.45 s (target 2 s); adopted 94%" in adapt
+    assert "no provenance: rerun" in adapt
+    run_all.write_table(readme, results)
+    assert readme.read_text() == text
+    readme.write_text("# no markers\n")
+    with pytest.raises(SystemExit, match="needs one"):
+        run_all.write_table(readme, results)
+
+
+def test_run_all_refuses_unknown_benchmarks() -> None:
+    with pytest.raises(SystemExit) as err:
+        run_all.main(["--smoke", "--only", "serve,nope"])
+    assert err.value.code == 2
