@@ -217,7 +217,9 @@ stages:
         - src/hapticguide/models/stacked_gru.py
         - src/hapticguide/models/stacked_training.py
         - src/hapticguide/pipeline/__init__.py
+        - src/hapticguide/pipeline/gru_models.py
         - src/hapticguide/pipeline/gru_pyfunc.py
+        - src/hapticguide/pipeline/run_journal.py
         - src/hapticguide/pipeline/stage_identity.py
         - src/hapticguide/pipeline/tracking.py
         - src/hapticguide/pipeline/train.py
@@ -229,7 +231,9 @@ stages:
       params:
         - train
         - ingest.tick_hz
+        - tracking.journal_dir
       outs:
+        - ${tracking.journal_dir}/train@${item.protocol}-${item.variant}.json
         - ${train.models_dir}/${item.protocol}-${item.variant}
         - ${train.models_dir}/${item.protocol}-gauss_${item.variant}
         - ${train.predictions_dir}/${item.protocol}/${item.variant}
@@ -258,6 +262,7 @@ stages:
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/ridge.py
+      - src/hapticguide/pipeline/run_journal.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
       - src/hapticguide/registry.py
@@ -268,7 +273,9 @@ stages:
     params:
       - ridge
       - train.modalities
+      - tracking.journal_dir
     outs:
+      - ${tracking.journal_dir}/ridge@${item.protocol}.json
       - ${train.predictions_dir}/${item.protocol}/ridge_R
       - ${train.predictions_dir}/${item.protocol}/ridge_RH
       - ${train.predictions_dir}/${item.protocol}/ridge_RD
@@ -295,6 +302,7 @@ stages:
       - src/hapticguide/io.py
       - src/hapticguide/pipeline/__init__.py
       - src/hapticguide/pipeline/baselines.py
+      - src/hapticguide/pipeline/run_journal.py
       - src/hapticguide/pipeline/stage_identity.py
       - src/hapticguide/pipeline/tracking.py
       - src/hapticguide/registry.py
@@ -302,7 +310,9 @@ stages:
       - ${folds.out}
     params:
       - baselines
+      - tracking.journal_dir
     outs:
+      - ${tracking.journal_dir}/baselines@${item.protocol}.json
       - ${train.predictions_dir}/${item.protocol}/delayed_robot
       - ${train.predictions_dir}/${item.protocol}/const_velocity
       - ${train.predictions_dir}/${item.protocol}/const_relative
@@ -371,34 +381,9 @@ stages:
       metrics:
         - ${adapt.report_dir}/${item.variant}.json:
             cache: false
-  evaluate:
-    cmd: python stages/evaluate.py
-    deps:
-      - stages/evaluate.py
-      - src/hapticguide/__init__.py
-      - src/hapticguide/cli.py
-      - src/hapticguide/config.py
-      - src/hapticguide/data/__init__.py
-      - src/hapticguide/data/predictions.py
-      - src/hapticguide/data/schema.py
-      - src/hapticguide/evaluation/__init__.py
-      - src/hapticguide/evaluation/metrics.py
-      - src/hapticguide/evaluation/uncertainty.py
-      - src/hapticguide/geometry.py
-      - src/hapticguide/io.py
-      - src/hapticguide/pipeline/__init__.py
-      - src/hapticguide/pipeline/evaluate.py
-      - src/hapticguide/pipeline/stage_identity.py
-      - src/hapticguide/pipeline/tracking.py
-      - src/hapticguide/registry.py
-      - ${train.predictions_dir}
-    params:
-      - train.predictions_dir
-    metrics:
-      - reports/evaluation.json:
-          cache: false
   report:
-    cmd: python stages/report.py
+    # files only: the track stage puts the report into MLflow
+    cmd: python stages/report.py --no-mlflow
     deps:
       - stages/report.py
       - src/hapticguide/__init__.py
@@ -435,7 +420,6 @@ stages:
       - ${windows.out_dir}
       - ${calibration.report_json}
       - ${calibration.truth_file}
-      - reports/evaluation.json
     params:
       - train.predictions_dir
       - windows.out_dir
@@ -466,6 +450,61 @@ stages:
     metrics:
       - reports/metrics.json:
           cache: false
+
+  track:
+    # runs on every dvc repro: the MLflow store is no input DVC can hash, so this stage
+    # checks it and adds what it lacks (the journals' runs, test metrics, the report)
+    cmd: python stages/track.py
+    always_changed: true
+    deps:
+      - stages/track.py
+      - src/hapticguide/__init__.py
+      - src/hapticguide/cli.py
+      - src/hapticguide/config.py
+      - src/hapticguide/data/__init__.py
+      - src/hapticguide/data/features.py
+      - src/hapticguide/data/folds.py
+      - src/hapticguide/data/normalize.py
+      - src/hapticguide/data/predictions.py
+      - src/hapticguide/data/schema.py
+      - src/hapticguide/data/windows.py
+      - src/hapticguide/evaluation/__init__.py
+      - src/hapticguide/evaluation/baselines.py
+      - src/hapticguide/evaluation/metrics.py
+      - src/hapticguide/evaluation/paper_ratios.py
+      - src/hapticguide/evaluation/replica_spread.py
+      - src/hapticguide/evaluation/report.py
+      - src/hapticguide/evaluation/report_figures.py
+      - src/hapticguide/evaluation/shot_calibration.py
+      - src/hapticguide/evaluation/uncertainty.py
+      - src/hapticguide/evaluation/uncertainty_report.py
+      - src/hapticguide/evaluation/unseen_participants.py
+      - src/hapticguide/evaluation/verdicts.py
+      - src/hapticguide/geometry.py
+      - src/hapticguide/io.py
+      - src/hapticguide/models/__init__.py
+      - src/hapticguide/models/checkpoints.py
+      - src/hapticguide/models/gaussian_head.py
+      - src/hapticguide/models/gru.py
+      - src/hapticguide/pipeline/__init__.py
+      - src/hapticguide/pipeline/evaluate.py
+      - src/hapticguide/pipeline/gru_models.py
+      - src/hapticguide/pipeline/gru_pyfunc.py
+      - src/hapticguide/pipeline/report.py
+      - src/hapticguide/pipeline/run_journal.py
+      - src/hapticguide/pipeline/stage_identity.py
+      - src/hapticguide/pipeline/track.py
+      - src/hapticguide/pipeline/tracking.py
+      - src/hapticguide/registry.py
+      - src/hapticguide/sim/__init__.py
+      - src/hapticguide/sim/calibration.py
+      - src/hapticguide/sim/truth.py
+      - ${tracking.journal_dir}
+      - ${train.predictions_dir}
+      - reports/metrics.json
+    params:
+      - tracking.journal_dir
+      - train.predictions_dir
 
 plots:
   - horizon_DE_seen:

@@ -207,3 +207,7 @@ calibration:
   spread_horizon_s: 3.0           #   and how far ahead (12 ticks, as predicted)
   truth_file: data/sim_truth.parquet  # written by simulate: true paths and futures
   report_json: reports/sim_calibration.json
+
+tracking:                         # MLflow (docs/tracking.md): what train, ridge and baselines
+  journal_dir: data/tracking      #   log, one <stage>.json each, so the track stage can give
+                                  #   any store (a new mlflow.db, a server) the runs it lacks

@@ -113,6 +113,8 @@ def build_dataset(real_params: Params, root: Path, ticks: int = TICKS) -> Params
         "report_dir": str(root / "training")})
     vp = real_params.vae.model_copy(update={"latents_dir": str(root / "latents"),
                                             "models_dir": str(root / "vae")})
-    return real_params.model_copy(update={"windows": wp, "folds": fp, "train": tp, "vae": vp})
+    tk = real_params.tracking.model_copy(update={"journal_dir": str(root / "tracking")})
+    return real_params.model_copy(update={"windows": wp, "folds": fp, "train": tp, "vae": vp,
+                                          "tracking": tk})
 
 

@@ -26,6 +26,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+import yaml
 
 INSTALL = "apt-get install -y postgresql (.ci/run does it)"
 
@@ -156,3 +157,33 @@ class MlflowServer:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(timeout=30)
         self.proc = None
+
+
+def sh(cmd: list[str], cwd: Path, env: dict[str, str], check: bool = True,
+       timeout: float = 600) -> subprocess.CompletedProcess:
+    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True,
+                         timeout=timeout)
+    if check and out.returncode != 0:
+        pytest.fail(f"{' '.join(cmd)} in {cwd} failed ({out.returncode}):\n"
+                    f"{out.stdout[-3000:]}\n{out.stderr[-5000:]}")
+    return out
+
+
+def project_workspace(work: Path, profile: dict[str, dict], env: dict[str, str]) -> Path:
+    """A git repository at ``work`` of this project's files (the working tree, so that
+    uncommitted work is tested too), with ``profile``'s values over ``params.yaml``'s
+    sections, committed."""
+    root = Path(__file__).resolve().parents[1]
+    files = sh(["git", "ls-files", "-co", "--exclude-standard"], root, env).stdout.split()
+    for name in files:
+        if (root / name).is_file():
+            (work / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(root / name, work / name)
+    data = yaml.safe_load((work / "params.yaml").read_text())
+    for section, values in profile.items():
+        data[section].update(values)
+    (work / "params.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    sh(["git", "init", "-q", "-b", "main"], work, env)
+    sh(["git", "add", "-A"], work, env)
+    sh(["git", "commit", "-q", "-m", "profile"], work, env)
+    return work

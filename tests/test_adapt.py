@@ -171,7 +171,7 @@ def stage(real_params: Params, tmp_path_factory: pytest.TempPathFactory) -> dict
                                                update={"iterations": 3})})})
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{root}/m.db")
-        mp.setattr(train, "log_gru_model", lambda model, config, checkpoint: None)
+        mp.setattr("hapticguide.pipeline.gru_models.log_gru_model", lambda checkpoint: None)
         for protocol in ("seen", "unseen"):
             train.run_train_stage(params, protocol, ["R"], progress=False)
         out = adapt_stage.run_adapt_stage(params, "R", progress=False)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -145,7 +144,9 @@ def stage_params(real_params: Params, tmp_path: Path,
     return real_params.model_copy(update={
         "windows": wp, "folds": fp,
         "train": real_params.train.model_copy(update={"predictions_dir":
-                                                      str(tmp_path / "pred")})})
+                                                      str(tmp_path / "pred")}),
+        "tracking": real_params.tracking.model_copy(update={"journal_dir":
+                                                            str(tmp_path / "tracking")})})
 
 
 def _fold_runs(protocol: str):
@@ -190,7 +191,7 @@ def test_stage_fits_on_train_writes_files_and_evaluate_logs_their_metrics(
                 assert row["params.n"].iloc[0] == str(out["folds"][k]["n"])
                 assert row["params.train_sessions"].iloc[0] == str(len(fold.train))
     # the evaluate stage puts each file's metrics on the run that wrote it
-    account = run_evaluate(stage_params, tmp_path / "evaluation.json", progress=False)
+    account = run_evaluate(stage_params, progress=False)
     assert account["files"] == account["runs_updated"] == 2 * len(bl.METHODS)
     assert account["parents_updated"] == len(bl.METHODS) and not account["without_run"]
     runs = _fold_runs("unseen")
@@ -231,8 +232,9 @@ def test_stage_rerun_keeps_one_parent_and_removes_stale_folds(stage_params: Para
     parents = mlflow.search_runs(experiment_names=["hapticguide"],
                                  filter_string="tags.role = 'parent'")
     assert sorted(parents["tags.modality"]) == ["const_relative", "delayed_robot"]
-    assert len(_fold_runs("seen")) == 2 * 2 * 2  # 2 runs x 2 methods x 2 folds
-    run_evaluate(stage_params, tmp_path / "evaluation.json", progress=False)
+    # an identical rerun finds its runs in the store (its journal's) and makes none
+    assert len(_fold_runs("seen")) == 2 * 2  # 2 methods x 2 folds
+    run_evaluate(stage_params, progress=False)
     parent = mlflow.get_run(out["parents"]["delayed_robot"]).data.metrics
     assert {"test_MDE_mean", "test_MDE_std"} <= set(parent) and parent["folds"] == 2
 
@@ -260,17 +262,18 @@ def test_evaluate_accounts_for_files_no_current_run_wrote(stage_params: Params,
     """A file whose run is absent (written untracked) or stale (the stage's params changed
     since) is listed with the reason, never scored onto a wrong run or dropped silently."""
     run_baselines(stage_params, "seen", methods=["const_relative"], track=False)
-    report = tmp_path / "evaluation.json"
-    account = run_evaluate(stage_params, report, progress=False)
+    account = run_evaluate(stage_params, progress=False)
     assert account["files"] == 2 and account["runs_updated"] == 0
     assert sorted(account["without_run"]) == sorted(
         str(prediction_path(stage_params.train.predictions_dir, "seen", "const_relative", k))
         for k in (0, 1))
     assert all("no fold run" in why for why in account["without_run"].values())
-    assert json.loads(report.read_text()) == account
     run_baselines(stage_params, "seen", methods=["const_relative"])
-    assert run_evaluate(stage_params, report, progress=False)["runs_updated"] == 2
+    assert run_evaluate(stage_params, progress=False)["runs_updated"] == 2
+    # scored once: a second pass finds the same file and scoring code on the run
+    again = run_evaluate(stage_params, progress=False)
+    assert again["runs_updated"] == 0 and again["runs_current"] == 2
     # another delay range: the stage's identity changes, so its earlier runs are not current
     changed = stage_params.model_copy(update={"baselines": stage_params.baselines.model_copy(
         update={"max_delay_steps": stage_params.baselines.max_delay_steps - 1})})
-    assert run_evaluate(changed, report, progress=False)["runs_updated"] == 0
+    assert run_evaluate(changed, progress=False)["runs_updated"] == 0

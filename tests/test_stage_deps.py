@@ -27,7 +27,7 @@ STAGE_MODULES = {"simulate": "hapticguide.sim.simulate",
                  "calibrate": "hapticguide.sim.calibration", "sync": "hapticguide.pipeline.sync",
                  "windows": "hapticguide.pipeline.windows", "train": "hapticguide.pipeline.train",
                  "report": "hapticguide.pipeline.report", "adapt": "hapticguide.pipeline.adapt",
-                 "evaluate": "hapticguide.pipeline.evaluate"}
+                 "track": "hapticguide.pipeline.track"}
 
 
 def module_file(name: str) -> Path | None:
@@ -120,9 +120,9 @@ def test_stage_deps_are_exactly_the_code_it_imports(name: str) -> None:
 @pytest.mark.parametrize(("module", "expected"), [
     # a metric: the stages that score predictions (the adaptation scores its own), never a
     # training or the simulation
-    ("evaluation/metrics.py", {"calibrate", "evaluate", "report", "adapt"}),
+    ("evaluation/metrics.py", {"calibrate", "track", "report", "adapt"}),
     # the GRU: the stages that train or adapt it, not the VAE, the ridge or the baselines
-    ("models/gru.py", {"train", "adapt"}),
+    ("models/gru.py", {"train", "adapt", "track"}),  # track: it logs replayed GRU models
     # the VAE: its own training and the latents, not the GRU's training
     ("models/vae.py", {"vae", "latents"}),
 ])
@@ -166,7 +166,7 @@ def _train(*variants: str) -> set[str]:
     return {f"train@{p}-{v}" for p in ("seen", "unseen") for v in variants}
 
 
-SCORING = {"evaluate", "report"}  # what reads every prediction file
+SCORING = {"track", "report"}  # what reads every prediction file
 
 
 @pytest.mark.parametrize(("module", "expected"), [

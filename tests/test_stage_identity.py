@@ -14,7 +14,7 @@ import yaml
 
 from hapticguide.config import Params
 from hapticguide.pipeline import tracking
-from hapticguide.pipeline.stage_identity import declared, dvc_md5, stage_identity
+from hapticguide.pipeline.stage_identity import declared, declared_outs, dvc_md5, stage_identity
 
 ROOT = Path(__file__).parents[1]
 DVC = Path(sys.executable).with_name("dvc")
@@ -41,18 +41,22 @@ def test_hashes_equal_dvcs_own(tmp_path: Path) -> None:
 
 def test_declaration_comes_from_dvc_yaml(real_params: Params) -> None:
     deps, keys = declared("train@unseen-RD", real_params, ROOT / "dvc.yaml")  # foreach
-    assert keys == ["train", "ingest.tick_hz"]
+    assert keys == ["train", "ingest.tick_hz", "tracking.journal_dir"]
     assert {"data/windows", "data/folds.json", "data/norm", "data/latents/unseen",
             "src/hapticguide/pipeline/train.py", "stages/train.py"} <= set(deps)
     assert "src/hapticguide/evaluation/report.py" not in deps
     r_deps, _ = declared("train@unseen-R", real_params, ROOT / "dvc.yaml")
     assert "data/latents/unseen" not in r_deps  # R reads no depth
     ridge, keys = declared("ridge@seen", real_params, ROOT / "dvc.yaml")  # matrix
-    assert "data/latents/seen" in ridge and keys == ["ridge", "train.modalities"]
+    assert "data/latents/seen" in ridge
+    assert keys == ["ridge", "train.modalities", "tracking.journal_dir"]
     with pytest.raises(ValueError, match="no entry 'train@seen'"):
         declared("train@seen", real_params, ROOT / "dvc.yaml")
     with pytest.raises(ValueError, match="no stage 'training'"):
         declared("training@seen-R", real_params, ROOT / "dvc.yaml")
+    assert declared_outs("ridge@seen", real_params, ROOT / "dvc.yaml")[0] == \
+        "data/tracking/ridge@seen.json"
+    assert "reports/metrics.json" in declared_outs("report", real_params, ROOT / "dvc.yaml")
 
 
 def _project(tmp_path: Path) -> Path:

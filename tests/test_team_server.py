@@ -11,7 +11,6 @@ clone checks what arrived; a fourth pulls the first workstation's models and pre
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -22,8 +21,7 @@ from pathlib import Path
 
 import pytest
 import team_server
-import yaml
-from team_server import MlflowServer, Postgres, wait_until
+from team_server import MlflowServer, Postgres, project_workspace, sh, wait_until
 
 from hapticguide import registry
 from hapticguide.models.gru import load_gru
@@ -45,33 +43,12 @@ EXPERIMENTS = {"alice-lr2": 0.002, "bob-lr4": 0.004}
 VARIANTS = ("R", "R+H", "R+D", "R+H+D")
 
 
-def sh(cmd: list[str], cwd: Path, env: dict[str, str], check: bool = True,
-       timeout: float = 600) -> subprocess.CompletedProcess:
-    out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True,
-                         timeout=timeout)
-    if check and out.returncode != 0:
-        pytest.fail(f"{' '.join(cmd)} in {cwd} failed ({out.returncode}):\n"
-                    f"{out.stdout[-3000:]}\n{out.stderr[-5000:]}")
-    return out
-
-
 def lab_repository(root: Path, remote: Path, env: dict[str, str]) -> Path:
     """A bare git repository of this project's files (the working tree, so that uncommitted
     work is tested too) with the tiny profile and the lab's DVC remote as default."""
-    work = root / "lab-work"
-    files = sh(["git", "ls-files", "-co", "--exclude-standard"], ROOT, env).stdout.split()
-    for name in files:
-        if (ROOT / name).is_file():
-            (work / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(ROOT / name, work / name)
-    data = yaml.safe_load((work / "params.yaml").read_text())
-    for section, values in TINY.items():
-        data[section].update(values)
-    (work / "params.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
-    sh(["git", "init", "-q", "-b", "main"], work, env)
+    work = project_workspace(root / "lab-work", TINY, env)
     sh([str(BIN / "dvc"), "remote", "add", "-d", "lab", str(remote)], work, env)
-    sh(["git", "add", "-A"], work, env)
-    sh(["git", "commit", "-q", "-m", "lab profile"], work, env)
+    sh(["git", "commit", "-q", "-am", "lab remote"], work, env)
     sh(["git", "clone", "-q", "--bare", str(work), str(root / "lab.git")], root, env)
     return root / "lab.git"
 

@@ -99,6 +99,8 @@ def toy_params(toy, real_params: Params, tmp_path_factory: pytest.TempPathFactor
             "predictions_dir": str(root / "pred"), "report_dir": str(root / "training")}),
         "calibration": real_params.calibration.model_copy(update={
             "report_json": str(root / "no_calibration.json")}),
+        "tracking": real_params.tracking.model_copy(update={
+            "journal_dir": str(root / "tracking")}),
     })
 
 
@@ -146,7 +148,7 @@ def test_a_toy_modality_flows_from_mcap_to_a_report_row(
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     MlflowClient(tracking_uri=uri).create_experiment(
         tracking.EXPERIMENT, artifact_location=(tmp_path / "mlruns").as_uri())
-    monkeypatch.setattr("hapticguide.pipeline.train.log_gru_model", lambda *a: None)
+    monkeypatch.setattr("hapticguide.pipeline.gru_models.log_gru_model", lambda *a: None)
     # outside the DVC project: dvc.yaml has no stage of the toy variant, so its runs are
     # identified by all their params (as the package used on its own)
     monkeypatch.chdir(tmp_path)

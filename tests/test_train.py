@@ -87,13 +87,14 @@ def params(dataset: Params, empty_store: Path, tmp_path: Path,
                                           "predictions_dir": str(tmp_path / "pred"),
                                           "report_dir": str(tmp_path / "training")})
     vp = dataset.vae.model_copy(update={"latents_dir": str(tmp_path / "latents")})
-    return dataset.model_copy(update={"train": tp, "vae": vp})
+    tk = dataset.tracking.model_copy(update={"journal_dir": str(tmp_path / "tracking")})
+    return dataset.model_copy(update={"train": tp, "vae": vp, "tracking": tk})
 
 
 @pytest.fixture
 def no_model_logging(monkeypatch: pytest.MonkeyPatch) -> None:
     """Skip the MLflow model artifact (slow); one end-to-end test keeps it."""
-    monkeypatch.setattr(train, "log_gru_model", lambda model, config, checkpoint: None)
+    monkeypatch.setattr("hapticguide.pipeline.gru_models.log_gru_model", lambda checkpoint: None)
 
 
 def load(params: Params):
@@ -316,8 +317,7 @@ def test_train_stage_end_to_end(params: Params, spy_jobs: list) -> None:
     assert not any(k.startswith("test_") for k in run.data.metrics)  # evaluate's, not train's
     assert run.data.tags["predictions"] == out[("RH", 0, 1)]["predictions"] == \
         prediction_path(params.train.predictions_dir, "unseen", "RH", 0, 1).as_posix()
-    account = run_evaluate(params, Path(params.train.report_dir) / "evaluation.json",
-                           progress=False)
+    account = run_evaluate(params, progress=False)
     assert account["runs_updated"] == account["files"] == 2 * len(fold_list)
     (run,) = runs("tags.kind = 'gru' and tags.role = 'fold' and tags.fold = '0'")
     pid = run.data.tags["mlflow.parentRunId"]
@@ -424,7 +424,7 @@ def test_every_seed_of_every_fold_is_trained_and_written(
     # metrics once evaluate has scored the files
     assert par.data.metrics["best_val_loss_mean"] == pytest.approx(np.mean(
         [np.mean([out[("R", k, s)]["best_val_loss"] for s in (4, 9)]) for k in (0, 1)]))
-    run_evaluate(p, Path(p.train.report_dir) / "evaluation.json", progress=False)
+    run_evaluate(p, progress=False)
     (par,) = runs("tags.kind = 'gru' and tags.role = 'parent'")
     mde = {key: summarize(q.pred, q.true)["MDE"] for key, q in
            ((key, read_predictions(Path(r["predictions"]))) for key, r in out.items())}
@@ -485,19 +485,26 @@ def test_same_seed_same_metrics(params: Params, no_model_logging: None,
     assert out[("R", 1, 2)]["best_val_loss"] != first[("R", 1, 1)]["best_val_loss"]
 
 
-def test_failed_model_marks_its_run_failed_and_reraises(
+def test_failed_model_leaves_no_run_and_a_failed_log_marks_its_run(
         params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
+    import mlflow
+
     def boom(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(train, "write_predictions", boom)
+    # predicting and saving come before any run: a failure there leaves no run behind
+    with monkeypatch.context() as mp:
+        mp.setattr(train, "write_predictions", boom)
+        with pytest.raises(RuntimeError, match="disk full"):
+            train.run_train_stage(params, "unseen", ["R"], progress=False)
+    assert not runs("tags.role = 'fold'")
+    assert not checkpoint_path(params, "unseen", "R", 0, 1).exists()
+    # a failure while logging marks that run FAILED (not present: publishing makes it anew)
+    monkeypatch.setattr("hapticguide.pipeline.gru_models.log_gru_model", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         train.run_train_stage(params, "unseen", ["R"], progress=False)
     (run,) = runs("tags.role = 'fold'")
     assert run.info.status == "FAILED"
-    assert not checkpoint_path(params, "unseen", "R", 0, 1).exists()
-    import mlflow
-
     assert mlflow.active_run() is None
 
 
@@ -604,7 +611,8 @@ def test_stage_rerun_keeps_one_parent(params: Params, no_model_logging: None) ->
     (par,) = runs("tags.kind = 'gru' and tags.role = 'parent'")
     assert (par.data.tags["kind"], par.data.tags["modality"]) == ("gru", "R")
     children = runs(f"tags.mlflow.parentRunId = '{par.info.run_id}'")
-    assert len(children) == 4 and {r.info.status for r in children} == {"FINISHED"}
+    # an identical rerun finds its runs in the store (its journal's) and makes none
+    assert len(children) == 2 and {r.info.status for r in children} == {"FINISHED"}
     assert par.data.metrics["folds"] == 2
     assert par.data.metrics["best_val_loss_mean"] == pytest.approx(
         np.mean([again[("R", k, 1)]["best_val_loss"] for k in (0, 1)]))

@@ -121,17 +121,25 @@ def _train(args: argparse.Namespace) -> int:
         print(f"{args.protocol} {method} fold {fold} seed {seed}: val loss "
               f"{m['best_val_loss']:.5f} (best epoch {m['best_epoch']}, stopped at "
               f"{m['stop_epoch']} by {m['stopped_by']}) -> {m['predictions']}")
-    print("test metrics: hapticguide evaluate (then hapticguide report)")
+    print("test metrics: hapticguide report, then hapticguide track (MLflow)")
     return 0
 
 
-def _evaluate(args: argparse.Namespace) -> int:
-    from hapticguide.pipeline.evaluate import run_evaluate
+def _track(args: argparse.Namespace) -> int:
+    from hapticguide.pipeline.track import run_track
 
-    s = run_evaluate(load_params(args.params), args.out)
-    print(f"{s['files']} prediction files scored ({', '.join(s['metrics'])}); "
-          f"{s['runs_updated']} fold runs and {s['parents_updated']} parents updated; "
-          f"account: {args.out}")
+    s = run_track(load_params(args.params))
+    ev, rep = s["evaluation"], s["report"]
+    made = sum(s["runs_made"].values())
+    print(f"{s['store']}: {made} fold runs made from {len(s['runs_made'])} run journals; "
+          f"{ev['files']} prediction files, test metrics logged on {ev['runs_updated']} fold "
+          f"runs ({ev['runs_current']} already current), {ev['parents_updated']} parents "
+          f"updated; report run {rep['run_id']}, {rep['parents_checked']} parents checked")
+    for what, why in {**s["stale_journals"], **ev["without_run"]}.items():
+        print(f"warning: {what}: {why}")
+    if rep["parents_disagreeing"]:
+        print(f"warning: parents whose fold means disagree with the files: "
+              f"{', '.join(rep['parents_disagreeing'])}")
     return 0
 
 
@@ -354,11 +362,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("modality", nargs="*", metavar=variants_metavar,
                     help="variants to train (default: all of train.modalities)")
     tr.set_defaults(func=_train)
-    ev = sub.add_parser("evaluate", help="test metrics of every prediction file, logged on "
-                                         "the MLflow fold runs and parents that made them")
-    ev.add_argument("--out", type=Path, default=Path("reports/evaluation.json"),
-                    help="the account: files scored, runs updated, files without a run")
-    ev.set_defaults(func=_evaluate)
+    tk = sub.add_parser("track", help="give the MLflow store what it lacks of this "
+                                      "workspace: the runs of the run journals, every "
+                                      "prediction file's test metrics, the report")
+    tk.set_defaults(func=_track)
     ada = sub.add_parser("adapt", help="few-shot adaptation of a variant's unseen models to "
                                        "each held-out participant (params: adapt)")
     ada.add_argument("modality", choices=variant_names)

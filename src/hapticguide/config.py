@@ -365,6 +365,12 @@ class AdaptParams(_Strict):
         return self
 
 
+class TrackingParams(_Strict):
+    """The ``tracking`` section: where the stages keep what they log to MLflow."""
+
+    journal_dir: str  # one run journal per stage (hapticguide.pipeline.run_journal)
+
+
 class CalibrationParams(_Strict):
     """Settings of the simulator calibration report (delayed-robot baseline, spread)."""
 
@@ -389,6 +395,7 @@ class Params(_Strict):
     ridge: RidgeParams
     adapt: AdaptParams
     calibration: CalibrationParams
+    tracking: TrackingParams
 
     @model_validator(mode="after")
     def _check(self) -> Params:

@@ -401,12 +401,14 @@ class Pool:
 
 
 def train_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
-                on_epoch: Callable[[int, int], None] | None = None,
+                on_epoch: Callable[[int, int, int], None] | None = None,
                 notify: Callable[[str], None] = print) -> list[Trained]:
     """Train every job; returns one :class:`Trained` per job, in order.
 
-    ``on_epoch(epoch, live)`` is called after every epoch with the number of models still
-    training (for a progress bar); ``notify`` receives the message of a memory split.
+    ``on_epoch(epoch, live, last)`` is called after every epoch with the number of models
+    still training and the last epoch the stopping rule still allows any of them (their
+    best epoch plus the patience, at most the cap), so a progress bar can show what is
+    left rather than ``max_epochs``; ``notify`` receives the message of a memory split.
     """
     size = stack_size(jobs, s, dev)
     if size < len(jobs):
@@ -420,7 +422,7 @@ def train_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
 
 
 def _train_one_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
-                     on_epoch: Callable[[int, int], None] | None) -> list[Trained]:
+                     on_epoch: Callable[[int, int, int], None] | None) -> list[Trained]:
     stack = Stack(jobs, s, dev)
     rngs = [np.random.default_rng(j.seed) for j in jobs]
     stops = [_Stopping(s) for _ in jobs]
@@ -446,7 +448,9 @@ def _train_one_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
                 stay.append(row)
                 stack.lr[row] = stops[j].lr
         if on_epoch:
-            on_epoch(epoch, len(stay))
+            last = max((min(stops[stack.slots[row]].best_epoch + s.patience, s.max_epochs - 1)
+                        for row in stay), default=epoch)
+            on_epoch(epoch, len(stay), last)
         if not stay:
             break
         if len(stay) < len(stack.slots):

@@ -78,18 +78,10 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
     root = Path(params.train.predictions_dir)
     stage = stage_name(protocol)
 
-    parents: dict[str, str] = {}
-    ident = None
     if track:
-        from hapticguide.pipeline.tracking import (
-            BASELINE_KIND,
-            identity,
-            log_fitted_fold,
-            parent_run,
-        )
-
-        ident = identity(stage, params)
-        parents = {m: parent_run(BASELINE_KIND, protocol, m, ident) for m in methods}
+        from hapticguide.pipeline import run_journal, tracking
+        tracking.setup()  # an unreachable store fails now, not after the fitting
+    runs = []
 
     summary: dict[str, Any] = {"protocol": protocol, "stage": stage, "methods": methods,
                                "folds": {}, "files": [], "removed": []}
@@ -119,7 +111,7 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
             summary["files"].append(str(path))
             if method == "delayed_robot":
                 info.update(n=fitted["n"], delay_distance_m=fitted["curve"][fitted["n"]])
-            if ident is None:
+            if not track:
                 continue
             run_params: dict[str, Any] = {"method": method, "protocol": protocol, "fold": k,
                                           **counts, "fit_on": "train",
@@ -131,11 +123,16 @@ def run_baselines(params: Params, protocol: str, *, methods: Sequence[str] | Non
                 run_params.update(n=fitted["n"],
                                   max_delay_steps=params.baselines.max_delay_steps)
                 curves["train_delay_distance_m"] = fitted["curve"]
-            log_fitted_fold(parents[method], BASELINE_KIND, method, protocol, fold, ident,
-                     [params.windows.out_dir], run_params, path, curves)
+            runs.append(run_journal.fitted_fold(tracking.BASELINE_KIND, method, protocol,
+                                                fold, run_params, [params.windows.out_dir],
+                                                path, curves))
         summary["folds"][k] = info
     summary["removed"] = [str(p) for p in remove_stale_folds(root, protocol, methods, fold_ids)]
     if track:
-        summary["parents"] = {m: parents[m] for m in methods}
+        published = run_journal.write_and_publish(
+            run_journal.Journal(tracking.identity(stage, params), runs),
+            params.tracking.journal_dir)
+        summary["parents"] = {m: published.parents[(tracking.BASELINE_KIND, protocol, m)]
+                              for m in methods}
     summary["seconds"] = time.perf_counter() - start
     return summary

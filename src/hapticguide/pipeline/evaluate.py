@@ -1,20 +1,20 @@
-"""The ``evaluate`` stage: every prediction file's test metrics, on its MLflow runs.
+"""Every prediction file's test metrics, on the MLflow fold run that wrote it.
 
 The stages that predict (``train``, ``ridge``, ``baselines``) write prediction files and
 tag the fold run of each with its path (:data:`hapticguide.pipeline.tracking.PREDICTIONS_TAG`);
-they compute no test metric. This stage scores every file under ``train.predictions_dir``
-with the metric registry (:data:`hapticguide.evaluation.metrics.METRICS`; for a file with
-a spread also ``SPREAD_METRICS``, raw and recalibrated, and ``FILE_SCORES``) and logs on
-the file's fold run ``test_<metric>`` and the horizon curves ``test_<step error>`` (step =
-the predicted tick, 1-based), then on each parent the fold mean and std
-(:func:`hapticguide.pipeline.tracking.update_parent`). So editing a metric reruns this stage
-and the report, never a training.
+they compute no test metric. :func:`run_evaluate` (called by the ``track`` stage on every
+``dvc repro``) scores each file with the metric registry
+(:data:`hapticguide.evaluation.metrics.METRICS`; for a file with a spread also
+``SPREAD_METRICS``, raw and recalibrated, and ``FILE_SCORES``) and logs on the file's fold
+run ``test_<metric>`` and the horizon curves ``test_<step error>`` (step = the predicted
+tick, 1-based), then on each parent the fold mean and std
+(:func:`hapticguide.pipeline.tracking.update_parent`), wherever the store lacks them: so
+editing a metric reruns the scoring, never a training.
 
 Which run wrote a file: the newest fold run tagged with the file's path whose stage's
 ``content_key`` is the stage's now (its params and inputs: the execution that made the
-file on disk). A file whose run is not found (the tracking store was reset, or another
-store is configured) is listed with the reason in ``reports/evaluation.json``; nothing is
-dropped silently.
+file on disk). A file whose run is not found is listed with the reason in the account;
+nothing is dropped silently.
 """
 
 from __future__ import annotations
@@ -38,8 +38,11 @@ from hapticguide.evaluation.metrics import (
     spread_scores,
     step_errors,
 )
-from hapticguide.io import atomic_write_json
 from hapticguide.pipeline import tracking
+from hapticguide.pipeline.stage_identity import dvc_md5
+
+#: fold-run tag: what its test metrics were computed from (:func:`evaluation_key`)
+EVALUATION_TAG = "evaluation"
 
 
 def file_metrics(path: Path) -> tuple[dict[str, float], dict[str, np.ndarray]]:
@@ -84,14 +87,29 @@ def log_file(run_id: str, metrics: Mapping[str, float],
         **{f"test_{k}": dict(enumerate(curve, start=1)) for k, curve in curves.items()}})
 
 
-def run_evaluate(params: Params, report: Path | str, files: Sequence[Path] | None = None,
+def evaluation_key(path: Path | str) -> str:
+    """What a fold run's test metrics were computed from: the prediction file's md5 and
+    the scoring code's (tag ``evaluation``). A run whose tag differs is scored again, so
+    an edited metric reaches every run on the next ``dvc repro``, and an unchanged one
+    is not logged twice."""
+    import hashlib
+
+    from hapticguide.data import predictions
+    from hapticguide.evaluation import metrics, uncertainty
+
+    parts = [dvc_md5(path), *(dvc_md5(m.__file__) for m in (metrics, uncertainty, predictions))]
+    return hashlib.sha256(":".join(parts).encode()).hexdigest()[:16]
+
+
+def run_evaluate(params: Params, files: Sequence[Path] | None = None,
                  progress: bool = True) -> dict[str, Any]:
-    """The ``evaluate`` stage; returns and writes (``report``: ``reports/evaluation.json``
-    in ``dvc.yaml``) its account.
+    """Log the test metrics of every prediction file on its current fold run where the
+    store lacks them (:func:`evaluation_key`), then the fold means on those runs'
+    parents and on any current parent still without them; returns the account.
 
     ``files``: the prediction files to score (default: every one under
-    ``train.predictions_dir``). Account: ``{"files", "runs_updated", "parents_updated",
-    "without_run": {file: reason}, "metrics": [names]}``.
+    ``train.predictions_dir``). Account: ``{"files", "runs_updated", "runs_current",
+    "parents_updated", "without_run": {file: reason}, "metrics": [names]}``.
     """
     files = list(prediction_files(params.train.predictions_dir) if files is None else files)
     if not files:
@@ -100,8 +118,9 @@ def run_evaluate(params: Params, report: Path | str, files: Sequence[Path] | Non
     runs = current_runs(params, params.train.predictions_dir)
     without: dict[str, str] = {}
     parents: dict[str, set[int]] = {}
+    updated: set[str] = set()
+    logged = 0
     for path in tqdm(files, desc="evaluate", unit="file", disable=not progress):
-        metrics, curves = file_metrics(path)
         run = runs.get(Path(path).as_posix())
         if run is None:
             without[str(path)] = ("no fold run of the stage that wrote it, as the stage is "
@@ -109,19 +128,27 @@ def run_evaluate(params: Params, report: Path | str, files: Sequence[Path] | Non
                                   f"{tracking.tracking_uri()}: rerun that stage with this "
                                   "tracking store")
             continue
-        log_file(run.info.run_id, metrics, curves)
         parent = run.data.tags.get("mlflow.parentRunId")
         if parent:
             parents.setdefault(parent, set()).add(int(run.data.tags["fold"]))
+        key = evaluation_key(path)
+        if run.data.tags.get(EVALUATION_TAG) == key:
+            continue
+        log_file(run.info.run_id, *file_metrics(path))
+        tracking.MlflowClient().set_tag(run.info.run_id, EVALUATION_TAG, key)
+        updated.add(parent or "")
+        logged += 1
     names = [f"test_{m}" for m in (*METRIC_NAMES, *SPREAD_METRIC_NAMES, *FILE_SCORES,
                                    *(m + CALIBRATED for m in SPREAD_METRIC_NAMES))]
-    for parent, folds in parents.items():  # a parent without spreads has none of theirs
-        tracking.update_parent(parent, names, folds=sorted(folds))
-    account = {"files": len(files), "runs_updated": len(files) - len(without),
-               "parents_updated": len(parents), "without_run": without,
+    stale = [p for p, folds in parents.items() if p in updated or "test_MDE_mean" not in
+             tracking.MlflowClient().get_run(p).data.metrics]
+    for parent in stale:  # a parent without spreads has none of theirs
+        tracking.update_parent(parent, names, folds=sorted(parents[parent]))
+    account = {"files": len(files), "runs_updated": logged,
+               "runs_current": len(files) - len(without) - logged,
+               "parents_updated": len(stale), "without_run": without,
                "metrics": list(METRIC_NAMES)}
-    atomic_write_json(account, report)
     if without:
         print(f"warning: {len(without)} of {len(files)} prediction files have no MLflow run "
-              f"to log on (listed in {report})")
+              f"in {tracking.tracking_uri()} to log on")
     return account

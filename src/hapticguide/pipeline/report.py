@@ -101,6 +101,10 @@ def _digest(files: Iterable[Path]) -> str:
     return h.hexdigest()
 
 
+#: parent-run tag: the report stage's content key whose seed SD and verdicts it carries
+REPORT_TAG = "report"
+
+
 def _flat_metrics(abl: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
     """Headline MLflow metrics: the ablation (the parent runs already hold the aggregates)."""
     out = {}
@@ -193,30 +197,46 @@ def annotate_parents(parents: Mapping[str, Mapping[str, Any]], metrics: Mapping[
             client.log_batch(parent["run_id"], metrics=run_metrics, tags=tags)
 
 
-def _log_mlflow(files: Sequence[Path], out_dir: Path, abl: Mapping[str, Any],
-                summary: dict[str, Any], pred_files: Sequence[Path], params: Params) -> str:
+def log_report(params: Params, out_dir: Path | str, metrics_json: Mapping[str, Any],
+               files: Sequence[Path], pred_files: Sequence[Path]) -> dict[str, Any]:
+    """Put the report into the store where it lacks it: the seed SDs and verdicts on the
+    current parents (:func:`check_parents`, :func:`annotate_parents`; a parent tagged
+    ``report`` with the report stage's content key has them) and the report run (tags
+    ``role=report`` and the stage's identity; metrics: the ablation; artifacts: ``files``),
+    unless one with the stage's content key is there. Returns ``{"run_id", "parents"}``.
+    """
     import mlflow
 
     from hapticguide.pipeline import tracking
-    tracking.setup()
-    parents = check_parents(summary["metrics"], params)
-    annotate_parents(parents, summary["metrics"], abl)
-    summary["parents"] = parents
-    tags = {"role": "report", **tracking.identity("report", params).tags(),
-            "predictions_sha256": _digest(pred_files)}
+    exp = tracking.setup()
+    ident = tracking.identity("report", params)
+    client = tracking.MlflowClient()
+    abl = metrics_json["ablation"]
+    parents = check_parents(metrics_json, params)
+    fresh = {k: p for k, p in parents.items()
+             if client.get_run(p["run_id"]).data.tags.get(REPORT_TAG) != ident.content_key}
+    annotate_parents(fresh, metrics_json, abl)
+    for p in fresh.values():
+        client.set_tag(p["run_id"], REPORT_TAG, ident.content_key)
+    found = client.search_runs([exp], filter_string=(
+        f"tags.role = 'report' and tags.content_key = '{ident.content_key}'"), max_results=1)
+    if found:
+        return {"run_id": found[0].info.run_id, "parents": parents}
+    out = Path(out_dir)
+    tags = {"role": "report", **ident.tags(), "predictions_sha256": _digest(pred_files)}
     with mlflow.start_run(run_name="report", tags=tags) as run:
-        mlflow.log_params({"predictions_dir": summary["predictions_dir"],
-                           "windows_dir": summary["windows_dir"],
+        mlflow.log_params({"predictions_dir": params.train.predictions_dir,
+                           "windows_dir": params.windows.out_dir,
                            "prediction_files": len(pred_files), "seed": SEED,
                            "n_perm": N_PERM, "n_boot": N_BOOT, "alpha": ALPHA})
         mlflow.log_metrics({**_flat_metrics(abl), "parents_checked": len(parents),
                             "parents_disagreeing": sum(not p["agrees"]
                                                        for p in parents.values())})
         for f in files:
-            rel = f.relative_to(out_dir).parent
+            rel = Path(f).relative_to(out).parent
             mlflow.log_artifact(str(f), artifact_path="report" if str(rel) == "."
                                 else f"report/{rel.as_posix()}")
-        return run.info.run_id
+        return {"run_id": run.info.run_id, "parents": parents}
 
 
 def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool = True,
@@ -321,5 +341,5 @@ def run_report(params: Params, out_dir: Path | str = "reports", *, track: bool =
                                "trajectories": traj, "skipped": skipped, "run_id": None,
                                "parents": {}}
     if track:
-        summary["run_id"] = _log_mlflow(files, out, abl, summary, pred_files, params)
+        summary.update(log_report(params, out, metrics_json, files, pred_files))
     return summary

@@ -100,20 +100,13 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
     wa = window_arrays(load_windows(params.windows.out_dir))
     root = params.train.predictions_dir
     stage = f"ridge@{protocol}"
-    ident = None
     if track:
-        from hapticguide.pipeline.tracking import (
-            BASELINE_KIND,
-            identity,
-            log_fitted_fold,
-            parent_run,
-        )
-
-        ident = identity(stage, params)
+        from hapticguide.pipeline import run_journal, tracking
+        tracking.setup()  # an unreachable store fails now, not after the fitting
+    runs = []
     out: dict[str, Any] = {}
     for modality in params.train.modalities:
         method = ridge_method(modality)
-        parent = None if ident is None else parent_run(BASELINE_KIND, protocol, method, ident)
         out[modality] = {}
         for fold in fold_list:
             setup = prepare_fold(params, protocol, modality, fold, wa)
@@ -124,15 +117,20 @@ def run_ridge_stage(params: Params, protocol: str, *, track: bool = True) -> dic
             path = write_predictions(predictions_of(test.windows, pred, protocol, setup.fold,
                                                     method), root)
             out[modality][setup.fold] = {"penalty": model.penalty, "predictions": str(path)}
-            if parent is not None and ident is not None:
+            if track:
                 run_params = {"method": method, "protocol": protocol, "fold": setup.fold,
                               "inputs": registry.label(modality), "penalty": model.penalty,
                               "train_windows": len(setup.train.target),
                               "val_windows": len(setup.val.target),
                               "test_windows": len(test.target), "predictions": str(path)}
                 curve = {i: v for i, v in enumerate(model.val_loss.values())}
-                log_fitted_fold(parent, BASELINE_KIND, method, protocol, fold, ident,
-                         data_inputs(params, protocol, modality), run_params, path,
-                         {"val_loss_by_penalty_index": curve})
+                runs.append(run_journal.fitted_fold(
+                    tracking.BASELINE_KIND, method, protocol, fold, run_params,
+                    data_inputs(params, protocol, modality), path,
+                    {"val_loss_by_penalty_index": curve}))
         remove_stale_folds(root, protocol, [method], [f.fold for f in fold_list])
+    if track:
+        run_journal.write_and_publish(run_journal.Journal(tracking.identity(stage, params),
+                                                          runs),
+                                      params.tracking.journal_dir)
     return out

@@ -119,6 +119,16 @@ def declared(stage: str, params: Params, dvc_yaml: Path) -> tuple[list[str], lis
             [str(p) for p in entry.get("params", [])])
 
 
+def declared_outs(stage: str, params: Params, dvc_yaml: Path) -> list[str]:
+    """The outputs (and metrics and plots files) ``stage`` declares, resolved as DVC does."""
+    entries = _entries(params, dvc_yaml)
+    if stage not in entries:
+        raise ValueError(f"{dvc_yaml} has no stage {stage!r}")
+    entry, scope = entries[stage]
+    items = [o for key in ("outs", "metrics", "plots") for o in entry.get(key, [])]
+    return [str(_fill(next(iter(o)) if isinstance(o, dict) else o, scope)) for o in items]
+
+
 def train_stage(protocol: str, variant: str) -> str:
     """The DVC stage that trains ``variant``'s GRU on ``protocol`` (``train@seen-RH``)."""
     return f"train@{protocol}-{variant}"

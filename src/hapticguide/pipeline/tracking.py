@@ -34,7 +34,7 @@ import urllib.request
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from filelock import FileLock
@@ -44,6 +44,8 @@ from hapticguide.pipeline.stage_identity import StageIdentity, dvc_md5, stage_id
 
 os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
 os.environ.setdefault("MLFLOW_ENABLE_ASYNC_LOGGING", "false")
+# a model logged per fold run would print two artifact-download bars each
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
 import mlflow  # imported after the telemetry switch above
 from mlflow.entities import Dataset, DatasetInput, Experiment, InputTag, Param
@@ -294,19 +296,6 @@ def log_datasets(run_id: str, ident: StageIdentity, inputs: Sequence[str],
                       InputTag("sessions_count", str(len(sessions))),
                       InputTag("sessions", listed)]))
     MlflowClient().log_inputs(run_id, datasets=items)
-
-
-def log_fitted_fold(parent: str, kind: str, method: str, protocol: str,
-                    fold: Fold, ident: StageIdentity, inputs: Sequence[str],
-                    params: dict[str, Any], predictions: Path,
-                    curves: Mapping[str, Mapping[int, float]]) -> None:
-    """The fold run of a fitted (not trained) method, such as a baseline or the ridge:
-    params, the data ``inputs`` as datasets, the prediction file (tag) and the fitting
-    curves (step = x). ``fold`` is the fold's ``folds.json`` entry."""
-    with fold_run(parent, kind, protocol, method, fold.fold, ident, params,
-                  predictions=predictions) as run:
-        log_datasets(run.info.run_id, ident, inputs, fold)
-        log_curves(run.info.run_id, curves)
 
 
 def log_curves(run_id: str, curves: Mapping[str, Mapping[int, float]]) -> None:

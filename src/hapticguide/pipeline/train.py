@@ -32,10 +32,10 @@ dict, the model config and both normalizers as plain types, so
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -62,7 +62,7 @@ from hapticguide.models.fold_model import (
     predict_gaussian,
     predict_world,
 )
-from hapticguide.models.gru import GRUConfig, PackedGRU, ResidualGRU, save_gru
+from hapticguide.models.gru import GRUConfig, ResidualGRU, save_gru
 from hapticguide.models.regularization import Regularization
 from hapticguide.models.stacked_training import (
     Job,
@@ -72,49 +72,16 @@ from hapticguide.models.stacked_training import (
     train_stack,
     with_patience,
 )
-from hapticguide.pipeline.stage_identity import StageIdentity, train_stage
+from hapticguide.pipeline.stage_identity import train_stage
+
+if TYPE_CHECKING:
+    from hapticguide.pipeline.run_journal import RunSpec
 
 
 def device_for(choice: str) -> torch.device:
     if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()):
         return torch.device("cuda")
     return torch.device("cpu")
-
-
-def _log_history(run_id: str, trained: Trained) -> None:
-    """Per-epoch train/val loss of one model (step = epoch)."""
-    from hapticguide.pipeline import tracking
-
-    tracking.log_curves(run_id, {"train_loss": dict(enumerate(trained.train_loss)),
-                                 "val_loss": dict(enumerate(trained.val_loss))})
-
-
-def log_gru_model(model, config: GRUConfig, checkpoint: Path) -> None:
-    """Log a trained GRU as an MLflow model that loads without pickle.
-
-    The model is :mod:`hapticguide.pipeline.gru_pyfunc` (its code) plus the checkpoint (artifact
-    ``checkpoint``), with a signature; ``runs:/<run_id>/model`` is all
-    :meth:`hapticguide.serving.predictor.Predictor.load` needs. Requirements are given explicitly so
-    MLflow does not scan the environment.
-    """
-    import mlflow.pyfunc
-    from mlflow.models import infer_signature
-
-    from hapticguide.pipeline import gru_pyfunc
-    obs, pred = config.obs_steps, config.pred_steps
-    packed = PackedGRU(model.cpu().eval(), obs, pred)
-    example = np.zeros((1, obs + pred, config.n_robot + config.n_state), np.float32)
-    with torch.inference_mode():
-        out = packed(torch.from_numpy(example)).numpy()
-    # the signature is given, so MLflow's advice to add an input example (which costs a
-    # model load per fold) does not apply
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*input example was not provided")
-        mlflow.pyfunc.log_model(
-            name="model", python_model=gru_pyfunc.__file__,
-            artifacts={gru_pyfunc.ARTIFACT: str(checkpoint)},
-            signature=infer_signature(example, out),
-            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}", "hapticguide"])
 
 
 def method_of(variant: str, gaussian: bool) -> str:
@@ -151,13 +118,12 @@ def model_predictions(model: ResidualGRU, setup: FoldSetup, protocol: str, metho
 
 
 def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup, seed: int,
-                 trained: Trained, parent_id: str, ident: StageIdentity,
-                 dev: torch.device, gaussian: bool = False) -> dict:
-    """Log, predict and save one trained (fold, seed) model; returns its training figures
-    and prediction file. Its test metrics are the ``evaluate`` stage's (from that file)."""
-    import mlflow
+                 trained: Trained, dev: torch.device, gaussian: bool = False) -> RunSpec:
+    """Predict with and save one trained (fold, seed) model; returns its MLflow fold run
+    (:class:`RunSpec`: params, histories, the kept epoch, the checkpoint as the model). Its
+    test metrics are the ``track`` stage's (from the prediction file)."""
+    from hapticguide.pipeline.run_journal import RunSpec
 
-    from hapticguide.pipeline import tracking
     k, tp = setup.fold, params.train
     d_train, d_test = setup.train, setup.test
     method = method_of(modality, gaussian)
@@ -169,31 +135,29 @@ def finish_model(params: Params, protocol: str, modality: str, setup: FoldSetup,
                   "test_windows": len(d_test.target), "test_windows_excluded": setup.excluded,
                   "device": str(dev)}
     path = prediction_path(tp.predictions_dir, protocol, method, k, seed)
-    with tracking.fold_run(parent_id, kind_of(gaussian), protocol, registry.label(modality),
-                           k, ident, run_params, seed=seed, predictions=path) as run:
-        _log_history(run.info.run_id, trained)
-        tracking.log_datasets(run.info.run_id, ident, data_inputs(params, protocol, modality),
-                              setup.entry)
-        model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden,
-                            gaussian)
-        model.load_state_dict(trained.state_dict)
-        obs = d_test.windows.obs_steps
-        write_predictions(model_predictions(model, setup, protocol, method, seed),
-                          tp.predictions_dir)
-        info = {"best_epoch": trained.best_epoch, "stop_epoch": trained.stop_epoch,
-                "best_val_loss": trained.best_val_loss}
-        mlflow.log_metrics(info)
-        mlflow.set_tag("stopped_by", trained.stopped_by)
-        config = GRUConfig(modality=modality, n_robot=d_train.robot.shape[-1],
-                           n_state=d_train.state.shape[-1], hidden=tp.hidden, obs_steps=obs,
-                           pred_steps=d_test.windows.pred_steps, tick_hz=params.ingest.tick_hz,
-                           groups=registry.variant(modality).groups, gaussian=gaussian)
-        ckpt = checkpoint_path(params, protocol, method, k, seed)
-        save_gru(ckpt, model, config, setup.norm,
-                 {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
-                  "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
-        log_gru_model(model, config, ckpt)
-    return {**info, "stopped_by": trained.stopped_by, "predictions": str(path)}
+    model = ResidualGRU(d_train.robot.shape[-1], d_train.state.shape[-1], tp.hidden, gaussian)
+    model.load_state_dict(trained.state_dict)
+    obs = d_test.windows.obs_steps
+    write_predictions(model_predictions(model, setup, protocol, method, seed),
+                      tp.predictions_dir)
+    info = {"best_epoch": trained.best_epoch, "stop_epoch": trained.stop_epoch,
+            "best_val_loss": trained.best_val_loss}
+    config = GRUConfig(modality=modality, n_robot=d_train.robot.shape[-1],
+                       n_state=d_train.state.shape[-1], hidden=tp.hidden, obs_steps=obs,
+                       pred_steps=d_test.windows.pred_steps, tick_hz=params.ingest.tick_hz,
+                       groups=registry.variant(modality).groups, gaussian=gaussian)
+    ckpt = checkpoint_path(params, protocol, method, k, seed)
+    save_gru(ckpt, model, config, setup.norm,
+             {**info, "stopped_by": trained.stopped_by, "protocol": protocol,
+              "fold": k, "seed": seed, "model_seed": model_seed(seed, k)})
+    return RunSpec(kind=kind_of(gaussian), protocol=protocol, modality=registry.label(modality),
+                   fold=setup.entry, params=run_params,
+                   inputs=data_inputs(params, protocol, modality), seed=seed,
+                   predictions=path.as_posix(), tags={"stopped_by": trained.stopped_by},
+                   curves={"train_loss": dict(enumerate(trained.train_loss)),
+                           "val_loss": dict(enumerate(trained.val_loss))},
+                   metrics=info, checkpoint=ckpt.as_posix(),
+                   parent_metrics=["best_val_loss"])
 
 
 def _outputs(params: Params, protocol: str, modality: str, fold: int,
@@ -234,11 +198,13 @@ def regularization(tp, modality: str, widths: Mapping[str, int]) -> Regularizati
                           state_noise=per_column(tp.input_noise))
 
 
-def _epoch_counter(bar: tqdm, models: int) -> Callable[[int, int], None]:
-    """A :func:`train_stack` ``on_epoch`` that advances ``bar`` and shows who still trains."""
-    def on_epoch(epoch: int, live: int) -> None:
+def _epoch_counter(bar: tqdm, models: int) -> Callable[[int, int, int], None]:
+    """A :func:`train_stack` ``on_epoch`` that advances ``bar``, shows who still trains and
+    sets its total to the last epoch the stopping rule still allows (not the cap)."""
+    def on_epoch(epoch: int, live: int, last: int) -> None:
+        bar.total = last + 1
+        bar.set_postfix_str(f"{live}/{models} models training", refresh=False)
         bar.update(1)
-        bar.set_postfix_str(f"{live}/{models} models training")
     return on_epoch
 
 
@@ -253,7 +219,7 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     each model's best and stop epoch, best validation loss and prediction file, keyed
     ``(method, fold, seed)`` (method: the variant, or :func:`gaussian_method` of it).
     """
-    from hapticguide.pipeline import tracking
+    from hapticguide.pipeline import gru_models, run_journal, tracking
     tracking.setup()  # an unreachable store fails now, not after the training
     tp = params.train
     variants = list(tp.modalities if modalities is None else modalities)
@@ -293,27 +259,31 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
                 for v, setup, seed, g in models if g == head]
         desc = (f"train {protocol} {' '.join(registry.label(v) for v in variants)} "
                 f"({'Gaussian, NLL' if head else 'MSE'})")
-        with tqdm(total=tp.max_epochs, desc=desc, unit="epoch", disable=not progress) as bar:
+        with tqdm(desc=desc, unit="epoch", disable=not progress) as bar:  # total: on_epoch
             trained += train_stack(jobs, replace(settings, gaussian=head), dev,
                                    on_epoch=_epoch_counter(bar, len(jobs)), notify=bar.write)
-    idents = {v: tracking.identity(train_stage(protocol, v), params) for v in variants}
-    parents = {(v, g): tracking.parent_run(kind_of(g), protocol, registry.label(v), idents[v])
-               for v in variants for g in heads}
     for v in variants:
         for g in heads:
             _remove_stale(params, protocol, method_of(v, g), {
                 p for setup in setups[v] for seed in tp.seed_list
                 for p in _outputs(params, protocol, method_of(v, g), setup.fold, seed)})
-    results = {}
-    for (v, setup, seed, g), t in tqdm(list(zip(models, trained, strict=True)),
-                                       desc=f"train {protocol} logging", unit="model",
-                                       disable=not progress):
-        results[(method_of(v, g), setup.fold, seed)] = finish_model(
-            params, protocol, v, setup, seed, t, parents[(v, g)], idents[v], dev, g)
+    specs = [finish_model(params, protocol, v, setup, seed, t, dev, g)
+             for (v, setup, seed, g), t in tqdm(list(zip(models, trained, strict=True)),
+                                                desc=f"train {protocol} predicting",
+                                                unit="model", disable=not progress)]
+    results = {(method_of(v, g), setup.fold, seed): {**spec.metrics, **spec.tags,
+                                                     "predictions": spec.predictions}
+               for (v, setup, seed, g), spec in zip(models, specs, strict=True)}
     for v in variants:
-        for g in heads:
-            tracking.update_parent(parents[(v, g)], ["best_val_loss"],
-                                   folds=[s.fold for s in setups[v]])
+        journal = run_journal.Journal(tracking.identity(train_stage(protocol, v), params),
+                                      [s for m, s in zip(models, specs, strict=True)
+                                       if m[0] == v])
+        run_journal.write_and_publish(
+            journal, params.tracking.journal_dir,
+            lambda runs, v=v: tqdm(runs, desc=f"train {protocol} {registry.label(v)} logging",
+                                   unit="run", disable=not progress),
+            gru_models.log_gru_model)
+    for v in variants:
         kinds = {g: [i for i, m in enumerate(models) if m[0] == v and m[3] == g]
                  for g in heads}
         out = summary_path(tp, protocol, v)
