@@ -153,7 +153,10 @@ def test_smoke_run_measures(script: str, smoke_runs: dict[str, Future[Run]]) -> 
 
 def assert_provenance(p: dict[str, Any]) -> None:
     """Commit, parameters, CPU, threads, load and sgemm of a results file."""
-    assert len(p["git"]["commit"]) == 40 and isinstance(p["git"]["dirty"], bool)
+    if (ROOT / ".git").exists():  # else (an unpacked archive) the reason git gave
+        assert len(p["git"]["commit"]) == 40 and isinstance(p["git"]["dirty"], bool)
+    else:
+        assert p["git"]["commit"] is None and p["git"]["error"]
     assert len(p["params"]["sha256"]) == 64 and p["params"]["sections"]
     assert all(isinstance(v, dict) for v in p["params"]["sections"].values())
     assert p["cpu_model"] and p["cpu_count"] >= 1
@@ -251,7 +254,7 @@ def test_the_readme_table_is_written_from_the_results_files(tmp_path: Path) -> N
     assert "(an older format: rerun)" in vae and "no provenance: rerun" in vae
     assert "R+D hold 2.1 / 8.0" in serve_row and "(target p99 10)" in serve_row
     commit = json.loads((results / "serve.json").read_text())["provenance"]["git"]["commit"]
-    assert f"`{commit[:7]}" in serve_row and "GFLOP/s on 1" in serve_row
+    assert f"`{(commit or '?')[:7]}" in serve_row and "GFLOP/s on 1" in serve_row
     assert "median 0.41 s, max 1.45 s (target 2 s); adopted 94%" in adapt
     assert "no provenance: rerun" in adapt
     run_all.write_table(readme, results)
