@@ -210,6 +210,7 @@ stages:
         - src/hapticguide/models/adam_kernel.py
         - src/hapticguide/models/checkpoints.py
         - src/hapticguide/models/fold_model.py
+        - src/hapticguide/models/frozen_head.py
         - src/hapticguide/models/gaussian_head.py
         - src/hapticguide/models/gru.py
         - src/hapticguide/models/gru_gates.py

@@ -167,6 +167,11 @@ train:                            # the paper's residual two-layer GRU
                                   #   -S train.seeds=1 is the fast check (verdicts between
                                   #   trained models then read "undecided (1 seed)")
   device: auto                    # auto: CUDA when present, else CPU
+  gaussian_head: joint            # joint: each Gaussian-head model trained end to end by NLL
+                                  #   (about 1 min per stage); frozen: its spread layer fitted
+                                  #   on the trained point model (about 4 s, its mean the
+                                  #   point model's; validation NLL +0.04 on average, worse in
+                                  #   7 of 8 stages: reports/experiments/frozen_head)
   threads: 2                      # CPU threads: the stacked GRU's batched products use both
   models_dir: models/gru
   predictions_dir: data/predictions

@@ -485,6 +485,29 @@ def test_same_seed_same_metrics(params: Params, no_model_logging: None,
     assert out[("R", 1, 2)]["best_val_loss"] != first[("R", 1, 1)]["best_val_loss"]
 
 
+def test_frozen_heads_keep_the_point_models_mean(params: Params,
+                                                no_model_logging: None) -> None:
+    """``train.gaussian_head: frozen``: each Gaussian model is its point model with a
+    fitted spread layer, so its predicted path is the point model's exactly, and its
+    training summary has no patience figures (its history counts head-fit steps)."""
+    p = params.model_copy(update={"train": params.train.model_copy(
+        update={"gaussian_head": "frozen"})})
+    out = train.run_train_stage(p, "unseen", ["R"], progress=False)
+    root = Path(p.train.predictions_dir)
+    for k in (0, 1):
+        point = read_predictions(prediction_path(root, "unseen", "R", k, 1))
+        gauss = read_predictions(prediction_path(root, "unseen", "gauss_R", k, 1))
+        np.testing.assert_array_equal(gauss.pred, point.pred)
+        assert gauss.spread is not None and gauss.spread.source == "head"
+        assert out[("gauss_R", k, 1)]["stopped_by"] in ("patience", "max_epochs")
+        model, config, _ = load_gru(checkpoint_path(p, "unseen", "gauss_R", k, 1))
+        assert config.gaussian and model.gaussian
+    summary = json.loads((Path(p.train.report_dir) / "unseen-R.json").read_text())
+    assert summary["gaussian"]["fit"] == "frozen" and "shorter_patience" not in \
+        summary["gaussian"]
+    assert "shorter_patience" in summary
+
+
 def test_failed_model_leaves_no_run_and_a_failed_log_marks_its_run(
         params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
     import mlflow

@@ -299,6 +299,10 @@ class TrainParams(_Strict):
     seeds: Annotated[int, Field(ge=1)] | Annotated[
         list[Annotated[int, Field(ge=0)]], Field(min_length=1)]
     device: Literal["auto", "cpu", "cuda"]
+    #: how the Gaussian-head models are made: ``joint`` trains each end to end by NLL (a
+    #: second stack), ``frozen`` fits the spread layer alone on the trained point model
+    #: (hapticguide.models.frozen_head)
+    gaussian_head: Literal["joint", "frozen"]
     threads: Annotated[int, Field(ge=1)]
     models_dir: str
     predictions_dir: str

@@ -1,7 +1,10 @@
 """The Gaussian head fitted on a frozen point model, instead of a second network trained by NLL.
 
 Why: training the Gaussian-head models end to end (a second stack of every fold and seed)
-doubles the ``train`` stages' time. A point model's decoder feeds back its own mean, so
+doubles the ``train`` stages' time; ``train.gaussian_head: frozen`` makes them with this
+module instead, in seconds. It is not the default: on every fold's validation windows its
+NLL is worse in 7 of 8 (protocol, variant) stages, by 0.04 on average
+(``reports/experiments/frozen_head``). A point model's decoder feeds back its own mean, so
 given its weights the hidden states of cell 2 that a spread layer would read are fixed.
 They are computed once on the model's training and validation windows
 (:func:`hidden_states`), and only the ``Linear(hidden, 4)`` spread layer

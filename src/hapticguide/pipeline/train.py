@@ -62,6 +62,7 @@ from hapticguide.models.fold_model import (
     predict_gaussian,
     predict_world,
 )
+from hapticguide.models.frozen_head import fit_frozen_heads
 from hapticguide.models.gru import GRUConfig, ResidualGRU, save_gru
 from hapticguide.models.regularization import Regularization
 from hapticguide.models.stacked_training import (
@@ -253,12 +254,22 @@ def run_train_stage(params: Params, protocol: str, modalities: Sequence[str] | N
     models = [(v, setup, seed, g) for g in heads for v in variants
               for setup in setups[v] for seed in tp.seed_list]
     trained: list[Trained] = []
+    names = ' '.join(registry.label(v) for v in variants)
     for head in heads:
+        if head and tp.gaussian_head == "frozen":  # the point models' heads, in their order
+            point = list(zip(trained, [setup for _, setup, _, g in models if not g],
+                             strict=True))
+            with tqdm(total=len(point), desc=f"train {protocol} {names} (Gaussian, frozen)",
+                      unit="model", disable=not progress) as bar:
+                for t, setup in point:
+                    trained += fit_frozen_heads([t.state_dict], [(setup.train, setup.val)],
+                                                dev=dev)
+                    bar.update(1)
+            continue
         jobs = [Job(model_seed(seed, setup.fold), setup.train, setup.val,
                     regularization(tp, v, widths), columns[v])
                 for v, setup, seed, g in models if g == head]
-        desc = (f"train {protocol} {' '.join(registry.label(v) for v in variants)} "
-                f"({'Gaussian, NLL' if head else 'MSE'})")
+        desc = f"train {protocol} {names} ({'Gaussian, NLL' if head else 'MSE'})"
         with tqdm(desc=desc, unit="epoch", disable=not progress) as bar:  # total: on_epoch
             trained += train_stack(jobs, replace(settings, gaussian=head), dev,
                                    on_epoch=_epoch_counter(bar, len(jobs)), notify=bar.write)
@@ -324,12 +335,15 @@ def training_summary(protocol: str, variant: str, tp,
             "input_dropout": dict(tp.input_dropout), "input_noise": dict(tp.input_noise)},
         **_selection_figures(*kinds[False], tp.patience)}
     if True in kinds:
-        out["gaussian"] = _selection_figures(*kinds[True], tp.patience)
+        # a frozen head's history counts Adam steps of its fit, not epochs: no patience rule
+        frozen = tp.gaussian_head == "frozen"
+        out["gaussian"] = {"fit": tp.gaussian_head, **_selection_figures(
+            *kinds[True], None if frozen else tp.patience)}
     return out
 
 
 def _selection_figures(results: Mapping[tuple[str, int, int], dict],
-                       histories: Sequence[Sequence[float]], patience: int) -> dict:
+                       histories: Sequence[Sequence[float]], patience: int | None) -> dict:
     folds = sorted({k for _, k, _ in results})
     per_fold = [[r["best_val_loss"] for (_, k, _), r in results.items() if k == fold]
                 for fold in folds]
@@ -343,6 +357,8 @@ def _selection_figures(results: Mapping[tuple[str, int, int], dict],
         "best_epoch_max": max(r["best_epoch"] for r in results.values()),
         "stop_epoch_max": max(r["stop_epoch"] for r in results.values()),
         "models": len(results)}
+    if patience is None:
+        return out
     full = [with_patience(h, patience) for h in histories]
     epochs = sum(n for _, n in full)
     for p in range(1, patience):
