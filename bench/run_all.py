@@ -250,11 +250,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         chosen = [b for i, b in enumerate(chosen)
                   if b.script not in {c.script for c in chosen[:i]}]
     failed = []
+    path = Path(args.params).resolve()  # the runs start in the repository root
+    params = str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
     if not args.table:
         out_dir = Path(tempfile.mkdtemp(prefix="bench-smoke-")) if args.smoke else RESULTS_DIR
         for bench in chosen:
             start = time.monotonic()
-            run = run_bench(bench, args.params, out_dir / bench.results, args.smoke)
+            run = run_bench(bench, params, out_dir / bench.results, args.smoke)
             seconds = time.monotonic() - start
             print(f"{bench.name}: {'ok' if run.returncode == 0 else 'FAILED'} in "
                   f"{seconds:.0f} s -> {out_dir / bench.results}", flush=True)
