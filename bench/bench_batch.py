@@ -71,13 +71,18 @@ def stage_runs(params: Params, variants: Sequence[tuple[str, str]],
     from hapticguide.pipeline import train  # after the store is chosen
 
     outputs = {k: str(root / k) for k in STAGE_OUTPUTS}
+    # the run journals too: the workspace's are the DVC outputs of its own train stages
+    tracked = params.tracking.model_copy(update={"journal_dir": str(root / "tracking")})
     rows = []
     for protocol, modality in variants:
         for batch, lr in pairs:
             tp = params.train.model_copy(update={"batch_size": batch, "lr": lr, **outputs})
             start = time.perf_counter()
-            res = train.run_train_stage(params.model_copy(update={"train": tp}), protocol,
-                                        [modality], progress=False)
+            res = train.run_train_stage(params.model_copy(update={"train": tp,
+                                                                  "tracking": tracked}),
+                                        protocol, [modality], progress=False)
+            # the point models' validation MSE: the Gaussian heads' NLL is another loss
+            res = {key: r for key, r in res.items() if key[0] == modality}
             rows.append({
                 "protocol": protocol, "modality": modality, "batch_size": batch, "lr": lr,
                 "stage_seconds": round(time.perf_counter() - start, 1),
