@@ -105,13 +105,16 @@ def test_a_new_tracking_server_gets_every_run(workspace, tmp_path: Path) -> None
         assert "Running stage 'train" not in out
         assert_complete(server.uri, predictions(work))
         # a replayed GRU run's model is downloadable from the server, as a trained one's
+        import mlflow
+
         from hapticguide.serving.predictor import local_checkpoint
 
         (run, *_) = _runs(server.uri, f"tags.role = 'fold' and tags.kind = '{tracking.GRU_KIND}'")
-        os.environ["MLFLOW_TRACKING_URI"] = server.uri
+        previous = mlflow.get_tracking_uri()  # another test's store may be set in-process
+        mlflow.set_tracking_uri(server.uri)
         try:
             assert local_checkpoint(f"runs:/{run.info.run_id}/model").is_file()
         finally:
-            del os.environ["MLFLOW_TRACKING_URI"]
+            mlflow.set_tracking_uri(previous)
     finally:
         server.stop()
