@@ -57,11 +57,13 @@ def run_track(params: Params, progress: bool = True) -> dict[str, Any]:
     root = tracking.workspace()
     made: dict[str, int] = {}
     stale: dict[str, str] = {}
-    for path in run_journal.journals(params.tracking.journal_dir):
-        journal = run_journal.Journal.read(path)
+    found = {path: run_journal.Journal.read(path)
+             for path in run_journal.journals(params.tracking.journal_dir)}
+    # one pass over the stages' inputs: their hashes are shared (every stage reads the windows)
+    current = tracking.current_content_keys(params, (j.identity.stage for j in found.values()))
+    for path, journal in found.items():
         stage = journal.identity.stage
-        current = tracking.current_content_keys(params, [stage]).get(stage)
-        if current != journal.identity.content_key:
+        if current.get(stage) != journal.identity.content_key:
             stale[str(path)] = (f"stage {stage} is not current (dvc.yaml no longer declares "
                                 "it, or its params or inputs changed since): not published")
             continue
