@@ -331,6 +331,20 @@ def test_a_stack_too_large_for_memory_is_split_not_dropped(
         assert_same_training(a, b)
 
 
+def test_a_stack_starts_every_model_from_its_given_weights_across_a_split(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``start`` (the warm-start experiment of reports/experiments/frozen_head): at lr 0
+    the kept weights are each job's own start, also when memory splits the stack."""
+    s = settings(max_epochs=1, patience=1, lr=0.0)
+    starts = [st.initial_weights(N_ROBOT, 3, s.hidden, 100 + i).state_dict() for i in range(4)]
+    need = max(st.bytes_per_model(j, s.batch_size, s.hidden) for j in jobs())
+    monkeypatch.setattr(st, "free_bytes", lambda dev: 2 * need * 2 + 1)  # room for two
+    out = st.train_stack(jobs(), s, CPU, notify=lambda _: None, start=starts)
+    for trained, start in zip(out, starts, strict=True):
+        assert all(torch.equal(trained.state_dict[k], start[k]) for k in start)
+    assert not torch.equal(out[0].state_dict["head.weight"], out[1].state_dict["head.weight"])
+
+
 def test_same_seed_same_result_other_seed_other_result() -> None:
     s = settings(max_epochs=2, patience=2)
     first, again = (st.train_stack(jobs()[:2], s, CPU) for _ in range(2))

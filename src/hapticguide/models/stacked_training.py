@@ -402,13 +402,15 @@ class Pool:
 
 def train_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
                 on_epoch: Callable[[int, int, int], None] | None = None,
-                notify: Callable[[str], None] = print) -> list[Trained]:
+                notify: Callable[[str], None] = print,
+                start: Sequence[Mapping[str, torch.Tensor]] | None = None) -> list[Trained]:
     """Train every job; returns one :class:`Trained` per job, in order.
 
     ``on_epoch(epoch, live, last)`` is called after every epoch with the number of models
     still training and the last epoch the stopping rule still allows any of them (their
     best epoch plus the patience, at most the cap), so a progress bar can show what is
-    left rather than ``max_epochs``; ``notify`` receives the message of a memory split.
+    left rather than ``max_epochs``; ``notify`` receives the message of a memory split;
+    ``start``: each job's initial ``state_dict`` (default: :func:`initial_weights`).
     """
     size = stack_size(jobs, s, dev)
     if size < len(jobs):
@@ -417,13 +419,15 @@ def train_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
                f"{math.ceil(len(jobs) / size)} consecutive stacks of at most {size}")
     out: list[Trained] = []
     for lo in range(0, len(jobs), size):
-        out += _train_one_stack(jobs[lo:lo + size], s, dev, on_epoch)
+        out += _train_one_stack(jobs[lo:lo + size], s, dev, on_epoch,
+                                None if start is None else start[lo:lo + size])
     return out
 
 
 def _train_one_stack(jobs: Sequence[Job], s: Settings, dev: torch.device,
-                     on_epoch: Callable[[int, int, int], None] | None) -> list[Trained]:
-    stack = Stack(jobs, s, dev)
+                     on_epoch: Callable[[int, int, int], None] | None,
+                     start: Sequence[Mapping[str, torch.Tensor]] | None) -> list[Trained]:
+    stack = Stack(jobs, s, dev, start)
     rngs = [np.random.default_rng(j.seed) for j in jobs]
     stops = [_Stopping(s) for _ in jobs]
     done: dict[int, Trained] = {}
