@@ -20,6 +20,7 @@ stages:
       - src/hapticguide/sim/participants.py
       - src/hapticguide/sim/physics.py
       - src/hapticguide/sim/recorder.py
+      - src/hapticguide/sim/room.py
       - src/hapticguide/sim/simulate.py
       - src/hapticguide/sim/truth.py
     params:

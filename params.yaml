@@ -32,6 +32,8 @@ sim:
     waypoint_turn_std_deg: 40.0
     wall_margin_m: 0.9
     device_offset_m: 0.30         # haptic device origin behind the robot centre
+    footprint_radius_m: 0.40      # the robot's body against a wall: a disc about its centre
+                                  #   that covers the haptic device and its workspace
   haptic:                         # F = -k r - b dr/dt, paper eq. (1)
     stiffness_n_m: 500.0
     damping_ns_m: 30.0

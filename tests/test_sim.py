@@ -482,7 +482,9 @@ def test_where_the_foot_lands_tells_the_next_sway(real_params: Params) -> None:
     assert len(y) > 40
     r_foot = np.corrcoef(foot_x, y)[0, 1]
     r_now = np.corrcoef(now_x, y)[0, 1]
-    assert r_foot > 0.8 and r_foot > abs(r_now) + 0.2, (r_foot, r_now)
+    # 0.79 here (0.75 over 10 sessions; before the walls' rules 0.82 and 0.79): the tight
+    # turns at the walls weaken it a little, the torso's own state stays far behind
+    assert r_foot > 0.7 and r_foot > abs(r_now) + 0.3, (r_foot, r_now)
 
 
 def test_feet_step_and_swing(real_params: Params) -> None:

@@ -82,6 +82,18 @@ class RobotParams(_Strict):
     waypoint_turn_std_deg: NonNeg
     wall_margin_m: Pos
     device_offset_m: Pos
+    footprint_radius_m: Pos
+
+    @model_validator(mode="after")
+    def _footprint_fits(self) -> RobotParams:
+        if self.footprint_radius_m < self.device_offset_m:
+            raise ValueError(f"footprint_radius_m {self.footprint_radius_m} must cover the "
+                             f"haptic device (device_offset_m {self.device_offset_m})")
+        if self.wall_margin_m < self.footprint_radius_m:
+            raise ValueError(f"wall_margin_m {self.wall_margin_m} must be at least "
+                             f"footprint_radius_m {self.footprint_radius_m}: a waypoint "
+                             "nearer the wall puts the robot's footprint in it")
+        return self
 
 
 class HapticParams(_Strict):
@@ -162,6 +174,20 @@ class SimParams(_Strict):
     haptic: HapticParams
     population: PopulationParams
     sensors: SensorParams
+
+    @model_validator(mode="after")
+    def _room_fits_the_robot(self) -> SimParams:
+        # the start region (wall_margin_m + 0.5 from the walls) must exist, and the robot
+        # must be able to circle at its widest turn inside the room (sim.room.WallGuard)
+        rp = self.robot
+        v = rp.speed_m_s[1]
+        turn = max(rp.min_turn_radius_m, v / rp.max_turn_rate_rad_s,
+                   v * v / rp.max_lateral_accel_m_s2)
+        need = 2 * max(rp.wall_margin_m + 0.5, turn + rp.footprint_radius_m + 0.05)
+        if self.room_m <= need:
+            raise ValueError(f"room_m {self.room_m} is too small for the robot: it needs more "
+                             f"than {need:.2f} m (its margins and turning circle)")
+        return self
 
     @field_validator("participants")
     @classmethod

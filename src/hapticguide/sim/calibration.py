@@ -35,6 +35,9 @@ TOLERANCE = 0.35
 TARGETS = {"best_n": (6, 10), "sway_pp_m": (0.04, 0.08), "speed_m_s": (0.3, 0.6),
            "intrinsic_spread_m": (0.02, 0.06)}
 RANGE_TARGETS = ("best_n", "sway_pp_m", "speed_m_s", "intrinsic_spread_m")
+#: clearances (body edge to wall, m) whose share of ticks the walls table reports
+NEAR_WALL_M = (0.3, 0.1)
+BODIES = ("robot", "person")
 
 
 def _windows(a: np.ndarray, length: int) -> np.ndarray:
@@ -115,6 +118,21 @@ def _spread(sessions: Sequence[SessionTruth]) -> dict[str, float | int]:
             "hesitations_per_min": float(sum(s.hesitations for s in sessions) / minutes)}
 
 
+def wall_figures(sessions: Sequence[SessionTruth]) -> dict:
+    """How near the walls a group of sessions came: per body, the share of ticks with its
+    clearance under each of :data:`NEAR_WALL_M`, and its minimum clearance (physics rate);
+    the person's wall contacts; the seconds the robot turned on the wall guard."""
+    out: dict = {"ticks": int(sum(s.walls.robot_clearance.size for s in sessions))}
+    for body in BODIES:
+        c = np.concatenate([getattr(s.walls, f"{body}_clearance") for s in sessions])
+        out[body] = {**{f"within_{d:g}_m": float(np.mean(c < d)) for d in NEAR_WALL_M},
+                     "min_clearance_m": float(min(getattr(s.walls, f"{body}_min_m")
+                                                  for s in sessions))}
+    out["person"]["wall_contacts"] = int(sum(s.walls.contacts for s in sessions))
+    out["robot"]["guard_s"] = float(sum(s.walls.guard_s for s in sessions))
+    return out
+
+
 def calibration_report(params: Params, sessions: Sequence[SessionTruth],
                        meta: Mapping[str, str]) -> dict:
     """Calibration figures per participant and overall, with the targets they are held to.
@@ -146,6 +164,9 @@ def calibration_report(params: Params, sessions: Sequence[SessionTruth],
         },
         "overall": overall,
         "participants": per,
+        "walls": {"room_m": params.sim.room_m, "overall": wall_figures(sessions),
+                  "sessions": {f"{s.participant}/{s.session}": wall_figures([s])
+                               for s in sessions}},
     }
 
 
@@ -242,4 +263,35 @@ def calibration_markdown(report: dict, probes: dict[str, dict[str, dict]]) -> st
             f"| {cell('intrinsic_spread_m', f['intrinsic_spread_m'], '.3f')} "
             f"| {f['hesitations_per_min']:.1f} |"
         )
-    return "\n".join([*lines, "", *_probe_lines(probes)]) + "\n"
+    return "\n".join([*lines, "", *_wall_lines(report["walls"]), "",
+                      *_probe_lines(probes)]) + "\n"
+
+
+def _wall_lines(walls: dict) -> list[str]:
+    """The walls table: one row for all sessions, then one per session."""
+    near = " | ".join(f"< {d:g} m" for d in NEAR_WALL_M)
+    lines = [
+        "## Walls",
+        "",
+        f"How near the walls of the {walls['room_m']:g} m room the bodies came: the share of "
+        "ticks whose",
+        "clearance (the robot's footprint or the person's body, edge to wall) is under "
+        f"{' and '.join(f'{d:g} m' for d in NEAR_WALL_M)},",
+        "the minimum clearance at the physics rate (never negative: the simulator refuses a "
+        "body in a",
+        "wall), the person's wall contacts (they bump and stop) and the seconds the robot "
+        "spent on the",
+        "wall guard's escape turns (docs/simulator.md, \"Walls\").",
+        "",
+        f"| session | ticks | robot {near} | robot min [m] | guard [s] | person {near} "
+        "| person min [m] | contacts |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, w in [("all", walls["overall"]), *walls["sessions"].items()]:
+        r, p = w["robot"], w["person"]
+        shares = {b: " | ".join(f"{100 * w[b][f'within_{d:g}_m']:.1f} %" for d in NEAR_WALL_M)
+                  for b in BODIES}
+        lines.append(f"| {name} | {w['ticks']} | {shares['robot']} | "
+                     f"{r['min_clearance_m']:.3f} | {r['guard_s']:.1f} | {shares['person']} | "
+                     f"{p['min_clearance_m']:.3f} | {p['wall_contacts']} |")
+    return lines

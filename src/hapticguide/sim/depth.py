@@ -43,6 +43,7 @@ __all__ = [
     "BodyShape",
     "BodyState",
     "CameraModel",
+    "CameraOutsideRoomError",
     "DepthCamera",
     "Ellipsoid",
     "body_ellipsoids",
@@ -68,6 +69,11 @@ _HIP_OVERLAP = 0.4  # fraction of hip_half_height the pelvis overlaps the torso 
 _NOISE_A = 0.0012
 _NOISE_B = 0.0019
 _NOISE_Z0 = 0.4
+
+
+class CameraOutsideRoomError(ValueError):
+    """The camera is not inside the room: the renderer has no scene to show there (a ray
+    from outside the box would exit no wall), so it refuses rather than return zeros."""
 
 
 def depth_noise_sigma(z: np.ndarray | float) -> np.ndarray | float:
@@ -519,8 +525,14 @@ class DepthCamera:
         shape: BodyShape,
         parts: Callable[[str], bool] | None = None,
     ) -> None:
-        """Unclipped z-depth (m) and |cos| of the incidence angle into the buffers."""
+        """Unclipped z-depth (m) and |cos| of the incidence angle into the buffers.
+
+        Raises :class:`CameraOutsideRoomError` for a camera outside the room."""
         pos, rot = self.camera_pose(robot_pose)
+        if not ((pos > self._lo) & (pos < self._hi)).all():
+            raise CameraOutsideRoomError(
+                f"the depth camera at ({pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}) m is outside "
+                f"the {self.room_size_m:g} m room")
         self._trace_room(pos, rot)
         if body is not None:
             for ell in body_ellipsoids(body, shape, legs=self.legs, free_arm=self.free_arm):

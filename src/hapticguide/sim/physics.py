@@ -5,7 +5,10 @@ Three coupled systems are stepped together with explicit Euler:
 * **Robot**: a pure-pursuit follower over random waypoints inside the room issues
   ``(v, omega)`` commands at ``cmd_hz`` (minimum turning radius, slower in curves, cruise
   speed changing at waypoints, occasional stops); each wheel follows its command through a
-  first-order lag with slip noise, and the pose integrates the actual wheel speeds.
+  first-order lag with slip noise, and the pose integrates the actual wheel speeds. The
+  walls bound it (:mod:`hapticguide.sim.room`): a waypoint whose turn cannot be completed
+  inside the room is not chosen, and a command that would leave the robot no escape
+  circle is replaced by a turn onto the one it has, slowed to that turn's speed.
 * **Haptic device**: the end effector follows the person's hand inside a circular workspace
   and renders ``F = -k r - b dr/dt``. Past the workspace edge the handle stops and the arm
   flexes (felt as a soft arm spring); past the arm's slack the arm moves the body.
@@ -21,6 +24,9 @@ Three coupled systems are stepped together with explicit Euler:
   The torso moves sideways over discrete foot placements (:mod:`hapticguide.sim.gait`, a
   linear inverted pendulum with step-to-step variation); torso yaw oscillation at stride
   frequency and forward lean are added to give the torso pose that motion capture sees.
+  The walls stop the person as a body (a disc of :data:`BODY_RADIUS_M` times the body
+  scale): at a contact they are held at the wall and their pace drops to zero, a bump,
+  and the arm's pull cannot drag them through.
 
 Simulating at 200 Hz and sampling the sensors from it means that a 4 Hz tick grid aliases the
 ~0.6 Hz sway and the step rhythm the way a real recording does.
@@ -37,6 +43,7 @@ from hapticguide.config import SimParams
 from hapticguide.sim.gait import SteppingGait
 from hapticguide.sim.intent import Intent, PersonNoise
 from hapticguide.sim.participants import Participant
+from hapticguide.sim.room import GUARD_BUFFER_M, WallGuard, turn_clear
 
 ARM_STIFFNESS_N_M = 300.0  # felt stiffness of the arm once the handle is at its stop
 ARM_SLACK_M = 0.12  # how far the arm can flex/extend before it moves the body
@@ -45,6 +52,8 @@ TURN_LAG_S = 0.1  # body inertia between the wanted and the actual turn rate
 TURN_INTEGRAL_S = 1.5  # how fast a person adopts the guide's ongoing turn
 HANDLE_Z_M = 0.85  # height of the haptic handle
 MIN_SEPARATION_M = 0.45  # robot centre to torso centre: robot half-length + torso depth
+BODY_RADIUS_M = 0.25  # the person against a wall, x body scale: the torso's half-width with
+#: the arm beside it (0.18 + 0.045 in the depth model's body), and the sway off the path
 
 
 @dataclass
@@ -64,6 +73,8 @@ class Truth:
     shoulder: np.ndarray  # (N, 3) shoulder of the holding arm in the world, m
     feet: np.ndarray  # (N, 2, 3) left and right ankle in the world (z: lift), m
     hesitating: np.ndarray  # (N,) bool: the person hesitates (intent, not sensed)
+    wall_contact: np.ndarray  # (N,) bool: the person's body touches a wall
+    guarded: np.ndarray  # (N,) bool: the robot follows the wall guard's escape turn
     cmd_t: np.ndarray  # (M,) command times, s
     cmd: np.ndarray  # (M, 2) commanded linear (m/s) and angular (rad/s) velocity
 
@@ -71,8 +82,12 @@ class Truth:
 class _Waypoints:
     """Lazily drawn random waypoints that stay inside the room's margins."""
 
-    def __init__(self, rng: np.random.Generator, params: SimParams, start: tuple[float, float]):
+    def __init__(self, rng: np.random.Generator, params: SimParams, start: tuple[float, float],
+                 turn_radius_m: float):
         self.rng = rng
+        self.room_m = params.room_m
+        self.turn_radius_m = turn_radius_m
+        self.clear_m = params.robot.footprint_radius_m + GUARD_BUFFER_M
         self.lo = params.robot.wall_margin_m
         self.hi = params.room_m - params.robot.wall_margin_m
         self.spacing = params.robot.waypoint_spacing_m
@@ -83,7 +98,9 @@ class _Waypoints:
             self._extend()
 
     def _extend(self) -> None:
-        """Next waypoint: a random turn and distance, redrawn until it lies inside the room.
+        """Next waypoint: a random turn and distance, redrawn until it lies inside the room's
+        margins and the turn onto it, at the robot's widest turning radius, keeps the
+        footprint inside the room (:func:`hapticguide.sim.room.turn_clear`).
 
         Among rejected draws the one closest to the room centre is kept as a fallback, so a
         guide boxed into a corner turns away smoothly instead of spinning in place.
@@ -96,7 +113,9 @@ class _Waypoints:
             dist = self.rng.uniform(*self.spacing)
             h = self.heading + turn
             x, y = x0 + dist * math.cos(h), y0 + dist * math.sin(h)
-            if self.lo <= x <= self.hi and self.lo <= y <= self.hi:
+            if (self.lo <= x <= self.hi and self.lo <= y <= self.hi
+                    and turn_clear(x0, y0, self.heading, turn, self.turn_radius_m,
+                                   self.clear_m, self.room_m)):
                 best = (x, y, h)
                 break
             d = math.hypot(x - c, y - c)
@@ -117,6 +136,13 @@ def _wrap(a: float) -> float:
 
 def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
+
+
+def _held_by_walls(x: float, y: float, radius: float, room_m: float
+                   ) -> tuple[float, float, bool]:
+    """A body's centre held ``radius`` inside the walls, and whether a wall held it."""
+    hx, hy = _clip(x, radius, room_m - radius), _clip(y, radius, room_m - radius)
+    return hx, hy, hx != x or hy != y
 
 
 def physics_steps(params: SimParams, duration_s: float) -> int:
@@ -147,7 +173,12 @@ def simulate_truth(
     # behind holding the handle at rest (r = 0).
     lo, hi = rp.wall_margin_m + 0.5, params.room_m - rp.wall_margin_m - 0.5
     start = (float(rng.uniform(lo, hi)), float(rng.uniform(lo, hi)))
-    wps = _Waypoints(rng, params, start)
+    guard = WallGuard(params.room_m, rp.footprint_radius_m, rp.min_turn_radius_m,
+                      rp.max_turn_rate_rad_s, rp.max_lateral_accel_m_s2)
+    # the tightest turn's speed, to which the guard slows the robot
+    v_tight = min(rp.max_turn_rate_rad_s * rp.min_turn_radius_m,
+                  math.sqrt(rp.max_lateral_accel_m_s2 * rp.min_turn_radius_m))
+    wps = _Waypoints(rng, params, start, guard.radius(rp.speed_m_s[1]))
     wp_i = 1
     tx, ty = wps.get(wp_i)
     rx, ry = start
@@ -158,14 +189,16 @@ def simulate_truth(
     seg_speed = float(rng.uniform(*rp.speed_m_s))
     stop_until = 1.0  # the guide waits one second before it starts
     cmd_v = cmd_w = 0.0
+    guarding, guard_turn = False, 0.0  # the guard's escape turn, and how far it has turned
 
     a_f, a_l = person.arm_reach_m, person.hand_lateral_m
     ox = rx - rp.device_offset_m * math.cos(ryaw)
     oy = ry - rp.device_offset_m * math.sin(ryaw)
     hyaw = ryaw
     ch, sh = math.cos(hyaw), math.sin(hyaw)
-    hx = ox - (a_f * ch - a_l * sh)
-    hy = oy - (a_f * sh + a_l * ch)
+    body_radius = BODY_RADIUS_M * person.body_scale
+    hx, hy, _ = _held_by_walls(ox - (a_f * ch - a_l * sh), oy - (a_f * sh + a_l * ch),
+                               body_radius, params.room_m)
     v_h = 0.0
     v_hab = 0.0
     omega_h = 0.0
@@ -179,6 +212,7 @@ def simulate_truth(
     out = {k: np.zeros((n, 3)) for k in ("robot", "walk", "torso", "hand", "shoulder")}
     feet = np.zeros((n, 2, 3))
     hesitating = np.zeros(n, bool)
+    contact, guarded = np.zeros(n, bool), np.zeros(n, bool)
     wheels, r_arr, rd_arr, f_arr = (np.zeros((n, 2)) for _ in range(4))
     lean_arr = np.zeros(n)
     cmd_t, cmd = [], []
@@ -191,7 +225,9 @@ def simulate_truth(
         if i % cmd_every == 0:
             dx, dy = tx - rx, ty - ry
             dist = math.hypot(dx, dy)
-            if dist < rp.lookahead_m:
+            # reached; or given up after the guard turned the robot half a circle away
+            if dist < rp.lookahead_m or guard_turn > math.pi:
+                guard_turn = 0.0
                 wp_i += 1
                 tx, ty = wps.get(wp_i)
                 seg_speed = float(np.clip(seg_speed + rng.normal(0, rp.speed_change_m_s),
@@ -208,10 +244,19 @@ def simulate_truth(
             if abs(kappa) > 1e-6 and v_goal > 0:
                 v_curve = math.sqrt(rp.max_lateral_accel_m_s2 / abs(kappa))
                 v_goal = max(min(v_goal, v_curve, rp.max_turn_rate_rad_s / abs(kappa)), 0.1)
+            if guarding:
+                v_goal = min(v_goal, v_tight)
             step = rp.max_accel_m_s2 * dt * cmd_every
             v_ref = _clip(v_goal, v_ref - step, v_ref + step)
             cmd_v = v_ref
             cmd_w = _clip(v_ref * kappa, -rp.max_turn_rate_rad_s, rp.max_turn_rate_rad_s)
+            escape = guard.check(rx, ry, ryaw, cmd_v, cmd_w)
+            guarding = escape is not None
+            if guarding:
+                cmd_v, cmd_w = escape
+                guard_turn += abs(cmd_w) * dt * cmd_every
+            else:
+                guard_turn = 0.0
             cmd_t.append(t)
             cmd.append((cmd_v, cmd_w))
         # wheels: first-order lag toward the command, multiplicative slip (OU noise)
@@ -250,8 +295,11 @@ def simulate_truth(
         slack = math.hypot(ax, ay)
         if slack > ARM_SLACK_M:
             k = (slack - ARM_SLACK_M) / slack
-            hx -= cr * ax * k - sr * ay * k
-            hy -= sr * ax * k + cr * ay * k
+            hx, hy, touch = _held_by_walls(hx - (cr * ax * k - sr * ay * k),
+                                           hy - (sr * ax * k + cr * ay * k), body_radius,
+                                           params.room_m)
+            if touch:
+                v_h, contact[i] = 0.0, True
 
         # --- person: reacts to the felt force after the reaction delay -------------------
         pf_x, pf_y, pw_x, pw_y = hist[i]
@@ -297,6 +345,7 @@ def simulate_truth(
         )
         feet[i] = gait.feet
         hesitating[i] = intent.pace_factor(t) < 1.0
+        guarded[i] = guarding
         wheels[i] = (vl, vr)
         r_arr[i] = (r_x, r_y)
         rd_arr[i] = (rdx, rdy)
@@ -317,6 +366,10 @@ def simulate_truth(
             hx = rx + gx / gap * MIN_SEPARATION_M
             hy = ry + gy / gap * MIN_SEPARATION_M
             v_h = 0.0
+        # walls stop the body, last, so nothing (its walk, the robot) pushes it through
+        hx, hy, touch = _held_by_walls(hx, hy, body_radius, params.room_m)
+        if touch:
+            v_h, contact[i] = 0.0, True
 
     return Truth(
         t=np.arange(n) * dt,
@@ -324,6 +377,8 @@ def simulate_truth(
         lean=lean_arr,
         feet=feet,
         hesitating=hesitating,
+        wall_contact=contact,
+        guarded=guarded,
         r=r_arr,
         r_dot=rd_arr,
         force=f_arr,

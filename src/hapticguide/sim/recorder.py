@@ -41,7 +41,13 @@ from hapticguide.config import SimParams
 from hapticguide.data.ros2msgs import schema_text, stamp
 from hapticguide.geometry import wrap_angle
 from hapticguide.io import atomic_path
-from hapticguide.sim.depth import BodyShape, BodyState, CameraModel, DepthCamera
+from hapticguide.sim.depth import (
+    BodyShape,
+    BodyState,
+    CameraModel,
+    CameraOutsideRoomError,
+    DepthCamera,
+)
 from hapticguide.sim.participants import Participant
 from hapticguide.sim.physics import Truth
 
@@ -204,7 +210,10 @@ class SessionRecorder:
                              lean_m=tr.lean[k], shoulder=tuple(tr.shoulder[k]),
                              hand=tuple(tr.hand[k]),
                              feet=(tuple(tr.feet[k, 0]), tuple(tr.feet[k, 1])))
-            img = self.camera.render(tuple(tr.robot[k]), body, self.shape, self.rng)
+            try:
+                img = self.camera.render(tuple(tr.robot[k]), body, self.shape, self.rng)
+            except CameraOutsideRoomError as e:
+                raise CameraOutsideRoomError(f"depth frame at t = {st.t[i]:.3f} s: {e}") from None
             yield st.t[i] + st.log_delay[i], {
                 "header": self._header(st.t[i], "camera_depth_optical_frame"),
                 "height": cam.height, "width": cam.width, "encoding": "16UC1",
@@ -212,7 +221,11 @@ class SessionRecorder:
             }
 
     def write(self, path: Path, metadata: dict[str, dict[str, str]]) -> dict[str, int]:
-        """Write the MCAP atomically (temp file, then rename); returns messages per topic."""
+        """Write the MCAP atomically (temp file, then rename); returns messages per topic.
+
+        Raises :class:`~hapticguide.sim.depth.CameraOutsideRoomError` naming ``path`` and the
+        frame's time when a depth frame would be rendered from outside the room (and
+        writes nothing)."""
         counts: dict[str, int] = {}
         sources = {
             "robot_pose": self._pose_msgs("robot_pose"),
@@ -230,11 +243,14 @@ class SessionRecorder:
                        TOPICS.items()}
             for name, data in metadata.items():
                 writer.add_metadata(name, data)
-            for t, key, msg in merged:
-                log_ns = self.t0_ns + round(t * 1e9)
-                writer.write_message(TOPICS[key][0], schemas[key], msg, log_time=log_ns,
-                                     publish_time=log_ns, sequence=counts.get(key, 0))
-                counts[key] = counts.get(key, 0) + 1
+            try:
+                for t, key, msg in merged:
+                    log_ns = self.t0_ns + round(t * 1e9)
+                    writer.write_message(TOPICS[key][0], schemas[key], msg, log_time=log_ns,
+                                         publish_time=log_ns, sequence=counts.get(key, 0))
+                    counts[key] = counts.get(key, 0) + 1
+            except CameraOutsideRoomError as e:
+                raise CameraOutsideRoomError(f"{path}: {e}") from None
             writer.finish()
         return counts
 

@@ -25,9 +25,10 @@ from hapticguide.sim.participants import (
     seed_sequence,
     session_traits,
 )
-from hapticguide.sim.physics import Truth, physics_steps, simulate_truth
+from hapticguide.sim.physics import BODY_RADIUS_M, Truth, physics_steps, simulate_truth
 from hapticguide.sim.recorder import SessionRecorder, session_start_ns
-from hapticguide.sim.truth import Branches, SessionTruth, TickSamples, write_truth
+from hapticguide.sim.room import clearance
+from hapticguide.sim.truth import Branches, SessionTruth, TickSamples, Walls, write_truth
 
 
 @dataclass(kw_only=True)
@@ -96,6 +97,28 @@ def branch_futures(params: Params, participant: str, index: int, person: Partici
     return Branches(ticks, futures)
 
 
+def session_walls(params: Params, person: Participant, truth: Truth, label: str) -> Walls:
+    """The session's :class:`Walls`, after checking that neither body is in a wall at any
+    physics step: the simulator never writes a recording that could not happen. Raises
+    ``ValueError`` naming ``label`` (participant/session), the body and the time."""
+    sim = params.sim
+    bodies = {"robot's footprint": clearance(truth.robot[:, :2], sim.robot.footprint_radius_m,
+                                            sim.room_m),
+              "person's body": clearance(truth.walk[:, :2], BODY_RADIUS_M * person.body_scale,
+                                         sim.room_m)}
+    for body, c in bodies.items():
+        if c.min() < 0:
+            i = int(c.argmin())
+            raise ValueError(f"{label}: the {body} is {-c[i]:.3f} m into a wall at "
+                             f"t = {truth.t[i]:.3f} s")
+    robot, person_c = bodies.values()
+    idx = tick_indices(truth, params.ingest.tick_hz)
+    contacts = int(truth.wall_contact[0] + np.sum(truth.wall_contact[1:]
+                                                  & ~truth.wall_contact[:-1]))
+    return Walls(robot[idx], person_c[idx], float(robot.min()), float(person_c.min()),
+                 contacts, float(truth.guarded.sum() / sim.physics_hz))
+
+
 def simulate_session(params: Params, participant: str, index: int, order: int) -> SessionResult:
     """Simulate and record session ``index`` of ``participant`` (``order``: global position)."""
     sim = params.sim
@@ -105,6 +128,7 @@ def simulate_session(params: Params, participant: str, index: int, order: int) -
     noise = PersonNoise.draw(np.random.default_rng(seed_sequence(sim.seed, participant, 2, index)),
                              physics_steps(sim, duration))
     truth = simulate_truth(sim, person, duration, rng, noise)
+    walls = session_walls(params, person, truth, f"{participant}/{session_name(index)}")
     out = Path(sim.out_dir) / participant / f"{session_name(index)}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {
@@ -121,7 +145,7 @@ def simulate_session(params: Params, participant: str, index: int, order: int) -
     return SessionResult(participant=participant, session=session_name(index),
                          duration_s=duration, start_ns=session_start_ns(sim, order),
                          bytes=out.stat().st_size, hesitations=hesitations,
-                         branches=branches, ticks=ticks, path=str(out),
+                         branches=branches, ticks=ticks, walls=walls, path=str(out),
                          messages=counts)
 
 

@@ -52,6 +52,21 @@ class Branches:
 
 
 @dataclass
+class Walls:
+    """How near the walls one session came (:mod:`hapticguide.sim.room`): the clearance of
+    the robot's footprint and of the person's body on the tick grid, their minima at the
+    physics rate, the person's wall contacts (onsets) and the seconds the robot spent on
+    the wall guard's escape turns."""
+
+    robot_clearance: np.ndarray  # (T,) m, at the ticks of TickSamples
+    person_clearance: np.ndarray  # (T,) m
+    robot_min_m: float
+    person_min_m: float
+    contacts: int
+    guard_s: float
+
+
+@dataclass
 class SessionTruth:
     """What the calibration needs of one simulated session."""
 
@@ -63,6 +78,7 @@ class SessionTruth:
     hesitations: int  # hesitation onsets
     branches: Branches
     ticks: TickSamples
+    walls: Walls
 
 
 def _schema(metadata: Mapping[str, str]) -> pa.Schema:
@@ -71,7 +87,11 @@ def _schema(metadata: Mapping[str, str]) -> pa.Schema:
                       ("duration_s", pa.float64()), ("start_ns", pa.int64()),
                       ("bytes", pa.int64()), ("hesitations", pa.int64()),
                       ("branch_ticks", pa.list_(pa.int64())), ("futures", path),
-                      *((name, path) for name in PATHS)],
+                      *((name, path) for name in PATHS),
+                      ("robot_clearance", path), ("person_clearance", path),
+                      ("robot_min_clearance_m", pa.float64()),
+                      ("person_min_clearance_m", pa.float64()),
+                      ("wall_contacts", pa.int64()), ("guard_s", pa.float64())],
                      metadata={k.encode(): str(v).encode() for k, v in metadata.items()})
 
 
@@ -88,7 +108,13 @@ def write_truth(sessions: Sequence[SessionTruth], path: Path | str,
                "branch_ticks": [list(s.branches.ticks) for s in sessions],
                "futures": [s.branches.futures.reshape(-1) for s in sessions],
                **{name: [np.asarray(getattr(s.ticks, name), np.float64).reshape(-1)
-                         for s in sessions] for name in PATHS}}
+                         for s in sessions] for name in PATHS},
+               "robot_clearance": [s.walls.robot_clearance for s in sessions],
+               "person_clearance": [s.walls.person_clearance for s in sessions],
+               "robot_min_clearance_m": [s.walls.robot_min_m for s in sessions],
+               "person_min_clearance_m": [s.walls.person_min_m for s in sessions],
+               "wall_contacts": [s.walls.contacts for s in sessions],
+               "guard_s": [s.walls.guard_s for s in sessions]}
     table = pa.table(columns, schema=_schema(metadata))
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
@@ -113,7 +139,11 @@ def read_truth(path: Path | str) -> tuple[list[SessionTruth], dict[str, str]]:
                          Branches(list(r["branch_ticks"]),
                                   np.asarray(r["futures"], np.float64).reshape(-1, *shape)),
                          TickSamples(*(np.asarray(r[name], np.float64).reshape(-1, 3)
-                                       for name in PATHS)))
+                                       for name in PATHS)),
+                         Walls(np.asarray(r["robot_clearance"], np.float64),
+                               np.asarray(r["person_clearance"], np.float64),
+                               r["robot_min_clearance_m"], r["person_min_clearance_m"],
+                               r["wall_contacts"], r["guard_s"]))
             for r in rows], meta
 
 
