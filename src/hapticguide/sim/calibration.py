@@ -28,7 +28,7 @@ from hapticguide.evaluation.baselines import delayed_robot_predict, fit_delay
 from hapticguide.evaluation.metrics import summarize
 from hapticguide.geometry import relative_pose, wrap_angle
 from hapticguide.io import atomic_write_json
-from hapticguide.sim.truth import SessionTruth, TickSamples, read_truth
+from hapticguide.sim.truth import SessionTruth, TickSamples, Walls, read_truth
 
 PAPER_BASELINE = {"MDE": 0.0813, "FDE": 0.0963, "MAE": 7.543, "FAE": 8.978}
 TOLERANCE = 0.35
@@ -118,18 +118,18 @@ def _spread(sessions: Sequence[SessionTruth]) -> dict[str, float | int]:
             "hesitations_per_min": float(sum(s.hesitations for s in sessions) / minutes)}
 
 
-def wall_figures(sessions: Sequence[SessionTruth]) -> dict:
-    """How near the walls a group of sessions came: per body, the share of ticks with its
-    clearance under each of :data:`NEAR_WALL_M`, and its minimum clearance (physics rate);
-    the person's wall contacts; the seconds the robot turned on the wall guard."""
-    out: dict = {"ticks": int(sum(s.walls.robot_clearance.size for s in sessions))}
+def wall_figures(walls: Sequence[Walls]) -> dict:
+    """How near the walls a group of sessions came (their :class:`Walls`): per body, the
+    share of ticks with its clearance under each of :data:`NEAR_WALL_M`, and its minimum
+    clearance (physics rate); the person's wall contacts; the seconds the robot turned on
+    the wall guard."""
+    out: dict = {"ticks": int(sum(w.robot_clearance.size for w in walls))}
     for body in BODIES:
-        c = np.concatenate([getattr(s.walls, f"{body}_clearance") for s in sessions])
+        c = np.concatenate([getattr(w, f"{body}_clearance") for w in walls])
         out[body] = {**{f"within_{d:g}_m": float(np.mean(c < d)) for d in NEAR_WALL_M},
-                     "min_clearance_m": float(min(getattr(s.walls, f"{body}_min_m")
-                                                  for s in sessions))}
-    out["person"]["wall_contacts"] = int(sum(s.walls.contacts for s in sessions))
-    out["robot"]["guard_s"] = float(sum(s.walls.guard_s for s in sessions))
+                     "min_clearance_m": float(min(getattr(w, f"{body}_min_m") for w in walls))}
+    out["person"]["wall_contacts"] = int(sum(w.contacts for w in walls))
+    out["robot"]["guard_s"] = float(sum(w.guard_s for w in walls))
     return out
 
 
@@ -164,8 +164,9 @@ def calibration_report(params: Params, sessions: Sequence[SessionTruth],
         },
         "overall": overall,
         "participants": per,
-        "walls": {"room_m": params.sim.room_m, "overall": wall_figures(sessions),
-                  "sessions": {f"{s.participant}/{s.session}": wall_figures([s])
+        "walls": {"room_m": params.sim.room_m,
+                  "overall": wall_figures([s.walls for s in sessions]),
+                  "sessions": {f"{s.participant}/{s.session}": wall_figures([s.walls])
                                for s in sessions}},
     }
 

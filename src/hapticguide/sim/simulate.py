@@ -119,15 +119,38 @@ def session_walls(params: Params, person: Participant, truth: Truth, label: str)
                  contacts, float(truth.guarded.sum() / sim.physics_hz))
 
 
-def simulate_session(params: Params, participant: str, index: int, order: int) -> SessionResult:
-    """Simulate and record session ``index`` of ``participant`` (``order``: global position)."""
+@dataclass
+class SessionPhysics:
+    """One session's draws and physics, seeded by (seed, participant, session): the
+    participant and their day, the session length, the person's noise, the truth, and the
+    robot's generator where the physics left it (the recorder's sensors draw from it)."""
+
+    base: Participant
+    person: Participant
+    duration_s: float
+    noise: PersonNoise
+    truth: Truth
+    rng: np.random.Generator
+
+
+def session_physics(params: Params, participant: str, index: int) -> SessionPhysics:
+    """Integrate session ``index`` of ``participant`` as ``simulate`` does."""
     sim = params.sim
     base = draw_participant(participant, sim.population, sim.seed)
     person = session_person(params, base, index)
     rng, duration = session_robot_rng(params, participant, index)
     noise = PersonNoise.draw(np.random.default_rng(seed_sequence(sim.seed, participant, 2, index)),
                              physics_steps(sim, duration))
-    truth = simulate_truth(sim, person, duration, rng, noise)
+    return SessionPhysics(base, person, duration, noise,
+                          simulate_truth(sim, person, duration, rng, noise), rng)
+
+
+def simulate_session(params: Params, participant: str, index: int, order: int) -> SessionResult:
+    """Simulate and record session ``index`` of ``participant`` (``order``: global position)."""
+    sim = params.sim
+    phys = session_physics(params, participant, index)
+    base, person, duration, noise, truth, rng = (phys.base, phys.person, phys.duration_s,
+                                                 phys.noise, phys.truth, phys.rng)
     walls = session_walls(params, person, truth, f"{participant}/{session_name(index)}")
     out = Path(sim.out_dir) / participant / f"{session_name(index)}.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
