@@ -34,6 +34,9 @@ sim:
     device_offset_m: 0.30         # haptic device origin behind the robot centre
     footprint_radius_m: 0.40      # the robot's body against a wall: a disc about its centre
                                   #   that covers the haptic device and its workspace
+    wall_buffer_m: 0.08           # clearance the wall rules keep beyond the footprint, for
+                                  #   the wheels' lag and slip (which ate up to 3.8 cm of a
+                                  #   5 cm buffer over 288 sessions)
   haptic:                         # F = -k r - b dr/dt, paper eq. (1)
     stiffness_n_m: 500.0
     damping_ns_m: 30.0

@@ -17,7 +17,7 @@ from hapticguide.sim import simulate as sim_stage
 from hapticguide.sim.calibration import calibration_markdown
 from hapticguide.sim.depth import BodyShape, CameraModel, CameraOutsideRoomError, DepthCamera
 from hapticguide.sim.intent import PersonNoise
-from hapticguide.sim.participants import draw_participant, seed_sequence
+from hapticguide.sim.participants import Participant, draw_participant, seed_sequence
 from hapticguide.sim.recorder import SessionRecorder
 
 PARAMS_YAML = Path(__file__).parents[1] / "params.yaml"
@@ -34,8 +34,8 @@ def cornered(params: Params) -> Params:
 
 
 def walls_of(params: Params, sessions: int = 12, duration: float = 30.0
-             ) -> list[tuple[physics.Truth, float]]:
-    """Truth of ``sessions`` sessions and the person's body radius in each."""
+             ) -> list[tuple[physics.Truth, Participant]]:
+    """Truth of ``sessions`` sessions, each with its person."""
     sim = params.sim
     out = []
     for k in range(sessions):
@@ -44,8 +44,7 @@ def walls_of(params: Params, sessions: int = 12, duration: float = 30.0
         rng = np.random.default_rng(seed_sequence(sim.seed, participant, 1, k))
         noise = PersonNoise.draw(np.random.default_rng(seed_sequence(sim.seed, participant, 2, k)),
                                  physics.physics_steps(sim, duration))
-        out.append((physics.simulate_truth(sim, person, duration, rng, noise),
-                    physics.BODY_RADIUS_M * person.body_scale))
+        out.append((physics.simulate_truth(sim, person, duration, rng, noise), person))
     return out
 
 
@@ -53,7 +52,8 @@ def min_clearances(params: Params, runs) -> tuple[float, float]:
     sim = params.sim
     return (min(room.clearance(t.robot[:, :2], sim.robot.footprint_radius_m, sim.room_m).min()
                 for t, _ in runs),
-            min(room.clearance(t.walk[:, :2], r, sim.room_m).min() for t, r in runs))
+            min(room.clearance(t.walk[:, :2], physics.body_radius(p), sim.room_m).min()
+                for t, p in runs))
 
 
 def test_a_cornered_guide_and_its_person_stay_inside_the_room(real_params: Params) -> None:
@@ -63,6 +63,17 @@ def test_a_cornered_guide_and_its_person_stay_inside_the_room(real_params: Param
     assert robot >= 0 and person >= 0
     guarded = [t.guarded.mean() for t, _ in runs]
     assert sum(g > 0 for g in guarded) >= len(runs) // 2, "the scenario must test the guard"
+
+
+def test_every_waypoint_lies_inside_the_margins(real_params: Params) -> None:
+    """Also the fallback of a guide boxed into a corner (cornered: 50 failed draws happen)."""
+    params = cornered(real_params)
+    sim = params.sim
+    lo, hi = sim.robot.wall_margin_m, sim.room_m - sim.robot.wall_margin_m
+    for seed in range(20):
+        wps = physics._Waypoints(np.random.default_rng(seed), sim, (2.0, 2.0), 0.75)
+        points = np.array([wps.get(i) for i in range(40)])
+        assert points.min() >= lo and points.max() <= hi
 
 
 def test_without_the_guard_the_cornered_guide_drives_into_a_wall(
@@ -76,27 +87,28 @@ def test_without_the_guard_the_cornered_guide_drives_into_a_wall(
 
 def test_walls_stop_the_person_as_a_body(real_params: Params,
                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    """A wide body (1 m radius) meets the walls often: it is held at them, never through."""
-    monkeypatch.setattr(physics, "BODY_RADIUS_M", 1.0)
+    """A wide body (0.93 m radius, not a round number: held at the far walls its edge is
+    there to the rounding) meets the walls often: it is held at them, never through, and
+    simulate accepts the session."""
+    monkeypatch.setattr(physics, "BODY_RADIUS_M", 0.93)
     runs = walls_of(real_params, sessions=4)
     _, person = min_clearances(real_params, runs)
-    assert person >= -1e-9
-    contacts = [(t, r) for t, r in runs if t.wall_contact.any()]
+    assert person >= -sim_stage.WALL_TOLERANCE_M
+    contacts = [(t, p) for t, p in runs if t.wall_contact.any()]
     assert contacts, "the scenario must make the person touch a wall"
-    for t, r in contacts:
-        # a step's contact holds the pose it records (the arm's drag) or the next (its walk)
-        i = np.flatnonzero(t.wall_contact[:-1])
-        held = np.minimum(*(room.clearance(t.walk[j, :2], r, real_params.sim.room_m)
-                            for j in (i, i + 1)))
+    for t, p in contacts:
+        held = room.clearance(t.walk[t.wall_contact, :2], physics.body_radius(p),
+                              real_params.sim.room_m)
         assert held.max() < 1e-3  # at the wall (the arm may have pulled it off since)
+        walls = sim_stage.session_walls(real_params, p, t, "p0x/s00x")
+        assert walls.contacts > 0 and walls.person_min_m == 0.0
 
 
 def test_a_body_in_a_wall_is_refused_naming_the_session_and_time(
         real_params: Params, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(room.WallGuard, "check", lambda self, *a: None)
     params = cornered(real_params)
-    for k, (truth, _) in enumerate(walls_of(params, sessions=4)):
-        person = draw_participant(params.sim.participants[k], params.sim.population, 1)
+    for k, (truth, person) in enumerate(walls_of(params, sessions=4)):
         c = room.clearance(truth.robot[:, :2], params.sim.robot.footprint_radius_m, 4.0)
         if c.min() < 0:
             with pytest.raises(ValueError, match=r"p0\d/s00\d: the robot's footprint is "
@@ -146,7 +158,8 @@ def test_the_calibration_page_reports_the_walls(tiny_run) -> None:
     assert walls["overall"]["ticks"] == sum(w["ticks"] for w in walls["sessions"].values())
     page = calibration_markdown(report, {})
     assert "## Walls" in page
-    assert page.count("\n| p0") >= len(results)
+    for r in results:
+        assert f"\n| {r.participant}/{r.session} | " in page
 
 
 @pytest.mark.parametrize(("key", "value", "needle"), [

@@ -83,6 +83,14 @@ class RobotParams(_Strict):
     wall_margin_m: Pos
     device_offset_m: Pos
     footprint_radius_m: Pos
+    wall_buffer_m: Pos
+
+    def turn_radius(self, v: float) -> float:
+        """The tightest turn at speed ``v``: the minimum radius, or wider where the
+        turn-rate or the lateral-acceleration limit binds."""
+        v = abs(v)
+        return max(self.min_turn_radius_m, v / self.max_turn_rate_rad_s,
+                   v * v / self.max_lateral_accel_m_s2)
 
     @model_validator(mode="after")
     def _footprint_fits(self) -> RobotParams:
@@ -180,10 +188,8 @@ class SimParams(_Strict):
         # the start region (wall_margin_m + 0.5 from the walls) must exist, and the robot
         # must be able to circle at its widest turn inside the room (sim.room.WallGuard)
         rp = self.robot
-        v = rp.speed_m_s[1]
-        turn = max(rp.min_turn_radius_m, v / rp.max_turn_rate_rad_s,
-                   v * v / rp.max_lateral_accel_m_s2)
-        need = 2 * max(rp.wall_margin_m + 0.5, turn + rp.footprint_radius_m + 0.05)
+        need = 2 * max(rp.wall_margin_m + 0.5, rp.turn_radius(rp.speed_m_s[1])
+                       + rp.footprint_radius_m + rp.wall_buffer_m)
         if self.room_m <= need:
             raise ValueError(f"room_m {self.room_m} is too small for the robot: it needs more "
                              f"than {need:.2f} m (its margins and turning circle)")

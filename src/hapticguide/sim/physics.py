@@ -8,7 +8,7 @@ Three coupled systems are stepped together with explicit Euler:
   first-order lag with slip noise, and the pose integrates the actual wheel speeds. The
   walls bound it (:mod:`hapticguide.sim.room`): a waypoint whose turn cannot be completed
   inside the room is not chosen, and a command that would leave the robot no escape
-  circle is replaced by a turn onto the one it has, slowed to that turn's speed.
+  circle is replaced by a turn onto the one it has, slowing toward that turn's speed.
 * **Haptic device**: the end effector follows the person's hand inside a circular workspace
   and renders ``F = -k r - b dr/dt``. Past the workspace edge the handle stops and the arm
   flexes (felt as a soft arm spring); past the arm's slack the arm moves the body.
@@ -43,7 +43,7 @@ from hapticguide.config import SimParams
 from hapticguide.sim.gait import SteppingGait
 from hapticguide.sim.intent import Intent, PersonNoise
 from hapticguide.sim.participants import Participant
-from hapticguide.sim.room import GUARD_BUFFER_M, WallGuard, turn_clear
+from hapticguide.sim.room import WallGuard, turn_clear
 
 ARM_STIFFNESS_N_M = 300.0  # felt stiffness of the arm once the handle is at its stop
 ARM_SLACK_M = 0.12  # how far the arm can flex/extend before it moves the body
@@ -73,7 +73,7 @@ class Truth:
     shoulder: np.ndarray  # (N, 3) shoulder of the holding arm in the world, m
     feet: np.ndarray  # (N, 2, 3) left and right ankle in the world (z: lift), m
     hesitating: np.ndarray  # (N,) bool: the person hesitates (intent, not sensed)
-    wall_contact: np.ndarray  # (N,) bool: the person's body touches a wall
+    wall_contact: np.ndarray  # (N,) bool: a wall holds the person's body at this pose
     guarded: np.ndarray  # (N,) bool: the robot follows the wall guard's escape turn
     cmd_t: np.ndarray  # (M,) command times, s
     cmd: np.ndarray  # (M, 2) commanded linear (m/s) and angular (rad/s) velocity
@@ -87,7 +87,7 @@ class _Waypoints:
         self.rng = rng
         self.room_m = params.room_m
         self.turn_radius_m = turn_radius_m
-        self.clear_m = params.robot.footprint_radius_m + GUARD_BUFFER_M
+        self.clear_m = params.robot.footprint_radius_m + params.robot.wall_buffer_m
         self.lo = params.robot.wall_margin_m
         self.hi = params.room_m - params.robot.wall_margin_m
         self.spacing = params.robot.waypoint_spacing_m
@@ -100,12 +100,15 @@ class _Waypoints:
     def _extend(self) -> None:
         """Next waypoint: a random turn and distance, redrawn until it lies inside the room's
         margins and the turn onto it, at the robot's widest turning radius, keeps the
-        footprint inside the room (:func:`hapticguide.sim.room.turn_clear`).
+        footprint inside the room (:func:`hapticguide.sim.room.turn_clear`; not for the
+        first waypoint, which the robot starts facing).
 
-        Among rejected draws the one closest to the room centre is kept as a fallback, so a
-        guide boxed into a corner turns away smoothly instead of spinning in place.
+        Among rejected draws the one closest to the room centre, clipped into the margins,
+        is kept as a fallback, so a guide boxed into a corner turns away smoothly instead
+        of spinning in place (the wall guard makes the turn it can).
         """
         x0, y0 = self.points[-1]
+        first = len(self.points) == 1
         c = (self.lo + self.hi) / 2
         best, best_d = None, math.inf
         for _ in range(50):
@@ -114,15 +117,15 @@ class _Waypoints:
             h = self.heading + turn
             x, y = x0 + dist * math.cos(h), y0 + dist * math.sin(h)
             if (self.lo <= x <= self.hi and self.lo <= y <= self.hi
-                    and turn_clear(x0, y0, self.heading, turn, self.turn_radius_m,
-                                   self.clear_m, self.room_m)):
+                    and (first or turn_clear(x0, y0, self.heading, turn, self.turn_radius_m,
+                                             self.clear_m, self.room_m))):
                 best = (x, y, h)
                 break
             d = math.hypot(x - c, y - c)
             if d < best_d:
                 best, best_d = (x, y, h), d
         x, y, self.heading = best
-        self.points.append((x, y))
+        self.points.append((_clip(x, self.lo, self.hi), _clip(y, self.lo, self.hi)))
 
     def get(self, i: int) -> tuple[float, float]:
         while len(self.points) <= i:
@@ -143,6 +146,12 @@ def _held_by_walls(x: float, y: float, radius: float, room_m: float
     """A body's centre held ``radius`` inside the walls, and whether a wall held it."""
     hx, hy = _clip(x, radius, room_m - radius), _clip(y, radius, room_m - radius)
     return hx, hy, hx != x or hy != y
+
+
+def body_radius(person: Participant) -> float:
+    """The radius of ``person``'s body against a wall (:data:`BODY_RADIUS_M` times their
+    body scale)."""
+    return BODY_RADIUS_M * person.body_scale
 
 
 def physics_steps(params: SimParams, duration_s: float) -> int:
@@ -173,8 +182,7 @@ def simulate_truth(
     # behind holding the handle at rest (r = 0).
     lo, hi = rp.wall_margin_m + 0.5, params.room_m - rp.wall_margin_m - 0.5
     start = (float(rng.uniform(lo, hi)), float(rng.uniform(lo, hi)))
-    guard = WallGuard(params.room_m, rp.footprint_radius_m, rp.min_turn_radius_m,
-                      rp.max_turn_rate_rad_s, rp.max_lateral_accel_m_s2)
+    guard = WallGuard(params.room_m, rp)
     # the tightest turn's speed, to which the guard slows the robot
     v_tight = min(rp.max_turn_rate_rad_s * rp.min_turn_radius_m,
                   math.sqrt(rp.max_lateral_accel_m_s2 * rp.min_turn_radius_m))
@@ -196,9 +204,9 @@ def simulate_truth(
     oy = ry - rp.device_offset_m * math.sin(ryaw)
     hyaw = ryaw
     ch, sh = math.cos(hyaw), math.sin(hyaw)
-    body_radius = BODY_RADIUS_M * person.body_scale
+    radius = body_radius(person)
     hx, hy, _ = _held_by_walls(ox - (a_f * ch - a_l * sh), oy - (a_f * sh + a_l * ch),
-                               body_radius, params.room_m)
+                               radius, params.room_m)
     v_h = 0.0
     v_hab = 0.0
     omega_h = 0.0
@@ -225,7 +233,8 @@ def simulate_truth(
         if i % cmd_every == 0:
             dx, dy = tx - rx, ty - ry
             dist = math.hypot(dx, dy)
-            # reached; or given up after the guard turned the robot half a circle away
+            # reached; or given up once the guard has turned the robot half a circle in all
+            # since it took this waypoint (one it cannot reach from where the walls allow)
             if dist < rp.lookahead_m or guard_turn > math.pi:
                 guard_turn = 0.0
                 wp_i += 1
@@ -255,8 +264,6 @@ def simulate_truth(
             if guarding:
                 cmd_v, cmd_w = escape
                 guard_turn += abs(cmd_w) * dt * cmd_every
-            else:
-                guard_turn = 0.0
             cmd_t.append(t)
             cmd.append((cmd_v, cmd_w))
         # wheels: first-order lag toward the command, multiplicative slip (OU noise)
@@ -296,7 +303,7 @@ def simulate_truth(
         if slack > ARM_SLACK_M:
             k = (slack - ARM_SLACK_M) / slack
             hx, hy, touch = _held_by_walls(hx - (cr * ax * k - sr * ay * k),
-                                           hy - (sr * ax * k + cr * ay * k), body_radius,
+                                           hy - (sr * ax * k + cr * ay * k), radius,
                                            params.room_m)
             if touch:
                 v_h, contact[i] = 0.0, True
@@ -367,9 +374,10 @@ def simulate_truth(
             hy = ry + gy / gap * MIN_SEPARATION_M
             v_h = 0.0
         # walls stop the body, last, so nothing (its walk, the robot) pushes it through
-        hx, hy, touch = _held_by_walls(hx, hy, body_radius, params.room_m)
-        if touch:
-            v_h, contact[i] = 0.0, True
+        hx, hy, touch = _held_by_walls(hx, hy, radius, params.room_m)
+        if touch:  # the pose held is the next step's
+            v_h = 0.0
+            contact[min(i + 1, n - 1)] = True
 
     return Truth(
         t=np.arange(n) * dt,

@@ -213,7 +213,7 @@ class SessionRecorder:
             try:
                 img = self.camera.render(tuple(tr.robot[k]), body, self.shape, self.rng)
             except CameraOutsideRoomError as e:
-                raise CameraOutsideRoomError(f"depth frame at t = {st.t[i]:.3f} s: {e}") from None
+                raise CameraOutsideRoomError(f"depth frame at t = {st.t[i]:.3f} s: {e}") from e
             yield st.t[i] + st.log_delay[i], {
                 "header": self._header(st.t[i], "camera_depth_optical_frame"),
                 "height": cam.height, "width": cam.width, "encoding": "16UC1",
@@ -250,7 +250,7 @@ class SessionRecorder:
                                          publish_time=log_ns, sequence=counts.get(key, 0))
                     counts[key] = counts.get(key, 0) + 1
             except CameraOutsideRoomError as e:
-                raise CameraOutsideRoomError(f"{path}: {e}") from None
+                raise CameraOutsideRoomError(f"{path}: {e}") from e
             writer.finish()
         return counts
 

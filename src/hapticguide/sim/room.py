@@ -11,7 +11,7 @@ radius ``R`` to one side runs around a circle centred ``R`` to that side; if tha
 widened by the footprint, lies inside the room, the robot can keep turning on it for
 ever without touching a wall. The follower keeps one such circle open at every command
 (:class:`WallGuard`): when its next command would leave none, it turns onto the one it
-still has, slowing to the speed that radius allows, until the way ahead is open again.
+still has, slowing toward the speed of its tightest turn, until the way ahead is open.
 """
 
 from __future__ import annotations
@@ -21,9 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: clearance kept on top of the footprint for what a command does not control: the wheels'
-#: lag behind it and their slip (they ate up to 3.8 cm of a 5 cm buffer in 288 sessions)
-GUARD_BUFFER_M = 0.08
+from hapticguide.config import RobotParams
+
 #: seconds the guard looks ahead along a candidate command (a command period plus the
 #: wheels' lag, with room to spare)
 GUARD_HORIZON_S = 0.3
@@ -43,26 +42,21 @@ def clearance(xy: np.ndarray, radius: float | np.ndarray, room_m: float) -> np.n
 
 @dataclass(frozen=True)
 class WallGuard:
-    """Keeps a turning robot's footprint inside the room (module docstring).
-
-    ``radius(v)``: the tightest turn the robot can make at speed ``v`` (its minimum radius,
-    and what its turn-rate and lateral-acceleration limits allow)."""
+    """Keeps a turning robot's footprint inside the room (module docstring): its circles
+    are the robot's tightest turns (:meth:`RobotParams.turn_radius`), widened by
+    ``footprint_radius_m`` and ``wall_buffer_m``."""
 
     room_m: float
-    footprint_m: float
-    min_radius_m: float
-    max_turn_rate: float
-    max_lateral_accel: float
+    robot: RobotParams
 
     def radius(self, v: float) -> float:
-        v = abs(v)
-        return max(self.min_radius_m, v / self.max_turn_rate, v * v / self.max_lateral_accel)
+        return self.robot.turn_radius(v)
 
     def circle_open(self, x: float, y: float, yaw: float, side: int, radius: float) -> bool:
         """Whether the circle of ``radius`` to ``side`` (+1 left, -1 right) of the pose,
         widened by the footprint and the buffer, lies inside the room."""
         cx, cy = x - side * radius * math.sin(yaw), y + side * radius * math.cos(yaw)
-        reach = radius + self.footprint_m + GUARD_BUFFER_M
+        reach = radius + self.robot.footprint_radius_m + self.robot.wall_buffer_m
         return reach <= cx <= self.room_m - reach and reach <= cy <= self.room_m - reach
 
     def open_sides(self, x: float, y: float, yaw: float, v: float) -> list[int]:

@@ -25,7 +25,7 @@ from hapticguide.sim.participants import (
     seed_sequence,
     session_traits,
 )
-from hapticguide.sim.physics import BODY_RADIUS_M, Truth, physics_steps, simulate_truth
+from hapticguide.sim.physics import Truth, body_radius, physics_steps, simulate_truth
 from hapticguide.sim.recorder import SessionRecorder, session_start_ns
 from hapticguide.sim.room import clearance
 from hapticguide.sim.truth import Branches, SessionTruth, TickSamples, Walls, write_truth
@@ -97,6 +97,10 @@ def branch_futures(params: Params, participant: str, index: int, person: Partici
     return Branches(ticks, futures)
 
 
+#: how far past a wall a body's edge may be before simulate refuses it: float rounding
+WALL_TOLERANCE_M = 1e-9
+
+
 def session_walls(params: Params, person: Participant, truth: Truth, label: str) -> Walls:
     """The session's :class:`Walls`, after checking that neither body is in a wall at any
     physics step: the simulator never writes a recording that could not happen. Raises
@@ -104,14 +108,14 @@ def session_walls(params: Params, person: Participant, truth: Truth, label: str)
     sim = params.sim
     bodies = {"robot's footprint": clearance(truth.robot[:, :2], sim.robot.footprint_radius_m,
                                             sim.room_m),
-              "person's body": clearance(truth.walk[:, :2], BODY_RADIUS_M * person.body_scale,
-                                         sim.room_m)}
+              "person's body": clearance(truth.walk[:, :2], body_radius(person), sim.room_m)}
     for body, c in bodies.items():
-        if c.min() < 0:
+        if c.min() < -WALL_TOLERANCE_M:
             i = int(c.argmin())
             raise ValueError(f"{label}: the {body} is {-c[i]:.3f} m into a wall at "
                              f"t = {truth.t[i]:.3f} s")
-    robot, person_c = bodies.values()
+    # a body held at a wall sits at it to the rounding of room_m - radius
+    robot, person_c = (np.maximum(c, 0.0) for c in bodies.values())
     idx = tick_indices(truth, params.ingest.tick_hz)
     contacts = int(truth.wall_contact[0] + np.sum(truth.wall_contact[1:]
                                                   & ~truth.wall_contact[:-1]))
