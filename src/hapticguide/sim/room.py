@@ -55,7 +55,7 @@ class WallGuard:
     def circle_open(self, x: float, y: float, yaw: float, side: int, radius: float) -> bool:
         """Whether the circle of ``radius`` to ``side`` (+1 left, -1 right) of the pose,
         widened by the footprint and the buffer, lies inside the room."""
-        cx, cy = x - side * radius * math.sin(yaw), y + side * radius * math.cos(yaw)
+        cx, cy = _centre(x, y, yaw, side, radius)
         reach = radius + self.robot.footprint_radius_m + self.robot.wall_buffer_m
         return reach <= cx <= self.room_m - reach and reach <= cy <= self.room_m - reach
 
@@ -65,9 +65,9 @@ class WallGuard:
         r = self.radius(v)
         sides = [s for s in (1, -1) if self.circle_open(x, y, yaw, s, r)]
 
-        def depth(s: int) -> float:
-            return float(wall_distance(np.array([x - s * r * math.sin(yaw),
-                                                 y + s * r * math.cos(yaw)]), self.room_m))
+        def depth(s: int) -> float:  # plain floats: this runs at every command
+            cx, cy = _centre(x, y, yaw, s, r)
+            return min(cx, cy, self.room_m - cx, self.room_m - cy)
         return sorted(sides, key=depth, reverse=True)
 
     def check(self, x: float, y: float, yaw: float, v: float, omega: float
@@ -91,6 +91,11 @@ class WallGuard:
         return v, side * v / r
 
 
+def _centre(x: float, y: float, yaw: float, side: float, radius: float) -> tuple[float, float]:
+    """Centre of the circle of ``radius`` to ``side`` (+1 left, -1 right) of a pose."""
+    return x - side * radius * math.sin(yaw), y + side * radius * math.cos(yaw)
+
+
 def _inward(x: float, y: float, yaw: float, room_m: float) -> int:
     """The side (+1 left, -1 right) toward the room's centre: where to turn when no
     circle is open (the guard was overrun; the physics check reports what follows)."""
@@ -104,7 +109,7 @@ def turn_clear(x: float, y: float, yaw: float, turn: float, radius: float, margi
     a circle of ``radius`` with every point of the arc at least ``margin`` from the walls:
     the waypoint rule (a turn that cannot be completed inside the room is not chosen)."""
     side = 1.0 if turn >= 0 else -1.0
-    cx, cy = x - side * radius * math.sin(yaw), y + side * radius * math.cos(yaw)
+    cx, cy = _centre(x, y, yaw, side, radius)
     for k in range(1, points + 1):
         a = yaw + turn * k / points
         px, py = cx + side * radius * math.sin(a), cy - side * radius * math.cos(a)
